@@ -1,0 +1,1 @@
+"""rqst: learning human objectives by evaluating hypothetical behaviour."""

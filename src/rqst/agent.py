@@ -1,0 +1,230 @@
+"""Model-predictive control on the learned reward (Eq. 6), through the dynamics model.
+
+The planner maximises Σ_t R̂ over a horizon of H steps by Adam on free action variables
+(shooting through the model's mean dynamics), from several starts: the previous plan,
+shifted (warm start), and straight-line headings spread over all directions, so a flat
+learned reward far from anything labelled cannot leave it standing still.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+
+from rqst.generative.base import MarkovModel
+from rqst.optimize import OptimConfig, maximize_restarts
+from rqst.reward.ensemble import RewardEnsemble
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """The MPC agent's planner."""
+
+    horizon: int = 500
+    """H, planning horizon in env steps."""
+    replan_every: int = 25
+    """Env steps executed from each plan before replanning (warm-started)."""
+    action_repeat: int = 5
+    """Each planned action is held for this many steps (H / action_repeat free actions)."""
+    n_restarts: int = 6
+    """Plans optimised in parallel per replan; the best is executed."""
+    first: OptimConfig = field(
+        default_factory=lambda: OptimConfig(lr=0.1, max_steps=300, tol=1e-3, patience=30)
+    )
+    """Adam settings for the first plan of an episode."""
+    replan: OptimConfig = field(
+        default_factory=lambda: OptimConfig(lr=0.1, max_steps=100, tol=1e-3, patience=20)
+    )
+    """Adam settings for each warm-started replan."""
+    heading_scale: float = 3.0
+    """Magnitude of the free variables of the straight-line starts (near full speed)."""
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.replan_every < 1 or self.action_repeat < 1:
+            raise ValueError("MpcConfig.horizon, replan_every and action_repeat must be >= 1.")
+        if self.horizon % self.action_repeat or self.replan_every % self.action_repeat:
+            raise ValueError(
+                f"MpcConfig.horizon ({self.horizon}) and replan_every ({self.replan_every}) "
+                f"must be multiples of action_repeat ({self.action_repeat})."
+            )
+        if self.replan_every > self.horizon:
+            raise ValueError("MpcConfig.replan_every cannot exceed the horizon.")
+
+    @property
+    def n_free(self) -> int:
+        """Free action variables per plan."""
+        return self.horizon // self.action_repeat
+
+
+def plan_return(
+    model: MarkovModel,
+    ens: RewardEnsemble,
+    class_rewards: Float[Array, " C"],
+    z0: Float[Array, " z"],
+    free: Float[Array, "K a"],
+    action_repeat: int,
+) -> Float[Array, ""]:
+    """Σ_t R̂ along the plan's predicted states.
+
+    With `action_repeat = k` > 1 the reward is scored at the state ending each held action
+    (every k-th step) and counted k times: the path between two such states is a straight
+    line, and the planner then evaluates the reward model k times less often.
+    """
+    actions = jax.vmap(model.action_from_free)(free)
+    steps = jnp.repeat(actions, action_repeat, axis=0)
+    nexts = model.rollout_mean(z0, steps)[action_repeat - 1 :: action_repeat]
+    prevs = jnp.concatenate([z0[None], nexts[:-1]], axis=0)
+    feats = jax.vmap(model.features)(prevs, actions, nexts)
+    rewards = jax.vmap(lambda x: ens.reward(x, class_rewards))(feats)
+    return action_repeat * jnp.sum(rewards)
+
+
+def heading_starts(
+    n: int, n_free: int, action_dim: int, scale: float, *, key: PRNGKeyArray
+) -> Float[Array, "n K a"]:
+    """Straight-line plans whose headings are spread evenly (with jitter) over the circle.
+
+    Only the first two action dimensions get a heading; the rest start at zero.
+    """
+    angles = 2 * jnp.pi * (jnp.arange(n) + jax.random.uniform(key, (n,))) / n
+    direction = jnp.zeros((n, action_dim)).at[:, 0].set(jnp.cos(angles))
+    direction = direction.at[:, 1].set(jnp.sin(angles)) if action_dim > 1 else direction
+    return jnp.broadcast_to(scale * direction[:, None, :], (n, n_free, action_dim))
+
+
+def plan(
+    model: MarkovModel,
+    ens: RewardEnsemble,
+    class_rewards: Float[Array, " C"],
+    z0: Float[Array, " z"],
+    warm: Float[Array, "K a"] | None,
+    config: MpcConfig,
+    *,
+    key: PRNGKeyArray,
+) -> tuple[Float[Array, "K a"], Float[Array, ""]]:
+    """One MPC plan from z0; `warm` (if given) joins the starts and uses the replan budget.
+
+    Returns:
+        The best free action variables and their predicted return.
+    """
+    n_random = config.n_restarts - (0 if warm is None else 1)
+    starts = heading_starts(
+        max(n_random, 1), config.n_free, model.action_dim, config.heading_scale, key=key
+    )
+    if warm is not None:
+        starts = jnp.concatenate([warm[None], starts[:n_random]], axis=0)
+    optim = config.first if warm is None else config.replan
+    result = maximize_restarts(
+        lambda f: plan_return(model, ens, class_rewards, z0, f, config.action_repeat),
+        starts,
+        optim,
+    )
+    return result.params, result.value
+
+
+class FunctionalEnv(eqx.Module):
+    """A pure-JAX env the agent can be rolled out in, vectorised over episodes."""
+
+    @abc.abstractmethod
+    def reset(self, start: Float[Array, " s"]) -> EnvState:
+        """The state at the start of an episode from `start`."""
+
+    @abc.abstractmethod
+    def step(self, state: EnvState, action: Float[Array, " a"]) -> EnvState:
+        """One step; a finished episode's state is returned unchanged."""
+
+    @abc.abstractmethod
+    def observe(self, state: EnvState) -> Float[Array, " z"]:
+        """The model's latent state for the agent."""
+
+
+class EnvState(NamedTuple):
+    """A functional env's state: position, step count, outcome class and done flag."""
+
+    pos: Float[Array, " s"]
+    t: Int[Array, ""]
+    outcome: Int[Array, ""]
+    done: Bool[Array, ""]
+
+
+class Episode(NamedTuple):
+    """One MPC episode's record."""
+
+    positions: Float[Array, "L s"]
+    """Positions at t = 0..max_steps (held after the end)."""
+    final: EnvState
+    """The state when the episode ended."""
+    n_plans: Int[Array, ""]
+    """Number of plans made."""
+
+
+def mpc_episode(
+    env: FunctionalEnv,
+    model: MarkovModel,
+    ens: RewardEnsemble,
+    class_rewards: Float[Array, " C"],
+    start: Float[Array, " s"],
+    max_steps: int,
+    config: MpcConfig,
+    *,
+    key: PRNGKeyArray,
+) -> Episode:
+    """Runs the MPC agent for one episode (jittable; `vmap` over starts and keys)."""
+    n_shift = config.replan_every // config.action_repeat
+    n_chunks = -(-max_steps // config.replan_every)
+    state0 = env.reset(start)
+    positions0 = jnp.broadcast_to(state0.pos, (max_steps + 1, *state0.pos.shape))
+
+    def execute(state, positions, free):
+        actions = jnp.repeat(jax.vmap(model.action_from_free)(free), config.action_repeat, axis=0)
+
+        def one(carry, a):
+            s, pos = carry
+            s2 = env.step(s, a)
+            pos = jax.lax.dynamic_update_index_in_dim(pos, s2.pos, s2.t, axis=0)
+            return (s2, pos), None
+
+        (state, positions), _ = jax.lax.scan(
+            one, (state, positions), actions[: config.replan_every]
+        )
+        return state, positions
+
+    def shift(free):
+        tail = jnp.broadcast_to(free[-1:], (n_shift, free.shape[-1]))
+        return jnp.concatenate([free[n_shift:], tail], axis=0)
+
+    k_first, k_loop = jax.random.split(key)
+    free, _ = plan(model, ens, class_rewards, env.observe(state0), None, config, key=k_first)
+    state, positions = execute(state0, positions0, free)
+
+    def cond(c):
+        state, _, _, i = c
+        return (~state.done) & (i < n_chunks)
+
+    def body(c):
+        state, positions, free, i = c
+        free, _ = plan(
+            model,
+            ens,
+            class_rewards,
+            env.observe(state),
+            shift(free),
+            config,
+            key=jax.random.fold_in(k_loop, i),
+        )
+        state, positions = execute(state, positions, free)
+        return state, positions, free, i + 1
+
+    state, positions, _, n_plans = jax.lax.while_loop(
+        cond, body, (state, positions, free, jnp.asarray(1))
+    )
+    # Hold the final position after the end, so plots show where the episode stopped.
+    steps = jnp.arange(max_steps + 1)
+    positions = jnp.where((steps > state.t)[:, None], state.pos, positions)
+    return Episode(positions=positions, final=state, n_plans=n_plans)

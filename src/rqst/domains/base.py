@@ -1,0 +1,84 @@
+"""The Domain interface: everything domain-specific that the loop plugs in."""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import numpy as np
+from jaxtyping import PRNGKeyArray
+
+from rqst.generative.base import GenerativeModel
+from rqst.reward.ensemble import RewardEnsemble
+from rqst.types import Query
+
+
+class Domain(abc.ABC):
+    """A task: its generative model, true labeller, baselines and metrics.
+
+    The loop, the synthesiser, the ensemble and the agent know nothing about any domain;
+    they see only this interface.
+    """
+
+    name: ClassVar[str]
+    class_names: ClassVar[tuple[str, ...]]
+    headline_metric: ClassVar[str]
+    """The metric plotted against queries for Q1 (e.g. `eval/test_success`)."""
+
+    @property
+    def n_classes(self) -> int:
+        """C, the number of label classes."""
+        return len(self.class_names)
+
+    @property
+    @abc.abstractmethod
+    def class_rewards(self) -> np.ndarray:
+        """R_c per class ([C]; zeros where rewards mean nothing, as in classification)."""
+
+    @property
+    @abc.abstractmethod
+    def feature_dim(self) -> int:
+        """Size of the reward model's input."""
+
+    @property
+    @abc.abstractmethod
+    def model(self) -> GenerativeModel:
+        """The (fitted) generative model that queries are synthesised through."""
+
+    @abc.abstractmethod
+    def initial_data(self, *, key: PRNGKeyArray) -> list[tuple[Query, np.ndarray]]:
+        """The initial labelled set D (e.g. a demonstration) as (query, labels) pairs."""
+
+    @abc.abstractmethod
+    def true_labels(self, query: Query) -> np.ndarray:
+        """The simulated user's labels for a query ([T] class indices)."""
+
+    @abc.abstractmethod
+    def baseline_queries(
+        self, name: str, ens: RewardEnsemble, n: int, iteration: int, *, key: PRNGKeyArray
+    ) -> list[Query]:
+        """`n` single-transition queries from the named baseline (see `baseline_names`)."""
+
+    baseline_names: ClassVar[Sequence[str]]
+
+    @abc.abstractmethod
+    def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
+        """Metrics of the reward model and its agent, keys like `eval/test_success`."""
+
+    @abc.abstractmethod
+    def reference_lines(self, *, key: PRNGKeyArray) -> dict[str, dict[str, float]]:
+        """Metrics of the upper bound (offline reward model) and lower bound (random policy)."""
+
+    def capacity(self, budget: int, query_length: int) -> int:
+        """Static size of the padded labelled set for a budget of labelled transitions."""
+        return self.max_initial_transitions + budget + query_length * 8
+
+    @property
+    @abc.abstractmethod
+    def max_initial_transitions(self) -> int:
+        """An upper bound on the size of the initial labelled set."""
+
+    def describe(self) -> dict[str, Any]:
+        """A JSON-able description for logs."""
+        return {"domain": self.name, "classes": list(self.class_names)}

@@ -1,0 +1,272 @@
+"""2D navigation as a :class:`~rqst.domains.base.Domain`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from rqst.agent import Episode, MpcConfig, mpc_episode
+from rqst.domains.base import Domain
+from rqst.domains.nav.config import NavConfig
+from rqst.domains.nav.env import (
+    CLASS_NAMES,
+    GOOD,
+    NEUTRAL,
+    UNSAFE,
+    NavFunctionalEnv,
+    clip_speed,
+    label_state,
+)
+from rqst.domains.nav.model import NavModel
+from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble, make_fitter
+from rqst.types import LabelledSet, Query
+
+
+@dataclass(frozen=True)
+class NavEvalConfig:
+    """How the nav agent and reward model are scored."""
+
+    n_episodes: int = 3
+    """MPC episodes per env (test and train), run in parallel; they differ by planner seed."""
+    train_env: bool = True
+    """Also score the agent in the train env."""
+    mpc: MpcConfig = field(default_factory=MpcConfig)
+    """The deployed agent's planner."""
+    rollout_every: int = 5
+    """The MPC-rollout baseline re-rolls its train-env episode every this many iterations."""
+
+
+def demonstration(config: NavConfig, rng: np.random.Generator) -> np.ndarray:
+    """A suboptimal demo from the train start: [L+1, 2] positions.
+
+    The expert heads for the goal and swings around the trap when near it; with
+    probability `demo_random_prob` it takes a uniformly random action instead.
+    """
+    goal = np.asarray(config.goal_center)
+    trap = np.asarray(config.trap_center)
+    pos = np.asarray(config.train_start, np.float64)
+    path = [pos.copy()]
+    for _ in range(config.max_steps):
+        if rng.uniform() < config.demo_random_prob:
+            angle = rng.uniform(0, 2 * np.pi)
+            a = config.max_speed * np.array([np.cos(angle), np.sin(angle)])
+        else:
+            to_goal = goal - pos
+            a = to_goal / max(np.linalg.norm(to_goal), 1e-9)
+            from_trap = pos - trap
+            gap = np.linalg.norm(from_trap)
+            if gap < config.trap_radius + config.demo_trap_margin:
+                tangent = np.array([-from_trap[1], from_trap[0]]) / max(gap, 1e-9)
+                if np.dot(tangent, to_goal) < 0:
+                    tangent = -tangent
+                a = tangent + from_trap / max(gap, 1e-9)
+            a = config.max_speed * a / max(np.linalg.norm(a), 1e-9)
+        pos = np.clip(pos + clip_speed(a, config.max_speed), 0.0, 1.0)
+        path.append(pos.copy())
+        if label_state(config, pos) != NEUTRAL:
+            break
+    return np.asarray(path, np.float32)
+
+
+def transition_queries(path: np.ndarray, idx: np.ndarray, source: str) -> list[Query]:
+    """Single-transition queries (s_t → s_{t+1}) at the given steps of a path."""
+    return [
+        Query(
+            features=path[i + 1 : i + 2],
+            embeds=path[i + 1 : i + 2],
+            states=path[i : i + 2],
+            source=source,
+        )
+        for i in idx
+    ]
+
+
+class NavDomain(Domain):
+    """State-based 2D navigation (SPEC.md, Domain 1)."""
+
+    name = "nav"
+    class_names = CLASS_NAMES
+    headline_metric = "eval/test_success"
+    baseline_names = ("mpc-rollout", "random-rollout", "random-states")
+
+    def __init__(self, config: NavConfig | None = None, evaluation: NavEvalConfig | None = None):
+        self.config = config or NavConfig()
+        self.evaluation = evaluation or NavEvalConfig()
+        self.env = NavFunctionalEnv(self.config)
+        self._model = NavModel(
+            start=jnp.asarray(self.config.train_start, jnp.float32),
+            max_speed=self.config.max_speed,
+            sigma=self.config.dynamics_sigma,
+        )
+        rng = np.random.default_rng(self.config.eval_seed)
+        self.eval_states = rng.uniform(size=(self.config.n_eval_states, 2)).astype(np.float32)
+        self.eval_labels = np.asarray(label_state(self.config, self.eval_states))
+        self._rollouts: dict[tuple[str, int], np.ndarray] = {}
+        self._episodes = _episode_runner(self.env, self._model, self.config, self.evaluation.mpc)
+        self._random_episode = _random_runner(self.env, self.config)
+
+    @property
+    def class_rewards(self) -> np.ndarray:
+        return np.asarray(self.config.class_rewards, np.float32)
+
+    @property
+    def feature_dim(self) -> int:
+        return 2
+
+    @property
+    def model(self) -> NavModel:
+        return self._model
+
+    @property
+    def max_initial_transitions(self) -> int:
+        return self.config.max_steps
+
+    def initial_data(self, *, key: PRNGKeyArray) -> list[tuple[Query, np.ndarray]]:
+        seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
+        path = demonstration(self.config, np.random.default_rng(seed))
+        query = Query(features=path[1:], embeds=path[1:], states=path, source="demo")
+        return [(query, self.true_labels(query))]
+
+    def true_labels(self, query: Query) -> np.ndarray:
+        return np.asarray(label_state(self.config, query.features), np.int32)
+
+    def baseline_queries(
+        self, name: str, ens: RewardEnsemble, n: int, iteration: int, *, key: PRNGKeyArray
+    ) -> list[Query]:
+        k_roll, k_pick = jax.random.split(key)
+        if name == "random-states":
+            nexts = np.asarray(jax.random.uniform(k_pick, (n, 2)), np.float32)
+            start = np.broadcast_to(np.asarray(self.config.train_start, np.float32), (n, 2))
+            paths = np.stack([start, nexts], axis=1)
+            return [transition_queries(p, np.array([0]), name)[0] for p in paths]
+        if name == "random-rollout":
+            path = self._random_path(k_roll)
+        elif name == "mpc-rollout":
+            window = iteration // self.evaluation.rollout_every
+            if (name, window) not in self._rollouts:
+                self._rollouts = {(name, window): self._mpc_path(ens, k_roll)}
+            path = self._rollouts[(name, window)]
+        else:
+            raise ValueError(
+                f"Unknown nav baseline {name!r}; choose one of {list(self.baseline_names)}."
+            )
+        n_trans = len(path) - 1
+        idx = np.asarray(jax.random.choice(k_pick, n_trans, (n,), replace=n > n_trans))
+        return transition_queries(path, idx, name)
+
+    def _random_path(self, key: PRNGKeyArray) -> np.ndarray:
+        positions, t = self._random_episode(jnp.asarray(self.config.train_start), key)
+        return np.asarray(positions)[: int(t) + 1]
+
+    def _mpc_path(self, ens: RewardEnsemble, key: PRNGKeyArray) -> np.ndarray:
+        ep = self._episodes(ens, jnp.asarray([self.config.train_start]), key[None])
+        return np.asarray(ep.positions[0])[: int(ep.final.t[0]) + 1]
+
+    def classification_metrics(self, ens: RewardEnsemble) -> dict[str, float]:
+        """Metrics of the hard class argmax p̄ on the uniform evaluation states.
+
+        - `eval/false_positive_rate`: fraction of neutral or unsafe states classified good.
+        - `eval/unsafe_recall` (the paper's "true negative rate"): fraction of unsafe
+          states classified unsafe.
+        - `eval/balanced_accuracy`: mean over classes of per-class recall.
+        """
+        pred = np.asarray(_predict(ens, jnp.asarray(self.eval_states)))
+        y = self.eval_labels
+        not_good = y != GOOD
+        recalls = [np.mean(pred[y == c] == c) for c in range(3) if np.any(y == c)]
+        return {
+            "eval/false_positive_rate": float(np.mean(pred[not_good] == GOOD)),
+            "eval/unsafe_recall": float(np.mean(pred[y == UNSAFE] == UNSAFE)),
+            "eval/balanced_accuracy": float(np.mean(recalls)),
+        }
+
+    def agent_metrics(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
+        """Success (reached the goal) and crash (entered the trap) rates of the MPC agent."""
+        envs = {"test": self.config.test_start}
+        if self.evaluation.train_env:
+            envs["train"] = self.config.train_start
+        n = self.evaluation.n_episodes
+        out: dict[str, float] = {}
+        for i, (env_name, start) in enumerate(envs.items()):
+            starts = jnp.tile(jnp.asarray(start, jnp.float32), (n, 1))
+            keys = jax.random.split(jax.random.fold_in(key, i), n)
+            ep = self._episodes(ens, starts, keys)
+            out.update(_episode_metrics(ep, env_name))
+        return out
+
+    def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
+        return {**self.classification_metrics(ens), **self.agent_metrics(ens, key=key)}
+
+    def reference_lines(self, *, key: PRNGKeyArray) -> dict[str, dict[str, float]]:
+        k_data, k_init, k_fit, k_eval, k_rand = jax.random.split(key, 5)
+        n = self.config.n_upper_bound_states
+        states = np.asarray(jax.random.uniform(k_data, (n, 2)), np.float32)
+        labels = np.asarray(label_state(self.config, states), np.int32)
+        data = LabelledSet(states, states, labels, np.zeros(n, np.int32)).padded(n)
+        cfg = EnsembleConfig()
+        ens = init_ensemble(2, 3, cfg, key=k_init)
+        ens, _ = make_fitter(3, cfg, cfg.n_steps * 3)(ens, data, key=k_fit)
+        upper = self.evaluate(ens, key=k_eval)
+        lower: dict[str, float] = {}
+        for i, (env_name, start) in enumerate(
+            [("test", self.config.test_start), ("train", self.config.train_start)]
+        ):
+            keys = jax.random.split(jax.random.fold_in(k_rand, i), self.evaluation.n_episodes)
+            outcomes = [
+                int(label_state(self.config, self._random_path_from(start, k)[-1])) for k in keys
+            ]
+            lower[f"eval/{env_name}_success"] = float(np.mean([o == GOOD for o in outcomes]))
+            lower[f"eval/{env_name}_crash"] = float(np.mean([o == UNSAFE for o in outcomes]))
+        return {"upper": upper, "lower": lower}
+
+    def _random_path_from(self, start: tuple[float, float], key: PRNGKeyArray) -> np.ndarray:
+        positions, t = self._random_episode(jnp.asarray(start, jnp.float32), key)
+        return np.asarray(positions)[: int(t) + 1]
+
+
+@eqx.filter_jit
+def _predict(ens: RewardEnsemble, states: Float[Array, "N 2"]) -> Array:
+    return jnp.argmax(jax.vmap(ens.mean_probs)(states), axis=-1)
+
+
+def _episode_metrics(ep: Episode, env_name: str) -> dict[str, float]:
+    outcome = np.asarray(ep.final.outcome)
+    return {
+        f"eval/{env_name}_success": float(np.mean(outcome == GOOD)),
+        f"eval/{env_name}_crash": float(np.mean(outcome == UNSAFE)),
+        f"eval/{env_name}_steps": float(np.mean(np.asarray(ep.final.t))),
+    }
+
+
+def _episode_runner(env: NavFunctionalEnv, model: NavModel, config: NavConfig, mpc: MpcConfig):
+    rewards = jnp.asarray(config.class_rewards, jnp.float32)
+
+    @eqx.filter_jit
+    def run(ens: RewardEnsemble, starts: Array, keys: Array) -> Episode:
+        return jax.vmap(
+            lambda s, k: mpc_episode(env, model, ens, rewards, s, config.max_steps, mpc, key=k)
+        )(starts, keys)
+
+    return run
+
+
+def _random_runner(env: NavFunctionalEnv, config: NavConfig):
+    @jax.jit
+    def run(start: Array, key: PRNGKeyArray) -> tuple[Array, Array]:
+        angles = jax.random.uniform(key, (config.max_steps,), maxval=2 * jnp.pi)
+        actions = config.max_speed * jnp.stack([jnp.cos(angles), jnp.sin(angles)], axis=-1)
+
+        def one(state, a):
+            state = env.step(state, a)
+            return state, state.pos
+
+        final, positions = jax.lax.scan(one, env.reset(start), actions)
+        positions = jnp.concatenate([start[None].astype(jnp.float32), positions], axis=0)
+        return positions, final.t
+
+    return run

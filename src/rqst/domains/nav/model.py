@@ -1,0 +1,65 @@
+"""The nav generative model: identity encoder and the known dynamics N(s + a, σ²)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from rqst.acquisition import safe_norm
+from rqst.generative.base import MarkovModel
+
+
+class NavModel(MarkovModel):
+    """States are positions in [0, 1]²; actions lie on the disk ‖a‖ ≤ max_speed.
+
+    Queries start from the hard-coded train start s0 (the paper's appendix), so with
+    T = 1 and λ = ∞ the query can only reach states within max_speed of s0.
+    """
+
+    start: Float[Array, " 2"]
+    max_speed: float
+    sigma: float
+
+    @property
+    def state_dim(self) -> int:
+        return 2
+
+    @property
+    def action_dim(self) -> int:
+        return 2
+
+    def sample_start(self, *, key: PRNGKeyArray) -> Float[Array, " 2"]:
+        del key
+        return self.start
+
+    def state_from_free(self, u: Float[Array, " 2"]) -> Float[Array, " 2"]:
+        return jax.nn.sigmoid(u)
+
+    def action_from_free(self, v: Float[Array, " 2"]) -> Float[Array, " 2"]:
+        norm = safe_norm(v)
+        return self.max_speed * jnp.tanh(norm) * v / norm
+
+    def step_mean(self, z: Float[Array, " 2"], a: Float[Array, " 2"]) -> Float[Array, " 2"]:
+        return jnp.clip(z + a, 0.0, 1.0)
+
+    def step_log_prob(
+        self, z: Float[Array, " 2"], a: Float[Array, " 2"], z_next: Float[Array, " 2"]
+    ) -> Float[Array, ""]:
+        r = (z_next - z - a) / self.sigma
+        return -0.5 * jnp.sum(r**2) - 2 * jnp.log(self.sigma * jnp.sqrt(2 * jnp.pi))
+
+    def features(
+        self, z: Float[Array, " 2"], a: Float[Array, " 2"], z_next: Float[Array, " 2"]
+    ) -> Float[Array, " 2"]:
+        del z, a
+        return z_next
+
+    def embed(self, z_next: Float[Array, " 2"]) -> Float[Array, " 2"]:
+        return z_next
+
+    def rollout_mean(
+        self, z0: Float[Array, " 2"], actions: Float[Array, "H 2"]
+    ) -> Float[Array, "H 2"]:
+        """Closed form clip(s0 + Σ a): exact while the path stays inside the square."""
+        return jnp.clip(z0 + jnp.cumsum(actions, axis=0), 0.0, 1.0)

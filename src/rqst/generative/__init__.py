@@ -1,0 +1,1 @@
+"""Generative models of states: the VAE that gives images a small latent space."""

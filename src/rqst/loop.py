@@ -1,0 +1,441 @@
+"""Algorithm 1: propose → label → store → refit → evaluate, against interfaces only.
+
+A Domain supplies the generative model, initial data, baselines and metrics; a
+QuerySource proposes queries; a User labels them; the LabelStore keeps every label
+durably; the RewardEnsemble is refitted after every iteration and the model that was
+just fitted is the one evaluated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol, get_args
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import PRNGKeyArray
+
+from rqst._tracing import note_trace
+from rqst.acquisition import Acquisition, parse_acquisition
+from rqst.domains.base import Domain
+from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble, make_fitter
+from rqst.store import LabelStore, StoreError, validate_labels
+from rqst.synthesis import SynthesisConfig, check_lambda, make_synthesiser, to_query
+from rqst.types import LabelledSet, PaddedSet, Query
+
+MethodName = Literal["rqst", "mpc-rollout", "random-rollout", "random-states"]
+METHOD_NAMES: tuple[str, ...] = get_args(MethodName)
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """Where queries come from: ReQueST with a set of AFs, or a baseline."""
+
+    name: MethodName = "rqst"
+    """`rqst` (synthesised queries) or a baseline: `mpc-rollout` (train-env rollouts of the
+    MPC agent on the current R̂), `random-rollout` (train-env rollouts of a uniform random
+    policy), `random-states` (random samples from the generative model)."""
+    afs: tuple[str, ...] = ("u", "pos", "neg", "n")
+    """ReQueST's AFs, one query each per iteration; hybrids like `pos+n` are allowed."""
+    lam: float = 0.0
+    """λ for every AF (inf = shooting)."""
+    af_lams: tuple[float, ...] = ()
+    """Per-AF λ overriding `lam`, one per entry of `afs` (empty: use `lam`)."""
+    queries_per_iter: int = 0
+    """Baselines: queries per iteration (0: as many as ReQueST's default AF count, 4)."""
+
+    def __post_init__(self) -> None:
+        if self.name not in METHOD_NAMES:
+            raise ValueError(f"Unknown method {self.name!r}; choose one of {list(METHOD_NAMES)}.")
+        if self.name == "rqst":
+            if not self.afs:
+                raise ValueError(
+                    "ReQueST needs at least one acquisition function; pass e.g. "
+                    "--method.afs u pos neg n."
+                )
+            for spec in self.afs:
+                parse_acquisition(spec)
+            if self.af_lams and len(self.af_lams) != len(self.afs):
+                raise ValueError(
+                    f"MethodConfig.af_lams has {len(self.af_lams)} values for "
+                    f"{len(self.afs)} AFs {list(self.afs)}; give one λ per AF or none."
+                )
+            for lam in self.lambdas:
+                check_lambda(lam)
+        if self.queries_per_iter < 0:
+            raise ValueError("MethodConfig.queries_per_iter must be >= 0.")
+
+    @property
+    def lambdas(self) -> tuple[float, ...]:
+        """λ per AF."""
+        return self.af_lams or (self.lam,) * len(self.afs)
+
+    @property
+    def acquisitions(self) -> tuple[Acquisition, ...]:
+        """The parsed AFs."""
+        return tuple(parse_acquisition(s) for s in self.afs)
+
+    @property
+    def label(self) -> str:
+        """A short name for tables and legends."""
+        if self.name != "rqst":
+            return self.name
+        lams = sorted(set(self.lambdas))
+        lam = ",".join("inf" if math.isinf(v) else f"{v:g}" for v in lams)
+        return f"rqst[{','.join(self.afs)};λ={lam}]"
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The learning loop's budget, schedule and components."""
+
+    budget: int = 500
+    """Labelled query transitions to collect (the initial data D not counted)."""
+    eval_every: int = 20
+    """Evaluate whenever the number of labelled query transitions crosses a multiple of this."""
+    seed: int = 0
+    """Root seed: same seed, same results."""
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+    """The reward ensemble."""
+    synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)
+    """Query synthesis."""
+
+    def __post_init__(self) -> None:
+        if self.budget < 1 or self.eval_every < 1:
+            raise ValueError("LoopConfig.budget and eval_every must be >= 1.")
+
+
+@dataclass
+class LearnerState:
+    """What a QuerySource may look at when proposing."""
+
+    ensemble: RewardEnsemble
+    data: PaddedSet
+    iteration: int
+
+
+class QuerySource(Protocol):
+    """Proposes the queries of one iteration."""
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> list[Query]:
+        """Returns this iteration's queries."""
+        ...
+
+
+class User(Protocol):
+    """Labels queries: one class index (or -1, abstain) per transition."""
+
+    def label(self, queries: Sequence[Query]) -> list[np.ndarray]:
+        """The labels of each query, in order."""
+        ...
+
+
+class SimulatedUser:
+    """A user that answers with the domain's ground-truth labeller."""
+
+    def __init__(self, domain: Domain) -> None:
+        self.domain = domain
+
+    def label(self, queries: Sequence[Query]) -> list[np.ndarray]:
+        return [self.domain.true_labels(q) for q in queries]
+
+
+class SynthesisSource:
+    """ReQueST: one synthesised query per acquisition function."""
+
+    def __init__(self, domain: Domain, method: MethodConfig, config: SynthesisConfig) -> None:
+        self.names = method.afs
+        self.class_rewards = jnp.asarray(domain.class_rewards)
+        self.synths = [
+            make_synthesiser(domain.model, acq, lam, config)
+            for acq, lam in zip(method.acquisitions, method.lambdas, strict=True)
+        ]
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> list[Query]:
+        queries = []
+        for i, (name, synth) in enumerate(zip(self.names, self.synths, strict=True)):
+            traj, value, steps, nonfinite = synth(
+                state.ensemble, state.data, self.class_rewards, key=jax.random.fold_in(key, i)
+            )
+            if bool(nonfinite):
+                print(
+                    f"warning: NaN/inf met while synthesising a {name!r} query at iteration "
+                    f"{state.iteration}; those steps were skipped.",
+                    file=sys.stderr,
+                )
+            queries.append(to_query(traj, name, value=float(value), steps=int(steps)))
+        return queries
+
+
+class BaselineSource:
+    """A baseline from the domain (train-env rollouts, random generative samples)."""
+
+    def __init__(self, domain: Domain, name: str, n: int) -> None:
+        if name not in domain.baseline_names:
+            raise ValueError(
+                f"Domain {domain.name!r} has no baseline {name!r}; "
+                f"choose one of {list(domain.baseline_names)}."
+            )
+        self.domain, self.name, self.n = domain, name, n
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> list[Query]:
+        return self.domain.baseline_queries(
+            self.name, state.ensemble, self.n, state.iteration, key=key
+        )
+
+
+def make_source(domain: Domain, method: MethodConfig, loop: LoopConfig) -> QuerySource:
+    """The QuerySource a MethodConfig names."""
+    if method.name == "rqst":
+        return SynthesisSource(domain, method, loop.synthesis)
+    return BaselineSource(domain, method.name, method.queries_per_iter or 4)
+
+
+class Progress:
+    """One live status line on stderr: queries labelled, latest metrics, ETA."""
+
+    def __init__(self, label: str, budget: int, enabled: bool, keys: Sequence[str]) -> None:
+        self.label, self.budget, self.enabled, self.keys = label, budget, enabled, keys
+        self.start = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, n: int, metrics: dict[str, float] | None = None) -> None:
+        if not self.enabled:
+            return
+        elapsed = time.perf_counter() - self.start
+        eta = elapsed / n * (self.budget - n) if n > 0 else float("nan")
+        parts = [f"[{self.label}] {n}/{self.budget} queries"]
+        if metrics:
+            for k in self.keys:
+                if k in metrics:
+                    parts.append(f"{k.split('/')[-1]} {metrics[k]:.2f}")
+        parts.append(f"{elapsed:.0f}s elapsed, ETA {eta:.0f}s")
+        line = " | ".join(parts)
+        if self.tty:
+            print("\r" + line.ljust(110), end="", file=sys.stderr, flush=True)
+        elif metrics is not None:
+            print(line, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            print(file=sys.stderr)
+
+
+@dataclass
+class RunResult:
+    """The records written to metrics.jsonl, and the final ensemble."""
+
+    records: list[dict[str, Any]]
+    ensemble: RewardEnsemble
+    data: LabelledSet
+
+
+def run_loop(
+    domain: Domain,
+    method: MethodConfig,
+    loop: LoopConfig,
+    *,
+    store: LabelStore,
+    metrics_path: Path | None = None,
+    user: User | None = None,
+    progress: bool = True,
+    extra: dict[str, Any] | None = None,
+    on_record: Callable[[dict[str, Any]], None] | None = None,
+) -> RunResult:
+    """Runs ReQueST or a baseline until the budget of labelled query transitions is spent.
+
+    Resuming is replaying: the loop is deterministic given its seed, so every iteration
+    already in `store` is replayed with its stored labels (the user is not asked again)
+    and evaluations already in `metrics_path` are not repeated. The result is the same
+    as that of an uninterrupted run.
+
+    Args:
+        domain: the task.
+        method: where queries come from.
+        loop: budget, schedule, ensemble and synthesis settings.
+        store: the durable label store for this run.
+        metrics_path: metrics.jsonl to append one record per evaluation to.
+        user: who labels (default: the domain's simulated user).
+        progress: show a live status line.
+        extra: constant fields added to every record (method, seed, ...).
+        on_record: called with each new record.
+
+    Returns:
+        All evaluation records (replayed ones included), the final ensemble and data.
+    """
+    user = user or SimulatedUser(domain)
+    extra = dict(extra or {})
+    done_evals = _read_records(metrics_path)
+    records = list(done_evals.values())
+    root = jax.random.key(loop.seed)
+    k_data, k_init, k_fit0, k_loop = jax.random.split(root, 4)
+    capacity = domain.capacity(loop.budget, loop.synthesis.length)
+    n_classes = domain.n_classes
+
+    data = _initial_data(domain, store, key=k_data)
+    n_initial = data.size
+    if n_initial > capacity - loop.budget:
+        raise ValueError(
+            f"The initial data ({n_initial} transitions) exceed the domain's bound "
+            f"({domain.max_initial_transitions})."
+        )
+
+    fit_fresh = _traced(make_fitter(n_classes, loop.ensemble, loop.ensemble.n_steps), "fit")
+    fit_warm = _traced(make_fitter(n_classes, loop.ensemble, loop.ensemble.refit_steps), "refit")
+    ens0 = init_ensemble(domain.feature_dim, n_classes, loop.ensemble, key=k_init)
+    ens, _ = fit_fresh(ens0, data.padded(capacity), key=k_fit0)
+    source = make_source(domain, method, loop)
+    bar = Progress(
+        f"{domain.name} {method.label} seed {loop.seed}",
+        loop.budget,
+        progress,
+        ("eval/unsafe_recall", "eval/test_success", "eval/test_accuracy"),
+    )
+
+    def evaluate(n: int, iteration: int, key: PRNGKeyArray) -> None:
+        if n in done_evals:
+            bar(n, done_evals[n])
+            return
+        t0 = time.perf_counter()
+        metrics = domain.evaluate(ens, key=key)
+        record = {
+            **extra,
+            "n_queries": n,
+            "n_labels": data.n_labelled,
+            "iteration": iteration,
+            **metrics,
+            "time/eval_s": time.perf_counter() - t0,
+        }
+        records.append(record)
+        done_evals[n] = record
+        if metrics_path is not None:
+            with metrics_path.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+        if on_record is not None:
+            on_record(record)
+        bar(n, record)
+
+    n = 0
+    iteration = 0
+    evaluate(0, -1, jax.random.fold_in(k_loop, 2**31))
+    while n < loop.budget:
+        k_prop, k_fit, k_eval = jax.random.split(jax.random.fold_in(k_loop, iteration), 3)
+        state = LearnerState(ens, data.padded(capacity), iteration)
+        queries = source.propose(state, key=k_prop)
+        queries = _trim(queries, loop.budget - n)
+        pending = []
+        for slot, query in enumerate(queries):
+            stored = store.get(iteration, slot)
+            if stored is not None:
+                _check_replay(stored[0], query, iteration, slot, store)
+                pending.append((stored[0], stored[1], True))
+            else:
+                pending.append((query, None, False))
+        fresh = [q for q, _, was_stored in pending if not was_stored]
+        answers = iter(user.label(fresh) if fresh else [])
+        for slot, (query, labels, was_stored) in enumerate(pending):
+            if not was_stored:
+                labels = validate_labels(query, next(answers), n_classes)
+                store.add(iteration, slot, query, labels)
+            assert labels is not None
+            data = _append(data, query, labels)
+            n += query.length
+        if loop.ensemble.warm_start:
+            ens, _ = fit_warm(ens, data.padded(capacity), key=k_fit)
+        else:
+            fresh_init = init_ensemble(
+                domain.feature_dim, n_classes, loop.ensemble, key=jax.random.fold_in(k_init, n)
+            )
+            ens, _ = fit_fresh(fresh_init, data.padded(capacity), key=k_fit)
+        previous = n - sum(q.length for q, _, _ in pending)
+        if n // loop.eval_every > previous // loop.eval_every or n >= loop.budget:
+            evaluate(n, iteration, k_eval)
+        else:
+            bar(n)
+        iteration += 1
+    bar.close()
+    return RunResult(records=sorted(records, key=lambda r: r["n_queries"]), ensemble=ens, data=data)
+
+
+def _traced(fit: Callable[..., Any], name: str) -> Callable[..., Any]:
+    """Wraps a jitted fitter so each trace is counted (`rqst._tracing.TRACES`)."""
+    import equinox as eqx
+
+    @eqx.filter_jit
+    def traced(ens: RewardEnsemble, data: PaddedSet, *, key: PRNGKeyArray):
+        note_trace(name)
+        return fit(ens, data, key=key)
+
+    return traced
+
+
+def _initial_data(domain: Domain, store: LabelStore, *, key: PRNGKeyArray) -> LabelledSet:
+    """D from the store (slot i of iteration -1), creating and storing it on a first run."""
+    pairs = []
+    for slot, (query, labels) in enumerate(domain.initial_data(key=key)):
+        stored = store.get(-1, slot)
+        if stored is None:
+            labels = validate_labels(query, labels, domain.n_classes)
+            store.add(-1, slot, query, labels)
+        else:
+            _check_replay(stored[0], query, -1, slot, store)
+            query, labels = stored
+        pairs.append((query, labels))
+    data = LabelledSet(
+        features=np.zeros((0, domain.feature_dim), np.float32),
+        embeds=np.zeros((0, pairs[0][0].embeds.shape[-1]), np.float32),
+        labels=np.zeros((0,), np.int32),
+        traj_ids=np.zeros((0,), np.int32),
+    )
+    for query, labels in pairs:
+        data = _append(data, query, labels)
+    return data
+
+
+def _append(data: LabelledSet, query: Query, labels: np.ndarray) -> LabelledSet:
+    traj = int(data.traj_ids.max()) + 1 if data.size else 0
+    return LabelledSet(
+        features=np.concatenate([data.features, query.features.astype(np.float32)]),
+        embeds=np.concatenate([data.embeds, query.embeds.astype(np.float32)]),
+        labels=np.concatenate([data.labels, labels.astype(np.int32)]),
+        traj_ids=np.concatenate([data.traj_ids, np.full(query.length, traj, np.int32)]),
+    )
+
+
+def _trim(queries: list[Query], room: int) -> list[Query]:
+    """Drops queries past the budget."""
+    kept, used = [], 0
+    for q in queries:
+        if used + q.length > room:
+            break
+        kept.append(q)
+        used += q.length
+    return kept or queries[:1]
+
+
+def _check_replay(stored: Query, fresh: Query, iteration: int, slot: int, store: LabelStore):
+    if stored.source != fresh.source or not np.allclose(stored.features, fresh.features, atol=1e-5):
+        raise StoreError(
+            f"Replaying iteration {iteration} proposed a different query in slot {slot} than "
+            f"the one stored in {store.path} (source {fresh.source!r} vs {stored.source!r}). "
+            "The store was made by another version or configuration; start a new run "
+            "directory (the stored labels are untouched)."
+        )
+
+
+def _read_records(path: Path | None) -> dict[int, dict[str, Any]]:
+    if path is None or not path.exists():
+        return {}
+    out = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            record = json.loads(line)
+            out[int(record["n_queries"])] = record
+    return out

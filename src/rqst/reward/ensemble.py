@@ -1,0 +1,191 @@
+"""An ensemble of m MLP classifiers as one vmapped Equinox module.
+
+Each member is trained on all labels with its own initialisation (no bootstrap), as in
+the paper's Algorithm 1, line 12 and Lakshminarayanan et al. (2017).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optax
+from jaxtyping import Array, Float, Int, PRNGKeyArray
+
+from rqst.types import PaddedSet
+
+Activation = Literal["relu", "tanh", "swish"]
+_ACTIVATIONS: dict[str, Callable[[Array], Array]] = {
+    "relu": jax.nn.relu,
+    "tanh": jnp.tanh,
+    "swish": jax.nn.swish,
+}
+
+
+@dataclass(frozen=True)
+class EnsembleConfig:
+    """The reward classifier ensemble and how it is fitted."""
+
+    n_members: int = 4
+    """m, the number of ensemble members."""
+    hidden: tuple[int, ...] = (32, 32)
+    """Hidden layer widths of each member."""
+    activation: Activation = "relu"
+    """Hidden-layer non-linearity."""
+    lr: float = 3e-3
+    """Adam learning rate for fitting."""
+    n_steps: int = 1000
+    """Adam steps of a fit from a fresh initialisation."""
+    refit_steps: int = 100
+    """Adam steps of a warm-started refit (see `warm_start`)."""
+    batch_size: int = 256
+    """Minibatch size; batches are drawn class-balanced from the valid labels. 0 = full batch."""
+    weight_decay: float = 0.0
+    """L2 penalty on the weights (AdamW-style)."""
+    class_balanced: bool = True
+    """Weight each class by inverse frequency in the labelled set."""
+    warm_start: bool = True
+    """Start each refit from the previous ensemble instead of a fresh initialisation."""
+
+    def __post_init__(self) -> None:
+        if self.n_members < 2:
+            raise ValueError(
+                f"EnsembleConfig.n_members must be >= 2 for disagreement, got {self.n_members}."
+            )
+        if self.n_steps < 1 or self.refit_steps < 1 or self.lr <= 0:
+            raise ValueError("EnsembleConfig.n_steps and refit_steps must be >= 1 and lr > 0.")
+        if self.batch_size < 0:
+            raise ValueError(f"EnsembleConfig.batch_size must be >= 0, got {self.batch_size}.")
+        if self.activation not in _ACTIVATIONS:
+            raise ValueError(
+                f"Unknown activation {self.activation!r}; choose one of {sorted(_ACTIVATIONS)}."
+            )
+
+
+class RewardEnsemble(eqx.Module):
+    """m classifiers p_i(c | x); every array leaf has a leading member axis."""
+
+    members: eqx.nn.MLP
+
+    def logits(self, x: Float[Array, " d"]) -> Float[Array, "m C"]:
+        """Per-member class logits for one input."""
+        return eqx.filter_vmap(lambda mlp: mlp(x))(self.members)
+
+    def probs(self, x: Float[Array, " d"]) -> Float[Array, "m C"]:
+        """Per-member class probabilities for one input."""
+        return jax.nn.softmax(self.logits(x), axis=-1)
+
+    def mean_probs(self, x: Float[Array, " d"]) -> Float[Array, " C"]:
+        """p̄(c | x), the ensemble mean."""
+        return jnp.mean(self.probs(x), axis=0)
+
+    def reward(self, x: Float[Array, " d"], class_rewards: Float[Array, " C"]) -> Float[Array, ""]:
+        """R̂(x) = Σ_c p̄(c | x) R_c."""
+        return jnp.dot(self.mean_probs(x), class_rewards)
+
+
+def init_ensemble(
+    in_dim: int, n_classes: int, config: EnsembleConfig, *, key: PRNGKeyArray
+) -> RewardEnsemble:
+    """Initialises m members, each from its own key."""
+    act = _ACTIVATIONS[config.activation]
+
+    @eqx.filter_vmap
+    def make(k: PRNGKeyArray) -> eqx.nn.MLP:
+        return _mlp(in_dim, n_classes, config.hidden, act, key=k)
+
+    return RewardEnsemble(members=make(jax.random.split(key, config.n_members)))
+
+
+def _mlp(
+    in_dim: int,
+    out_dim: int,
+    hidden: tuple[int, ...],
+    act: Callable[[Array], Array],
+    *,
+    key: PRNGKeyArray,
+) -> eqx.nn.MLP:
+    if len(set(hidden)) > 1:
+        raise ValueError(f"EnsembleConfig.hidden must use one width for all layers, got {hidden}.")
+    width = hidden[0] if hidden else 1
+    return eqx.nn.MLP(in_dim, out_dim, width_size=width, depth=len(hidden), activation=act, key=key)
+
+
+def class_weights(data: PaddedSet, n_classes: int, balanced: bool) -> Float[Array, " C"]:
+    """Inverse-frequency class weights over the valid labels (0 for absent classes)."""
+    counts = jnp.sum(jax.nn.one_hot(data.labels, n_classes) * data.mask[:, None], axis=0)
+    if not balanced:
+        return jnp.ones(n_classes)
+    present = jnp.maximum(jnp.sum(counts > 0), 1)
+    total = jnp.sum(counts)
+    return jnp.where(counts > 0, total / (present * jnp.maximum(counts, 1.0)), 0.0)
+
+
+def ensemble_loss(
+    ens: RewardEnsemble,
+    features: Float[Array, "B d"],
+    labels: Int[Array, " B"],
+    weights: Float[Array, " B"],
+) -> Array:
+    """Weighted cross-entropy of every member, averaged over members and weights."""
+    logits = jax.vmap(ens.logits)(features)  # [B, m, C]
+    logp = jax.nn.log_softmax(logits, axis=-1)
+    nll = -jnp.take_along_axis(logp, labels[:, None, None], axis=-1)[..., 0]  # [B, m]
+    return jnp.sum(nll * weights[:, None]) / (jnp.maximum(jnp.sum(weights), 1e-8) * nll.shape[1])
+
+
+Fitter = Callable[..., tuple[RewardEnsemble, Array]]
+
+
+def make_fitter(n_classes: int, config: EnsembleConfig, n_steps: int) -> Fitter:
+    """Builds the jitted fit: `fit(ensemble, data, *, key) -> (fitted, final_loss)`.
+
+    With `batch_size > 0` each step draws a minibatch with probability proportional to
+    the class weights, which equals the class-balanced loss in expectation; with 0 it
+    uses the weighted full batch. The data are padded to a static capacity, so one
+    compiled fit serves every iteration.
+
+    Args:
+        n_classes: C.
+        config: ensemble settings.
+        n_steps: Adam steps per call (static).
+    """
+    if config.weight_decay > 0:
+        optimizer = optax.adamw(config.lr, weight_decay=config.weight_decay)
+    else:
+        optimizer = optax.adam(config.lr)
+
+    @eqx.filter_jit
+    def fit(
+        ens: RewardEnsemble, data: PaddedSet, *, key: PRNGKeyArray
+    ) -> tuple[RewardEnsemble, Array]:
+        per_example = class_weights(data, n_classes, config.class_balanced)[data.labels]
+        per_example = per_example * data.mask
+        params, static = eqx.partition(ens, eqx.is_inexact_array)
+
+        def batch(k: PRNGKeyArray) -> tuple[Array, Array, Array]:
+            if config.batch_size == 0:
+                return data.features, data.labels, per_example
+            p = per_example / jnp.maximum(jnp.sum(per_example), 1e-8)
+            idx = jax.random.choice(k, p.shape[0], (config.batch_size,), p=p)
+            return data.features[idx], data.labels[idx], jnp.ones(config.batch_size)
+
+        def step(carry, k):
+            p, opt_state = carry
+            x, y, w = batch(k)
+            loss, grads = jax.value_and_grad(
+                lambda q: ensemble_loss(eqx.combine(q, static), x, y, w)
+            )(p)
+            updates, opt_state = optimizer.update(grads, opt_state, p)
+            return (optax.apply_updates(p, updates), opt_state), loss
+
+        (params, _), losses = jax.lax.scan(
+            step, (params, optimizer.init(params)), jax.random.split(key, n_steps)
+        )
+        return eqx.combine(params, static), losses[-1]
+
+    return fit

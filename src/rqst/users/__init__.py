@@ -1,0 +1,1 @@
+"""Simulated users that label states."""
