@@ -30,8 +30,11 @@ class SynthesisConfig:
 
     length: int = 1
     """T, transitions per query."""
-    n_restarts: int = 8
-    """Random starts optimised in parallel; the best is kept."""
+    n_restarts: int = 1
+    """Random starts optimised in parallel; the best is kept. One start (the paper's
+    single Adam run) keeps queries diverse where an AF is flat, e.g. J_- before any
+    unsafe label exists: that randomness is how the trap is first found. More starts
+    maximise harder and concentrate queries at the AF's global optimum."""
     novelty_samples: int = 256
     """Reference states J_n compares against per query, drawn afresh from ALL labelled
     data with the right weights (0: use every labelled state)."""

@@ -109,6 +109,10 @@ class MarkovModel(GenerativeModel):
 
         return jax.lax.scan(step, z0, actions)[1]
 
+    def init_free_state(self, *, key: PRNGKeyArray) -> Float[Array, " z"]:
+        """A random starting point for a free state variable (default: standard normal)."""
+        return jax.random.normal(key, (self.state_dim,))
+
     def init_query(
         self, z0: Float[Array, " z"], length: int, shooting: bool, *, key: PRNGKeyArray
     ) -> PyTree:
@@ -116,10 +120,8 @@ class MarkovModel(GenerativeModel):
         actions = jax.random.normal(k_a, (length, self.action_dim))
         if shooting:
             return {"actions": actions}
-        return {
-            "actions": actions,
-            "states": 2.0 * jax.random.normal(k_z, (length, self.state_dim)),
-        }
+        states = jax.vmap(lambda k: self.init_free_state(key=k))(jax.random.split(k_z, length))
+        return {"actions": actions, "states": states}
 
     def query_trajectory(
         self, params: PyTree, z0: Float[Array, " z"], shooting: bool

@@ -217,6 +217,17 @@ def make_splits(
     )
 
 
+def validate_digits(
+    train_digits: Sequence[int], test_digits: Sequence[int]
+) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Checks a train/test digit split without data; returns both sides sorted, deduplicated.
+
+    Raises:
+        MnistDataError: a side is empty, the sides overlap, or a digit is outside 0..9.
+    """
+    return _validate_digits(train_digits, test_digits)
+
+
 def _validate_digits(
     train_digits: Sequence[int], test_digits: Sequence[int]
 ) -> tuple[tuple[int, ...], tuple[int, ...]]:

@@ -33,6 +33,10 @@ class NavModel(MarkovModel):
         del key
         return self.start
 
+    def init_free_state(self, *, key: PRNGKeyArray) -> Float[Array, " 2"]:
+        """Uniform over the square, mapped back through the sigmoid."""
+        return jax.scipy.special.logit(jax.random.uniform(key, (2,), minval=0.01, maxval=0.99))
+
     def state_from_free(self, u: Float[Array, " 2"]) -> Float[Array, " 2"]:
         return jax.nn.sigmoid(u)
 

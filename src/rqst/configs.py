@@ -1,0 +1,177 @@
+"""Run configurations, their JSON form and fingerprints.
+
+A run is described by one frozen dataclass per domain (domain settings, evaluation,
+method, loop). It is written to `config.json` in the run directory; its fingerprint
+(a hash of everything that changes results) guards the run directory and label store.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+from rqst.domains.nav.config import NavConfig
+from rqst.domains.nav.domain import NavEvalConfig
+from rqst.loop import LoopConfig, MethodConfig
+
+NOT_FINGERPRINTED = ("run_dir", "progress")
+
+
+@dataclass(frozen=True)
+class NavRunConfig:
+    """One run of ReQueST (or a baseline) on 2D navigation."""
+
+    domain_name: ClassVar[str] = "nav"
+    run_dir: Path = Path("runs/nav")
+    """Where config.json, metrics.jsonl and labels.sqlite are written."""
+    method: MethodConfig = field(default_factory=MethodConfig)
+    """Where queries come from."""
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    """Budget, schedule, ensemble and synthesis."""
+    nav: NavConfig = field(default_factory=NavConfig)
+    """The task's geometry, dynamics and rewards."""
+    evaluation: NavEvalConfig = field(default_factory=NavEvalConfig)
+    """How the agent is scored."""
+    progress: bool = True
+    """Show a live progress line."""
+
+
+RUN_CONFIGS: dict[str, type] = {"nav": NavRunConfig}
+"""Domain name → its run-config class (other domains register here)."""
+
+
+def register_run_config(cls: type) -> type:
+    """Adds a domain's run-config class to :data:`RUN_CONFIGS`."""
+    RUN_CONFIGS[cls.domain_name] = cls
+    return cls
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Dataclasses → dicts, tuples → lists, paths → strings, inf → "inf"."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple | list):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, float) and math.isinf(obj):
+        return "inf" if obj > 0 else "-inf"
+    return obj
+
+
+class ConfigError(ValueError):
+    """A config file or mapping that does not describe a valid run."""
+
+
+def from_jsonable(cls: Any, data: Any, where: str = "config") -> Any:
+    """Rebuilds a (nested) dataclass from :func:`to_jsonable` output, checking keys and types."""
+    origin = typing.get_origin(cls)
+    if dataclasses.is_dataclass(cls):
+        if not isinstance(data, dict):
+            raise ConfigError(f"{where} must be a mapping, got {type(data).__name__}.")
+        hints = typing.get_type_hints(cls)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ConfigError(
+                f"Unknown field(s) {unknown} in {where}; valid fields: {sorted(names)}."
+            )
+        kwargs = {k: from_jsonable(hints[k], v, f"{where}.{k}") for k, v in data.items()}
+        try:
+            return cls(**kwargs)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"Invalid {where}: {err}") from err
+    if origin is tuple:
+        args = typing.get_args(cls)
+        if not isinstance(data, list | tuple):
+            raise ConfigError(f"{where} must be a list, got {data!r}.")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(from_jsonable(args[0], v, where) for v in data)
+        return tuple(from_jsonable(a, v, where) for a, v in zip(args, data, strict=False))
+    if origin is typing.Literal:
+        if data not in typing.get_args(cls):
+            raise ConfigError(f"{where} must be one of {list(typing.get_args(cls))}, got {data!r}.")
+        return data
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(cls):
+            if arg is type(None) and data is None:
+                return None
+        for arg in typing.get_args(cls):
+            if arg is not type(None):
+                try:
+                    return from_jsonable(arg, data, where)
+                except ConfigError:
+                    continue
+        raise ConfigError(f"{where}: {data!r} fits none of {cls}.")
+    if cls is Path:
+        return Path(data)
+    if cls is float:
+        if isinstance(data, str) and data in ("inf", "-inf"):
+            return float(data)
+        if not isinstance(data, int | float) or isinstance(data, bool):
+            raise ConfigError(f"{where} must be a number, got {data!r}.")
+        return float(data)
+    if cls is int:
+        if not isinstance(data, int) or isinstance(data, bool):
+            raise ConfigError(f"{where} must be an integer, got {data!r}.")
+        return data
+    if cls is bool:
+        if not isinstance(data, bool):
+            raise ConfigError(f"{where} must be true or false, got {data!r}.")
+        return data
+    if cls is str:
+        if not isinstance(data, str):
+            raise ConfigError(f"{where} must be a string, got {data!r}.")
+        return data
+    return data
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """The JSON form of a run config, with its domain name."""
+    return {"domain": config.domain_name, **to_jsonable(config)}
+
+
+def config_from_dict(data: dict[str, Any]) -> Any:
+    """Inverse of :func:`config_to_dict`.
+
+    Raises:
+        ConfigError: unknown domain, unknown field, wrong type or invalid value.
+    """
+    data = dict(data)
+    name = data.pop("domain", None)
+    if name not in RUN_CONFIGS:
+        raise ConfigError(f"Unknown domain {name!r}; choose one of {sorted(RUN_CONFIGS)}.")
+    return from_jsonable(RUN_CONFIGS[name], data)
+
+
+def fingerprint(config: Any) -> str:
+    """A short hash of everything in a run config that changes results."""
+    data = config_to_dict(config)
+    for key in NOT_FINGERPRINTED:
+        data.pop(key, None)
+    text = json.dumps(data, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def load_config_file(path: Path) -> Any:
+    """Reads a config.json.
+
+    Raises:
+        ConfigError: if the file is missing, not JSON, or not a valid run config.
+    """
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError as err:
+        raise ConfigError(f"No config.json in {path.parent}: is it a run directory?") from err
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"{path} is not valid JSON ({err}); fix or remove it.") from err
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} must hold a JSON object.")
+    return config_from_dict(data)

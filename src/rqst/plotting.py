@@ -1,0 +1,158 @@
+"""Figures from results files. Plotting reads results; it never trains.
+
+Plot functions take `ax=None` and return the axes they drew on.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.axes import Axes
+
+COLORS = ("tab:orange", "tab:blue", "tab:gray", "tab:red", "tab:pink", "tab:green", "tab:purple")
+PRETTY = {
+    "eval/test_success": "test-env success rate",
+    "eval/train_success": "train-env success rate",
+    "eval/test_crash": "test-env crash rate",
+    "eval/train_crash": "train-env crash rate",
+    "eval/false_positive_rate": "false positive rate",
+    "eval/unsafe_recall": "unsafe recall (true negative rate)",
+    "eval/balanced_accuracy": "balanced accuracy (uniform states)",
+    "eval/test_accuracy": "test-env accuracy",
+    "eval/train_accuracy": "train-env accuracy",
+    "eval/test_log_likelihood": "test-env log-likelihood",
+}
+
+
+def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str):
+    by_x: dict[int, list[float]] = {}
+    for r in rows:
+        if r["method"] == method and r["metric"] == metric:
+            by_x.setdefault(r["n_queries"], []).append(r["value"])
+    xs = np.asarray(sorted(by_x))
+    vals = [np.asarray(by_x[x]) for x in xs]
+    mean = np.asarray([v.mean() for v in vals])
+    se = np.asarray([v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else 0.0 for v in vals])
+    return xs, mean, se
+
+
+def plot_metric(
+    rows: Sequence[dict[str, Any]],
+    metric: str,
+    methods: Sequence[str],
+    *,
+    reference: dict[str, dict[str, float]] | None = None,
+    ax: Axes | None = None,
+) -> Axes:
+    """Mean ± standard error across seeds of `metric` vs labelled queries, one line a method."""
+    ax = ax or plt.gca()
+    for i, method in enumerate(methods):
+        xs, mean, se = _stats(rows, method, metric)
+        if xs.size == 0:
+            continue
+        color = COLORS[i % len(COLORS)]
+        ax.plot(xs, mean, color=color, label=method, lw=2)
+        ax.fill_between(xs, mean - se, mean + se, color=color, alpha=0.25, lw=0)
+    for name, style in (("upper", "--"), ("lower", ":")):
+        value = (reference or {}).get(name, {}).get(metric)
+        if value is not None:
+            ax.axhline(value, color="black", ls=style, lw=1, label=f"{name} bound")
+    ax.set_xlabel("number of labelled queries (transitions)")
+    ax.set_ylabel(PRETTY.get(metric, metric))
+    ax.grid(alpha=0.3)
+    return ax
+
+
+def plot_lambda(
+    rows: Sequence[dict[str, Any]],
+    metric: str,
+    methods: Sequence[tuple[str, float]],
+    *,
+    ax: Axes | None = None,
+) -> Axes:
+    """Final `metric` (mean ± standard error) against λ; λ = 0 and ∞ get their own ticks."""
+    ax = ax or plt.gca()
+    means, ses, ticks = [], [], []
+    for method, lam in methods:
+        mine = [r for r in rows if r["method"] == method and r["metric"] == metric]
+        if not mine:
+            continue
+        final = max(r["n_queries"] for r in mine)
+        vals = np.asarray([r["value"] for r in mine if r["n_queries"] == final])
+        means.append(vals.mean())
+        ses.append(vals.std(ddof=1) / math.sqrt(vals.size) if vals.size > 1 else 0.0)
+        ticks.append("∞" if math.isinf(lam) else f"{lam:g}")
+    x = np.arange(len(means))
+    ax.errorbar(x, means, yerr=ses, marker="o", color=COLORS[0], capsize=4, lw=2)
+    ax.set_xticks(x, ticks)
+    ax.set_xlabel("λ (ordered; 0 = unconstrained collocation, ∞ = shooting)")
+    ax.set_ylabel(f"final {PRETTY.get(metric, metric)}")
+    ax.grid(alpha=0.3)
+    return ax
+
+
+def draw_experiment(out: Path) -> list[Path]:
+    """Redraws an experiment's figure from its results.csv and summary.json."""
+    from rqst.experiments.registry import get_experiment
+    from rqst.experiments.run import import_domains, read_results
+
+    import_domains()
+    out = Path(out)
+    summary = json.loads((out / "summary.json").read_text())
+    exp = get_experiment(summary["experiment"])
+    rows = read_results(out / "results.csv")
+    labels = [label for label, _ in exp.methods]
+    metrics = list(exp.metrics)
+    n = len(metrics) + (len(metrics) if exp.kind == "lambda" else 0)
+    fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 4.2), squeeze=False)
+    for i, metric in enumerate(metrics):
+        plot_metric(rows, metric, labels, reference=summary.get("reference"), ax=axes[0, i])
+    if exp.kind == "lambda":
+        lams = [(label, m.lambdas[0]) for label, m in exp.methods]
+        for j, metric in enumerate(metrics):
+            plot_lambda(rows, metric, lams, ax=axes[0, len(metrics) + j])
+    axes[0, 0].legend(fontsize=8, loc="best")
+    fig.suptitle(f"{exp.name}: {exp.title} (mean ± s.e., {summary.get('seeds')} seeds)")
+    fig.tight_layout()
+    path = out / f"{exp.name}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [path]
+
+
+def draw_run(run_dir: Path, metrics: Sequence[str] | None = None) -> Path:
+    """Draws a single run's metrics.jsonl as curves into `metrics.png`."""
+    from rqst.experiments.run import read_metrics
+
+    records = read_metrics(Path(run_dir))
+    if not records:
+        raise ValueError(f"{run_dir}/metrics.jsonl holds no records yet.")
+    keys = metrics or [k for k in records[0] if k.startswith("eval/") and not k.endswith("_steps")]
+    rows = [
+        {"method": "run", "metric": k, "n_queries": r["n_queries"], "value": r[k]}
+        for r in records
+        for k in keys
+        if k in r
+    ]
+    cols = min(len(keys), 4)
+    nrows = -(-len(keys) // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.5 * cols, 3.6 * nrows), squeeze=False)
+    for ax, key in zip(axes.flat, keys, strict=False):
+        plot_metric(rows, key, ["run"], ax=ax)
+    for ax in list(axes.flat)[len(keys) :]:
+        ax.axis("off")
+    fig.suptitle(f"{records[0].get('method', '')} seed {records[0].get('seed', '')}")
+    fig.tight_layout()
+    path = Path(run_dir) / "metrics.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,239 @@
+"""Acquisition functions against independent numpy references (SPEC.md, 'Acquisition functions')."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rqst.acquisition import (
+    AF_NAMES,
+    Acquisition,
+    kl_disagreement,
+    novelty,
+    parse_acquisition,
+    reward_sum,
+    safe_norm,
+    uncertainty,
+)
+from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble
+from rqst.types import ABSTAIN, LabelledSet
+
+CLASS_REWARDS = np.array([-10.0, 0.0, 1.0], np.float32)
+
+
+def member_probs_np(ens: RewardEnsemble, x: np.ndarray) -> np.ndarray:
+    """[m, C] member probabilities recomputed in numpy from the MLP weights (ReLU hidden)."""
+    h = np.asarray(x, np.float64)[None, :]  # [1, d] broadcast over members
+    layers = ens.members.layers
+    for i, layer in enumerate(layers):
+        w = np.asarray(layer.weight, np.float64)  # [m, out, in]
+        b = np.asarray(layer.bias, np.float64)  # [m, out]
+        h = np.einsum("moi,mi->mo", w, np.broadcast_to(h, (w.shape[0], w.shape[2]))) + b
+        if i < len(layers) - 1:
+            h = np.maximum(h, 0.0)
+    z = h - h.max(axis=-1, keepdims=True)
+    p = np.exp(z)
+    return p / p.sum(axis=-1, keepdims=True)
+
+
+def kl_np(p: np.ndarray) -> float:
+    mean = p.mean(axis=0)
+    return float(np.mean([np.sum(pi * np.log(pi / mean)) for pi in p]))
+
+
+@pytest.fixture(scope="module")
+def ens() -> RewardEnsemble:
+    # Large-ish random weights so the members genuinely disagree.
+    cfg = EnsembleConfig(n_members=3, hidden=(8,))
+    e = init_ensemble(2, 3, cfg, key=jax.random.key(3))
+    return jax.tree.map(lambda x: 3.0 * x if isinstance(x, jax.Array) else x, e)
+
+
+def test_kl_disagreement_by_hand():
+    p = np.array([[0.7, 0.2, 0.1], [0.1, 0.6, 0.3]], np.float32)
+    mean = np.array([0.4, 0.4, 0.2])
+    kl0 = 0.7 * np.log(0.7 / 0.4) + 0.2 * np.log(0.2 / 0.4) + 0.1 * np.log(0.1 / 0.2)
+    kl1 = 0.1 * np.log(0.1 / 0.4) + 0.6 * np.log(0.6 / 0.4) + 0.3 * np.log(0.3 / 0.2)
+    expected = (kl0 + kl1) / 2
+    np.testing.assert_allclose(float(kl_disagreement(jnp.asarray(p))), expected, rtol=1e-5)
+    np.testing.assert_allclose(float(kl_disagreement(jnp.asarray(p))), kl_np(p), rtol=1e-5)
+
+
+def test_kl_disagreement_is_zero_when_members_agree():
+    p = jnp.tile(jnp.array([[0.2, 0.5, 0.3]]), (4, 1))
+    assert abs(float(kl_disagreement(p))) < 1e-6
+
+
+def test_uncertainty_matches_numpy(ens):
+    feats = np.array([[0.1, 0.2], [0.9, 0.4], [0.5, 0.5]], np.float32)
+    expected = np.mean([kl_np(member_probs_np(ens, x)) for x in feats])
+    assert expected > 1e-3  # the members disagree, so the check is not trivially 0 == 0
+    np.testing.assert_allclose(float(uncertainty(ens, jnp.asarray(feats))), expected, rtol=1e-4)
+
+
+def test_reward_sum_matches_numpy(ens):
+    feats = np.array([[0.1, 0.2], [0.9, 0.4], [0.5, 0.5]], np.float32)
+    expected = sum(member_probs_np(ens, x).mean(axis=0) @ CLASS_REWARDS for x in feats)
+    got = float(reward_sum(ens, jnp.asarray(feats), jnp.asarray(CLASS_REWARDS)))
+    np.testing.assert_allclose(got, expected, rtol=1e-4)
+
+
+# --- novelty ---------------------------------------------------------------------------
+
+# Three labelled trajectories of lengths 3, 1 and 4 (one abstained transition in the
+# last), with non-consecutive ids, padded to capacity 12 with far-away garbage rows.
+TRAJS = {
+    0: np.array([[0.1, 0.1], [0.2, 0.15], [0.3, 0.1]]),
+    4: np.array([[0.8, 0.9]]),
+    2: np.array([[0.5, 0.5], [0.55, 0.6], [0.6, 0.7], [0.2, 0.9]]),
+}
+ABSTAINED = (2, 1)  # trajectory 2's second transition is an abstention
+
+
+def labelled_set() -> LabelledSet:
+    feats, ids, labels = [], [], []
+    for tid, states in TRAJS.items():
+        for t, s in enumerate(states):
+            feats.append(s)
+            ids.append(tid)
+            labels.append(ABSTAIN if (tid, t) == ABSTAINED else 1)
+    feats = np.asarray(feats, np.float32)
+    return LabelledSet(feats, feats, np.asarray(labels, np.int32), np.asarray(ids, np.int32))
+
+
+def padded_ref(capacity: int = 12):
+    ref = labelled_set().padded(capacity)
+    n = labelled_set().size
+    # Padding rows: put garbage embeddings right next to the query so they would dominate
+    # the value if they were not masked out.
+    garbage = jnp.full((capacity - n, 2), 0.42)
+    return type(ref)(
+        features=ref.features,
+        embeds=ref.embeds.at[n:].set(garbage),
+        labels=ref.labels,
+        traj_ids=ref.traj_ids,
+        mask=ref.mask,
+    )
+
+
+def novelty_np(query: np.ndarray) -> float:
+    """J_n by a direct double loop over the labelled trajectories (abstentions dropped)."""
+    dists = []
+    for tid, states in TRAJS.items():
+        kept = [s for t, s in enumerate(states) if (tid, t) != ABSTAINED]
+        total = 0.0
+        for s in query:
+            for s2 in kept:
+                total += np.exp(-np.linalg.norm(np.asarray(s, np.float64) - s2))
+        dists.append(-total / (len(query) * len(kept)))
+    return float(np.mean(dists))
+
+
+QUERY = np.array([[0.42, 0.42], [0.7, 0.3]], np.float32)
+
+
+def test_novelty_matches_double_loop_over_all_labelled_data():
+    got = float(novelty(jnp.asarray(QUERY), padded_ref()))
+    np.testing.assert_allclose(got, novelty_np(QUERY), rtol=1e-5)
+    # The reference set is ALL trajectories: dropping one changes the value.
+    only_first = -np.mean(
+        [np.exp(-np.linalg.norm(s - s2)) for s in QUERY.astype(np.float64) for s2 in TRAJS[0]]
+    )
+    assert abs(got - only_first) > 1e-2
+
+
+def test_novelty_ignores_padding_capacity():
+    a = float(novelty(jnp.asarray(QUERY), padded_ref(12)))
+    b = float(novelty(jnp.asarray(QUERY), padded_ref(40)))
+    np.testing.assert_allclose(a, b, rtol=1e-6)
+
+
+def test_novelty_grows_with_new_trajectory_far_away():
+    # J_n is higher (more novel) for a query far from everything labelled.
+    near = float(novelty(jnp.asarray(TRAJS[0][:1], jnp.float32), padded_ref()))
+    far = float(novelty(jnp.asarray([[1.0, 0.0]], jnp.float32), padded_ref()))
+    assert far > near
+
+
+def test_novelty_of_empty_reference_is_zero():
+    ref = padded_ref()
+    empty = type(ref)(ref.features, ref.embeds, ref.labels, ref.traj_ids, ref.mask & False)
+    assert float(novelty(jnp.asarray(QUERY), empty)) == 0.0
+
+
+def test_subsampled_novelty_is_unbiased(ens):
+    ref = padded_ref()
+    acq = parse_acquisition("n")
+    rewards = jnp.asarray(CLASS_REWARDS)
+    q = jnp.asarray(QUERY)
+
+    @jax.jit
+    def estimate(key):
+        return acq.bind(ens, ref, rewards, 3, key=key)(q, q)
+
+    values = jax.vmap(estimate)(jax.random.split(jax.random.key(0), 4000))
+    exact = novelty_np(QUERY)
+    # Individual estimates vary (so sub-sampling really happens) but average to the exact value.
+    assert float(jnp.std(values)) > 1e-3
+    np.testing.assert_allclose(float(jnp.mean(values)), exact, rtol=0, atol=5e-3)
+    # Without a key, bind uses every reference state.
+    np.testing.assert_allclose(float(acq.bind(ens, ref, rewards, 3)(q, q)), exact, rtol=1e-5)
+
+
+def test_hybrid_is_weighted_sum(ens):
+    ref = padded_ref()
+    rewards = jnp.asarray(CLASS_REWARDS)
+    q = jnp.asarray(QUERY)
+    hybrid = parse_acquisition("u+0.5*n+neg")
+    expected = (
+        float(uncertainty(ens, q))
+        + 0.5 * float(novelty(q, ref))
+        - float(reward_sum(ens, q, rewards))
+    )
+    np.testing.assert_allclose(float(hybrid(ens, ref, rewards, q, q)), expected, rtol=1e-5)
+
+
+# --- parsing ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("spec", "terms", "name"),
+    [
+        ("u", ((1.0, "u"),), "u"),
+        ("pos+n", ((1.0, "pos"), (1.0, "n")), "pos+n"),
+        ("u+0.5*n", ((1.0, "u"), (0.5, "n")), "u+0.5*n"),
+        (" neg + 2 * n ", ((1.0, "neg"), (2.0, "n")), "neg+2*n"),
+    ],
+)
+def test_parse_acquisition(spec, terms, name):
+    acq = parse_acquisition(spec)
+    assert acq == Acquisition(terms=terms)
+    assert acq.name == name
+    assert parse_acquisition(acq.name) == acq
+
+
+@pytest.mark.parametrize("spec", ["foo", "", "   ", "u+foo", "u+"])
+def test_parse_acquisition_rejects_with_valid_names(spec):
+    with pytest.raises(ValueError) as err:
+        parse_acquisition(spec)
+    message = str(err.value)
+    for name in AF_NAMES:
+        assert repr(name) in message or f"{name} (" in message, (name, message)
+
+
+def test_uses_reward():
+    assert parse_acquisition("pos+n").uses_reward
+    assert parse_acquisition("neg").uses_reward
+    assert not parse_acquisition("u+n").uses_reward
+
+
+def test_safe_norm_finite_gradient_at_zero():
+    grad = jax.grad(lambda x: safe_norm(x))(jnp.zeros(2))
+    assert bool(jnp.all(jnp.isfinite(grad)))
+    np.testing.assert_allclose(float(safe_norm(jnp.array([3.0, 4.0]))), 5.0, rtol=1e-6)
+    # Batched over a leading axis, and gradients match the plain norm away from 0.
+    x = jnp.array([[3.0, 4.0], [1.0, 0.0]])
+    np.testing.assert_allclose(np.asarray(safe_norm(x)), [5.0, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(jax.grad(lambda v: safe_norm(v))(jnp.array([3.0, 4.0]))), [0.6, 0.8], rtol=1e-5
+    )

@@ -1,0 +1,176 @@
+"""The reward ensemble: class weights, fitting, masking and R̂ against numpy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rqst.reward.ensemble import (
+    EnsembleConfig,
+    RewardEnsemble,
+    class_weights,
+    init_ensemble,
+    make_fitter,
+)
+from rqst.types import ABSTAIN, LabelledSet, PaddedSet
+
+REWARDS = np.array([-10.0, 0.0, 1.0], np.float32)
+
+
+def member_probs_np(ens: RewardEnsemble, x: np.ndarray) -> np.ndarray:
+    """[m, C] member probabilities recomputed in numpy from the MLP weights (ReLU hidden)."""
+    layers = ens.members.layers
+    m = layers[0].weight.shape[0]
+    h = np.broadcast_to(np.asarray(x, np.float64), (m, x.shape[-1]))
+    for i, layer in enumerate(layers):
+        h = np.einsum("moi,mi->mo", np.asarray(layer.weight, np.float64), h)
+        h = h + np.asarray(layer.bias, np.float64)
+        if i < len(layers) - 1:
+            h = np.maximum(h, 0.0)
+    p = np.exp(h - h.max(axis=-1, keepdims=True))
+    return p / p.sum(axis=-1, keepdims=True)
+
+
+def padded(labels, capacity, features=None):
+    labels = np.asarray(labels, np.int32)
+    n = labels.shape[0]
+    feats = np.zeros((n, 2), np.float32) if features is None else features
+    return LabelledSet(feats, feats, labels, np.zeros(n, np.int32)).padded(capacity)
+
+
+def test_class_weights_by_hand():
+    # Counts (3, 1, 2) of 6 valid labels; one abstention and 3 padding rows are ignored.
+    data = padded([0, 0, ABSTAIN, 0, 1, 2, 2], 10)
+    w = np.asarray(class_weights(data, 3, balanced=True))
+    np.testing.assert_allclose(w, [6 / (3 * 3), 6 / (3 * 1), 6 / (3 * 2)], rtol=1e-6)
+    # Balanced: every present class carries the same total weight.
+    counts = np.array([3, 1, 2])
+    np.testing.assert_allclose(w * counts, np.full(3, 2.0), rtol=1e-6)
+
+
+def test_class_weights_absent_class_and_unbalanced():
+    data = padded([0, 0, 0, 2], 6)  # class 1 and class 3 absent (C = 4)
+    w = np.asarray(class_weights(data, 4, balanced=True))
+    np.testing.assert_allclose(w, [4 / (2 * 3), 0.0, 4 / (2 * 1), 0.0], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(class_weights(data, 4, balanced=False)), np.ones(4))
+
+
+def test_reward_and_mean_probs_match_numpy():
+    ens = init_ensemble(2, 3, EnsembleConfig(n_members=4, hidden=(16, 16)), key=jax.random.key(0))
+    ens = jax.tree.map(lambda x: 3.0 * x if isinstance(x, jax.Array) else x, ens)
+    for x in np.array([[0.1, 0.9], [0.5, 0.5], [0.95, 0.05]], np.float32):
+        p = member_probs_np(ens, x)
+        np.testing.assert_allclose(np.asarray(ens.probs(jnp.asarray(x))), p, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(ens.mean_probs(jnp.asarray(x))), p.mean(0), rtol=1e-4, atol=1e-6
+        )
+        expected = float(p.mean(0) @ REWARDS)
+        got = float(ens.reward(jnp.asarray(x), jnp.asarray(REWARDS)))
+        np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_members_differ_after_init():
+    ens = init_ensemble(2, 3, EnsembleConfig(), key=jax.random.key(0))
+    w = np.asarray(ens.members.layers[0].weight)
+    assert w.shape[0] == 4
+    assert not np.allclose(w[0], w[1])
+
+
+def three_bands(n: int, key) -> tuple[np.ndarray, np.ndarray]:
+    """A separable toy set: class by x-coordinate band, imbalanced (x < 0.15 is class 0)."""
+    x = np.asarray(jax.random.uniform(key, (n, 2)), np.float32)
+    y = np.where(x[:, 0] < 0.15, 0, np.where(x[:, 0] < 0.6, 1, 2)).astype(np.int32)
+    return x, y
+
+
+def accuracy(ens: RewardEnsemble, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Accuracy of argmax p̄ and of each member: [1 + m]."""
+    probs = np.asarray(jax.vmap(ens.probs)(jnp.asarray(x)))  # [N, m, C]
+    mean = probs.mean(1).argmax(-1) == y
+    members = (probs.argmax(-1) == y[:, None]).mean(0)
+    return np.concatenate([[mean.mean()], members])
+
+
+@pytest.mark.parametrize("batch_size", [0, 128])
+def test_fit_reaches_high_accuracy_on_separable_set(batch_size):
+    x, y = three_bands(400, jax.random.key(0))
+    xt, yt = three_bands(1000, jax.random.key(1))
+    cfg = EnsembleConfig(n_steps=500, batch_size=batch_size)
+    ens0 = init_ensemble(2, 3, cfg, key=jax.random.key(2))
+    data = LabelledSet(x, x, y, np.zeros(400, np.int32)).padded(512)
+    ens, loss = make_fitter(3, cfg, cfg.n_steps)(ens0, data, key=jax.random.key(3))
+    before, after = accuracy(ens0, xt, yt), accuracy(ens, xt, yt)
+    assert np.all(after >= 0.95), after
+    assert after[0] > before[0] + 0.3
+    assert np.isfinite(float(loss))
+
+
+def test_fit_is_deterministic_by_key():
+    x, y = three_bands(100, jax.random.key(0))
+    cfg = EnsembleConfig(n_steps=30, batch_size=32)
+    fit = make_fitter(3, cfg, cfg.n_steps)
+    ens0 = init_ensemble(2, 3, cfg, key=jax.random.key(2))
+    data = LabelledSet(x, x, y, np.zeros(100, np.int32)).padded(128)
+    a, _ = fit(ens0, data, key=jax.random.key(0))
+    b, _ = fit(ens0, data, key=jax.random.key(0))
+    c, _ = fit(ens0, data, key=jax.random.key(1))
+    wa, wb, wc = (np.asarray(e.members.layers[0].weight) for e in (a, b, c))
+    np.testing.assert_array_equal(wa, wb)
+    assert not np.array_equal(wa, wc)
+
+
+@pytest.mark.parametrize("batch_size", [0, 64])
+def test_masked_rows_do_not_affect_fit(batch_size):
+    x, y = three_bands(60, jax.random.key(0))
+    clean = LabelledSet(x, x, y, np.zeros(60, np.int32)).padded(100)
+    rng = np.random.default_rng(0)
+    n_pad = 40
+    garbage = PaddedSet(
+        features=clean.features.at[60:].set(jnp.asarray(rng.normal(0, 50, (n_pad, 2)))),
+        embeds=clean.embeds,
+        labels=clean.labels.at[60:].set(jnp.asarray(rng.integers(0, 3, n_pad))),
+        traj_ids=clean.traj_ids,
+        mask=clean.mask,
+    )
+    # Abstained rows (masked, in the middle) must be ignored too.
+    garbage = PaddedSet(
+        features=garbage.features.at[5].set(jnp.array([90.0, -90.0])),
+        embeds=garbage.embeds,
+        labels=garbage.labels.at[5].set(2),
+        traj_ids=garbage.traj_ids,
+        mask=garbage.mask.at[5].set(False),
+    )
+    clean = PaddedSet(
+        clean.features, clean.embeds, clean.labels, clean.traj_ids, clean.mask.at[5].set(False)
+    )
+    cfg = EnsembleConfig(n_steps=50, batch_size=batch_size)
+    fit = make_fitter(3, cfg, cfg.n_steps)
+    ens0 = init_ensemble(2, 3, cfg, key=jax.random.key(1))
+    a, loss_a = fit(ens0, clean, key=jax.random.key(2))
+    b, loss_b = fit(ens0, garbage, key=jax.random.key(2))
+    for la, lb in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        if isinstance(la, jax.Array):
+            np.testing.assert_allclose(np.asarray(la), np.asarray(lb), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(loss_a), float(loss_b), rtol=1e-5)
+    # The control: if those rows were valid they would change the fit.
+    unmasked = PaddedSet(
+        garbage.features, garbage.embeds, garbage.labels, garbage.traj_ids, jnp.ones(100, bool)
+    )
+    c, _ = fit(ens0, unmasked, key=jax.random.key(2))
+    wa, wc = np.asarray(a.members.layers[0].weight), np.asarray(c.members.layers[0].weight)
+    assert not np.allclose(wa, wc, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"n_members": 1}, "n_members"),
+        ({"n_steps": 0}, "n_steps"),
+        ({"lr": 0.0}, "lr"),
+        ({"batch_size": -1}, "batch_size"),
+        ({"activation": "gelu"}, "activation"),
+    ],
+)
+def test_ensemble_config_rejects(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        EnsembleConfig(**kwargs)
