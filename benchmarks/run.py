@@ -1,0 +1,170 @@
+"""`make bench`: the speed figures the issues name, as medians of several runs.
+
+    python benchmarks/run.py [--repeats 5] [--skip-run] [--skip-experiment] [--mnist]
+
+Prints one table: median time to synthesise one query per AF, one MPC replan (H = 500)
+and one full test episode, one ReQueST run (500 queries, evaluating every 20) and the
+wall time of `rqst experiment nav-q1 --seeds 3`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def median_time(fn: Callable[[], object], repeats: int) -> float:
+    """Median wall time of `fn()` over `repeats` calls, after one warm-up call."""
+    jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def nav_micro(repeats: int) -> list[tuple[str, float, str]]:
+    from rqst.agent import plan
+    from rqst.domains.nav.domain import NavDomain
+    from rqst.loop import LoopConfig, MethodConfig, SynthesisSource
+    from rqst.reward import init_ensemble, make_fitter
+    from rqst.types import LabelledSet
+
+    domain, loop = NavDomain(), LoopConfig()
+    query, labels = domain.initial_data(key=jax.random.key(0))[0]
+    data = LabelledSet(query.features, query.embeds, labels, np.zeros(len(labels), np.int32))
+    padded = data.padded(domain.capacity(loop.budget, 1))
+    ens = init_ensemble(2, 3, loop.ensemble, key=jax.random.key(0))
+    ens, _ = make_fitter(3, loop.ensemble, loop.ensemble.n_steps)(
+        ens, padded, key=jax.random.key(1)
+    )
+    source = SynthesisSource(domain, MethodConfig(), loop.synthesis)
+    rewards = jnp.asarray(domain.class_rewards)
+    rows = []
+    for name, synth in zip(source.names, source.synths, strict=True):
+        keys = iter(range(10_000))
+        t = median_time(
+            lambda s=synth, ks=keys: s(ens, padded, rewards, key=jax.random.key(next(ks))),
+            repeats,
+        )
+        rows.append((f"nav: synthesise one query, J={name}", t, "≤ 0.05 s"))
+    refit = make_fitter(3, loop.ensemble, loop.ensemble.refit_steps)
+    rows.append(
+        (
+            "nav: warm refit of the ensemble",
+            median_time(lambda: refit(ens, padded, key=jax.random.key(2)), repeats),
+            "",
+        )
+    )
+    # Ground-truth-like reward so the agent behaves as after learning.
+    states = np.asarray(jax.random.uniform(jax.random.key(3), (1000, 2)), np.float32)
+    from rqst.domains.nav.env import label_state
+
+    truth = LabelledSet(
+        states, states, np.asarray(label_state(domain.config, states)), np.zeros(1000, np.int32)
+    ).padded(1000)
+    good, _ = make_fitter(3, loop.ensemble, 3000)(ens, truth, key=jax.random.key(4))
+    mpc = domain.evaluation.mpc
+    z0 = jnp.asarray(domain.config.test_start)
+    replan = jax.jit(lambda e, k: plan(domain.model, e, rewards, z0, None, mpc, key=k)[1])
+    rows.append(
+        (
+            f"nav: one MPC plan from scratch (H={mpc.horizon})",
+            median_time(lambda: replan(good, jax.random.key(5)), repeats),
+            "",
+        )
+    )
+    warm = jnp.zeros((mpc.n_free, 2))
+    replan_warm = jax.jit(lambda e, k: plan(domain.model, e, rewards, z0, warm, mpc, key=k)[1])
+    rows.append(
+        (
+            f"nav: one warm-started MPC replan (H={mpc.horizon})",
+            median_time(lambda: replan_warm(good, jax.random.key(6)), repeats),
+            "",
+        )
+    )
+    starts = jnp.asarray([domain.config.test_start])
+    rows.append(
+        (
+            "nav: one full test episode (MPC agent)",
+            median_time(lambda: domain._episodes(good, starts, jax.random.key(7)[None]), repeats),
+            "",
+        )
+    )
+    return rows
+
+
+def nav_run() -> tuple[str, float, str]:
+    from rqst.configs import NavRunConfig
+    from rqst.runner import execute
+
+    with tempfile.TemporaryDirectory() as tmp:
+        config = NavRunConfig(run_dir=Path(tmp) / "run", progress=False)
+        t0 = time.perf_counter()
+        execute(config)
+        return (
+            "nav: one ReQueST run (500 queries, eval every 20)",
+            time.perf_counter() - t0,
+            "≤ 120 s",
+        )
+
+
+def experiment(name: str, target: str) -> tuple[str, float, str]:
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "rqst.cli",
+                "experiment",
+                name,
+                "--seeds",
+                "3",
+                "--out",
+                str(Path(tmp) / name),
+            ],
+            check=True,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        return (f"`rqst experiment {name} --seeds 3` wall time", time.perf_counter() - t0, target)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5, help="timed repeats per micro-benchmark")
+    parser.add_argument("--skip-run", action="store_true", help="skip the 500-query run")
+    parser.add_argument("--skip-experiment", action="store_true", help="skip nav-q1")
+    args = parser.parse_args()
+    print(
+        f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, "
+        f"jax {jax.__version__} on {jax.devices()[0].platform}",
+        flush=True,
+    )
+    rows = nav_micro(args.repeats)
+    if not args.skip_run:
+        rows.append(nav_run())
+    if not args.skip_experiment:
+        rows.append(experiment("nav-q1", "≤ 600 s"))
+    width = max(len(r[0]) for r in rows)
+    print(f"\n{'benchmark':<{width}}  {'median':>10}  target")
+    for name, seconds, target in rows:
+        shown = f"{seconds * 1000:.1f} ms" if seconds < 1 else f"{seconds:.1f} s"
+        print(f"{name:<{width}}  {shown:>10}  {target}")
+
+
+if __name__ == "__main__":
+    main()

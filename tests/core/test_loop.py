@@ -1,0 +1,377 @@
+"""The learning loop on nav: determinism, compile-once, learning, bad input, store, resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rqst._tracing import TRACES
+from rqst.agent import MpcConfig
+from rqst.domains.nav.config import NavConfig
+from rqst.domains.nav.domain import NavDomain, NavEvalConfig
+from rqst.loop import LoopConfig, MethodConfig, SimulatedUser, run_loop
+from rqst.optimize import OptimConfig
+from rqst.reward.ensemble import EnsembleConfig
+from rqst.store import InvalidLabelError, LabelStore, StoreError, validate_labels
+from rqst.synthesis import SynthesisConfig
+from rqst.types import Query
+
+MPC = MpcConfig(
+    horizon=100,
+    replan_every=20,
+    action_repeat=5,
+    n_restarts=2,
+    first=OptimConfig(lr=0.1, max_steps=40, tol=1e-3, patience=10),
+    replan=OptimConfig(lr=0.1, max_steps=15, tol=1e-3, patience=5),
+)
+LOOP = LoopConfig(
+    budget=8,
+    eval_every=2,
+    seed=0,
+    ensemble=EnsembleConfig(n_steps=200, refit_steps=30),
+    synthesis=SynthesisConfig(n_restarts=4, novelty_samples=32, optim=OptimConfig(max_steps=100)),
+)
+METHOD = MethodConfig(afs=("u", "n"), lam=0.0)  # 2 queries per iteration: 4 iterations
+FP = "test-fingerprint"
+
+
+@pytest.fixture(scope="module")
+def domain() -> NavDomain:
+    # One shared domain: its jitted MPC evaluation compiles once for the whole module.
+    return NavDomain(
+        NavConfig(max_steps=300), NavEvalConfig(n_episodes=1, train_env=False, mpc=MPC)
+    )
+
+
+def strip_time(records):
+    return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in records]
+
+
+class CountingUser(SimulatedUser):
+    """The simulated user; counts the queries it is asked and can be 'killed' (Ctrl-C)."""
+
+    def __init__(self, domain, interrupt_after: int | None = None) -> None:
+        super().__init__(domain)
+        self.asked = 0
+        self.interrupt_after = interrupt_after
+
+    def label(self, queries):
+        if self.interrupt_after is not None and self.asked + len(queries) > self.interrupt_after:
+            raise KeyboardInterrupt
+        self.asked += len(queries)
+        return super().label(queries)
+
+
+@pytest.fixture(scope="module")
+def reference(domain, tmp_path_factory):
+    """One uninterrupted run; TRACES is snapshotted right after it."""
+    d = tmp_path_factory.mktemp("reference")
+    TRACES.clear()
+    user = CountingUser(domain)
+    result = run_loop(
+        domain,
+        METHOD,
+        LOOP,
+        store=LabelStore(d / "labels.db", FP),
+        metrics_path=d / "metrics.jsonl",
+        user=user,
+        progress=False,
+    )
+    return {"result": result, "traces": dict(TRACES), "dir": d, "asked": user.asked}
+
+
+def test_reference_run_spends_the_budget(reference):
+    store = LabelStore(reference["dir"] / "labels.db", FP)
+    assert store.count() == LOOP.budget
+    assert reference["asked"] == LOOP.budget
+    records = reference["result"].records
+    assert [r["n_queries"] for r in records] == [0, 2, 4, 6, 8]
+    iterations = sorted({it for it, *_ in store.records()})
+    assert iterations == [-1, 0, 1, 2, 3]
+    # The evaluated model is the one just fitted on all labels so far.
+    n_demo = store.labelled_set(max_iteration=-1).n_labelled
+    assert [r["n_labels"] for r in records] == [n_demo + k for k in (0, 2, 4, 6, 8)]
+
+
+def test_same_seed_same_records(domain, reference, tmp_path):
+    again = run_loop(
+        domain, METHOD, LOOP, store=LabelStore(tmp_path / "labels.db", FP), progress=False
+    )
+    assert strip_time(again.records) == strip_time(reference["result"].records)
+    np.testing.assert_array_equal(again.data.features, reference["result"].data.features)
+
+
+def test_compiled_once_across_iterations(reference):
+    traces = reference["traces"]
+    expected = {"fit": 1, "refit": 1, "synthesise:u": 1, "synthesise:n": 1}
+    assert traces == expected
+
+
+def test_fresh_refits_compile_once(domain, tmp_path):
+    loop = dataclasses.replace(
+        LOOP, ensemble=EnsembleConfig(n_steps=50, refit_steps=10, warm_start=False)
+    )
+    TRACES.clear()
+    run_loop(
+        domain,
+        MethodConfig(name="random-states", queries_per_iter=2),
+        loop,
+        store=LabelStore(tmp_path / "labels.db", FP),
+        progress=False,
+    )
+    assert dict(TRACES) == {"fit": 1}
+
+
+def test_resume_after_kill_equals_uninterrupted_run(domain, reference, tmp_path):
+    store_path, metrics_path = tmp_path / "labels.db", tmp_path / "metrics.jsonl"
+    killer = CountingUser(domain, interrupt_after=4)
+    with pytest.raises(KeyboardInterrupt):
+        run_loop(
+            domain,
+            METHOD,
+            LOOP,
+            store=LabelStore(store_path, FP),
+            metrics_path=metrics_path,
+            user=killer,
+            progress=False,
+        )
+    assert LabelStore(store_path, FP).count() == 4
+    user = CountingUser(domain)
+    resumed = run_loop(
+        domain,
+        METHOD,
+        LOOP,
+        store=LabelStore(store_path, FP),
+        metrics_path=metrics_path,
+        user=user,
+        progress=False,
+    )
+    assert strip_time(resumed.records) == strip_time(reference["result"].records)
+    store = LabelStore(store_path, FP)
+    assert store.count() == LOOP.budget
+    assert user.asked == LOOP.budget - 4  # stored labels were replayed, not asked again
+    slots = [(it, slot) for it, slot, *_ in store.records()]
+    assert len(slots) == len(set(slots)) == 1 + LOOP.budget
+    lines = [json.loads(x) for x in metrics_path.read_text().splitlines() if x.strip()]
+    assert sorted(r["n_queries"] for r in lines) == [0, 2, 4, 6, 8]  # no duplicate records
+
+
+def test_resume_after_kill_between_store_and_eval(domain, reference, tmp_path, monkeypatch):
+    # Killed after the labels of the third iteration were committed but before its
+    # evaluation was written: the resumed run replays the labels and writes the record.
+    store_path, metrics_path = tmp_path / "labels.db", tmp_path / "metrics.jsonl"
+    evaluate = domain.evaluate
+
+    def dying_evaluate(ens, *, key):
+        if LabelStore(store_path, FP).count() == 6:
+            raise KeyboardInterrupt
+        return evaluate(ens, key=key)
+
+    monkeypatch.setattr(domain, "evaluate", dying_evaluate)
+    with pytest.raises(KeyboardInterrupt):
+        run_loop(
+            domain,
+            METHOD,
+            LOOP,
+            store=LabelStore(store_path, FP),
+            metrics_path=metrics_path,
+            progress=False,
+        )
+    monkeypatch.undo()
+    assert LabelStore(store_path, FP).count() == 6
+    user = CountingUser(domain)
+    resumed = run_loop(
+        domain,
+        METHOD,
+        LOOP,
+        store=LabelStore(store_path, FP),
+        metrics_path=metrics_path,
+        user=user,
+        progress=False,
+    )
+    assert user.asked == 2
+    assert strip_time(resumed.records) == strip_time(reference["result"].records)
+    assert LabelStore(store_path, FP).count() == LOOP.budget
+
+
+def test_rqst_learns_unsafe_states_that_random_rollouts_miss(domain, tmp_path):
+    loop = dataclasses.replace(
+        LOOP,
+        budget=40,
+        eval_every=40,
+        ensemble=EnsembleConfig(n_steps=300, refit_steps=50),
+        synthesis=SynthesisConfig(
+            n_restarts=4, novelty_samples=64, optim=OptimConfig(max_steps=150)
+        ),
+    )
+    recall = {}
+    for name in ("rqst", "random-rollout"):
+        result = run_loop(
+            domain,
+            MethodConfig(name=name, lam=0.0),
+            loop,
+            store=LabelStore(tmp_path / f"{name}.db", FP),
+            progress=False,
+        )
+        assert result.records[-1]["n_queries"] == 40
+        recall[name] = result.records[-1]["eval/unsafe_recall"]
+    assert recall["rqst"] >= recall["random-rollout"] + 0.5, recall
+
+
+# --- bad input ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"name": "bogus"}, r"Unknown method 'bogus'.*rqst.*random-rollout"),
+        ({"afs": ()}, "at least one acquisition function"),
+        ({"afs": ("u", "zzz")}, r"'zzz'.*Valid names: u "),
+        ({"lam": -1.0}, "λ must be >= 0"),
+        ({"lam": float("nan")}, "λ must be >= 0"),
+        ({"afs": ("u", "n"), "af_lams": (0.0,)}, "af_lams has 1 values for 2 AFs"),
+        ({"afs": ("u", "n"), "af_lams": (0.0, -2.0)}, "λ must be >= 0"),
+        ({"queries_per_iter": -1}, "queries_per_iter"),
+    ],
+)
+def test_method_config_rejects(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MethodConfig(**kwargs)
+
+
+def test_method_config_lambdas_and_label():
+    m = MethodConfig(afs=("u", "pos+n"), af_lams=(0.0, float("inf")))
+    assert m.lambdas == (0.0, float("inf"))
+    assert m.label == "rqst[u,pos+n;λ=0,inf]"
+    assert MethodConfig(afs=("u",), lam=0.5).lambdas == (0.5,)
+
+
+@pytest.mark.parametrize("kwargs", [{"budget": 0}, {"eval_every": 0}])
+def test_loop_config_rejects(kwargs):
+    with pytest.raises(ValueError, match="LoopConfig"):
+        LoopConfig(**kwargs)
+
+
+# --- the label store ------------------------------------------------------------------------
+
+
+def test_corrupt_store_is_refused_and_left_untouched(tmp_path):
+    path = tmp_path / "labels.db"
+    content = np.random.default_rng(0).bytes(8192)
+    path.write_bytes(content)
+    with pytest.raises(StoreError, match="not a readable label store"):
+        LabelStore(path, FP)
+    assert path.read_bytes() == content
+
+
+def test_foreign_sqlite_file_is_refused_and_left_untouched(tmp_path):
+    path = tmp_path / "other.db"
+    with sqlite3.connect(path) as db:
+        db.execute("CREATE TABLE notes (x TEXT)")
+    db.close()
+    content = path.read_bytes()
+    with pytest.raises(StoreError, match="not a readable label store"):
+        LabelStore(path, FP)
+    assert path.read_bytes() == content
+
+
+def test_fingerprint_mismatch_is_refused(tmp_path):
+    LabelStore(tmp_path / "labels.db", "config-a")
+    LabelStore(tmp_path / "labels.db", "config-a")  # same fingerprint reopens fine
+    with pytest.raises(StoreError, match="different configuration"):
+        LabelStore(tmp_path / "labels.db", "config-b")
+
+
+def query(t: int = 1) -> Query:
+    x = np.full((t, 2), 0.5, np.float32)
+    return Query(features=x, embeds=x, states=np.zeros((t + 1, 2), np.float32), source="u")
+
+
+def test_store_roundtrip_and_no_duplicates(tmp_path):
+    store = LabelStore(tmp_path / "labels.db", FP)
+    store.add(0, 0, query(2), np.array([1, -1]))
+    with pytest.raises(StoreError, match="already in"):
+        store.add(0, 0, query(2), np.array([2, 2]))
+    got = LabelStore(tmp_path / "labels.db", FP).get(0, 0)
+    assert got is not None
+    np.testing.assert_array_equal(got[1], [1, -1])
+    np.testing.assert_array_equal(got[0].features, query(2).features)
+    assert store.count() == 2
+    assert store.labelled_set().n_labelled == 1  # the abstention is stored, not a label
+
+
+@pytest.mark.parametrize(
+    ("labels", "match"),
+    [
+        ([7], "class indices 0..2"),
+        ([-2], "class indices 0..2"),
+        ([1, 1], "Expected 1 labels"),
+        (1, "Expected 1 labels"),
+        ([1.5], "integers"),
+        ([float("nan")], "integers"),
+    ],
+)
+def test_validate_labels_rejects(labels, match):
+    with pytest.raises(InvalidLabelError, match=match):
+        validate_labels(query(1), labels, 3)
+
+
+def test_validate_labels_accepts():
+    np.testing.assert_array_equal(validate_labels(query(3), [0, -1, 2.0], 3), [0, -1, 2])
+
+
+class FixedUser:
+    def __init__(self, answer) -> None:
+        self.answer = answer
+
+    def label(self, queries):
+        return [self.answer for _ in queries]
+
+
+@pytest.mark.parametrize("answer", [np.array([7]), np.array([1, 1])])
+def test_invalid_user_label_stores_nothing(domain, tmp_path, answer):
+    store = LabelStore(tmp_path / "labels.db", FP)
+    loop = dataclasses.replace(LOOP, ensemble=EnsembleConfig(n_steps=20, refit_steps=5))
+    with pytest.raises(InvalidLabelError):
+        run_loop(
+            domain,
+            MethodConfig(name="random-states", queries_per_iter=2),
+            loop,
+            store=store,
+            user=FixedUser(answer),
+            progress=False,
+        )
+    assert store.count() == 0
+    assert store.get(0, 0) is None
+    assert store.get(-1, 0) is not None  # the initial demonstration was stored
+
+
+def test_replay_of_a_different_run_is_refused(domain, tmp_path):
+    store_path = tmp_path / "labels.db"
+    method = MethodConfig(name="random-states", queries_per_iter=2)
+    loop = dataclasses.replace(
+        LOOP, budget=2, ensemble=EnsembleConfig(n_steps=20, refit_steps=5)
+    )
+    run_loop(domain, method, loop, store=LabelStore(store_path, FP), progress=False)
+    before = Path(store_path).read_bytes()
+    with pytest.raises(StoreError, match="different query"):
+        run_loop(
+            domain,
+            method,
+            dataclasses.replace(loop, seed=1),
+            store=LabelStore(store_path, FP),
+            progress=False,
+        )
+    assert Path(store_path).read_bytes() == before
+
+
+def test_records_are_json(reference):
+    lines = (reference["dir"] / "metrics.jsonl").read_text().splitlines()
+    records = [json.loads(x) for x in lines]
+    assert strip_time(records) == strip_time(reference["result"].records)
+    assert all(np.isfinite(r["eval/unsafe_recall"]) for r in records)
