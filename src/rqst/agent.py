@@ -28,18 +28,18 @@ class MpcConfig:
 
     horizon: int = 500
     """H, planning horizon in env steps."""
-    replan_every: int = 25
+    replan_every: int = 50
     """Env steps executed from each plan before replanning (warm-started)."""
     action_repeat: int = 5
     """Each planned action is held for this many steps (H / action_repeat free actions)."""
-    n_restarts: int = 6
+    n_restarts: int = 4
     """Plans optimised in parallel per replan; the best is executed."""
     first: OptimConfig = field(
-        default_factory=lambda: OptimConfig(lr=0.1, max_steps=300, tol=1e-3, patience=30)
+        default_factory=lambda: OptimConfig(lr=0.1, max_steps=200, tol=1e-2, patience=20)
     )
     """Adam settings for the first plan of an episode."""
     replan: OptimConfig = field(
-        default_factory=lambda: OptimConfig(lr=0.1, max_steps=100, tol=1e-3, patience=20)
+        default_factory=lambda: OptimConfig(lr=0.1, max_steps=60, tol=1e-2, patience=10)
     )
     """Adam settings for each warm-started replan."""
     heading_scale: float = 3.0

@@ -51,7 +51,7 @@ def ens() -> RewardEnsemble:
 
 def test_kl_disagreement_by_hand():
     p = np.array([[0.7, 0.2, 0.1], [0.1, 0.6, 0.3]], np.float32)
-    mean = np.array([0.4, 0.4, 0.2])
+    # p̄ = (0.4, 0.4, 0.2)
     kl0 = 0.7 * np.log(0.7 / 0.4) + 0.2 * np.log(0.2 / 0.4) + 0.1 * np.log(0.1 / 0.2)
     kl1 = 0.1 * np.log(0.1 / 0.4) + 0.6 * np.log(0.6 / 0.4) + 0.3 * np.log(0.3 / 0.2)
     expected = (kl0 + kl1) / 2

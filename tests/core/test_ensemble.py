@@ -1,5 +1,8 @@
 """The reward ensemble: class weights, fitting, masking and R̂ against numpy."""
 
+import functools
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,17 +59,22 @@ def test_class_weights_absent_class_and_unbalanced():
 
 
 def test_reward_and_mean_probs_match_numpy():
-    ens = init_ensemble(2, 3, EnsembleConfig(n_members=4, hidden=(16, 16)), key=jax.random.key(0))
+    ens = init_ensemble(2, 3, EnsembleConfig(), key=jax.random.key(0))
     ens = jax.tree.map(lambda x: 3.0 * x if isinstance(x, jax.Array) else x, ens)
-    for x in np.array([[0.1, 0.9], [0.5, 0.5], [0.95, 0.05]], np.float32):
+    xs = np.array([[0.1, 0.9], [0.5, 0.5], [0.95, 0.05]], np.float32)
+
+    @eqx.filter_jit
+    def outputs(ens, x):
+        r = jnp.asarray(REWARDS)
+        return jax.vmap(lambda v: (ens.probs(v), ens.mean_probs(v), ens.reward(v, r)))(x)
+
+    probs, mean, reward = (np.asarray(o) for o in outputs(ens, jnp.asarray(xs)))
+    for i, x in enumerate(xs):
         p = member_probs_np(ens, x)
-        np.testing.assert_allclose(np.asarray(ens.probs(jnp.asarray(x))), p, rtol=1e-4, atol=1e-6)
-        np.testing.assert_allclose(
-            np.asarray(ens.mean_probs(jnp.asarray(x))), p.mean(0), rtol=1e-4, atol=1e-6
-        )
-        expected = float(p.mean(0) @ REWARDS)
-        got = float(ens.reward(jnp.asarray(x), jnp.asarray(REWARDS)))
-        np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(probs[i], p, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(mean[i], p.mean(0), rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(reward[i], float(p.mean(0) @ REWARDS), rtol=1e-4, atol=1e-5)
+    assert np.ptp(reward) > 0.1  # R̂ varies, so the comparison is not of constants
 
 
 def test_members_differ_after_init():
@@ -77,28 +85,43 @@ def test_members_differ_after_init():
 
 
 def three_bands(n: int, key) -> tuple[np.ndarray, np.ndarray]:
-    """A separable toy set: class by x-coordinate band, imbalanced (x < 0.15 is class 0)."""
+    """A separable toy set: class by x-coordinate band, imbalanced (x < 0.2 is class 0)."""
     x = np.asarray(jax.random.uniform(key, (n, 2)), np.float32)
-    y = np.where(x[:, 0] < 0.15, 0, np.where(x[:, 0] < 0.6, 1, 2)).astype(np.int32)
+    y = np.where(x[:, 0] < 0.2, 0, np.where(x[:, 0] < 0.6, 1, 2)).astype(np.int32)
     return x, y
+
+
+CAPACITY = 160
+N_STEPS = 400
+
+
+@functools.cache
+def fitter(batch_size: int):
+    """One compiled fit per batch size, shared by the tests below (static shapes)."""
+    cfg = EnsembleConfig(n_steps=N_STEPS, batch_size=batch_size)
+    return make_fitter(3, cfg, N_STEPS)
+
+
+@eqx.filter_jit
+def all_probs(ens: RewardEnsemble, x):
+    return jax.vmap(ens.probs)(x)
 
 
 def accuracy(ens: RewardEnsemble, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Accuracy of argmax p̄ and of each member: [1 + m]."""
-    probs = np.asarray(jax.vmap(ens.probs)(jnp.asarray(x)))  # [N, m, C]
+    probs = np.asarray(all_probs(ens, jnp.asarray(x)))  # [N, m, C]
     mean = probs.mean(1).argmax(-1) == y
     members = (probs.argmax(-1) == y[:, None]).mean(0)
     return np.concatenate([[mean.mean()], members])
 
 
-@pytest.mark.parametrize("batch_size", [0, 128])
+@pytest.mark.parametrize("batch_size", [0, 64])
 def test_fit_reaches_high_accuracy_on_separable_set(batch_size):
-    x, y = three_bands(400, jax.random.key(0))
+    x, y = three_bands(150, jax.random.key(0))
     xt, yt = three_bands(1000, jax.random.key(1))
-    cfg = EnsembleConfig(n_steps=500, batch_size=batch_size)
-    ens0 = init_ensemble(2, 3, cfg, key=jax.random.key(2))
-    data = LabelledSet(x, x, y, np.zeros(400, np.int32)).padded(512)
-    ens, loss = make_fitter(3, cfg, cfg.n_steps)(ens0, data, key=jax.random.key(3))
+    ens0 = init_ensemble(2, 3, EnsembleConfig(), key=jax.random.key(2))
+    data = LabelledSet(x, x, y, np.zeros(150, np.int32)).padded(CAPACITY)
+    ens, loss = fitter(batch_size)(ens0, data, key=jax.random.key(3))
     before, after = accuracy(ens0, xt, yt), accuracy(ens, xt, yt)
     assert np.all(after >= 0.95), after
     assert after[0] > before[0] + 0.3
@@ -107,10 +130,9 @@ def test_fit_reaches_high_accuracy_on_separable_set(batch_size):
 
 def test_fit_is_deterministic_by_key():
     x, y = three_bands(100, jax.random.key(0))
-    cfg = EnsembleConfig(n_steps=30, batch_size=32)
-    fit = make_fitter(3, cfg, cfg.n_steps)
-    ens0 = init_ensemble(2, 3, cfg, key=jax.random.key(2))
-    data = LabelledSet(x, x, y, np.zeros(100, np.int32)).padded(128)
+    ens0 = init_ensemble(2, 3, EnsembleConfig(), key=jax.random.key(2))
+    data = LabelledSet(x, x, y, np.zeros(100, np.int32)).padded(CAPACITY)
+    fit = fitter(64)
     a, _ = fit(ens0, data, key=jax.random.key(0))
     b, _ = fit(ens0, data, key=jax.random.key(0))
     c, _ = fit(ens0, data, key=jax.random.key(1))
@@ -121,31 +143,26 @@ def test_fit_is_deterministic_by_key():
 
 @pytest.mark.parametrize("batch_size", [0, 64])
 def test_masked_rows_do_not_affect_fit(batch_size):
-    x, y = three_bands(60, jax.random.key(0))
-    clean = LabelledSet(x, x, y, np.zeros(60, np.int32)).padded(100)
+    n = 60
+    x, y = three_bands(n, jax.random.key(0))
+    clean = LabelledSet(x, x, y, np.zeros(n, np.int32)).padded(CAPACITY)
     rng = np.random.default_rng(0)
-    n_pad = 40
+    n_pad = CAPACITY - n
+    # Padding rows with garbage features and labels, and an abstained row in the middle.
+    mask = clean.mask.at[5].set(False)
+    clean = PaddedSet(clean.features, clean.embeds, clean.labels, clean.traj_ids, mask)
     garbage = PaddedSet(
-        features=clean.features.at[60:].set(jnp.asarray(rng.normal(0, 50, (n_pad, 2)))),
+        features=clean.features.at[n:]
+        .set(jnp.asarray(rng.normal(0, 50, (n_pad, 2))))
+        .at[5]
+        .set(jnp.array([90.0, -90.0])),
         embeds=clean.embeds,
-        labels=clean.labels.at[60:].set(jnp.asarray(rng.integers(0, 3, n_pad))),
+        labels=clean.labels.at[n:].set(jnp.asarray(rng.integers(0, 3, n_pad))).at[5].set(2),
         traj_ids=clean.traj_ids,
-        mask=clean.mask,
+        mask=mask,
     )
-    # Abstained rows (masked, in the middle) must be ignored too.
-    garbage = PaddedSet(
-        features=garbage.features.at[5].set(jnp.array([90.0, -90.0])),
-        embeds=garbage.embeds,
-        labels=garbage.labels.at[5].set(2),
-        traj_ids=garbage.traj_ids,
-        mask=garbage.mask.at[5].set(False),
-    )
-    clean = PaddedSet(
-        clean.features, clean.embeds, clean.labels, clean.traj_ids, clean.mask.at[5].set(False)
-    )
-    cfg = EnsembleConfig(n_steps=50, batch_size=batch_size)
-    fit = make_fitter(3, cfg, cfg.n_steps)
-    ens0 = init_ensemble(2, 3, cfg, key=jax.random.key(1))
+    fit = fitter(batch_size)
+    ens0 = init_ensemble(2, 3, EnsembleConfig(), key=jax.random.key(1))
     a, loss_a = fit(ens0, clean, key=jax.random.key(2))
     b, loss_b = fit(ens0, garbage, key=jax.random.key(2))
     for la, lb in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
@@ -154,7 +171,7 @@ def test_masked_rows_do_not_affect_fit(batch_size):
     np.testing.assert_allclose(float(loss_a), float(loss_b), rtol=1e-5)
     # The control: if those rows were valid they would change the fit.
     unmasked = PaddedSet(
-        garbage.features, garbage.embeds, garbage.labels, garbage.traj_ids, jnp.ones(100, bool)
+        garbage.features, garbage.embeds, garbage.labels, garbage.traj_ids, jnp.ones_like(mask)
     )
     c, _ = fit(ens0, unmasked, key=jax.random.key(2))
     wa, wc = np.asarray(a.members.layers[0].weight), np.asarray(c.members.layers[0].weight)

@@ -97,9 +97,7 @@ def test_maximize_restarts_picks_best_start():
     np.testing.assert_allclose(float(res.value), 1.0, atol=1e-3)
 
 
-@pytest.mark.parametrize(
-    "kwargs", [{"lr": 0.0}, {"lr": -1.0}, {"max_steps": 0}, {"patience": 0}]
-)
+@pytest.mark.parametrize("kwargs", [{"lr": 0.0}, {"lr": -1.0}, {"max_steps": 0}, {"patience": 0}])
 def test_optim_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError, match="OptimConfig"):
         OptimConfig(**kwargs)

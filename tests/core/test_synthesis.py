@@ -75,9 +75,7 @@ def test_synthesis_gradient_matches_finite_differences(af_name, lam):
             mask=jnp.array([True, True, True, True, True, False]),
         )
         rewards = jnp.array([-10.0, 0.0, 1.0], jnp.float64)
-        objective = synthesis_objective(
-            model, parse_acquisition(af_name), lam, ens, ref, rewards
-        )
+        objective = synthesis_objective(model, parse_acquisition(af_name), lam, ens, ref, rewards)
         params = model.init_query(model.start, 3, math.isinf(lam), key=jax.random.key(7))
         params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), params)
         assert jax.tree.leaves(params)[0].dtype == jnp.float64
@@ -96,7 +94,9 @@ def test_log_prob_term_matters_for_collocation():
     model = NavModel(start=jnp.array([0.4, 0.6]), max_speed=0.05, sigma=0.05)
     ens = init_ensemble(2, 3, EnsembleConfig(), key=jax.random.key(1))
     ref = LabelledSet(
-        np.zeros((1, 2), np.float32), np.zeros((1, 2), np.float32), np.ones(1, np.int32),
+        np.zeros((1, 2), np.float32),
+        np.zeros((1, 2), np.float32),
+        np.ones(1, np.int32),
         np.zeros(1, np.int32),
     ).padded(4)
     rewards = jnp.array([-10.0, 0.0, 1.0])

@@ -130,7 +130,7 @@ def test_nav_config_rejects_overlap():
     ],
 )
 def test_nav_config_rejects_bad_values(kwargs):
-    with pytest.raises(ValueError, match="NavConfig|goal|trap"):
+    with pytest.raises(ValueError, match=r"NavConfig|goal|trap"):
         NavConfig(**kwargs)
 
 

@@ -47,7 +47,11 @@ def run_configs(
     base: Any = None,
     runs: Path | None = None,
 ) -> list[tuple[str, Any]]:
-    """The (legend label, run config) of every method × seed, under `runs` (default out/runs)."""
+    """The (legend label, run config) of every method × seed, under `runs` (default out/runs).
+
+    A run directory is named after the method's config (not its legend label), so
+    experiments sharing `runs` reuse identical runs.
+    """
     runs = runs or out / "runs"
     base = base or RUN_CONFIGS[exp.domain]()
     loop = base.loop
@@ -65,7 +69,7 @@ def run_configs(
                         base,
                         method=method,
                         loop=replace(loop, seed=seed),
-                        run_dir=runs / slug(label) / f"seed{seed}",
+                        run_dir=runs / slug(method.label) / f"seed{seed}",
                         progress=True,
                     ),
                 )

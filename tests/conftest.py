@@ -1,0 +1,41 @@
+"""Shared fixtures: tiny configs that keep tests fast on a 2-core machine."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from rqst.agent import MpcConfig
+from rqst.configs import NavRunConfig
+from rqst.domains.nav.config import NavConfig
+from rqst.domains.nav.domain import NavEvalConfig
+from rqst.loop import LoopConfig
+from rqst.optimize import OptimConfig
+
+TINY_MPC = MpcConfig(
+    horizon=100,
+    replan_every=50,
+    action_repeat=5,
+    n_restarts=2,
+    first=OptimConfig(lr=0.1, max_steps=30, patience=10),
+    replan=OptimConfig(lr=0.1, max_steps=10, patience=5),
+)
+
+
+def tiny_nav_config(run_dir: Path, **loop_overrides) -> NavRunConfig:
+    """A nav run of a few iterations with a cheap agent evaluation."""
+    loop = replace(LoopConfig(budget=8, eval_every=4), **loop_overrides)
+    return NavRunConfig(
+        run_dir=run_dir,
+        loop=loop,
+        nav=NavConfig(max_steps=150),
+        evaluation=NavEvalConfig(n_episodes=1, train_env=False, mpc=TINY_MPC),
+        progress=False,
+    )
+
+
+@pytest.fixture
+def tiny_config(tmp_path: Path) -> NavRunConfig:
+    return tiny_nav_config(tmp_path / "run")

@@ -1,0 +1,202 @@
+"""The MNIST domain end to end: model, simulated user, baselines, metrics and learning."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rqst.acquisition import parse_acquisition
+from rqst.domains.mnist.config import MnistConfig
+from rqst.domains.mnist.data import load_mnist
+from rqst.domains.mnist.domain import (
+    MNIST_ENSEMBLE,
+    MnistDomain,
+    default_loop_config,
+    default_method,
+)
+from rqst.domains.mnist.model import ShootingUnsupportedError
+from rqst.domains.mnist.plots import example_queries, mnist_query_figure
+from rqst.generative.vae import VaeConfig
+from rqst.loop import MethodConfig, run_loop
+from rqst.reward.ensemble import init_ensemble
+from rqst.store import LabelStore
+from rqst.synthesis import SynthesisConfig, make_synthesiser
+from rqst.types import LabelledSet, Query
+
+# A small VAE: about 10 s to fit, and latents good enough for the kNN user and learning.
+TINY_VAE = VaeConfig(
+    encoder_hidden=(256,), decoder_hidden=(256,), batch_size=64, n_steps=1000, steps_per_chunk=500
+)
+# A narrower ensemble than the SPEC's 2 × 256 with a shorter first fit: the tests compare
+# query sources, not network sizes, and must stay quick.
+TEST_ENSEMBLE = dataclasses.replace(MNIST_ENSEMBLE, hidden=(64, 64), n_steps=300)
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("vae-cache")
+
+
+@pytest.fixture(scope="module")
+def domain(cache_dir):
+    config = MnistConfig(vae=TINY_VAE, cache_dir=str(cache_dir))
+    return MnistDomain(config, ensemble=TEST_ENSEMBLE, progress=False)
+
+
+def loop_config(**overrides):
+    return default_loop_config(ensemble=TEST_ENSEMBLE, **overrides)
+
+
+def strip_times(records):
+    return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in records]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"train_digits": (1, 2), "test_digits": (2, 3)}, "share"),
+        ({"train_digits": (), "test_digits": (2, 3)}, "empty"),
+        ({"train_digits": (1, 10), "test_digits": (2,)}, "outside 0..9"),
+        ({"n_initial": 0}, "n_initial"),
+        ({"knn_k": 0}, "knn_k"),
+    ],
+)
+def test_config_rejects_bad_values(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        MnistConfig(**kwargs)
+
+
+def test_config_canonicalises_digits():
+    config = MnistConfig(train_digits=(9, 5, 5, 7), test_digits=(1, 0))
+    assert config.train_digits == (5, 7, 9)
+    assert config.test_digits == (0, 1)
+
+
+def test_knn_user_labels_held_out_images(domain):
+    images, labels = load_mnist(None)
+    idx = domain.splits.eval_idx
+    latents = np.asarray(domain.model.encode_images(jnp.asarray(images[idx])))
+    predicted = domain.true_labels(Query(latents, latents, latents, "eval"))
+    accuracy = float(np.mean(predicted == labels[idx]))
+    # The full default VAE reaches 0.92; chance is 0.1.
+    assert accuracy > 0.85, accuracy
+
+
+def test_query_trajectory_shapes_and_prior(domain):
+    model = domain.model
+    params = model.init_query(jnp.zeros(8), 1, False, key=jax.random.key(0))
+    assert params["z"].shape == (1, 8)
+    traj = model.query_trajectory(params, jnp.zeros(8), False)
+    z = params["z"]
+    assert traj.features.shape == traj.embeds.shape == traj.states.shape == (1, 8)
+    np.testing.assert_allclose(traj.log_prob, -np.sum(np.asarray(z) ** 2), rtol=1e-6)
+    np.testing.assert_allclose(traj.states, z)
+    seen = model.vae.encode(model.vae.decode(z[0]))
+    np.testing.assert_allclose(traj.features[0], seen, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="T = 1"):
+        model.init_query(jnp.zeros(8), 2, False, key=jax.random.key(0))
+
+
+def test_shooting_is_a_clear_error(domain):
+    ens = init_ensemble(8, 10, TEST_ENSEMBLE, key=jax.random.key(0))
+    synth = make_synthesiser(domain.model, parse_acquisition("u"), float("inf"), SynthesisConfig())
+    ref = LabelledSet(
+        np.zeros((4, 8), np.float32),
+        np.zeros((4, 8), np.float32),
+        np.zeros(4, np.int32),
+        np.arange(4, dtype=np.int32),
+    ).padded(4)
+    with pytest.raises(ShootingUnsupportedError, match="random-states"):
+        synth(ens, ref, jnp.zeros(10), key=jax.random.key(0))
+
+
+def test_initial_data_and_baselines(domain):
+    _, labels = load_mnist(None)
+    pairs = domain.initial_data(key=jax.random.key(0))
+    n = sum(q.length for q, _ in pairs)
+    assert n == domain.max_initial_transitions == len(domain.splits.pool_train_idx)
+    initial_labels = np.concatenate([lab for _, lab in pairs])
+    np.testing.assert_array_equal(initial_labels, labels[domain.splits.pool_train_idx])
+
+    key = jax.random.key(1)
+    ens = init_ensemble(8, 10, TEST_ENSEMBLE, key=key)
+    rollout = domain.baseline_queries("random-rollout", ens, 16, 0, key=key)
+    assert len(rollout) == 16 and all(q.length == 1 for q in rollout)
+    rollout_labels = np.concatenate([domain.true_labels(q) for q in rollout])
+    assert set(rollout_labels.tolist()) <= set(domain.config.train_digits)
+
+    samples = domain.baseline_queries("random-states", ens, 16, 0, key=key)
+    z = jnp.asarray(np.concatenate([q.states for q in samples]))
+    seen = jax.vmap(domain.model.reencode)(z)
+    np.testing.assert_allclose(np.concatenate([q.features for q in samples]), seen, atol=1e-5)
+    with pytest.raises(ValueError, match="random-rollout"):
+        domain.baseline_queries("mpc-rollout", ens, 1, 0, key=key)
+
+
+def test_evaluate_and_reference_lines(domain):
+    ens = init_ensemble(8, 10, TEST_ENSEMBLE, key=jax.random.key(0))
+    metrics = domain.evaluate(ens, key=jax.random.key(0))
+    assert set(metrics) == {
+        "eval/test_accuracy",
+        "eval/test_log_likelihood",
+        "eval/train_accuracy",
+        "eval/train_log_likelihood",
+    }
+    lines = domain.reference_lines(key=jax.random.key(0))
+    assert lines["lower"]["eval/test_accuracy"] == pytest.approx(0.1)
+    assert lines["lower"]["eval/test_log_likelihood"] == pytest.approx(np.log(0.1))
+    assert lines["upper"]["eval/test_accuracy"] > 0.8
+    assert lines["upper"]["eval/train_accuracy"] > 0.8
+
+
+def test_rqst_beats_train_env_baseline_on_test_digits(domain, tmp_path):
+    loop = loop_config(budget=80, eval_every=20)
+    finals = {}
+    for method in (default_method(), MethodConfig(name="random-rollout")):
+        store = LabelStore(tmp_path / f"{method.name}.sqlite", method.label)
+        result = run_loop(domain, method, loop, store=store, progress=False)
+        assert [r["n_queries"] for r in result.records] == [0, 20, 40, 60, 80]
+        finals[method.name] = result.records[-1]
+    rqst, baseline = finals["rqst"], finals["random-rollout"]
+    # The train env never shows a test digit, so its classifier cannot name one.
+    assert baseline["eval/test_accuracy"] < 0.05
+    assert rqst["eval/test_accuracy"] > baseline["eval/test_accuracy"] + 0.15, (rqst, baseline)
+    assert rqst["eval/test_log_likelihood"] > baseline["eval/test_log_likelihood"]
+
+
+def test_same_seed_same_records(domain, tmp_path):
+    loop = loop_config(budget=8, eval_every=4)
+    runs = []
+    for name in ("a", "b"):
+        store = LabelStore(tmp_path / f"{name}.sqlite", "det")
+        result = run_loop(domain, default_method(), loop, store=store, progress=False)
+        runs.append((strip_times(result.records), store.records()))
+    assert runs[0][0] == runs[1][0]
+    for (it_a, slot_a, q_a, lab_a), (it_b, slot_b, q_b, lab_b) in zip(
+        *[r[1] for r in runs], strict=True
+    ):
+        assert (it_a, slot_a, q_a.source) == (it_b, slot_b, q_b.source)
+        np.testing.assert_array_equal(q_a.features, q_b.features)
+        np.testing.assert_array_equal(lab_a, lab_b)
+
+
+def test_any_digit_split_works(cache_dir, tmp_path):
+    config = MnistConfig(
+        vae=TINY_VAE, cache_dir=str(cache_dir), train_digits=(0, 1), test_digits=(2, 3, 4, 5)
+    )
+    domain = MnistDomain(config, ensemble=TEST_ENSEMBLE, progress=False)
+    pairs = domain.initial_data(key=jax.random.key(0))
+    assert set(np.concatenate([lab for _, lab in pairs]).tolist()) == {0, 1}
+    assert len(domain.splits.eval_test_idx) == 4 * config.n_eval_per_digit
+    rollout = domain.baseline_queries("random-rollout", None, 8, 0, key=jax.random.key(0))
+    assert set(np.concatenate([domain.true_labels(q) for q in rollout]).tolist()) <= {0, 1}
+    # A short ReQueST run on this split, through the example-query helper and its figure.
+    queries = example_queries(
+        domain, tmp_path / "run", loop=loop_config(budget=6, eval_every=6), n_per_source=2
+    )
+    assert set(queries) == {"u", "n"}
+    assert all(len(qs) == 2 for qs in queries.values())
+    path = mnist_query_figure(domain, queries, tmp_path / "queries.png")
+    assert path.stat().st_size > 1000

@@ -1,0 +1,100 @@
+"""Run directories, config files and resume."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from rqst.configs import (
+    ConfigError,
+    NavRunConfig,
+    config_from_dict,
+    config_to_dict,
+    fingerprint,
+    load_config_file,
+)
+from rqst.loop import MethodConfig
+from rqst.runner import RunDirError, execute, is_complete, resume
+from rqst.store import LabelStore
+
+
+def _snapshot(run_dir: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(run_dir.iterdir()) if p.is_file()}
+
+
+def _strip_times(records):
+    return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in records]
+
+
+def test_execute_writes_the_run_directory(tiny_config):
+    result = execute(tiny_config)
+    run_dir = tiny_config.run_dir
+    for name in ("config.json", "metrics.jsonl", "labels.sqlite", "labels.npz", "done.json"):
+        assert (run_dir / name).exists(), name
+    assert is_complete(run_dir)
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["n_queries"] for x in lines] == [0, 4, 8]
+    assert result.records[-1]["n_queries"] == 8
+    store = LabelStore(run_dir / "labels.sqlite", fingerprint(tiny_config))
+    assert store.count() == 8
+    assert load_config_file(run_dir / "config.json") == tiny_config
+
+
+def test_existing_run_directory_is_protected(tiny_config):
+    execute(tiny_config)
+    before = _snapshot(tiny_config.run_dir)
+    with pytest.raises(RunDirError, match="already holds this run"):
+        execute(tiny_config)
+    other = replace(tiny_config, method=MethodConfig(afs=("u",)))
+    with pytest.raises(RunDirError, match="different config"):
+        execute(other)
+    assert _snapshot(tiny_config.run_dir) == before
+
+
+def test_resume_of_a_finished_run_adds_nothing(tiny_config):
+    first = execute(tiny_config)
+    again = resume(tiny_config.run_dir, progress=False)
+    assert _strip_times(again.records) == _strip_times(first.records)
+    store = LabelStore(tiny_config.run_dir / "labels.sqlite", fingerprint(tiny_config))
+    assert store.count() == tiny_config.loop.budget
+
+
+def test_config_round_trip_keeps_infinity(tmp_path):
+    config = NavRunConfig(run_dir=tmp_path, method=MethodConfig(lam=math.inf))
+    data = json.loads(json.dumps(config_to_dict(config)))
+    assert data["method"]["lam"] == "inf"
+    assert config_from_dict(data) == config
+
+
+def test_bad_config_files_are_clear_errors(tmp_path):
+    data = config_to_dict(NavRunConfig(run_dir=tmp_path))
+    data["loop"]["budgett"] = 3
+    with pytest.raises(ConfigError, match=r"Unknown field\(s\) \['budgett'\].*valid fields"):
+        config_from_dict(data)
+    data = config_to_dict(NavRunConfig(run_dir=tmp_path))
+    data["loop"]["budget"] = "many"
+    with pytest.raises(ConfigError, match=r"config\.loop\.budget must be an integer"):
+        config_from_dict(data)
+    data = config_to_dict(NavRunConfig(run_dir=tmp_path))
+    data["method"]["lam"] = -1.0
+    with pytest.raises(ConfigError, match="λ must be >= 0"):
+        config_from_dict(data)
+    with pytest.raises(ConfigError, match="Unknown domain 'chess'"):
+        config_from_dict({"domain": "chess"})
+    bad = tmp_path / "config.json"
+    bad.write_text("{not json")
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        load_config_file(bad)
+    with pytest.raises(ConfigError, match=r"No config\.json"):
+        load_config_file(tmp_path / "missing" / "config.json")
+
+
+def test_fingerprint_ignores_only_where_and_how_it_is_shown(tmp_path):
+    a = NavRunConfig(run_dir=tmp_path / "a", progress=True)
+    b = NavRunConfig(run_dir=tmp_path / "b", progress=False)
+    assert fingerprint(a) == fingerprint(b)
+    assert fingerprint(a) != fingerprint(replace(a, method=MethodConfig(lam=1.0)))
