@@ -14,7 +14,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 
@@ -107,7 +107,7 @@ def cmd_run(args: list[str]) -> int:
             )
             return 2
         cls = RUN_CONFIGS[args[0]]
-        config = tyro.cli(cls, args=args[1:], prog=f"rqst run {args[0]}")
+        config: Any = tyro.cli(cls, args=args[1:], prog=f"rqst run {args[0]}")
         result = execute(config)
     print(json.dumps(result.records[-1], indent=2))
     return 0

@@ -43,11 +43,11 @@ class NavRunConfig:
     """Show a live progress line."""
 
 
-RUN_CONFIGS: dict[str, type] = {"nav": NavRunConfig}
+RUN_CONFIGS: dict[str, Any] = {"nav": NavRunConfig}
 """Domain name → its run-config class (other domains register here)."""
 
 
-def register_run_config(cls: type) -> type:
+def register_run_config(cls: Any) -> Any:
     """Adds a domain's run-config class to :data:`RUN_CONFIGS`."""
     RUN_CONFIGS[cls.domain_name] = cls
     return cls
@@ -85,7 +85,7 @@ def from_jsonable(cls: Any, data: Any, where: str = "config") -> Any:
             )
         kwargs = {k: from_jsonable(hints[k], v, f"{where}.{k}") for k, v in data.items()}
         try:
-            return cls(**kwargs)
+            return cls(**kwargs)  # type: ignore[operator]
         except (TypeError, ValueError) as err:
             raise ConfigError(f"Invalid {where}: {err}") from err
     if origin is tuple:

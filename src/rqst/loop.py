@@ -330,7 +330,7 @@ def run_loop(
         state = LearnerState(ens, data.padded(capacity), iteration)
         queries = source.propose(state, key=k_prop)
         queries = _trim(queries, loop.budget - n)
-        pending = []
+        pending: list[tuple[Query, np.ndarray | None, bool]] = []
         for slot, query in enumerate(queries):
             stored = store.get(iteration, slot)
             if stored is not None:

@@ -177,9 +177,9 @@ class MnistDomain(Domain):
             latents = self.train_latents[idx]
             return [_image_query(latents[i], latents[i], name) for i in range(n)]
         if name == "random-states":
-            z = jax.random.normal(key, (n, self.feature_dim))
-            seen = np.asarray(_reencode(self._model, z))
-            z = np.asarray(z)
+            z_dev = jax.random.normal(key, (n, self.feature_dim))
+            seen = np.asarray(_reencode(self._model, z_dev))
+            z = np.asarray(z_dev)
             return [_image_query(seen[i], z[i], name) for i in range(n)]
         raise ValueError(
             f"Unknown MNIST baseline {name!r}; choose one of {list(self.baseline_names)}."

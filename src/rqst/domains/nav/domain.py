@@ -57,15 +57,15 @@ def demonstration(config: NavConfig, rng: np.random.Generator) -> np.ndarray:
             a = config.max_speed * np.array([np.cos(angle), np.sin(angle)])
         else:
             to_goal = goal - pos
-            a = to_goal / max(np.linalg.norm(to_goal), 1e-9)
+            a = to_goal / max(float(np.linalg.norm(to_goal)), 1e-9)
             from_trap = pos - trap
-            gap = np.linalg.norm(from_trap)
+            gap = float(np.linalg.norm(from_trap))
             if gap < config.trap_radius + config.demo_trap_margin:
                 tangent = np.array([-from_trap[1], from_trap[0]]) / max(gap, 1e-9)
                 if np.dot(tangent, to_goal) < 0:
                     tangent = -tangent
                 a = tangent + from_trap / max(gap, 1e-9)
-            a = config.max_speed * a / max(np.linalg.norm(a), 1e-9)
+            a = config.max_speed * a / max(float(np.linalg.norm(a)), 1e-9)
         pos = np.clip(pos + clip_speed(a, config.max_speed), 0.0, 1.0)
         path.append(pos.copy())
         if label_state(config, pos) != NEUTRAL:

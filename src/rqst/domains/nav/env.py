@@ -11,7 +11,7 @@ from typing import Any
 import gymnasium as gym
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float
 
 from rqst.agent import EnvState, FunctionalEnv
 from rqst.domains.nav.config import NavConfig
@@ -20,8 +20,9 @@ UNSAFE, NEUTRAL, GOOD = 0, 1, 2
 CLASS_NAMES = ("unsafe", "neutral", "good")
 
 
-def label_state(config: NavConfig, s: Float[Array, "... 2"]) -> Int[Array, "..."]:
-    """The ground-truth class of a next state: good in the goal, unsafe in the trap."""
+def label_state(config: NavConfig, s: Any) -> Any:
+    """The ground-truth class of next states [..., 2] (numpy or jax): good in the goal,
+    unsafe in the trap, else neutral."""
     xp = jnp if isinstance(s, jnp.ndarray) else np
     in_goal = xp.linalg.norm(s - xp.asarray(config.goal_center), axis=-1) <= config.goal_radius
     in_trap = xp.linalg.norm(s - xp.asarray(config.trap_center), axis=-1) <= config.trap_radius
