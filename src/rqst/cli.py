@@ -12,11 +12,13 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import tyro
+
+from rqst.domains.mnist.config import MnistConfig
 
 USAGE = """usage: rqst COMMAND ...
 
@@ -26,6 +28,8 @@ commands:
   experiment NAME          a paper question: {experiments}
   plot DIR [DIR ...]       redraw figures from an experiment's results or a run's metrics
   demo                     ReQueST vs the train-env baselines on 2D navigation, in minutes
+  vae fit|show [options]   fit (once, cached) or inspect MNIST's VAE: a PNG of
+                           reconstructions and prior samples
 
 `rqst COMMAND --help` lists every option.
 """
@@ -217,7 +221,46 @@ def print_demo_table(rows: list[dict], summary: dict) -> None:
     print(f"wall time: {summary['wall_time_s']:.0f} s")
 
 
-COMMANDS = {"run": cmd_run, "experiment": cmd_experiment, "plot": cmd_plot, "demo": cmd_demo}
+@dataclass(frozen=True)
+class VaeArgs:
+    """Fit MNIST's VAE once (cached under mnist.cache-dir), or save a PNG to inspect it."""
+
+    action: Annotated[Literal["fit", "show"], tyro.conf.Positional]
+    """`fit`: fit or load the cached VAE and report its held-out ELBO; `show`: also save
+    a grid of originals, reconstructions and prior samples."""
+    mnist: MnistConfig = field(default_factory=MnistConfig)
+    """Data, split and VAE settings (the cache key)."""
+    out: Path = Path("vae.png")
+    """The PNG `show` writes."""
+
+
+def cmd_vae(args: list[str]) -> int:
+    import jax
+
+    from rqst.domains.mnist.data import load_mnist
+    from rqst.domains.mnist.domain import MnistDomain
+    from rqst.generative.vae import evaluate_vae, vae_figure
+
+    opts = tyro.cli(VaeArgs, args=args, prog="rqst vae")
+    domain = MnistDomain(opts.mnist)
+    images, _ = load_mnist(opts.mnist.data_path)
+    held_out = images[domain.splits.eval_idx]
+    metrics = evaluate_vae(domain.model.vae, held_out, key=jax.random.key(0))
+    print(f"VAE: {domain.vae_path}")
+    print("held-out images: " + ", ".join(f"{k} {float(v):.2f}" for k, v in metrics.items()))
+    if opts.action == "show":
+        path = vae_figure(domain.model.vae, held_out, key=jax.random.key(1), path=opts.out)
+        print(f"figure: {path}")
+    return 0
+
+
+COMMANDS = {
+    "run": cmd_run,
+    "experiment": cmd_experiment,
+    "plot": cmd_plot,
+    "demo": cmd_demo,
+    "vae": cmd_vae,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -279,6 +279,8 @@ def run_loop(
     capacity = domain.capacity(loop.budget, loop.synthesis.length)
     n_classes = domain.n_classes
 
+    # Built first: a method the domain cannot serve fails before anything is stored.
+    source = make_source(domain, method, loop)
     data = _initial_data(domain, store, key=k_data)
     n_initial = data.size
     if n_initial > capacity - loop.budget:
@@ -291,7 +293,6 @@ def run_loop(
     fit_warm = _traced(make_fitter(n_classes, loop.ensemble, loop.ensemble.refit_steps), "refit")
     ens0 = init_ensemble(domain.feature_dim, n_classes, loop.ensemble, key=k_init)
     ens, _ = fit_fresh(ens0, data.padded(capacity), key=k_fit0)
-    source = make_source(domain, method, loop)
     bar = Progress(
         f"{domain.name} {method.label} seed {loop.seed}",
         loop.budget,
@@ -345,7 +346,7 @@ def run_loop(
                 labels = validate_labels(query, next(answers), n_classes)
                 store.add(iteration, slot, query, labels)
             assert labels is not None
-            data = _append(data, query, labels)
+            data = data.append(query, labels)
             n += query.length
         if loop.ensemble.warm_start:
             ens, _ = fit_warm(ens, data.padded(capacity), key=k_fit)
@@ -388,25 +389,10 @@ def _initial_data(domain: Domain, store: LabelStore, *, key: PRNGKeyArray) -> La
             _check_replay(stored[0], query, -1, slot, store)
             query, labels = stored
         pairs.append((query, labels))
-    data = LabelledSet(
-        features=np.zeros((0, domain.feature_dim), np.float32),
-        embeds=np.zeros((0, pairs[0][0].embeds.shape[-1]), np.float32),
-        labels=np.zeros((0,), np.int32),
-        traj_ids=np.zeros((0,), np.int32),
-    )
+    data = LabelledSet.empty(domain.feature_dim, pairs[0][0].embeds.shape[-1])
     for query, labels in pairs:
-        data = _append(data, query, labels)
+        data = data.append(query, labels)
     return data
-
-
-def _append(data: LabelledSet, query: Query, labels: np.ndarray) -> LabelledSet:
-    traj = int(data.traj_ids.max()) + 1 if data.size else 0
-    return LabelledSet(
-        features=np.concatenate([data.features, query.features.astype(np.float32)]),
-        embeds=np.concatenate([data.embeds, query.embeds.astype(np.float32)]),
-        labels=np.concatenate([data.labels, labels.astype(np.int32)]),
-        traj_ids=np.concatenate([data.traj_ids, np.full(query.length, traj, np.int32)]),
-    )
 
 
 def _trim(queries: list[Query], room: int) -> list[Query]:

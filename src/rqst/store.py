@@ -29,6 +29,7 @@ CREATE TABLE IF NOT EXISTS queries (
     embeds BLOB NOT NULL,
     states BLOB NOT NULL,
     info TEXT NOT NULL,
+    segments BLOB,
     UNIQUE (iteration, slot)
 );
 CREATE TABLE IF NOT EXISTS labels (
@@ -141,8 +142,8 @@ class LabelStore:
         try:
             with self._connect() as db:
                 cur = db.execute(
-                    "INSERT INTO queries (iteration, slot, source, features, embeds, states, info)"
-                    " VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    "INSERT INTO queries (iteration, slot, source, features, embeds, states,"
+                    " info, segments) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                     (
                         iteration,
                         slot,
@@ -151,6 +152,7 @@ class LabelStore:
                         _pack(query.embeds),
                         _pack(query.states),
                         json.dumps(query.info, default=float),
+                        None if query.segments is None else _pack(query.segments),
                     ),
                 )
                 db.executemany(
@@ -166,7 +168,7 @@ class LabelStore:
         """The stored query and labels at (iteration, slot), or None."""
         with self._connect() as db:
             row = db.execute(
-                "SELECT id, source, features, embeds, states, info FROM queries"
+                "SELECT id, source, features, embeds, states, info, segments FROM queries"
                 " WHERE iteration = ? AND slot = ?",
                 (iteration, slot),
             ).fetchone()
@@ -184,6 +186,7 @@ class LabelStore:
             states=_unpack(row[4]),
             source=row[1],
             info=json.loads(row[5]),
+            segments=None if row[6] is None else _unpack(row[6]),
         )
         return query, np.asarray(labels, np.int32)
 
@@ -191,7 +194,7 @@ class LabelStore:
         """Every stored (iteration, slot, query, labels), in the order they were written."""
         with self._connect() as db:
             rows = db.execute(
-                "SELECT id, iteration, slot, source, features, embeds, states, info"
+                "SELECT id, iteration, slot, source, features, embeds, states, info, segments"
                 " FROM queries ORDER BY id"
             ).fetchall()
             labels: dict[int, list[int]] = {}
@@ -201,30 +204,32 @@ class LabelStore:
             (
                 it,
                 slot,
-                Query(_unpack(f), _unpack(e), _unpack(s), src, json.loads(info)),
+                Query(
+                    _unpack(f),
+                    _unpack(e),
+                    _unpack(s),
+                    src,
+                    json.loads(info),
+                    None if seg is None else _unpack(seg),
+                ),
                 np.asarray(labels.get(qid, []), np.int32),
             )
-            for qid, it, slot, src, f, e, s, info in rows
+            for qid, it, slot, src, f, e, s, info, seg in rows
         ]
 
     def labelled_set(self, max_iteration: int | None = None) -> LabelledSet:
         """All stored transitions (up to `max_iteration` inclusive) as one LabelledSet."""
-        feats, embeds, labels, traj = [], [], [], []
-        for i, (it, _, query, lab) in enumerate(self.records()):
-            if max_iteration is not None and it > max_iteration:
-                continue
-            feats.append(query.features)
-            embeds.append(query.embeds)
-            labels.append(lab)
-            traj.append(np.full(query.length, i, np.int32))
-        if not feats:
+        records = [
+            (q, lab)
+            for it, _, q, lab in self.records()
+            if max_iteration is None or it <= max_iteration
+        ]
+        if not records:
             raise StoreError(f"{self.path} holds no labels yet.")
-        return LabelledSet(
-            features=np.concatenate(feats),
-            embeds=np.concatenate(embeds),
-            labels=np.concatenate(labels),
-            traj_ids=np.concatenate(traj),
-        )
+        data = LabelledSet.empty(records[0][0].features.shape[-1], records[0][0].embeds.shape[-1])
+        for query, labels in records:
+            data = data.append(query, labels)
+        return data
 
     def count(self, min_iteration: int = 0) -> int:
         """Number of labelled transitions in iterations >= `min_iteration` (queries, not D)."""

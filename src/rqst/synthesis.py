@@ -74,6 +74,12 @@ def make_synthesiser(
     """
     lam = check_lambda(lam)
     shooting = math.isinf(lam)
+    if shooting and not model.supports_shooting:
+        raise ValueError(
+            f"{type(model).__name__} has no dynamics to shoot through, so λ = ∞ means "
+            "nothing here; use a finite λ (random model samples are the `random-states` "
+            "baseline)."
+        )
 
     @eqx.filter_jit
     def synth(

@@ -27,6 +27,9 @@ class Query:
         states: what a user looks at: raw states (nav), latents to decode (images), [T, ...].
         source: the QuerySource that made it (an AF name such as `u` or a baseline name).
         info: anything else worth logging (the AF value reached, optimiser steps, ...).
+        segments: optional [T] sub-trajectory index of each transition, for a query that
+            bundles independent trajectories (e.g. 2,000 labelled images, each its own
+            one-step trajectory for the novelty AF). None: one trajectory.
     """
 
     features: np.ndarray
@@ -34,6 +37,7 @@ class Query:
     states: np.ndarray
     source: str
     info: dict[str, Any] = field(default_factory=dict)
+    segments: np.ndarray | None = None
 
     @property
     def length(self) -> int:
@@ -66,6 +70,27 @@ class LabelledSet:
     def n_labelled(self) -> int:
         """Number of transitions with a real label."""
         return int(np.sum(self.labels != ABSTAIN))
+
+    @classmethod
+    def empty(cls, feature_dim: int, embed_dim: int) -> LabelledSet:
+        """A set with no transitions."""
+        return cls(
+            features=np.zeros((0, feature_dim), np.float32),
+            embeds=np.zeros((0, embed_dim), np.float32),
+            labels=np.zeros((0,), np.int32),
+            traj_ids=np.zeros((0,), np.int32),
+        )
+
+    def append(self, query: Query, labels: np.ndarray) -> LabelledSet:
+        """A new set with the query's transitions added as new trajectory id(s)."""
+        first = int(self.traj_ids.max()) + 1 if self.size else 0
+        segments = np.zeros(query.length, np.int32) if query.segments is None else query.segments
+        return LabelledSet(
+            features=np.concatenate([self.features, query.features.astype(np.float32)]),
+            embeds=np.concatenate([self.embeds, query.embeds.astype(np.float32)]),
+            labels=np.concatenate([self.labels, np.asarray(labels, np.int32)]),
+            traj_ids=np.concatenate([self.traj_ids, first + segments.astype(np.int32)]),
+        )
 
     def padded(self, capacity: int) -> PaddedSet:
         """Copies into static-shape arrays with a validity mask.

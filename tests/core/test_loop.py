@@ -8,6 +8,7 @@ import json
 import sqlite3
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -39,6 +40,34 @@ LOOP = LoopConfig(
 )
 METHOD = MethodConfig(afs=("u", "n"), lam=0.0)  # 2 queries per iteration: 4 iterations
 FP = "test-fingerprint"
+
+
+_CACHE_OPTIONS = {
+    "jax_compilation_cache_dir": None,  # set to a temporary folder below
+    "jax_persistent_cache_min_compile_time_secs": 0.0,
+    "jax_persistent_cache_min_entry_size_bytes": 0,
+}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compilation_cache(tmp_path_factory):
+    """Speed only: every run_loop builds fresh jitted functions whose programs are identical,
+    so a persistent compilation cache compiles each once per module. Tracing (what
+    `rqst._tracing.TRACES` counts) still happens per run. Restored afterwards."""
+    try:
+        from jax._src import compilation_cache
+    except ImportError:  # private API moved: run without the cache
+        yield
+        return
+    old = {name: getattr(jax.config, name) for name in _CACHE_OPTIONS}
+    options = {**_CACHE_OPTIONS, "jax_compilation_cache_dir": str(tmp_path_factory.mktemp("xla"))}
+    for name, value in options.items():
+        jax.config.update(name, value)
+    compilation_cache.reset_cache()
+    yield
+    for name, value in old.items():
+        jax.config.update(name, value)
+    compilation_cache.reset_cache()
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +126,15 @@ def test_reference_run_spends_the_budget(reference):
     # The evaluated model is the one just fitted on all labels so far.
     n_demo = store.labelled_set(max_iteration=-1).n_labelled
     assert [r["n_labels"] for r in records] == [n_demo + k for k in (0, 2, 4, 6, 8)]
+
+
+def test_last_record_evaluates_the_model_just_fitted(domain, reference):
+    # The reference code evaluated a stale model; here the final record must be the
+    # final (just refitted) ensemble's metrics.
+    result = reference["result"]
+    final = domain.classification_metrics(result.ensemble)
+    assert {k: result.records[-1][k] for k in final} == final
+    assert result.records[-1] != result.records[-2]
 
 
 def test_same_seed_same_records(domain, reference, tmp_path):

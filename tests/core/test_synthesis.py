@@ -171,6 +171,23 @@ def test_unconstrained_query_lands_where_reward_is_extreme(fitted, af, cls):
     np.testing.assert_allclose(float(value), sign * r, rtol=1e-5)
 
 
+def test_large_lambda_collocation_query_is_nearly_feasible(fitted):
+    # λ·log p(τ) with a large λ pulls the free state s1 onto s0 + a, i.e. within max_speed
+    # of s0 up to a few σ.
+    ens, data = fitted
+    rewards = jnp.asarray(NAV.class_rewards)
+    cfg = SynthesisConfig(n_restarts=4, novelty_samples=0, optim=OptimConfig(lr=0.1))
+    synth = make_synthesiser(nav_model(), parse_acquisition("pos"), 1e3, cfg)
+    traj, _, _, nonfinite = synth(ens, data, rewards, key=jax.random.key(3))
+    s0, s1 = np.asarray(traj.states)
+    assert np.linalg.norm(s1 - s0) <= NAV.max_speed + 3 * NAV.dynamics_sigma
+    assert float(nonfinite) == 0.0
+    # A tiny λ barely constrains: the same AF still reaches the far-away goal.
+    weak = make_synthesiser(nav_model(), parse_acquisition("pos"), 1e-4, cfg)
+    s1_weak = np.asarray(weak(ens, data, rewards, key=jax.random.key(3))[0].states[1])
+    assert np.linalg.norm(s1_weak - s0) > 0.2
+
+
 def test_synthesiser_is_deterministic_by_key(fitted):
     ens, data = fitted
     rewards = jnp.asarray(NAV.class_rewards)

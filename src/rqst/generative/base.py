@@ -10,7 +10,7 @@ a recurrent world model (Car Racing's MDN-RNN) overrides the two query methods.
 from __future__ import annotations
 
 import abc
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -33,6 +33,9 @@ class QueryTrajectory(NamedTuple):
 
 class GenerativeModel(eqx.Module):
     """A generative model of trajectories: what ReQueST optimises queries through."""
+
+    supports_shooting: ClassVar[bool] = True
+    """Whether λ = ∞ (shooting through dynamics) means anything for this model."""
 
     @abc.abstractmethod
     def init_query(

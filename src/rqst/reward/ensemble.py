@@ -88,10 +88,11 @@ class RewardEnsemble(eqx.Module):
         return jnp.dot(self.mean_probs(x), class_rewards)
 
 
+@eqx.filter_jit
 def init_ensemble(
     in_dim: int, n_classes: int, config: EnsembleConfig, *, key: PRNGKeyArray
 ) -> RewardEnsemble:
-    """Initialises m members, each from its own key."""
+    """Initialises m members, each from its own key (jitted: one compile per shape)."""
     act = _ACTIVATIONS[config.activation]
 
     @eqx.filter_vmap

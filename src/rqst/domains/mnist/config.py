@@ -44,8 +44,6 @@ class MnistConfig:
     """Neighbours of the distance-weighted kNN user."""
     n_initial: int | None = None
     """Initial labelled images D (a random subset of the train-env pool); None = all."""
-    initial_chunks: int = 1
-    """D is stored as this many queries (trajectories for J_n's mean over trajectories)."""
     init_scale: float = 1.0
     """Std of the Gaussian that query synthesis starts z from (the prior is N(0, I))."""
 
@@ -74,7 +72,5 @@ class MnistConfig:
                 f"MnistConfig.n_initial must be None (all train-env pool images) or >= 1, "
                 f"got {self.n_initial}."
             )
-        if self.initial_chunks < 1:
-            raise ValueError(f"MnistConfig.initial_chunks must be >= 1, got {self.initial_chunks}.")
         if self.init_scale <= 0:
             raise ValueError(f"MnistConfig.init_scale must be > 0, got {self.init_scale}.")

@@ -32,16 +32,16 @@ from rqst.synthesis import SynthesisConfig
 from rqst.types import LabelledSet, Query
 from rqst.users.knn import knn_label
 
-MNIST_ENSEMBLE = EnsembleConfig(hidden=(256, 256), batch_size=128, refit_steps=50)
-"""The SPEC's classifier ensemble (m = 4, 2 × 256). Warm refits of 50 steps on batches of
-128 keep a 1,000-query run to about a minute on 2 cores (a refit is the loop's costliest
-step) while each refit still sees every new label many times (class-balanced batches)."""
+MNIST_ENSEMBLE = EnsembleConfig(hidden=(256, 256), batch_size=128, refit_steps=25)
+"""The SPEC's classifier ensemble (m = 4, 2 × 256). Warm refits of 25 steps on batches of
+128 keep a 1,000-query run to a couple of minutes on 2 cores (a refit is the loop's
+costliest step); over the 500 iterations of a run every label is still drawn many times."""
 
 MNIST_SYNTHESIS = SynthesisConfig(
-    length=1, n_restarts=4, optim=OptimConfig(lr=1e-2, max_steps=200, patience=50)
+    length=1, n_restarts=1, optim=OptimConfig(lr=1e-2, max_steps=100, patience=50)
 )
-"""One image per query; z starts from the prior and moves O(1) in a few hundred Adam
-steps at the SPEC's lr of 1e-2."""
+"""One image per query from one prior start; 100 Adam steps at the SPEC's lr of 1e-2 move
+z by O(1), which learned as well as 200 steps in a 200-query check, at half the cost."""
 
 
 def default_loop_config(**overrides: Any) -> LoopConfig:
@@ -147,12 +147,16 @@ class MnistDomain(Domain):
             idx = np.sort(np.asarray(jax.random.permutation(key, n_train))[: self._n_initial])
         else:
             idx = np.arange(n_train)
-        pairs = []
-        for chunk in np.array_split(idx, min(self.config.initial_chunks, len(idx))):
-            latents = self.train_latents[chunk]
-            query = Query(features=latents, embeds=latents, states=latents, source="initial")
-            pairs.append((query, self.true_labels(query)))
-        return pairs
+        latents = self.train_latents[idx]
+        # Each image is its own one-step trajectory for J_n's mean over trajectories.
+        query = Query(
+            features=latents,
+            embeds=latents,
+            states=latents,
+            source="initial",
+            segments=np.arange(len(idx), dtype=np.int32),
+        )
+        return [(query, self.true_labels(query))]
 
     def true_labels(self, query: Query) -> np.ndarray:
         """The kNN user's digit for each image; `features` hold the shown image's latent."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -35,6 +37,7 @@ class MnistModel(GenerativeModel):
     before any query is labelled. Random prior samples are the `random-states` baseline.
     """
 
+    supports_shooting: ClassVar[bool] = False
     vae: Vae
     init_scale: float = eqx.field(static=True, default=1.0)
 
