@@ -110,6 +110,11 @@ class LoopConfig:
     def __post_init__(self) -> None:
         if self.budget < 1 or self.eval_every < 1:
             raise ValueError("LoopConfig.budget and eval_every must be >= 1.")
+        if self.budget % self.synthesis.length:
+            raise ValueError(
+                f"LoopConfig.budget ({self.budget}) must be a multiple of the query length "
+                f"({self.synthesis.length}): queries are labelled whole."
+            )
 
 
 @dataclass
@@ -396,18 +401,27 @@ def _initial_data(domain: Domain, store: LabelStore, *, key: PRNGKeyArray) -> La
 
 
 def _trim(queries: list[Query], room: int) -> list[Query]:
-    """Drops queries past the budget."""
+    """Drops queries past the budget (a query is never cut, so the last may not fit)."""
     kept, used = [], 0
     for q in queries:
         if used + q.length > room:
             break
         kept.append(q)
         used += q.length
-    return kept or queries[:1]
+    if not kept:
+        raise ValueError(
+            f"The next query has {queries[0].length} transitions but only {room} remain in "
+            "the budget; make the budget a multiple of the query length."
+        )
+    return kept
 
 
 def _check_replay(stored: Query, fresh: Query, iteration: int, slot: int, store: LabelStore):
-    if stored.source != fresh.source or not np.allclose(stored.features, fresh.features, atol=1e-5):
+    if (
+        stored.source != fresh.source
+        or stored.features.shape != fresh.features.shape
+        or not np.allclose(stored.features, fresh.features, atol=1e-5)
+    ):
         raise StoreError(
             f"Replaying iteration {iteration} proposed a different query in slot {slot} than "
             f"the one stored in {store.path} (source {fresh.source!r} vs {stored.source!r}). "

@@ -71,7 +71,9 @@ def maximize(
     """Maximises `objective` with Adam, keeping the best iterate.
 
     Non-finite objective values or gradients never replace the best iterate and their
-    update is skipped, so one bad step cannot poison the result; `nonfinite` reports it.
+    gradient is zeroed (Adam's momentum still carries the iterate on, which lets it cross
+    a region where the objective is undefined), so one bad step cannot poison the result;
+    `nonfinite` reports it.
 
     Args:
         objective: scalar function of the free variables; closes over everything else.
@@ -112,11 +114,12 @@ def maximize(
             nonfinite=jnp.maximum(c.nonfinite, 1.0 - finite.astype(jnp.float32)),
         )
 
+    dtype = jax.eval_shape(objective, init_params).dtype
     init = _Carry(
         params=init_params,
         opt_state=optimizer.init(init_params),
         best_params=init_params,
-        best_value=jnp.asarray(-jnp.inf, jnp.float32),
+        best_value=jnp.full((), -jnp.inf, dtype),
         since_best=jnp.asarray(0, jnp.int32),
         step=jnp.asarray(0, jnp.int32),
         nonfinite=jnp.asarray(0.0, jnp.float32),

@@ -103,6 +103,11 @@ class LabelStore:
                 if existed:
                     self._check_tables(db)
                 db.executescript(_SCHEMA)
+                columns = {r[1] for r in db.execute("PRAGMA table_info(queries)")}
+                if "segments" not in columns:
+                    # Stores written before per-transition segments existed: add the
+                    # (nullable) column; every stored row keeps its data and meaning.
+                    db.execute("ALTER TABLE queries ADD COLUMN segments BLOB")
                 row = db.execute("SELECT value FROM meta WHERE key = 'fingerprint'").fetchone()
                 if row is None:
                     db.execute(

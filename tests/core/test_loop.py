@@ -123,7 +123,7 @@ def test_reference_run_spends_the_budget(reference):
     assert [r["n_queries"] for r in records] == [0, 2, 4, 6, 8]
     iterations = sorted({it for it, *_ in store.records()})
     assert iterations == [-1, 0, 1, 2, 3]
-    # The evaluated model is the one just fitted on all labels so far.
+    # Each record counts every label so far (the initial demonstration included).
     n_demo = store.labelled_set(max_iteration=-1).n_labelled
     assert [r["n_labels"] for r in records] == [n_demo + k for k in (0, 2, 4, 6, 8)]
 
@@ -302,6 +302,44 @@ def test_fingerprint_mismatch_is_refused(tmp_path):
         LabelStore(tmp_path / "labels.db", "config-b")
 
 
+# The store schema before the `segments` column was added (commit 75a09e7 and earlier).
+_SCHEMA_WITHOUT_SEGMENTS = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE queries (
+    id INTEGER PRIMARY KEY, iteration INTEGER NOT NULL, slot INTEGER NOT NULL,
+    source TEXT NOT NULL, features BLOB NOT NULL, embeds BLOB NOT NULL,
+    states BLOB NOT NULL, info TEXT NOT NULL, UNIQUE (iteration, slot)
+);
+CREATE TABLE labels (
+    query_id INTEGER NOT NULL REFERENCES queries(id), t INTEGER NOT NULL,
+    label INTEGER NOT NULL, PRIMARY KEY (query_id, t)
+);
+"""
+
+
+def test_store_from_before_segments_column_is_migrated_or_refused(tmp_path):
+    path = tmp_path / "labels.db"
+    x = np.full((1, 2), 0.5, np.float32)
+    blob = io.BytesIO()
+    np.save(blob, x)
+    with sqlite3.connect(path) as db:
+        db.executescript(_SCHEMA_WITHOUT_SEGMENTS)
+        db.execute("INSERT INTO meta VALUES ('fingerprint', ?)", (FP,))
+        db.execute(
+            "INSERT INTO queries VALUES (1, 0, 0, 'u', ?, ?, ?, '{}')",
+            (blob.getvalue(), blob.getvalue(), blob.getvalue()),
+        )
+        db.execute("INSERT INTO labels VALUES (1, 0, 2)")
+    db.close()
+    try:
+        got = LabelStore(path, FP).get(0, 0)
+    except StoreError:
+        return  # refused with the store's own error: acceptable
+    assert got is not None  # or migrated: the old query must still be readable
+    np.testing.assert_array_equal(got[0].features, x)
+    np.testing.assert_array_equal(got[1], [2])
+
+
 def query(t: int = 1) -> Query:
     x = np.full((t, 2), 0.5, np.float32)
     return Query(features=x, embeds=x, states=np.zeros((t + 1, 2), np.float32), source="u")
@@ -393,11 +431,6 @@ def test_replay_of_a_tampered_store_is_refused(domain, reference, tmp_path):
     assert path.read_bytes() == before
 
 
-@pytest.mark.xfail(
-    reason="loop._check_replay calls np.allclose on features of different shapes (a demo of "
-    "another length) and raises a broadcasting ValueError instead of StoreError",
-    strict=True,
-)
 def test_replay_of_a_different_seed_is_refused(domain, reference, tmp_path):
     path = copy_store(reference["dir"] / "labels.db", tmp_path / "labels.db")
     before = path.read_bytes()

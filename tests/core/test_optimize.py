@@ -103,11 +103,6 @@ def test_optim_config_rejects_bad_values(kwargs):
         OptimConfig(**kwargs)
 
 
-@pytest.mark.xfail(
-    reason="optimize.maximize seeds the carry with a float32 best_value (and nonfinite), so "
-    "a float64 objective (jax_enable_x64) fails lax.while_loop's carry type check",
-    strict=True,
-)
 def test_maximize_works_in_float64():
     with jax.enable_x64(True):
         res = maximize(lambda x: -jnp.sum((x - 1.0) ** 2), jnp.zeros(2, jnp.float64), OptimConfig())
