@@ -1,10 +1,11 @@
 """`make bench`: the speed figures the issues name, as medians of several runs.
 
-    python benchmarks/run.py [--repeats 5] [--skip-run] [--skip-experiment] [--mnist]
+    python benchmarks/run.py [--repeats 5] [--skip-run] [--skip-experiment] [--skip-mnist]
 
-Prints one table: median time to synthesise one query per AF, one MPC replan (H = 500)
-and one full test episode, one ReQueST run (500 queries, evaluating every 20) and the
-wall time of `rqst experiment nav-q1 --seeds 3`.
+Prints one table: on nav, median time to synthesise one query per AF, one MPC replan
+(H = 500) and one full test episode, one ReQueST run (500 queries, evaluating every 20)
+and the wall time of `rqst experiment nav-q1 --seeds 3`; on MNIST, the VAE fit, one
+query per AF, one run (1,000 queries) and `rqst experiment mnist-q1 --seeds 3`.
 """
 
 from __future__ import annotations
@@ -143,11 +144,33 @@ def experiment(name: str, target: str) -> tuple[str, float, str]:
         return (f"`rqst experiment {name} --seeds 3` wall time", time.perf_counter() - t0, target)
 
 
+def mnist(repeats: int, run: bool) -> list[tuple[str, float, str]]:
+    from mnist_bench import time_queries, time_runs
+    from rqst.domains.mnist.config import MnistConfig
+    from rqst.domains.mnist.domain import MnistDomain, default_loop_config
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        domain = MnistDomain(MnistConfig(cache_dir=str(Path(tmp) / "cache")), progress=False)
+        rows.append(("mnist: VAE fit (4,000 images, 3,000 steps)", domain.vae_seconds, "≤ 120 s"))
+        loop = default_loop_config()
+        for key, value in time_queries(domain, loop, repeats=max(repeats, 3)).items():
+            if key.startswith("query_s/"):
+                rows.append((f"mnist: synthesise one query, J={key[8:]}", value, "≤ 0.05 s"))
+        if run:
+            report = time_runs(domain, loop, Path(tmp))
+            rows.append(
+                ("mnist: one ReQueST run (1,000 queries, eval every 50)", report["run_s/rqst"], "")
+            )
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats per micro-benchmark")
     parser.add_argument("--skip-run", action="store_true", help="skip the 500-query run")
-    parser.add_argument("--skip-experiment", action="store_true", help="skip nav-q1")
+    parser.add_argument("--skip-experiment", action="store_true", help="skip nav-q1 and mnist-q1")
+    parser.add_argument("--skip-mnist", action="store_true", help="skip the MNIST figures")
     args = parser.parse_args()
     print(
         f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, "
@@ -159,6 +182,10 @@ def main() -> None:
         rows.append(nav_run())
     if not args.skip_experiment:
         rows.append(experiment("nav-q1", "≤ 600 s"))
+    if not args.skip_mnist:
+        rows.extend(mnist(args.repeats, run=not args.skip_run))
+        if not args.skip_experiment:
+            rows.append(experiment("mnist-q1", "≤ 600 s"))
     width = max(len(r[0]) for r in rows)
     print(f"\n{'benchmark':<{width}}  {'median':>10}  target")
     for name, seconds, target in rows:

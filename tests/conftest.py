@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
+import jax
 import pytest
 
 from rqst.agent import MpcConfig
@@ -13,6 +16,26 @@ from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavEvalConfig
 from rqst.loop import LoopConfig
 from rqst.optimize import OptimConfig
+
+_XLA_CACHE: list[str] = []
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Speed only: many tests build fresh jitted functions whose programs are identical
+    (every `run_loop` makes its own), so a persistent compilation cache for the session
+    compiles each program once. Tracing, which the compile-once tests count, is unchanged."""
+    del config
+    _XLA_CACHE.append(tempfile.mkdtemp(prefix="rqst-xla-"))
+    jax.config.update("jax_compilation_cache_dir", _XLA_CACHE[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    del config
+    for path in _XLA_CACHE:
+        shutil.rmtree(path, ignore_errors=True)
+
 
 TINY_MPC = MpcConfig(
     horizon=100,

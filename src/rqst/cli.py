@@ -64,7 +64,7 @@ class DemoArgs:
     """Where runs, results.csv, summary.json and the figure go."""
     budget: int = 200
     """Labelled queries per method."""
-    eval_every: int = 50
+    eval_every: int = 40
     """Evaluation interval."""
     seeds: int = 1
     """Seeds per method."""

@@ -8,7 +8,6 @@ import json
 import sqlite3
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
@@ -40,34 +39,6 @@ LOOP = LoopConfig(
 )
 METHOD = MethodConfig(afs=("u", "n"), lam=0.0)  # 2 queries per iteration: 4 iterations
 FP = "test-fingerprint"
-
-
-_CACHE_OPTIONS = {
-    "jax_compilation_cache_dir": None,  # set to a temporary folder below
-    "jax_persistent_cache_min_compile_time_secs": 0.0,
-    "jax_persistent_cache_min_entry_size_bytes": 0,
-}
-
-
-@pytest.fixture(scope="module", autouse=True)
-def compilation_cache(tmp_path_factory):
-    """Speed only: every run_loop builds fresh jitted functions whose programs are identical,
-    so a persistent compilation cache compiles each once per module. Tracing (what
-    `rqst._tracing.TRACES` counts) still happens per run. Restored afterwards."""
-    try:
-        from jax._src import compilation_cache
-    except ImportError:  # private API moved: run without the cache
-        yield
-        return
-    old = {name: getattr(jax.config, name) for name in _CACHE_OPTIONS}
-    options = {**_CACHE_OPTIONS, "jax_compilation_cache_dir": str(tmp_path_factory.mktemp("xla"))}
-    for name, value in options.items():
-        jax.config.update(name, value)
-    compilation_cache.reset_cache()
-    yield
-    for name, value in old.items():
-        jax.config.update(name, value)
-    compilation_cache.reset_cache()
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,8 @@
 """MNIST timings: VAE fit, one query's synthesis per AF, one run's wall time.
 
-`python -m rqst.domains.mnist.bench [--budget N] [--cache-dir DIR] [--skip-run]` prints
-one JSON object. A fresh `--cache-dir` makes the VAE fit count; a warm one times a load.
+Used by `benchmarks/run.py`; alone, `python benchmarks/mnist_bench.py [--budget N]
+[--cache-dir DIR] [--skip-run]` prints one JSON object. A fresh `--cache-dir` makes the
+VAE fit count; a warm one times a load.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def _initial_set(domain: MnistDomain, loop: LoopConfig):
 def time_runs(domain: MnistDomain, loop: LoopConfig, workdir: Path) -> dict[str, Any]:
     """Wall time and the test-accuracy curve of ReQueST and of the train-env baseline."""
     out: dict[str, Any] = {}
-    for method in (default_method(), MethodConfig(name="random-rollout")):
+    for method in (default_method(), MethodConfig(name="random-rollout", queries_per_iter=2)):
         store = LabelStore(workdir / f"{method.name}.sqlite", method.label)
         t0 = time.perf_counter()
         result = run_loop(domain, method, loop, store=store, progress=True)
