@@ -153,7 +153,7 @@ def print_summary(summary: dict) -> None:
 
 
 def cmd_plot(args: list[str]) -> int:
-    from rqst.plotting import draw_experiment, draw_run
+    from rqst.plotting import draw_experiment, draw_nav_queries, draw_run
 
     if not args or args[0] in ("-h", "--help"):
         print("usage: rqst plot DIR [DIR ...]  (experiment output or run directories)")
@@ -166,6 +166,8 @@ def cmd_plot(args: list[str]) -> int:
                 print(fig)
         elif (path / "metrics.jsonl").exists():
             print(draw_run(path))
+            if '"domain": "nav"' in (path / "config.json").read_text():
+                print(draw_nav_queries(path))
         else:
             print(
                 f"rqst plot: {path} has neither results.csv + summary.json (an experiment) "

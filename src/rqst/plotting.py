@@ -156,3 +156,59 @@ def draw_run(run_dir: Path, metrics: Sequence[str] | None = None) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def plot_nav_queries(
+    records: Sequence[tuple[int, int, Any, np.ndarray]],
+    nav: Any,
+    *,
+    ax: Axes | None = None,
+) -> Axes:
+    """The labelled next states of a nav run on the map, coloured by where they came from.
+
+    Args:
+        records: `(iteration, slot, query, labels)` as from `LabelStore.records()`.
+        nav: the run's NavConfig (goal and trap geometry).
+    """
+    ax = ax or plt.gca()
+    for center, radius, color, name in (
+        (nav.goal_center, nav.goal_radius, "tab:green", "goal"),
+        (nav.trap_center, nav.trap_radius, "tab:red", "trap"),
+    ):
+        ax.add_patch(plt.Circle(center, radius, color=color, alpha=0.2, label=name))
+    sources = sorted({q.source for _, _, q, _ in records})
+    markers = dict(zip(sources, "os^vDP*X", strict=False))
+    for i, source in enumerate(sources):
+        pts = np.concatenate([q.features for _, _, q, _ in records if q.source == source])
+        ax.scatter(
+            pts[:, 0],
+            pts[:, 1],
+            s=10 if source == "demo" else 18,
+            alpha=0.7,
+            marker=markers[source],
+            color=COLORS[i % len(COLORS)],
+            label=source,
+        )
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_aspect("equal")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    return ax
+
+
+def draw_nav_queries(run_dir: Path) -> Path:
+    """Draws where a nav run's labels lie (`queries.png`): the paper's query-map figure."""
+    from rqst.configs import fingerprint, load_config_file
+    from rqst.store import LabelStore
+
+    run_dir = Path(run_dir)
+    config = load_config_file(run_dir / "config.json")
+    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config))
+    fig, ax = plt.subplots(figsize=(6, 4.6))
+    plot_nav_queries(store.records(), config.nav, ax=ax)
+    ax.set_title(f"{config.method.label}: labelled states ({store.count()} queries)")
+    fig.tight_layout()
+    path = run_dir / "queries.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -23,7 +23,7 @@ from rqst.loop import MethodConfig, run_loop
 from rqst.reward.ensemble import init_ensemble
 from rqst.store import LabelStore
 from rqst.synthesis import SynthesisConfig, make_synthesiser
-from rqst.types import LabelledSet, Query
+from rqst.types import Query
 
 # A small VAE: about 10 s to fit, and latents good enough for the kNN user and learning.
 TINY_VAE = VaeConfig(
@@ -99,17 +99,23 @@ def test_query_trajectory_shapes_and_prior(domain):
         model.init_query(jnp.zeros(8), 2, False, key=jax.random.key(0))
 
 
-def test_shooting_is_a_clear_error(domain):
-    ens = init_ensemble(8, 10, TEST_ENSEMBLE, key=jax.random.key(0))
-    synth = make_synthesiser(domain.model, parse_acquisition("u"), float("inf"), SynthesisConfig())
-    ref = LabelledSet(
-        np.zeros((4, 8), np.float32),
-        np.zeros((4, 8), np.float32),
-        np.zeros(4, np.int32),
-        np.arange(4, dtype=np.int32),
-    ).padded(4)
+def test_shooting_is_a_clear_error_before_anything_runs(domain, tmp_path):
+    with pytest.raises(ValueError, match=r"no dynamics to shoot through.*random-states"):
+        make_synthesiser(domain.model, parse_acquisition("u"), float("inf"), SynthesisConfig())
+    # The model refuses it too if asked directly, e.g. by a custom synthesiser.
     with pytest.raises(ShootingUnsupportedError, match="random-states"):
-        synth(ens, ref, jnp.zeros(10), key=jax.random.key(0))
+        domain.model.init_query(jnp.zeros(8), 1, True, key=jax.random.key(0))
+    # Through the loop: the error comes before the initial data is stored.
+    store = LabelStore(tmp_path / "labels.sqlite", "shoot")
+    with pytest.raises(ValueError, match="no dynamics to shoot through"):
+        run_loop(
+            domain,
+            default_method(lam=float("inf"), af_lams=()),
+            default_loop_config(budget=4),
+            store=store,
+            progress=False,
+        )
+    assert store.count(min_iteration=-1) == 0
 
 
 def test_initial_data_and_baselines(domain):
