@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol, get_args
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -372,7 +373,6 @@ def run_loop(
 
 def _traced(fit: Callable[..., Any], name: str) -> Callable[..., Any]:
     """Wraps a jitted fitter so each trace is counted (`rqst._tracing.TRACES`)."""
-    import equinox as eqx
 
     @eqx.filter_jit
     def traced(ens: RewardEnsemble, data: PaddedSet, *, key: PRNGKeyArray):

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
@@ -138,7 +139,5 @@ def _flatten(p: PaddedSet) -> tuple[tuple[Array, ...], None]:
 def _unflatten(_: None, children: tuple[Array, ...]) -> PaddedSet:
     return PaddedSet(*children)
 
-
-import jax  # noqa: E402
 
 jax.tree_util.register_pytree_node(PaddedSet, _flatten, _unflatten)

@@ -71,8 +71,12 @@ class Domain(abc.ABC):
         """Metrics of the upper bound (offline reward model) and lower bound (random policy)."""
 
     def capacity(self, budget: int, query_length: int) -> int:
-        """Static size of the padded labelled set for a budget of labelled transitions."""
-        return self.max_initial_transitions + budget + query_length * 8
+        """Static size of the padded labelled set: the initial data plus the whole budget.
+
+        The budget is a multiple of the query length (LoopConfig checks), so it fits exactly.
+        """
+        del query_length
+        return self.max_initial_transitions + budget
 
     @property
     @abc.abstractmethod
