@@ -15,13 +15,15 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavEvalConfig
 from rqst.loop import LoopConfig, MethodConfig
 
-NOT_FINGERPRINTED = ("run_dir", "progress")
+UserName = Literal["simulated", "terminal"]
+
+NOT_FINGERPRINTED = ("run_dir", "progress", "user")
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,9 @@ class NavRunConfig:
     """How the agent is scored."""
     progress: bool = True
     """Show a live progress line."""
+    user: UserName = "simulated"
+    """Who labels: `simulated` (the true labeller) or `terminal` (you, at a prompt). Not
+    part of the fingerprint, so a run can be resumed by the other kind of user."""
 
 
 RUN_CONFIGS: dict[str, Any] = {"nav": NavRunConfig}

@@ -35,6 +35,15 @@ DOMAIN_BUILDERS: dict[str, Any] = {}
 """Domain name → `build(run_config) -> Domain`, for domains other than nav."""
 
 
+def build_user(config: Any, domain: Domain) -> User | None:
+    """The User a run config names (None: the domain's simulated user)."""
+    if getattr(config, "user", "simulated") == "terminal":
+        from rqst.users.terminal import TerminalUser
+
+        return TerminalUser(domain.class_names, domain.describe_transition)
+    return None
+
+
 def is_complete(run_dir: Path) -> bool:
     """Whether the run in `run_dir` finished (its `done.json` exists)."""
     return (run_dir / "done.json").exists()
@@ -77,6 +86,7 @@ def execute(
         config_path.write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
     store = LabelStore(run_dir / "labels.sqlite", fp)
     domain = domain or build_domain(config)
+    user = user or build_user(config, domain)
     result = run_loop(
         domain,
         config.method,

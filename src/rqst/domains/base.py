@@ -83,6 +83,12 @@ class Domain(abc.ABC):
     def max_initial_transitions(self) -> int:
         """An upper bound on the size of the initial labelled set."""
 
+    def describe_transition(self, query: Query, t: int) -> str:
+        """Transition t of a query as text, for a person labelling at a terminal."""
+        from rqst.users.terminal import describe_states
+
+        return describe_states(query, t)
+
     def describe(self) -> dict[str, Any]:
         """A JSON-able description for logs."""
         return {"domain": self.name, "classes": list(self.class_names)}

@@ -189,6 +189,17 @@ class MnistDomain(Domain):
             f"Unknown MNIST baseline {name!r}; choose one of {list(self.baseline_names)}."
         )
 
+    def describe_transition(self, query: Query, t: int) -> str:
+        """The image shown for transition t (decoded from its latent), as text art."""
+        image = np.asarray(self._model.decode_latents(jnp.asarray(query.states[t : t + 1])))
+        ramp = " .:-=+*#%@"
+        rows = image.reshape(28, 28)[::2]
+        art = "\n".join(
+            "    " + "".join(ramp[min(int(v * len(ramp)), len(ramp) - 1)] for v in row)
+            for row in rows
+        )
+        return f"image {t + 1} of {query.length} (which digit is it?):\n{art}"
+
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         """Accuracy and mean log p̄(true digit) on held-out images, test env and train env."""
         del key

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from rqst.configs import register_run_config
+from rqst.configs import UserName, register_run_config
 from rqst.domains.mnist.config import MnistConfig
 from rqst.domains.mnist.domain import MnistDomain, default_loop_config, default_method
 from rqst.experiments.registry import Experiment, register
@@ -30,6 +30,9 @@ class MnistRunConfig:
     """Data, digit split, VAE and simulated user."""
     progress: bool = True
     """Show a live progress line."""
+    user: UserName = "simulated"
+    """Who labels: `simulated` (the kNN user) or `terminal` (you, shown each decoded image
+    as text). Not part of the fingerprint."""
 
 
 def build(config: Any) -> MnistDomain:

@@ -1,0 +1,88 @@
+"""A person labelling queries at a terminal prompt.
+
+Every answer is validated before it is returned (and the loop stores it before it is
+used), so a typo is asked again instead of being stored, and a run interrupted with
+Ctrl-C keeps every label given so far: `rqst run --resume RUN_DIR` asks only for the rest.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from rqst.types import ABSTAIN, Query
+
+ABSTAIN_WORDS = ("a", "abstain", "?", "skip")
+
+
+class TerminalUser:
+    """Asks for one class per transition: a class name, its first letter, its index, or
+    `a` to abstain.
+
+    Args:
+        class_names: the domain's classes, in index order.
+        describe: renders transition t of a query as text (default: the state vectors).
+        ask: reads one answer (default `input`); tests pass a scripted one.
+        say: prints a line (default `print`).
+    """
+
+    def __init__(
+        self,
+        class_names: Sequence[str],
+        describe: Callable[[Query, int], str] | None = None,
+        *,
+        ask: Callable[[str], str] = input,
+        say: Callable[[str], None] = print,
+    ) -> None:
+        self.class_names = tuple(class_names)
+        self.describe = describe or describe_states
+        self.ask, self.say = ask, say
+        self._answers: dict[str, int] = {}
+        for i, name in enumerate(self.class_names):
+            for key in (name.lower(), str(i)):
+                self._answers.setdefault(key, i)
+        initials = [name[0].lower() for name in self.class_names]
+        for i, letter in enumerate(initials):
+            if initials.count(letter) == 1 and letter not in ABSTAIN_WORDS:
+                self._answers.setdefault(letter, i)
+        for word in ABSTAIN_WORDS:
+            self._answers[word] = ABSTAIN
+
+    @property
+    def choices(self) -> str:
+        """The prompt's list of accepted answers."""
+        named = [f"{i}={n}" for i, n in enumerate(self.class_names)]
+        return ", ".join(named) + ", a=abstain"
+
+    def parse(self, answer: str) -> int | None:
+        """The class index for an answer, ABSTAIN, or None if it is not understood."""
+        return self._answers.get(answer.strip().lower())
+
+    def label(self, queries: Sequence[Query]) -> list[np.ndarray]:
+        out = []
+        for q_index, query in enumerate(queries):
+            self.say(f"\nquery {q_index + 1}/{len(queries)} (from {query.source}):")
+            labels = []
+            for t in range(query.length):
+                self.say("  " + self.describe(query, t))
+                while True:
+                    value = self.parse(self.ask(f"  label [{self.choices}]: "))
+                    if value is not None:
+                        break
+                    self.say(f"  not understood; answer one of: {self.choices}")
+                labels.append(value)
+            out.append(np.asarray(labels, np.int32))
+        return out
+
+
+def describe_states(query: Query, t: int) -> str:
+    """`s_t → s_{t+1}` as numbers (states hold T + 1 rows for T transitions)."""
+    states = np.asarray(query.states)
+
+    def fmt(x: np.ndarray) -> str:
+        return "(" + ", ".join(f"{v:.3f}" for v in np.ravel(x)[:8]) + ")"
+
+    if states.shape[0] == query.length + 1:
+        return f"transition {t + 1}: {fmt(states[t])} -> {fmt(states[t + 1])}"
+    return f"state {t + 1}: {fmt(states[t])}"
