@@ -287,7 +287,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
-    except (ValueError, RuntimeError) as err:
+    except (ValueError, RuntimeError, ArithmeticError) as err:
         print(f"rqst: error: {err}", file=sys.stderr)
         return 1
 

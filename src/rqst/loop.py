@@ -298,7 +298,8 @@ def run_loop(
     fit_fresh = _traced(make_fitter(n_classes, loop.ensemble, loop.ensemble.n_steps), "fit")
     fit_warm = _traced(make_fitter(n_classes, loop.ensemble, loop.ensemble.refit_steps), "refit")
     ens0 = init_ensemble(domain.feature_dim, n_classes, loop.ensemble, key=k_init)
-    ens, _ = fit_fresh(ens0, data.padded(capacity), key=k_fit0)
+    ens, loss = fit_fresh(ens0, data.padded(capacity), key=k_fit0)
+    _check_loss(loss, "the fit on the initial data", store)
     bar = Progress(
         f"{domain.name} {method.label} seed {loop.seed}",
         loop.budget,
@@ -337,31 +338,34 @@ def run_loop(
         state = LearnerState(ens, data.padded(capacity), iteration)
         queries = source.propose(state, key=k_prop)
         queries = _trim(queries, loop.budget - n)
-        pending: list[tuple[Query, np.ndarray | None, bool]] = []
+        added = 0
         for slot, query in enumerate(queries):
             stored = store.get(iteration, slot)
             if stored is not None:
                 _check_replay(stored[0], query, iteration, slot, store)
-                pending.append((stored[0], stored[1], True))
+                query, labels = stored
             else:
-                pending.append((query, None, False))
-        fresh = [q for q, _, was_stored in pending if not was_stored]
-        answers = iter(user.label(fresh) if fresh else [])
-        for slot, (query, labels, was_stored) in enumerate(pending):
-            if not was_stored:
-                labels = validate_labels(query, next(answers), n_classes)
+                if not np.all(np.isfinite(query.features)):
+                    raise FloatingPointError(
+                        f"A query from {query.source!r} at iteration {iteration} has "
+                        "non-finite features; nothing was stored for it. Lower the "
+                        "synthesis learning rate (--loop.synthesis.optim.lr)."
+                    )
+                # One query at a time, stored before the next is asked: an interrupted
+                # person loses at most the query they were answering.
+                labels = validate_labels(query, user.label([query])[0], n_classes)
                 store.add(iteration, slot, query, labels)
-            assert labels is not None
             data = data.append(query, labels)
-            n += query.length
+            added += query.length
+        previous, n = n, n + added
         if loop.ensemble.warm_start:
-            ens, _ = fit_warm(ens, data.padded(capacity), key=k_fit)
+            ens, loss = fit_warm(ens, data.padded(capacity), key=k_fit)
         else:
             fresh_init = init_ensemble(
                 domain.feature_dim, n_classes, loop.ensemble, key=jax.random.fold_in(k_init, n)
             )
-            ens, _ = fit_fresh(fresh_init, data.padded(capacity), key=k_fit)
-        previous = n - sum(q.length for q, _, _ in pending)
+            ens, loss = fit_fresh(fresh_init, data.padded(capacity), key=k_fit)
+        _check_loss(loss, f"iteration {iteration} ({n} queries)", store)
         if n // loop.eval_every > previous // loop.eval_every or n >= loop.budget:
             evaluate(n, iteration, k_eval)
         else:
@@ -369,6 +373,15 @@ def run_loop(
         iteration += 1
     bar.close()
     return RunResult(records=sorted(records, key=lambda r: r["n_queries"]), ensemble=ens, data=data)
+
+
+def _check_loss(loss: Any, where: str, store: LabelStore) -> None:
+    if not np.isfinite(float(loss)):
+        raise FloatingPointError(
+            f"The reward ensemble's training loss became {float(loss)} in {where}. Every "
+            f"label so far is stored in {store.path}; start a new run with a lower "
+            "--loop.ensemble.lr."
+        )
 
 
 def _traced(fit: Callable[..., Any], name: str) -> Callable[..., Any]:

@@ -350,16 +350,19 @@ def test_validate_labels_accepts():
 
 
 class BadSecondAnswer(SimulatedUser):
-    """Answers iteration 0 correctly; then a valid label for slot 0 and `bad` for slot 1."""
+    """Answers iteration 0 and slot 0 of iteration 1 correctly, then `bad` for slot 1.
+
+    The loop asks for one query at a time, so that is the fourth question.
+    """
 
     def __init__(self, domain, bad) -> None:
         super().__init__(domain)
-        self.calls, self.bad = 0, bad
+        self.questions, self.bad = 0, bad
 
     def label(self, queries):
-        self.calls += 1
         labels = super().label(queries)
-        return labels if self.calls == 1 else [labels[0], self.bad]
+        self.questions += len(queries)
+        return [self.bad] if self.questions == 4 else labels
 
 
 def test_invalid_user_label_stores_nothing_for_that_query(domain, tmp_path):
@@ -421,3 +424,11 @@ def test_records_are_json(reference):
     records = [json.loads(x) for x in lines]
     assert strip_time(records) == strip_time(reference["result"].records)
     assert all(np.isfinite(r["eval/unsafe_recall"]) for r in records)
+
+
+def test_a_diverging_fit_is_a_clear_error_and_keeps_the_labels(domain, tmp_path):
+    store = LabelStore(tmp_path / "labels.sqlite", "nan")
+    loop = LoopConfig(budget=8, eval_every=4, ensemble=EnsembleConfig(lr=1e38))
+    with pytest.raises(FloatingPointError, match=r"loss became nan.*lower --loop\.ensemble\.lr"):
+        run_loop(domain, MethodConfig(), loop, store=store, progress=False)
+    assert store.count(min_iteration=-1) > 0
