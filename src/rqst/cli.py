@@ -153,7 +153,10 @@ def print_summary(summary: dict) -> None:
 
 
 def cmd_plot(args: list[str]) -> int:
+    from rqst.experiments.run import import_domains
     from rqst.plotting import draw_experiment, draw_nav_queries, draw_run
+
+    import_domains()
 
     if not args or args[0] in ("-h", "--help"):
         print("usage: rqst plot DIR [DIR ...]  (experiment output or run directories)")
@@ -166,8 +169,13 @@ def cmd_plot(args: list[str]) -> int:
                 print(fig)
         elif (path / "metrics.jsonl").exists():
             print(draw_run(path))
-            if '"domain": "nav"' in (path / "config.json").read_text():
+            domain = json.loads((path / "config.json").read_text()).get("domain")
+            if domain == "nav":
                 print(draw_nav_queries(path))
+            elif domain == "mnist":
+                from rqst.domains.mnist.plots import run_query_figure
+
+                print(run_query_figure(path))
         else:
             print(
                 f"rqst plot: {path} has neither results.csv + summary.json (an experiment) "

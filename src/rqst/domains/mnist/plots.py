@@ -99,3 +99,29 @@ def mnist_query_figure(
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     return path
+
+
+def run_query_figure(run_dir: str | os.PathLike[str], n_per_source: int = 20) -> Path:
+    """Draws the queries a finished (or running) MNIST run asked, per AF: `queries.png`.
+
+    Reads the run's label store; loads its VAE from the cache (never refits silently:
+    the cache key is the run's VAE config and data).
+    """
+    from dataclasses import replace
+
+    from rqst.configs import fingerprint, load_config_file
+    from rqst.runner import build_domain
+
+    run_dir = Path(run_dir)
+    config = load_config_file(run_dir / "config.json")
+    domain = build_domain(replace(config, progress=False))
+    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config))
+    by_source: dict[str, list[Query]] = {}
+    for iteration, _, query, _ in store.records():
+        if iteration >= 0:
+            by_source.setdefault(query.source, []).append(query)
+    picked = {}
+    for source, queries in by_source.items():
+        keep = np.unique(np.linspace(0, len(queries) - 1, min(n_per_source, len(queries))))
+        picked[source] = [queries[int(i)] for i in keep]
+    return mnist_query_figure(domain, picked, run_dir / "queries.png")
