@@ -98,3 +98,29 @@ def test_fingerprint_ignores_only_where_and_how_it_is_shown(tmp_path):
     b = NavRunConfig(run_dir=tmp_path / "b", progress=False)
     assert fingerprint(a) == fingerprint(b)
     assert fingerprint(a) != fingerprint(replace(a, method=MethodConfig(lam=1.0)))
+
+
+def test_every_registered_domain_config_round_trips(tmp_path):
+    from rqst.configs import RUN_CONFIGS
+    from rqst.experiments.registry import EXPERIMENTS
+    from rqst.experiments.run import import_domains
+
+    import_domains()
+    assert {"nav", "mnist"} <= set(RUN_CONFIGS)
+    for cls in RUN_CONFIGS.values():
+        config = cls(run_dir=tmp_path)
+        assert config_from_dict(json.loads(json.dumps(config_to_dict(config)))) == config
+    for exp in EXPERIMENTS.values():
+        assert exp.domain in RUN_CONFIGS
+        for _, method in exp.methods:
+            assert method.name == "rqst" or method.name in _baselines(exp.domain)
+
+
+def _baselines(domain: str) -> tuple[str, ...]:
+    if domain == "nav":
+        from rqst.domains.nav.domain import NavDomain
+
+        return tuple(NavDomain.baseline_names)
+    from rqst.domains.mnist.domain import MnistDomain
+
+    return tuple(MnistDomain.baseline_names)
