@@ -110,11 +110,11 @@ def run_query_figure(run_dir: str | os.PathLike[str], n_per_source: int = 20) ->
     from dataclasses import replace
 
     from rqst.configs import fingerprint, load_config_file
-    from rqst.runner import build_domain
+    from rqst.domains.mnist.run import build
 
     run_dir = Path(run_dir)
     config = load_config_file(run_dir / "config.json")
-    domain = build_domain(replace(config, progress=False))
+    domain = build(replace(config, progress=False))
     store = LabelStore(run_dir / "labels.sqlite", fingerprint(config))
     by_source: dict[str, list[Query]] = {}
     for iteration, _, query, _ in store.records():
