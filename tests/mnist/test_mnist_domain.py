@@ -31,7 +31,7 @@ TINY_VAE = VaeConfig(
 )
 # A narrower ensemble than the SPEC's 2 × 256 with a shorter first fit: the tests compare
 # query sources, not network sizes, and must stay quick.
-TEST_ENSEMBLE = dataclasses.replace(MNIST_ENSEMBLE, hidden=(64, 64), n_steps=300)
+TEST_ENSEMBLE = dataclasses.replace(MNIST_ENSEMBLE, hidden=(64, 64), n_steps=300, refit_steps=50)
 
 
 @pytest.fixture(scope="module")
@@ -158,12 +158,12 @@ def test_evaluate_and_reference_lines(domain):
 
 
 def test_rqst_beats_train_env_baseline_on_test_digits(domain, tmp_path):
-    loop = loop_config(budget=80, eval_every=20)
+    loop = loop_config(budget=120, eval_every=40)
     finals = {}
     for method in (default_method(), MethodConfig(name="random-rollout")):
         store = LabelStore(tmp_path / f"{method.name}.sqlite", method.label)
         result = run_loop(domain, method, loop, store=store, progress=False)
-        assert [r["n_queries"] for r in result.records] == [0, 20, 40, 60, 80]
+        assert [r["n_queries"] for r in result.records] == [0, 40, 80, 120]
         finals[method.name] = result.records[-1]
     rqst, baseline = finals["rqst"], finals["random-rollout"]
     # The train env never shows a test digit, so its classifier cannot name one.
