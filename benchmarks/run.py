@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -79,7 +80,7 @@ def nav_micro(repeats: int) -> list[tuple[str, float, str]]:
     good, _ = make_fitter(3, loop.ensemble, 3000)(ens, truth, key=jax.random.key(4))
     mpc = domain.evaluation.mpc
     z0 = jnp.asarray(domain.config.test_start)
-    replan = jax.jit(lambda e, k: plan(domain.model, e, rewards, z0, None, mpc, key=k)[1])
+    replan = eqx.filter_jit(lambda e, k: plan(domain.model, e, rewards, z0, None, mpc, key=k)[1])
     rows.append(
         (
             f"nav: one MPC plan from scratch (H={mpc.horizon})",
@@ -88,7 +89,9 @@ def nav_micro(repeats: int) -> list[tuple[str, float, str]]:
         )
     )
     warm = jnp.zeros((mpc.n_free, 2))
-    replan_warm = jax.jit(lambda e, k: plan(domain.model, e, rewards, z0, warm, mpc, key=k)[1])
+    replan_warm = eqx.filter_jit(
+        lambda e, k: plan(domain.model, e, rewards, z0, warm, mpc, key=k)[1]
+    )
     rows.append(
         (
             f"nav: one warm-started MPC replan (H={mpc.horizon})",
