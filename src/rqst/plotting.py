@@ -121,7 +121,8 @@ def draw_experiment(out: Path) -> list[Path]:
         for j, metric in enumerate(metrics):
             plot_lambda(rows, metric, lams, ax=axes[0, len(metrics) + j])
     axes[0, 0].legend(fontsize=8, loc="best")
-    fig.suptitle(f"{exp.name}: {exp.title} (mean ± s.e., {summary.get('seeds')} seeds)")
+    seeds = summary.get("seeds")
+    fig.suptitle(f"{exp.name}: {exp.title} (mean ± s.e., {seeds} seed{'' if seeds == 1 else 's'})")
     fig.tight_layout()
     path = out / f"{exp.name}.png"
     fig.savefig(path, dpi=110)
