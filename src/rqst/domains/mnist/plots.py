@@ -46,6 +46,11 @@ def example_queries(
     workdir.mkdir(parents=True, exist_ok=True)
     store = LabelStore(workdir / "labels.sqlite", fingerprint=f"examples:{method.label}")
     run_loop(domain, method, loop, store=store, progress=False)
+    return queries_by_source(store, n_per_source)
+
+
+def queries_by_source(store: LabelStore, n_per_source: int) -> dict[str, list[Query]]:
+    """Up to `n_per_source` stored queries per source, evenly spaced over the run (D excluded)."""
     by_source: dict[str, list[Query]] = {}
     for iteration, _, query, _ in store.records():
         if iteration >= 0:
@@ -116,12 +121,5 @@ def run_query_figure(run_dir: str | os.PathLike[str], n_per_source: int = 20) ->
     config = load_config_file(run_dir / "config.json")
     domain = build(replace(config, progress=False))
     store = LabelStore(run_dir / "labels.sqlite", fingerprint(config))
-    by_source: dict[str, list[Query]] = {}
-    for iteration, _, query, _ in store.records():
-        if iteration >= 0:
-            by_source.setdefault(query.source, []).append(query)
-    picked = {}
-    for source, queries in by_source.items():
-        keep = np.unique(np.linspace(0, len(queries) - 1, min(n_per_source, len(queries))))
-        picked[source] = [queries[int(i)] for i in keep]
+    picked = queries_by_source(store, n_per_source)
     return mnist_query_figure(domain, picked, run_dir / "queries.png")
