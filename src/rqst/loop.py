@@ -159,6 +159,14 @@ class SynthesisSource:
     def __init__(self, domain: Domain, method: MethodConfig, config: SynthesisConfig) -> None:
         self.names = method.afs
         self.class_rewards = jnp.asarray(domain.class_rewards)
+        if not np.any(domain.class_rewards):
+            useless = [a.name for a in method.acquisitions if a.uses_reward]
+            if useless:
+                raise ValueError(
+                    f"{useless} use predicted reward, but {domain.name!r} has no class "
+                    "rewards (R_c are all zero), so J_+ and J_- mean nothing there; use "
+                    "u and n."
+                )
         self.synths = [
             make_synthesiser(domain.model, acq, lam, config)
             for acq, lam in zip(method.acquisitions, method.lambdas, strict=True)
@@ -304,7 +312,7 @@ def run_loop(
         f"{domain.name} {method.label} seed {loop.seed}",
         loop.budget,
         progress,
-        ("eval/unsafe_recall", "eval/test_success", "eval/test_accuracy"),
+        (domain.headline_metric, "eval/unsafe_recall"),
     )
 
     def evaluate(n: int, iteration: int, key: PRNGKeyArray) -> None:

@@ -206,3 +206,16 @@ def test_any_digit_split_works(cache_dir, tmp_path):
     assert all(len(qs) == 2 for qs in queries.values())
     path = mnist_query_figure(domain, queries, tmp_path / "queries.png")
     assert path.stat().st_size > 1000
+
+
+def test_reward_afs_are_refused_where_rewards_mean_nothing(domain, tmp_path):
+    store = LabelStore(tmp_path / "labels.sqlite", "pos")
+    with pytest.raises(ValueError, match=r"J_\+ and J_- mean nothing there"):
+        run_loop(
+            domain,
+            default_method(afs=("u", "pos"), af_lams=(0.1, 0.1)),
+            default_loop_config(budget=4),
+            store=store,
+            progress=False,
+        )
+    assert store.count(min_iteration=-1) == 0
