@@ -78,3 +78,12 @@ def test_experiment_writes_results_summary_and_figure(tmp_path, capsys):
 def test_unknown_experiment_lists_the_names():
     with pytest.raises(ValueError, match=r"Unknown experiment 'nav-q9'; choose one of \["):
         run_experiment("nav-q9")
+
+
+def test_bad_mnist_data_is_an_error_that_leaves_no_run_directory(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    run_dir = tmp_path / "r"
+    assert main(["run", "mnist", "--data", str(empty), "--run-dir", str(run_dir)]) == 1
+    assert "missing MNIST file train-images-idx3-ubyte" in capsys.readouterr().err
+    assert not run_dir.exists()

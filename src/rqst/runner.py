@@ -81,11 +81,13 @@ def execute(
                 f"{run_dir} already holds this run. Pass --resume to continue it, or choose "
                 "another --run-dir."
             )
-    else:
+    # The domain (data, cached models) is built before anything is written, so bad data
+    # leaves no half-made run directory behind.
+    domain = domain or build_domain(config)
+    if not config_path.exists():
         run_dir.mkdir(parents=True, exist_ok=True)
         config_path.write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
     store = LabelStore(run_dir / "labels.sqlite", fp)
-    domain = domain or build_domain(config)
     user = user or build_user(config, domain)
     result = run_loop(
         domain,
