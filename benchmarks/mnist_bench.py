@@ -58,7 +58,7 @@ def _initial_set(domain: MnistDomain, loop: LoopConfig):
     labels = np.concatenate([lab for _, lab in pairs])
     n = len(labels)
     return LabelledSet(feats, feats, labels, np.zeros(n, np.int32)).padded(
-        domain.capacity(loop.budget, loop.synthesis.length)
+        domain.capacity(loop.budget)
     )
 
 

@@ -47,7 +47,7 @@ def nav_micro(repeats: int) -> list[tuple[str, float, str]]:
     domain, loop = NavDomain(), LoopConfig()
     query, labels = domain.initial_data(key=jax.random.key(0))[0]
     data = LabelledSet(query.features, query.embeds, labels, np.zeros(len(labels), np.int32))
-    padded = data.padded(domain.capacity(loop.budget, 1))
+    padded = data.padded(domain.capacity(loop.budget))
     ens = init_ensemble(2, 3, loop.ensemble, key=jax.random.key(0))
     ens, _ = make_fitter(3, loop.ensemble, loop.ensemble.n_steps)(
         ens, padded, key=jax.random.key(1)

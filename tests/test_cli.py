@@ -87,3 +87,18 @@ def test_bad_mnist_data_is_an_error_that_leaves_no_run_directory(tmp_path, capsy
     assert main(["run", "mnist", "--data", str(empty), "--run-dir", str(run_dir)]) == 1
     assert "missing MNIST file train-images-idx3-ubyte" in capsys.readouterr().err
     assert not run_dir.exists()
+
+
+def test_experiment_never_reuses_a_finished_run_of_another_config(tmp_path):
+    from dataclasses import replace
+
+    from rqst.runner import RunDirError
+
+    out = tmp_path / "q5"
+    base = tiny_nav_config(tmp_path / "unused")
+    run_experiment("nav-q5", seeds=1, out=out, workers=1, base=base)
+    again = run_experiment("nav-q5", seeds=1, out=out, workers=1, base=base)
+    assert again["methods"]["λ=0"]["n_queries"] == 8  # finished runs reused as they are
+    changed = replace(base, nav=replace(base.nav, max_steps=140))
+    with pytest.raises(RunDirError, match="different config"):
+        run_experiment("nav-q5", seeds=1, out=out, workers=1, base=changed)

@@ -290,7 +290,7 @@ def run_loop(
     records = list(done_evals.values())
     root = jax.random.key(loop.seed)
     k_data, k_init, k_fit0, k_loop = jax.random.split(root, 4)
-    capacity = domain.capacity(loop.budget, loop.synthesis.length)
+    capacity = domain.capacity(loop.budget)
     n_classes = domain.n_classes
 
     # Built first: a method the domain cannot serve fails before anything is stored.

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests.reference import member_probs_np
 
 from rqst.acquisition import (
     AF_NAMES,
@@ -19,21 +20,6 @@ from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble
 from rqst.types import ABSTAIN, LabelledSet
 
 CLASS_REWARDS = np.array([-10.0, 0.0, 1.0], np.float32)
-
-
-def member_probs_np(ens: RewardEnsemble, x: np.ndarray) -> np.ndarray:
-    """[m, C] member probabilities recomputed in numpy from the MLP weights (ReLU hidden)."""
-    h = np.asarray(x, np.float64)[None, :]  # [1, d] broadcast over members
-    layers = ens.members.layers
-    for i, layer in enumerate(layers):
-        w = np.asarray(layer.weight, np.float64)  # [m, out, in]
-        b = np.asarray(layer.bias, np.float64)  # [m, out]
-        h = np.einsum("moi,mi->mo", w, np.broadcast_to(h, (w.shape[0], w.shape[2]))) + b
-        if i < len(layers) - 1:
-            h = np.maximum(h, 0.0)
-    z = h - h.max(axis=-1, keepdims=True)
-    p = np.exp(z)
-    return p / p.sum(axis=-1, keepdims=True)
 
 
 def kl_np(p: np.ndarray) -> float:

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests.reference import member_probs_np
 
 from rqst.reward.ensemble import (
     EnsembleConfig,
@@ -18,20 +19,6 @@ from rqst.reward.ensemble import (
 from rqst.types import ABSTAIN, LabelledSet, PaddedSet
 
 REWARDS = np.array([-10.0, 0.0, 1.0], np.float32)
-
-
-def member_probs_np(ens: RewardEnsemble, x: np.ndarray) -> np.ndarray:
-    """[m, C] member probabilities recomputed in numpy from the MLP weights (ReLU hidden)."""
-    layers = ens.members.layers
-    m = layers[0].weight.shape[0]
-    h = np.broadcast_to(np.asarray(x, np.float64), (m, x.shape[-1]))
-    for i, layer in enumerate(layers):
-        h = np.einsum("moi,mi->mo", np.asarray(layer.weight, np.float64), h)
-        h = h + np.asarray(layer.bias, np.float64)
-        if i < len(layers) - 1:
-            h = np.maximum(h, 0.0)
-    p = np.exp(h - h.max(axis=-1, keepdims=True))
-    return p / p.sum(axis=-1, keepdims=True)
 
 
 def padded(labels, capacity, features=None):

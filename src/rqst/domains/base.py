@@ -70,12 +70,11 @@ class Domain(abc.ABC):
     def reference_lines(self, *, key: PRNGKeyArray) -> dict[str, dict[str, float]]:
         """Metrics of the upper bound (offline reward model) and lower bound (random policy)."""
 
-    def capacity(self, budget: int, query_length: int) -> int:
+    def capacity(self, budget: int) -> int:
         """Static size of the padded labelled set: the initial data plus the whole budget.
 
         The budget is a multiple of the query length (LoopConfig checks), so it fits exactly.
         """
-        del query_length
         return self.max_initial_transitions + budget
 
     @property

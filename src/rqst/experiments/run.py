@@ -78,15 +78,20 @@ def run_configs(
 
 
 def _run_one(config_dict: dict[str, Any]) -> list[dict[str, Any]]:
+    from rqst.configs import fingerprint, load_config_file
     from rqst.runner import execute, is_complete
 
     import_domains()
     config = config_from_dict(config_dict)
     run_dir = Path(config.run_dir)
-    if is_complete(run_dir) and (run_dir / "config.json").exists():
-        return read_metrics(run_dir)
-    result = execute(config, resume=(run_dir / "config.json").exists())
-    return result.records
+    existing = run_dir / "config.json"
+    # A finished run is reused only if it is this config's; otherwise execute() refuses the
+    # directory with a clear error instead of silently returning another config's results.
+    if existing.exists() and fingerprint(load_config_file(existing)) == fingerprint(config):
+        if is_complete(run_dir):
+            return read_metrics(run_dir)
+        return execute(config, resume=True).records
+    return execute(config).records
 
 
 def import_domains() -> None:
