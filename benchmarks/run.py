@@ -111,7 +111,7 @@ def nav_micro(repeats: int) -> list[tuple[str, float, str]]:
 
 
 def nav_run() -> tuple[str, float, str]:
-    from rqst.configs import NavRunConfig
+    from rqst.domains.nav.run import NavRunConfig
     from rqst.runner import execute
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -11,9 +11,9 @@ import jax
 import pytest
 
 from rqst.agent import MpcConfig
-from rqst.configs import NavRunConfig
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavEvalConfig
+from rqst.domains.nav.run import NavRunConfig
 from rqst.loop import LoopConfig
 from rqst.optimize import OptimConfig
 

@@ -92,7 +92,7 @@ def test_bad_mnist_data_is_an_error_that_leaves_no_run_directory(tmp_path, capsy
 def test_experiment_never_reuses_a_finished_run_of_another_config(tmp_path):
     from dataclasses import replace
 
-    from rqst.runner import RunDirError
+    from rqst.experiments.run import ExperimentError
 
     out = tmp_path / "q5"
     base = tiny_nav_config(tmp_path / "unused")
@@ -100,5 +100,10 @@ def test_experiment_never_reuses_a_finished_run_of_another_config(tmp_path):
     again = run_experiment("nav-q5", seeds=1, out=out, workers=1, base=base)
     assert again["methods"]["λ=0"]["n_queries"] == 8  # finished runs reused as they are
     changed = replace(base, nav=replace(base.nav, max_steps=140))
-    with pytest.raises(RunDirError, match="different config"):
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    with pytest.raises(ExperimentError, match=r"nav\.max_steps: 150 → 140.*a new --out.*--runs"):
         run_experiment("nav-q5", seeds=1, out=out, workers=1, base=changed)
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    # A different budget says the same, before any run starts.
+    with pytest.raises(ExperimentError, match=r"loop\.budget: 8 → 4"):
+        run_experiment("nav-q5", seeds=1, out=out, workers=1, base=base, budget=4)

@@ -11,12 +11,12 @@ import pytest
 
 from rqst.configs import (
     ConfigError,
-    NavRunConfig,
     config_from_dict,
     config_to_dict,
     fingerprint,
     load_config_file,
 )
+from rqst.domains.nav.run import NavRunConfig
 from rqst.loop import MethodConfig
 from rqst.runner import RunDirError, execute, is_complete, resume
 from rqst.store import LabelStore
@@ -101,19 +101,20 @@ def test_fingerprint_ignores_only_where_and_how_it_is_shown(tmp_path):
 
 
 def test_every_registered_domain_config_round_trips(tmp_path):
-    from rqst.configs import RUN_CONFIGS
-    from rqst.experiments.registry import EXPERIMENTS
-    from rqst.experiments.run import import_domains
+    from rqst.registry import domain_names, get_domain
 
-    import_domains()
-    assert {"nav", "mnist"} <= set(RUN_CONFIGS)
-    for cls in RUN_CONFIGS.values():
-        config = cls(run_dir=tmp_path)
+    assert {"nav", "mnist"} <= set(domain_names())
+    for name in domain_names():
+        spec = get_domain(name)
+        config = spec.run_config(run_dir=tmp_path)
         assert config_from_dict(json.loads(json.dumps(config_to_dict(config)))) == config
-    for exp in EXPERIMENTS.values():
-        assert exp.domain in RUN_CONFIGS
-        for _, method in exp.methods:
-            assert method.name == "rqst" or method.name in _baselines(exp.domain)
+        baselines = _baselines(name)
+        for exp in spec.experiments:
+            assert exp.domain == name
+            for _, method in exp.methods:
+                assert method.name == "rqst" or method.name in baselines
+                # Every method of an experiment is one its domain offers.
+                replace(config, method=method)
 
 
 def _baselines(domain: str) -> tuple[str, ...]:

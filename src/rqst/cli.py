@@ -1,23 +1,28 @@
 """`rqst`: the command line. Thin: parse a config, call one library function.
 
 rqst run nav [--method.name rqst --method.afs u pos neg n --method.lam 0 ...]
-rqst run --resume RUN_DIR
-rqst experiment nav-q1 --seeds 3 --out DIR
+rqst run --resume RUN_DIR [--user terminal] [--no-progress]
+rqst experiment nav-q1 --seeds 3 --out DIR [any `rqst run nav` option but --method.*]
 rqst plot DIR [DIR ...]
 rqst demo [--out DIR]
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import json
+import shlex
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 import tyro
 
+from rqst import __version__
+from rqst.configs import UserName
 from rqst.domains.mnist.config import MnistConfig
 
 USAGE = """usage: rqst COMMAND ...
@@ -25,32 +30,36 @@ USAGE = """usage: rqst COMMAND ...
 commands:
   run DOMAIN [options]     one run of the loop (ReQueST or a baseline); DOMAIN: {domains}
   run --resume RUN_DIR     continue a killed run from its label store
-  experiment NAME          a paper question: {experiments}
-  plot DIR [DIR ...]       redraw figures from an experiment's results or a run's metrics
+  experiment NAME [opts]   a paper question: {experiments}
+  plot DIR [DIR ...]       redraw figures from an experiment's results or runs' metrics
   demo                     ReQueST vs the train-env baselines on 2D navigation, in minutes
   vae fit|show [options]   fit (once, cached) or inspect MNIST's VAE: a PNG of
                            reconstructions and prior samples
 
-`rqst COMMAND --help` lists every option.
+`rqst COMMAND --help` lists every option; `rqst --version` prints the version.
 """
+
+RUN_USAGE = """usage: rqst run DOMAIN [options]     (`rqst run DOMAIN --help` lists them)
+       rqst run --resume RUN_DIR [--user simulated|terminal] [--no-progress] [--no-hints]
+
+domains:
+{domains}
+"""
+
+EXPERIMENT_FIELDS = ("seeds", "out", "workers", "runs")
 
 
 @dataclass(frozen=True)
-class ExperimentArgs:
-    """Run one of the paper's questions (every method × seed) and write its figure."""
+class ExperimentOptions:
+    """How an experiment runs; every `rqst run DOMAIN` option below sets the base of all
+    its runs (the experiment sets the method and seed of each)."""
 
-    name: Annotated[str, tyro.conf.Positional]
-    """Experiment name, e.g. nav-q1."""
     seeds: int = 3
-    """Seeds per method."""
+    """Seeds per method (0..seeds-1)."""
     out: Path | None = None
     """Output directory (default runs/experiments/NAME)."""
     workers: int = 0
     """Parallel processes (0: one per core, at most 4)."""
-    budget: int | None = None
-    """Override the budget of labelled queries."""
-    eval_every: int | None = None
-    """Override the evaluation interval."""
     runs: Path | None = None
     """Run directories (default OUT/runs); share one between experiments with the same
     methods (nav-q1, q2, q3) and finished runs are reused, not repeated."""
@@ -73,63 +82,173 @@ class DemoArgs:
 
 
 def _domains() -> list[str]:
-    from rqst.configs import RUN_CONFIGS
-    from rqst.experiments.run import import_domains
+    from rqst.registry import domain_names
 
-    import_domains()
-    return sorted(RUN_CONFIGS)
+    return domain_names()
 
 
 def _experiments() -> list[str]:
-    from rqst.experiments.registry import EXPERIMENTS
-    from rqst.experiments.run import import_domains
+    from rqst.experiments.registry import experiment_names
 
-    import_domains()
-    return sorted(EXPERIMENTS)
+    return experiment_names()
 
 
 def _usage() -> str:
     return USAGE.format(domains=", ".join(_domains()), experiments=", ".join(_experiments()))
 
 
+def _domain_lines() -> str:
+    from rqst.registry import DomainRegistryError, get_domain
+
+    lines = []
+    for name in _domains():
+        try:
+            summary = get_domain(name).summary
+        except DomainRegistryError as err:
+            summary = f"(fails to load: {err})"
+        lines.append(f"  {name:<10} {summary}")
+    return "\n".join(lines)
+
+
+def _resume_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rqst run --resume",
+        description="Continue a run from its config.json and label store: stored labels are "
+        "replayed, never asked again. Only options that do not change results may differ.",
+    )
+    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    parser.add_argument(
+        "--user",
+        choices=get_args(UserName),
+        default=None,
+        help="who labels the remaining queries (default: as the run was started)",
+    )
+    parser.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="show the live progress line (default: as the run was started)",
+    )
+    parser.add_argument(
+        "--hints",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="terminal labelling: show the task's hints, e.g. nav's goal and trap "
+        "(default: as the run was started)",
+    )
+    return parser
+
+
+class _Interrupted(Exception):
+    """Ctrl-C during a command; carries the hint to print."""
+
+    def __init__(self, hint: str) -> None:
+        super().__init__(hint)
+        self.hint = hint
+
+
+def _resume_hint(run_dir: Path) -> str:
+    return (
+        f"interrupted: every label given so far is stored in {run_dir}; continue with "
+        f"`rqst run --resume {shlex.quote(str(run_dir))}`."
+    )
+
+
 def cmd_run(args: list[str]) -> int:
-    from rqst.configs import RUN_CONFIGS
+    from rqst.configs import run_config_class
     from rqst.runner import execute, resume
 
-    if args and args[0] == "--resume":
-        if len(args) != 2:
-            print("usage: rqst run --resume RUN_DIR", file=sys.stderr)
-            return 2
-        result = resume(Path(args[1]))
+    if not args or args[0] in ("-h", "--help"):
+        print(RUN_USAGE.format(domains=_domain_lines()))
+        return 0 if args else 2
+    if args[0] == "--resume":
+        ns = _resume_parser().parse_args(args[1:])
+        options = {k: v for k, v in (("user", ns.user), ("hints", ns.hints)) if v is not None}
+        try:
+            result = resume(ns.run_dir, progress=ns.progress, options=options)
+        except KeyboardInterrupt:
+            raise _Interrupted(_resume_hint(ns.run_dir)) from None
     else:
         domains = _domains()
-        if not args or args[0] not in RUN_CONFIGS:
-            got = repr(args[0]) if args else "nothing"
+        if args[0] not in domains:
             print(
-                f"rqst run: expected a domain ({', '.join(domains)}) or --resume, got {got}.",
+                f"rqst run: expected a domain ({', '.join(domains)}) or --resume RUN_DIR, "
+                f"got {args[0]!r}. `rqst run --help` shows both.",
                 file=sys.stderr,
             )
             return 2
-        cls = RUN_CONFIGS[args[0]]
+        cls = run_config_class(args[0])
         config: Any = tyro.cli(cls, args=args[1:], prog=f"rqst run {args[0]}")
-        result = execute(config)
+        try:
+            result = execute(config)
+        except KeyboardInterrupt:
+            raise _Interrupted(_resume_hint(Path(config.run_dir))) from None
     print(json.dumps(result.records[-1], indent=2))
     return 0
 
 
+def experiment_cli_class(run_config: type) -> type:
+    """The options of `rqst experiment NAME` for a domain: ExperimentOptions, then every
+    field of the domain's run config except those each run sets (method, run_dir, user)."""
+    suppressed = {
+        "run_dir": (Path, Path("runs/experiment")),
+        "method": (run_config.method_class, None),  # type: ignore[attr-defined]
+        "user": (str, "simulated"),
+    }
+    fields_ = []
+    for name, (tp, default) in suppressed.items():
+        dflt = field(default_factory=tp) if default is None else field(default=default)
+        fields_.append((name, Annotated[tp, tyro.conf.Suppress], dflt))
+    base = make_dataclass(f"{run_config.__name__}Base", fields_, bases=(run_config,), frozen=True)
+    return make_dataclass(
+        "ExperimentCli",
+        [
+            (
+                "base",
+                Annotated[base, tyro.conf.arg(name="")],
+                field(default_factory=base),
+            )
+        ],
+        bases=(ExperimentOptions,),
+        frozen=True,
+    )
+
+
 def cmd_experiment(args: list[str]) -> int:
+    from rqst.configs import run_config_class
+    from rqst.experiments.registry import get_experiment
     from rqst.experiments.run import run_experiment
 
-    opts = tyro.cli(ExperimentArgs, args=args, prog="rqst experiment")
-    summary = run_experiment(
-        opts.name,
-        seeds=opts.seeds,
-        out=opts.out,
-        workers=opts.workers or None,
-        budget=opts.budget,
-        eval_every=opts.eval_every,
-        runs=opts.runs,
+    if not args or args[0].startswith("-"):
+        print(
+            "usage: rqst experiment NAME [options]   (`rqst experiment NAME --help` lists "
+            f"them)\n\nexperiments: {', '.join(_experiments())}"
+        )
+        return 0 if args and args[0] in ("-h", "--help") else 2
+    name = args[0]
+    exp = get_experiment(name)
+    cls = run_config_class(exp.domain)
+    opts: Any = tyro.cli(
+        experiment_cli_class(cls),
+        args=args[1:],
+        prog=f"rqst experiment {name}",
+        description=f"{exp.name}: {exp.title}. " + (ExperimentOptions.__doc__ or ""),
     )
+    base = cls(**{f.name: getattr(opts.base, f.name) for f in dataclasses.fields(cls)})
+    try:
+        summary = run_experiment(
+            name,
+            seeds=opts.seeds,
+            out=opts.out,
+            workers=opts.workers or None,
+            base=base,
+            runs=opts.runs,
+        )
+    except KeyboardInterrupt:
+        raise _Interrupted(
+            "interrupted: every finished run and every stored label is kept; run the same "
+            "`rqst experiment` command again to reuse finished runs and resume the others."
+        ) from None
     print_summary(summary)
     return 0
 
@@ -152,30 +271,45 @@ def print_summary(summary: dict) -> None:
         print(f"wall time: {summary['wall_time_s']:.0f} s")
 
 
+def _plot_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rqst plot",
+        description="Redraw figures from results files (never re-runs anything): an "
+        "experiment's figure from its results.csv and summary.json, a run's metrics.png and "
+        "its domain's query figure; several runs are also overlaid in one figure.",
+    )
+    parser.add_argument("dirs", nargs="+", type=Path, metavar="DIR")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="the overlay PNG when several runs are given (default: runs-overlay.png "
+        "in their common parent directory)",
+    )
+    return parser
+
+
 def cmd_plot(args: list[str]) -> int:
-    from rqst.experiments.run import import_domains
-    from rqst.plotting import draw_experiment, draw_nav_queries, draw_run
+    from rqst.configs import load_config_file
+    from rqst.plotting import draw_experiment, draw_run, draw_runs
+    from rqst.registry import get_domain
 
-    import_domains()
-
-    if not args or args[0] in ("-h", "--help"):
-        print("usage: rqst plot DIR [DIR ...]  (experiment output or run directories)")
-        return 0 if args else 2
+    if not args:
+        _plot_parser().print_usage(sys.stderr)
+        return 2
+    ns = _plot_parser().parse_args(args)
     status = 0
-    for arg in args:
-        path = Path(arg)
+    run_dirs = []
+    for path in ns.dirs:
         if (path / "results.csv").exists() and (path / "summary.json").exists():
             for fig in draw_experiment(path):
                 print(fig)
         elif (path / "metrics.jsonl").exists():
+            run_dirs.append(path)
             print(draw_run(path))
-            domain = json.loads((path / "config.json").read_text()).get("domain")
-            if domain == "nav":
-                print(draw_nav_queries(path))
-            elif domain == "mnist":
-                from rqst.domains.mnist.plots import run_query_figure
-
-                print(run_query_figure(path))
+            spec = get_domain(load_config_file(path / "config.json").domain_name)
+            for fig in spec.run_figures(path) if spec.run_figures else []:
+                print(fig)
         else:
             print(
                 f"rqst plot: {path} has neither results.csv + summary.json (an experiment) "
@@ -183,21 +317,30 @@ def cmd_plot(args: list[str]) -> int:
                 file=sys.stderr,
             )
             status = 2
+    if len(run_dirs) > 1:
+        print(draw_runs(run_dirs, ns.out))
     return status
 
 
 def cmd_demo(args: list[str]) -> int:
-    from rqst.experiments.run import read_results, run_experiment
+    from rqst.experiments.run import run_experiment
+    from rqst.results import read_results
 
     opts = tyro.cli(DemoArgs, args=args, prog="rqst demo")
-    summary = run_experiment(
-        "nav-demo",
-        seeds=opts.seeds,
-        out=opts.out,
-        workers=opts.workers or None,
-        budget=opts.budget,
-        eval_every=opts.eval_every,
-    )
+    try:
+        summary = run_experiment(
+            "nav-demo",
+            seeds=opts.seeds,
+            out=opts.out,
+            workers=opts.workers or None,
+            budget=opts.budget,
+            eval_every=opts.eval_every,
+        )
+    except KeyboardInterrupt:
+        raise _Interrupted(
+            "interrupted: finished runs are kept; run `rqst demo` with the same options "
+            "again to reuse them and resume the rest."
+        ) from None
     rows = read_results(opts.out / "results.csv")
     print_demo_table(rows, summary)
     return 0
@@ -276,6 +419,9 @@ COMMANDS = {
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `rqst` command."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("-V", "--version"):
+        print(f"rqst {__version__}")
+        return 0
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0 if argv else 2
@@ -288,12 +434,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return command(argv[1:])
+    except _Interrupted as stop:
+        print("\n" + stop.hint, file=sys.stderr)
+        return 130
     except KeyboardInterrupt:
-        print(
-            "\ninterrupted: every label given so far is stored; resume with "
-            "`rqst run --resume RUN_DIR`.",
-            file=sys.stderr,
-        )
+        print("\ninterrupted: nothing is lost that was stored.", file=sys.stderr)
         return 130
     except (ValueError, RuntimeError, ArithmeticError) as err:
         print(f"rqst: error: {err}", file=sys.stderr)

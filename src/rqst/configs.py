@@ -13,49 +13,67 @@ import json
 import math
 import types
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from rqst.domains.nav.config import NavConfig
-from rqst.domains.nav.domain import NavEvalConfig
 from rqst.loop import LoopConfig, MethodConfig
 
 UserName = Literal["simulated", "terminal"]
 
-NOT_FINGERPRINTED = ("run_dir", "progress", "user")
+NOT_FINGERPRINTED = ("run_dir", "progress", "user", "hints")
+"""Run-config fields that change where and how a run is shown, never its results: they
+are left out of the fingerprint and may be changed on `rqst run --resume`."""
 
 
 @dataclass(frozen=True)
-class NavRunConfig:
-    """One run of ReQueST (or a baseline) on 2D navigation."""
+class RunConfig:
+    """The fields every domain's run config shares; a domain subclasses it and adds its own.
 
-    domain_name: ClassVar[str] = "nav"
-    run_dir: Path = Path("runs/nav")
+    Class attributes a subclass sets: `domain_name` (its registry name), `method_class`
+    (a MethodConfig subclass listing the methods it offers) and `default_lams` (λ per AF
+    name when a method gives none, as `Domain.default_lams`).
+    """
+
+    domain_name: ClassVar[str] = ""
+    method_class: ClassVar[type[MethodConfig]] = MethodConfig
+    default_lams: ClassVar[Mapping[str, float]] = {}
+
+    run_dir: Path = Path("runs/run")
     """Where config.json, metrics.jsonl and labels.sqlite are written."""
     method: MethodConfig = field(default_factory=MethodConfig)
     """Where queries come from."""
     loop: LoopConfig = field(default_factory=LoopConfig)
     """Budget, schedule, ensemble and synthesis."""
-    nav: NavConfig = field(default_factory=NavConfig)
-    """The task's geometry, dynamics and rewards."""
-    evaluation: NavEvalConfig = field(default_factory=NavEvalConfig)
-    """How the agent is scored."""
     progress: bool = True
     """Show a live progress line."""
     user: UserName = "simulated"
-    """Who labels: `simulated` (the true labeller) or `terminal` (you, at a prompt). Not
-    part of the fingerprint, so a run can be resumed by the other kind of user."""
+    """Who labels: `simulated` (the domain's true labeller) or `terminal` (you, at a
+    prompt). Not part of the fingerprint, so a run can be resumed by the other kind."""
+    hints: bool = True
+    """Terminal labelling: show what the task knows beside each query (nav: the goal and
+    trap); `--no-hints` shows the state alone. Not part of the fingerprint."""
+
+    def __post_init__(self) -> None:
+        # A method the domain does not offer fails here, before any file is written, and
+        # λ per AF is made explicit so config.json records the λ actually used.
+        method = self.method_class.coerce(self.method).resolve(self.default_lams)
+        object.__setattr__(self, "method", method)
 
 
-RUN_CONFIGS: dict[str, Any] = {"nav": NavRunConfig}
-"""Domain name → its run-config class (other domains register here)."""
+def run_config_class(name: str) -> Any:
+    """The run-config class of a registered domain.
 
+    Raises:
+        ConfigError: the domain is unknown or fails to load.
+    """
+    from rqst.registry import DomainRegistryError, get_domain
 
-def register_run_config(cls: Any) -> Any:
-    """Adds a domain's run-config class to :data:`RUN_CONFIGS`."""
-    RUN_CONFIGS[cls.domain_name] = cls
-    return cls
+    try:
+        return get_domain(name).run_config
+    except DomainRegistryError as err:
+        raise ConfigError(str(err)) from err
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -151,9 +169,9 @@ def config_from_dict(data: dict[str, Any]) -> Any:
     """
     data = dict(data)
     name = data.pop("domain", None)
-    if name not in RUN_CONFIGS:
-        raise ConfigError(f"Unknown domain {name!r}; choose one of {sorted(RUN_CONFIGS)}.")
-    return from_jsonable(RUN_CONFIGS[name], data)
+    if not isinstance(name, str):
+        raise ConfigError(f"config must name its domain (a string), got {name!r}.")
+    return from_jsonable(run_config_class(name), data)
 
 
 def fingerprint(config: Any) -> str:

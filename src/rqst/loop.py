@@ -8,14 +8,15 @@ just fitted is the one evaluated.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol, get_args
+from typing import Any, ClassVar, Literal, Protocol, get_args
 
 import equinox as eqx
 import jax
@@ -26,6 +27,7 @@ from jaxtyping import PRNGKeyArray
 from rqst._tracing import note_trace
 from rqst.acquisition import Acquisition, parse_acquisition
 from rqst.domains.base import Domain
+from rqst.results import read_metrics
 from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble, make_fitter
 from rqst.store import LabelStore, StoreError, validate_labels
 from rqst.synthesis import SynthesisConfig, check_lambda, make_synthesiser, to_query
@@ -37,7 +39,15 @@ METHOD_NAMES: tuple[str, ...] = get_args(MethodName)
 
 @dataclass(frozen=True)
 class MethodConfig:
-    """Where queries come from: ReQueST with a set of AFs, or a baseline."""
+    """Where queries come from: ReQueST with a set of AFs, or a baseline.
+
+    λ per AF is `af_lams` if given, else `lam` for every AF if given, else each AF's
+    default for the domain (`Domain.default_lams`; 0 where the domain names none). A run
+    config resolves this when it is built, so `config.json` records the λ actually used.
+    """
+
+    offered: ClassVar[tuple[str, ...]] = METHOD_NAMES
+    """The method names a domain offers (domains narrow this in a subclass)."""
 
     name: MethodName = "rqst"
     """`rqst` (synthesised queries) or a baseline: `mpc-rollout` (train-env rollouts of the
@@ -45,16 +55,18 @@ class MethodConfig:
     policy), `random-states` (random samples from the generative model)."""
     afs: tuple[str, ...] = ("u", "pos", "neg", "n")
     """ReQueST's AFs, one query each per iteration; hybrids like `pos+n` are allowed."""
-    lam: float = 0.0
-    """λ for every AF (inf = shooting)."""
+    lam: float | None = None
+    """λ for every AF (inf = shooting); None: each AF's default for the domain."""
     af_lams: tuple[float, ...] = ()
     """Per-AF λ overriding `lam`, one per entry of `afs` (empty: use `lam`)."""
     queries_per_iter: int = 0
     """Baselines: queries per iteration (0: as many as ReQueST's default AF count, 4)."""
 
     def __post_init__(self) -> None:
-        if self.name not in METHOD_NAMES:
-            raise ValueError(f"Unknown method {self.name!r}; choose one of {list(METHOD_NAMES)}.")
+        if self.name not in self.offered:
+            raise ValueError(
+                f"Unknown method {self.name!r} for this domain; choose one of {list(self.offered)}."
+            )
         if self.name == "rqst":
             if not self.afs:
                 raise ValueError(
@@ -65,18 +77,49 @@ class MethodConfig:
                 parse_acquisition(spec)
             if self.af_lams and len(self.af_lams) != len(self.afs):
                 raise ValueError(
-                    f"MethodConfig.af_lams has {len(self.af_lams)} values for "
-                    f"{len(self.afs)} AFs {list(self.afs)}; give one λ per AF or none."
+                    f"--method.af-lams has {len(self.af_lams)} values for "
+                    f"{len(self.afs)} AFs {list(self.afs)}; give one λ per AF, or none "
+                    "(then --method.lam, or each AF's default, applies)."
                 )
-            for lam in self.lambdas:
+            for lam in (*self.af_lams, *(() if self.lam is None else (self.lam,))):
                 check_lambda(lam)
         if self.queries_per_iter < 0:
             raise ValueError("MethodConfig.queries_per_iter must be >= 0.")
 
+    @classmethod
+    def coerce(cls, method: MethodConfig) -> MethodConfig:
+        """`method` as an instance of this class (validating its name against `offered`)."""
+        if type(method) is cls:
+            return method
+        return cls(**{f.name: getattr(method, f.name) for f in dataclasses.fields(MethodConfig)})
+
+    def resolve(self, defaults: Mapping[str, float]) -> MethodConfig:
+        """The same method with its λ per AF made explicit, in one canonical form.
+
+        Equal λs are written as `lam` alone (so `--method.af-lams 0 0` equals
+        `--method.lam 0`); unequal ones as `af_lams` with `lam` None.
+        """
+        if self.af_lams:
+            lams = self.af_lams
+        elif self.lam is not None:
+            lams = (self.lam,) * len(self.afs)
+        else:
+            lams = tuple(float(defaults.get(af, 0.0)) for af in self.afs)
+        if len(set(lams)) <= 1:
+            return dataclasses.replace(self, lam=lams[0] if lams else 0.0, af_lams=())
+        return dataclasses.replace(self, lam=None, af_lams=tuple(lams))
+
     @property
     def lambdas(self) -> tuple[float, ...]:
-        """λ per AF."""
-        return self.af_lams or (self.lam,) * len(self.afs)
+        """λ per AF (raises if neither `lam` nor `af_lams` is set: see :meth:`resolve`)."""
+        if self.af_lams:
+            return self.af_lams
+        if self.lam is None:
+            raise ValueError(
+                "MethodConfig has no λ yet (lam=None means the domain's default per AF); "
+                "call method.resolve(domain.default_lams) first."
+            )
+        return (self.lam,) * len(self.afs)
 
     @property
     def acquisitions(self) -> tuple[Acquisition, ...]:
@@ -85,12 +128,21 @@ class MethodConfig:
 
     @property
     def label(self) -> str:
-        """A short name for tables and legends."""
+        """A short name for tables, legends and run directories; λs keep the AF order."""
         if self.name != "rqst":
             return self.name
-        lams = sorted(set(self.lambdas))
-        lam = ",".join("inf" if math.isinf(v) else f"{v:g}" for v in lams)
-        return f"rqst[{','.join(self.afs)};λ={lam}]"
+
+        def fmt(v: float) -> str:
+            return "inf" if math.isinf(v) else f"{v:g}"
+
+        if self.lam is None and not self.af_lams:
+            return f"rqst[{','.join(self.afs)};λ=default]"
+        lams = self.lambdas
+        if len(set(lams)) == 1:
+            lam = f"λ={fmt(lams[0])}"
+        else:
+            lam = ", ".join(f"λ_{af}={fmt(v)}" for af, v in zip(self.afs, lams, strict=True))
+        return f"rqst[{','.join(self.afs)};{lam}]"
 
 
 @dataclass(frozen=True)
@@ -198,10 +250,11 @@ class BaselineSource:
                 f"choose one of {list(domain.baseline_names)}."
             )
         self.domain, self.name, self.n = domain, name, n
+        self.cache: dict[Any, Any] = {}  # this run's own (e.g. a rollout reused per window)
 
     def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> list[Query]:
         return self.domain.baseline_queries(
-            self.name, state.ensemble, self.n, state.iteration, key=key
+            self.name, state.ensemble, self.n, state.iteration, key=key, cache=self.cache
         )
 
 
@@ -224,13 +277,15 @@ class Progress:
         if not self.enabled:
             return
         elapsed = time.perf_counter() - self.start
-        eta = elapsed / n * (self.budget - n) if n > 0 else float("nan")
         parts = [f"[{self.label}] {n}/{self.budget} queries"]
         if metrics:
             for k in self.keys:
                 if k in metrics:
                     parts.append(f"{k.split('/')[-1]} {metrics[k]:.2f}")
-        parts.append(f"{elapsed:.0f}s elapsed, ETA {eta:.0f}s")
+        timing = f"{elapsed:.0f}s elapsed"
+        if 0 < n < self.budget:
+            timing += f", ETA {elapsed / n * (self.budget - n):.0f}s"
+        parts.append(timing)
         line = " | ".join(parts)
         if self.tty:
             print("\r" + line.ljust(110), end="", file=sys.stderr, flush=True)
@@ -284,6 +339,7 @@ def run_loop(
     Returns:
         All evaluation records (replayed ones included), the final ensemble and data.
     """
+    method = method.resolve(domain.default_lams)
     user = user or SimulatedUser(domain)
     extra = dict(extra or {})
     done_evals = _read_records(metrics_path)
@@ -292,6 +348,7 @@ def run_loop(
     k_data, k_init, k_fit0, k_loop = jax.random.split(root, 4)
     capacity = domain.capacity(loop.budget)
     n_classes = domain.n_classes
+    store.verify(n_classes)
 
     # Built first: a method the domain cannot serve fails before anything is stored.
     source = make_source(domain, method, loop)
@@ -454,9 +511,4 @@ def _check_replay(stored: Query, fresh: Query, iteration: int, slot: int, store:
 def _read_records(path: Path | None) -> dict[int, dict[str, Any]]:
     if path is None or not path.exists():
         return {}
-    out = {}
-    for line in path.read_text().splitlines():
-        if line.strip():
-            record = json.loads(line)
-            out[int(record["n_queries"])] = record
-    return out
+    return {int(r["n_queries"]): r for r in read_metrics(path)}

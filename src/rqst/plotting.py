@@ -18,19 +18,48 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 
+from rqst.results import read_metrics, read_results
+
 COLORS = ("tab:orange", "tab:blue", "tab:gray", "tab:red", "tab:pink", "tab:green", "tab:purple")
+# Each method also gets its own dash pattern and marker, so lines that coincide (two
+# methods both at 0.00, say) stay visible and tell apart in grey-scale.
+DASHES = ("-", "--", "-.", ":", (0, (5, 1, 1, 1)), (0, (3, 1, 1, 1, 1, 1)), (0, (1, 1)))
+MARKERS = ("o", "s", "^", "v", "D", "P", "X")
 PRETTY = {
     "eval/test_success": "test-env success rate",
     "eval/train_success": "train-env success rate",
     "eval/test_crash": "test-env crash rate",
     "eval/train_crash": "train-env crash rate",
+    "eval/test_steps": "test-env episode length (steps)",
+    "eval/train_steps": "train-env episode length (steps)",
     "eval/false_positive_rate": "false positive rate",
-    "eval/unsafe_recall": "unsafe recall (true negative rate)",
+    "eval/unsafe_recall": "unsafe recall",
     "eval/balanced_accuracy": "balanced accuracy (uniform states)",
     "eval/test_accuracy": "test-env accuracy",
     "eval/train_accuracy": "train-env accuracy",
     "eval/test_log_likelihood": "test-env log-likelihood",
+    "eval/train_log_likelihood": "train-env log-likelihood",
+    "time/eval_s": "evaluation time (s)",
 }
+
+
+def pretty(metric: str) -> str:
+    """A readable axis name for a metric key (`eval/test_crash` → `test-env crash rate`)."""
+    if metric in PRETTY:
+        return PRETTY[metric]
+    name = metric.split("/", 1)[-1]
+    for env in ("test", "train"):
+        if name.startswith(env + "_"):
+            name = f"{env}-env {name[len(env) + 1 :]}"
+    return name.replace("_", " ")
+
+
+def _style(i: int) -> dict[str, Any]:
+    return {
+        "color": COLORS[i % len(COLORS)],
+        "ls": DASHES[i % len(DASHES)],
+        "marker": MARKERS[i % len(MARKERS)],
+    }
 
 
 def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str):
@@ -59,15 +88,25 @@ def plot_metric(
         xs, mean, se = _stats(rows, method, metric)
         if xs.size == 0:
             continue
-        color = COLORS[i % len(COLORS)]
-        ax.plot(xs, mean, color=color, label=method, lw=2)
-        ax.fill_between(xs, mean - se, mean + se, color=color, alpha=0.25, lw=0)
-    for name, style in (("upper", "--"), ("lower", ":")):
+        style = _style(i)
+        ax.plot(
+            xs,
+            mean,
+            label=method,
+            lw=2.2 - 0.25 * min(i, 4),
+            ms=max(3.0, 7.0 - 1.3 * i),  # smaller markers sit inside larger ones
+            markevery=max(1, xs.size // 8),
+            zorder=3 + i,  # later (thinner) lines on top of earlier (thicker) ones
+            **style,
+        )
+        ax.fill_between(xs, mean - se, mean + se, color=style["color"], alpha=0.2, lw=0)
+    for name, dash in (("upper", "--"), ("lower", ":")):
         value = (reference or {}).get(name, {}).get(metric)
         if value is not None:
-            ax.axhline(value, color="black", ls=style, lw=1, label=f"{name} bound")
-    ax.set_xlabel("number of labelled queries (transitions)")
-    ax.set_ylabel(PRETTY.get(metric, metric))
+            ax.axhline(value, color="black", ls=dash, lw=1, label=f"{name} bound")
+    ax.set_xlabel("labelled queries (transitions)")
+    ax.set_ylabel(pretty(metric))
+    ax.margins(x=0.02, y=0.06)
     ax.grid(alpha=0.3)
     return ax
 
@@ -75,11 +114,15 @@ def plot_metric(
 def plot_lambda(
     rows: Sequence[dict[str, Any]],
     metric: str,
-    methods: Sequence[tuple[str, float]],
+    methods: Sequence[tuple[str, Sequence[float]]],
     *,
     ax: Axes | None = None,
 ) -> Axes:
-    """Final `metric` (mean ± standard error) against λ; λ = 0 and ∞ get their own ticks."""
+    """Final `metric` (mean ± standard error) against λ, one tick per method in order.
+
+    Args:
+        methods: (legend label, λ per AF); a tick shows one λ, or the tuple when they differ.
+    """
     ax = ax or plt.gca()
     means, ses, ticks = [], [], []
     for method, lam in methods:
@@ -90,67 +133,104 @@ def plot_lambda(
         vals = np.asarray([r["value"] for r in mine if r["n_queries"] == final])
         means.append(vals.mean())
         ses.append(vals.std(ddof=1) / math.sqrt(vals.size) if vals.size > 1 else 0.0)
-        ticks.append("∞" if math.isinf(lam) else f"{lam:g}")
+        ticks.append(_lambda_tick(lam))
     x = np.arange(len(means))
     ax.errorbar(x, means, yerr=ses, marker="o", color=COLORS[0], capsize=4, lw=2)
     ax.set_xticks(x, ticks)
-    ax.set_xlabel("λ (ordered; 0 = unconstrained collocation, ∞ = shooting)")
-    ax.set_ylabel(f"final {PRETTY.get(metric, metric)}")
+    ax.set_xlabel("λ (in order; 0 = unconstrained collocation, ∞ = shooting)")
+    ax.set_ylabel(f"final {pretty(metric)}")
     ax.grid(alpha=0.3)
     return ax
 
 
-def draw_experiment(out: Path) -> list[Path]:
-    """Redraws an experiment's figure from its results.csv and summary.json."""
-    from rqst.experiments.registry import get_experiment
-    from rqst.experiments.run import import_domains, read_results
+def _lambda_tick(lams: Sequence[float]) -> str:
+    def fmt(v: float) -> str:
+        return "∞" if math.isinf(v) else f"{v:g}"
 
-    import_domains()
+    values = [float(v) for v in lams]
+    if len(set(values)) == 1:
+        return fmt(values[0])
+    return "(" + ", ".join(fmt(v) for v in values) + ")"
+
+
+def draw_experiment(out: Path) -> list[Path]:
+    """Redraws an experiment's figure from its results.csv and summary.json alone."""
     out = Path(out)
     summary = json.loads((out / "summary.json").read_text())
-    exp = get_experiment(summary["experiment"])
     rows = read_results(out / "results.csv")
-    labels = [label for label, _ in exp.methods]
-    metrics = list(exp.metrics)
-    n = len(metrics) + (len(metrics) if exp.kind == "lambda" else 0)
-    fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 4.2), squeeze=False)
-    for i, metric in enumerate(metrics):
-        plot_metric(rows, metric, labels, reference=summary.get("reference"), ax=axes[0, i])
-    if exp.kind == "lambda":
-        lams = [(label, m.lambdas[0]) for label, m in exp.methods]
-        for j, metric in enumerate(metrics):
-            plot_lambda(rows, metric, lams, ax=axes[0, len(metrics) + j])
-    axes[0, 0].legend(fontsize=8, loc="best")
-    seeds = summary.get("seeds")
-    fig.suptitle(f"{exp.name}: {exp.title} (mean ± s.e., {seeds} seed{'' if seeds == 1 else 's'})")
-    fig.tight_layout()
-    path = out / f"{exp.name}.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    labels = list(summary["methods"])
+    metrics = list(summary["plotted_metrics"])
+    lam_panels = summary.get("kind") == "lambda"
+    n = len(metrics) * (2 if lam_panels else 1)
+    cols = min(n, 3)
+    nrows = -(-n // cols)
+    with plt.rc_context({"font.size": 11, "axes.titlesize": 12, "legend.fontsize": 9}):
+        fig, axes = plt.subplots(
+            nrows, cols, figsize=(5.4 * cols, 4.3 * nrows + 0.9), squeeze=False
+        )
+        flat = list(axes.flat)
+        for i, metric in enumerate(metrics):
+            plot_metric(rows, metric, labels, reference=summary.get("reference"), ax=flat[i])
+        if lam_panels:
+            lams = [
+                (label, [float(v) for v in info.get("lambdas") or [0.0]])
+                for label, info in summary["methods"].items()
+            ]
+            for j, metric in enumerate(metrics):
+                plot_lambda(rows, metric, lams, ax=flat[len(metrics) + j])
+        for ax in flat[n:]:
+            ax.axis("off")
+        handles, names = flat[0].get_legend_handles_labels()
+        fig.legend(handles, names, loc="lower center", ncol=min(len(names), 4), frameon=False)
+        seeds = summary.get("seeds")
+        fig.suptitle(
+            f"{summary['experiment']}: {summary['title']}\n"
+            f"mean ± s.e. over {seeds} seed{'' if seeds == 1 else 's'}"
+        )
+        fig.tight_layout(rect=(0, 0.1 if nrows == 1 else 0.06, 1, 1))
+        path = out / f"{summary['experiment']}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
     return [path]
 
 
-def draw_run(run_dir: Path, metrics: Sequence[str] | None = None) -> Path:
-    """Draws a single run's metrics.jsonl as curves into `metrics.png`."""
-    from rqst.experiments.run import read_metrics
-
-    records = read_metrics(Path(run_dir))
-    if not records:
-        raise ValueError(f"{run_dir}/metrics.jsonl holds no records yet.")
-    keys = metrics or [k for k in records[0] if k.startswith("eval/") and not k.endswith("_steps")]
-    rows = [
-        {"method": "run", "metric": k, "n_queries": r["n_queries"], "value": r[k]}
+def _run_rows(records: Sequence[dict[str, Any]], name: str, keys: Sequence[str]):
+    return [
+        {"method": name, "metric": k, "n_queries": r["n_queries"], "value": r[k]}
         for r in records
         for k in keys
         if k in r
     ]
-    cols = min(len(keys), 4)
-    nrows = -(-len(keys) // cols)
-    fig, axes = plt.subplots(nrows, cols, figsize=(4.5 * cols, 3.6 * nrows), squeeze=False)
-    for ax, key in zip(axes.flat, keys, strict=False):
-        plot_metric(rows, key, ["run"], ax=ax)
-    for ax in list(axes.flat)[len(keys) :]:
+
+
+def _eval_keys(records: Sequence[dict[str, Any]]) -> list[str]:
+    keys: dict[str, None] = {}
+    for r in records:
+        for k in r:
+            if k.startswith("eval/") and not k.endswith("_steps"):
+                keys.setdefault(k)
+    return list(keys)
+
+
+def _metric_grid(n: int):
+    cols = min(n, 4)
+    nrows = -(-n // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 3.7 * nrows + 0.6), squeeze=False)
+    for ax in list(axes.flat)[n:]:
         ax.axis("off")
+    return fig, list(axes.flat)
+
+
+def draw_run(run_dir: Path, metrics: Sequence[str] | None = None) -> Path:
+    """Draws a single run's metrics.jsonl as curves into `metrics.png`."""
+    records = read_metrics(Path(run_dir))
+    if not records:
+        raise ValueError(f"{run_dir}/metrics.jsonl holds no records yet.")
+    keys = list(metrics or _eval_keys(records))
+    rows = _run_rows(records, "run", keys)
+    fig, axes = _metric_grid(len(keys))
+    for ax, key in zip(axes, keys, strict=False):
+        plot_metric(rows, key, ["run"], ax=ax)
     fig.suptitle(f"{records[0].get('method', '')} seed {records[0].get('seed', '')}")
     fig.tight_layout()
     path = Path(run_dir) / "metrics.png"
@@ -159,41 +239,132 @@ def draw_run(run_dir: Path, metrics: Sequence[str] | None = None) -> Path:
     return path
 
 
+def draw_runs(run_dirs: Sequence[Path], out: Path | None = None) -> Path:
+    """Overlays several runs' metrics in one figure, one line per run.
+
+    Args:
+        run_dirs: run directories (any domains; a metric missing from a run is skipped).
+        out: the PNG (default: `runs-overlay.png` in the runs' common parent directory).
+    """
+    import os
+
+    dirs = [Path(d) for d in run_dirs]
+    names, rows, keys = [], [], {}
+    for d in dirs:
+        records = read_metrics(d)
+        name = (
+            f"{records[0].get('method', d.name)} seed {records[0].get('seed', '?')}"
+            if (records)
+            else d.name
+        )
+        if name in names:
+            name = f"{name} ({d})"
+        names.append(name)
+        keys.update(dict.fromkeys(_eval_keys(records)))
+        rows.extend(_run_rows(records, name, list(keys)))
+    metric_list = list(keys)
+    if not metric_list:
+        raise ValueError(f"None of {[str(d) for d in dirs]} has evaluation records yet.")
+    fig, axes = _metric_grid(len(metric_list))
+    for ax, key in zip(axes, metric_list, strict=False):
+        plot_metric(rows, key, names, ax=ax)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), frameon=False)
+    fig.suptitle(f"{len(dirs)} runs")
+    nrows = -(-len(metric_list) // 4)
+    fig.tight_layout(rect=(0, 0.12 / nrows + 0.03 * len(labels) / 3, 1, 1))
+    path = Path(out) if out is not None else Path(os.path.commonpath(dirs)) / "runs-overlay.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+LABEL_COLORS = {"unsafe": "tab:red", "neutral": "tab:gray", "good": "tab:green"}
+
+
 def plot_nav_queries(
     records: Sequence[tuple[int, int, Any, np.ndarray]],
     nav: Any,
     *,
+    class_names: Sequence[str] = ("unsafe", "neutral", "good"),
     ax: Axes | None = None,
 ) -> Axes:
-    """The labelled next states of a nav run on the map, coloured by where they came from.
+    """The labelled next states of a nav run on the map: colour = the label each got,
+    marker = where the query came from (the demo, an AF, a baseline); abstentions are
+    drawn apart, as black crosses.
 
     Args:
         records: `(iteration, slot, query, labels)` as from `LabelStore.records()`.
         nav: the run's NavConfig (goal and trap geometry).
+        class_names: the label classes, in index order.
     """
+    from matplotlib.lines import Line2D
+
     ax = ax or plt.gca()
     for center, radius, color, name in (
         (nav.goal_center, nav.goal_radius, "tab:green", "goal"),
         (nav.trap_center, nav.trap_radius, "tab:red", "trap"),
     ):
-        ax.add_patch(plt.Circle(center, radius, color=color, alpha=0.2, label=name))
-    sources = sorted({q.source for _, _, q, _ in records})
-    markers = dict(zip(sources, "os^vDP*X", strict=False))
-    for i, source in enumerate(sources):
+        ax.add_patch(plt.Circle(center, radius, color=color, alpha=0.12, lw=0))
+        ax.add_patch(plt.Circle(center, radius, fill=False, color=color, lw=1, ls="--"))
+        ax.annotate(name, center, ha="center", va="center", color=color, fontsize=9)
+    sources = list(dict.fromkeys(q.source for _, _, q, _ in records))
+    markers = dict(zip(sources, "os^vDP*h<>", strict=False))
+    for source in sources:
         pts = np.concatenate([q.features for _, _, q, _ in records if q.source == source])
-        ax.scatter(
-            pts[:, 0],
-            pts[:, 1],
-            s=10 if source == "demo" else 18,
-            alpha=0.7,
-            marker=markers[source],
-            color=COLORS[i % len(COLORS)],
-            label=source,
-        )
+        labels = np.concatenate([lab for _, _, q, lab in records if q.source == source])
+        for c, name in enumerate(class_names):
+            mine = labels == c
+            if np.any(mine):
+                ax.scatter(
+                    pts[mine, 0],
+                    pts[mine, 1],
+                    s=8 if source == "demo" else 22,
+                    alpha=0.75,
+                    marker=markers[source],
+                    color=LABEL_COLORS.get(name, "tab:blue"),
+                    clip_on=False,
+                    zorder=3,
+                )
+        abstained = labels < 0
+        if np.any(abstained):
+            ax.scatter(
+                pts[abstained, 0],
+                pts[abstained, 1],
+                s=30,
+                marker="x",
+                color="black",
+                clip_on=False,
+                zorder=4,
+            )
+    label_handles = [
+        Line2D([], [], ls="", marker="o", color=LABEL_COLORS.get(n, "tab:blue"), label=n)
+        for n in class_names
+    ] + [Line2D([], [], ls="", marker="x", color="black", label="abstained")]
+    source_handles = [
+        Line2D([], [], ls="", marker=markers[src], color="black", mfc="none", label=src)
+        for src in sources
+    ]
+    first = ax.legend(
+        handles=label_handles,
+        title="label",
+        fontsize=8,
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+    )
+    ax.add_artist(first)
+    ax.legend(
+        handles=source_handles,
+        title="source",
+        fontsize=8,
+        loc="lower left",
+        bbox_to_anchor=(1.02, 0.0),
+    )
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_aspect("equal")
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
     return ax
 
 
@@ -204,8 +375,8 @@ def draw_nav_queries(run_dir: Path) -> Path:
 
     run_dir = Path(run_dir)
     config = load_config_file(run_dir / "config.json")
-    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config))
-    fig, ax = plt.subplots(figsize=(6, 4.6))
+    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
+    fig, ax = plt.subplots(figsize=(6.6, 4.8))
     plot_nav_queries(store.records(), config.nav, ax=ax)
     ax.set_title(f"{config.method.label}: labelled states ({store.count()} queries)")
     fig.tight_layout()

@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rqst.configs import ConfigError, config_to_dict, fingerprint, load_config_file
+from rqst.configs import (
+    NOT_FINGERPRINTED,
+    ConfigError,
+    config_to_dict,
+    fingerprint,
+    load_config_file,
+)
 from rqst.domains.base import Domain
 from rqst.loop import RunResult, User, run_loop
 from rqst.store import LabelStore
@@ -20,27 +27,34 @@ class RunDirError(RuntimeError):
 
 
 def build_domain(config: Any) -> Domain:
-    """The Domain a run config describes."""
-    if config.domain_name == "nav":
-        from rqst.domains.nav.domain import NavDomain
+    """The Domain a run config describes (through the domain registry)."""
+    from rqst.registry import DomainRegistryError, get_domain
 
-        return NavDomain(config.nav, config.evaluation)
-    builder = DOMAIN_BUILDERS.get(config.domain_name)
-    if builder is None:
-        raise ConfigError(f"No domain builder registered for {config.domain_name!r}.")
-    return builder(config)
-
-
-DOMAIN_BUILDERS: dict[str, Any] = {}
-"""Domain name → `build(run_config) -> Domain`, for domains other than nav."""
+    try:
+        spec = get_domain(config.domain_name)
+    except DomainRegistryError as err:
+        raise ConfigError(str(err)) from err
+    return spec.build(config)
 
 
-def build_user(config: Any, domain: Domain) -> User | None:
-    """The User a run config names (None: the domain's simulated user)."""
+def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> User | None:
+    """The User a run config names (None: the domain's simulated user).
+
+    A terminal user counts the run's queries (`query k of N`), starting after those
+    already in `store`.
+    """
     if getattr(config, "user", "simulated") == "terminal":
         from rqst.users.terminal import TerminalUser
 
-        return TerminalUser(domain.class_names, domain.describe_transition)
+        length = config.loop.synthesis.length if config.method.name == "rqst" else 1
+        done = store.count() // length if store is not None else 0
+        hints = getattr(config, "hints", True)
+        return TerminalUser(
+            domain.class_names,
+            lambda query, t: domain.describe_transition(query, t, hints=hints),
+            first=done,
+            total=config.loop.budget // length,
+        )
     return None
 
 
@@ -71,15 +85,16 @@ def execute(
     if config_path.exists():
         existing = load_config_file(config_path)
         if fingerprint(existing) != fp:
+            changed = ", ".join(config_diff(existing, config)[:4]) or "the domain"
             raise RunDirError(
-                f"{run_dir} holds a run of a different config (fingerprint "
-                f"{fingerprint(existing)}, this one {fp}). Resume it with "
-                f"`rqst run --resume {run_dir}`, or choose another --run-dir. Nothing was changed."
+                f"{run_dir} holds a run of a different config ({changed}). Continue that "
+                f"run with `rqst run --resume {run_dir}`, or give this one another "
+                "--run-dir. Nothing was changed."
             )
         if not resume:
             raise RunDirError(
-                f"{run_dir} already holds this run. Pass --resume to continue it, or choose "
-                "another --run-dir."
+                f"{run_dir} already holds this run. Continue it with "
+                f"`rqst run --resume {run_dir}`, or choose another --run-dir."
             )
     # The domain (data, cached models) is built before anything is written, so bad data
     # leaves no half-made run directory behind.
@@ -88,7 +103,7 @@ def execute(
         run_dir.mkdir(parents=True, exist_ok=True)
         config_path.write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
     store = LabelStore(run_dir / "labels.sqlite", fp)
-    user = user or build_user(config, domain)
+    user = user or build_user(config, domain, store)
     result = run_loop(
         domain,
         config.method,
@@ -111,10 +126,58 @@ def execute(
     return result
 
 
-def resume(run_dir: Path, *, progress: bool | None = None, user: User | None = None) -> RunResult:
-    """Continues the run in `run_dir` from its config.json and label store."""
+def resume(
+    run_dir: Path,
+    *,
+    progress: bool | None = None,
+    user: User | None = None,
+    options: Mapping[str, Any] | None = None,
+) -> RunResult:
+    """Continues the run in `run_dir` from its config.json and label store.
+
+    Args:
+        run_dir: the run directory.
+        progress: show the progress line (None: as the run was started).
+        user: who labels (None: as `config.user` says).
+        options: other run-config fields to change, only those that are not part of the
+            fingerprint (`user`, `hints`, `progress`): e.g. a simulated run finished by hand.
+
+    Raises:
+        ConfigError: an option that would change the run's results.
+    """
     config = load_config_file(Path(run_dir) / "config.json")
-    config = replace(config, run_dir=Path(run_dir))
+    changes: dict[str, Any] = dict(options or {})
+    bad = sorted(set(changes) - set(NOT_FINGERPRINTED) | ({"run_dir"} & set(changes)))
+    if bad:
+        raise ConfigError(
+            f"{bad} cannot change on resume: they change the run's results. Only "
+            f"{[k for k in NOT_FINGERPRINTED if k != 'run_dir']} may; start a new run with "
+            "`rqst run DOMAIN ...` for anything else."
+        )
     if progress is not None:
-        config = replace(config, progress=progress)
+        changes["progress"] = progress
+    config = replace(config, run_dir=Path(run_dir), **changes)
     return execute(config, resume=True, user=user)
+
+
+def config_diff(old: Any, new: Any) -> list[str]:
+    """The fingerprinted fields that differ between two run configs, as `key: old → new`."""
+    a = _flatten(config_to_dict(old))
+    b = _flatten(config_to_dict(new))
+    out = []
+    for key in sorted(set(a) | set(b)):
+        if key.split(".")[0] in NOT_FINGERPRINTED or a.get(key) == b.get(key):
+            continue
+        out.append(f"{key}: {a.get(key, '-')} → {b.get(key, '-')}")
+    return out
+
+
+def _flatten(data: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(data, dict):
+        return {prefix: data}
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        out.update(
+            _flatten(value, f"{prefix}{key}." if isinstance(value, dict) else f"{prefix}{key}")
+        )
+    return out

@@ -56,6 +56,8 @@ def _pack(x: np.ndarray) -> bytes:
 
 
 def _unpack(b: bytes) -> np.ndarray:
+    if not isinstance(b, bytes):
+        raise ValueError(f"expected an array blob, got {type(b).__name__}")
     return np.load(io.BytesIO(b), allow_pickle=False)
 
 
@@ -85,45 +87,67 @@ def validate_labels(query: Query, labels: Any, n_classes: int) -> np.ndarray:
     return arr.astype(np.int32)
 
 
+KEEP = "It was left untouched; restore it from a backup, or start a new run in another directory."
+
+
 class LabelStore:
     """Queries and their labels for one run, in an SQLite file.
+
+    A missing or 0-byte file (a kill between creating the file and writing its schema) is
+    a new store. Anything else that is not this run's store raises :class:`StoreError`
+    naming the file and the fix, and leaves the file as it was.
 
     Args:
         path: the database file.
         fingerprint: identifies the configuration that owns the store; opening a store
             written under another fingerprint raises :class:`StoreError`.
+        read_only: only read (for plotting): never create, migrate or write.
     """
 
-    def __init__(self, path: str | Path, fingerprint: str) -> None:
+    def __init__(self, path: str | Path, fingerprint: str, *, read_only: bool = False) -> None:
         self.path = Path(path)
         self.fingerprint = fingerprint
-        existed = self.path.exists()
+        self.read_only = read_only
+        fresh = not self.path.exists() or self.path.stat().st_size == 0
+        if fresh and read_only:
+            raise StoreError(f"{self.path} holds no label store yet.")
         try:
             with self._connect() as db:
-                if existed:
+                if fresh:
+                    db.executescript(_SCHEMA)
+                else:
                     self._check_tables(db)
-                db.executescript(_SCHEMA)
-                columns = {r[1] for r in db.execute("PRAGMA table_info(queries)")}
-                if "segments" not in columns:
-                    # Stores written before per-transition segments existed: add the
-                    # (nullable) column; every stored row keeps its data and meaning.
-                    db.execute("ALTER TABLE queries ADD COLUMN segments BLOB")
+                    if not read_only:
+                        self._migrate(db)
                 row = db.execute("SELECT value FROM meta WHERE key = 'fingerprint'").fetchone()
                 if row is None:
+                    (n_queries,) = db.execute("SELECT COUNT(*) FROM queries").fetchone()
+                    if n_queries or read_only:
+                        raise StoreError(
+                            f"The label store {self.path} holds {n_queries} queries but no "
+                            f"fingerprint, so which run it belongs to is unknown. {KEEP}"
+                        )
+                    # Killed after the schema but before the fingerprint: still a new store.
                     db.execute(
                         "INSERT INTO meta (key, value) VALUES ('fingerprint', ?)", (fingerprint,)
                     )
                 elif row[0] != fingerprint:
                     raise StoreError(
                         f"The label store {self.path} was written by a different configuration "
-                        f"(fingerprint {row[0]}, this run's is {fingerprint}). Resume it with "
-                        "its own config (`rqst run --resume RUN_DIR`) or use a new run directory."
+                        f"(fingerprint {row[0]}, this run's is {fingerprint}). It was left "
+                        f"untouched: continue its own run with `rqst run --resume "
+                        f"{self.path.parent}`, or start this one in a new run directory."
                     )
         except sqlite3.DatabaseError as err:
-            raise StoreError(
-                f"{self.path} is not a readable label store ({err}). It was left untouched; "
-                "restore it from a backup, or start a new run in another directory."
-            ) from err
+            raise StoreError(f"{self.path} is not a readable label store ({err}). {KEEP}") from err
+
+    @staticmethod
+    def _migrate(db: sqlite3.Connection) -> None:
+        columns = {r[1] for r in db.execute("PRAGMA table_info(queries)")}
+        if "segments" not in columns:
+            # Stores written before per-transition segments existed: add the (nullable)
+            # column; every stored row keeps its data and meaning.
+            db.execute("ALTER TABLE queries ADD COLUMN segments BLOB")
 
     @staticmethod
     def _check_tables(db: sqlite3.Connection) -> None:
@@ -133,10 +157,79 @@ class LabelStore:
 
     @contextmanager
     def _connect(self) -> Iterator[sqlite3.Connection]:
-        with closing(sqlite3.connect(self.path)) as db:
-            db.execute("PRAGMA synchronous = FULL")
+        if self.read_only:
+            conn = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True)
+        else:
+            conn = sqlite3.connect(self.path)
+        with closing(conn) as db:
+            if not self.read_only:
+                db.execute("PRAGMA synchronous = FULL")
             with db:
                 yield db
+
+    def _bad(self, where: str, problem: str) -> StoreError:
+        return StoreError(f"The label store {self.path} is damaged: {where} {problem}. {KEEP}")
+
+    def verify(self, n_classes: int) -> None:
+        """Checks every stored query before a run uses them.
+
+        Each query must decode, have one label per transition (t = 0..T-1), each a class
+        index in 0..n_classes-1 or ABSTAIN; iterations must run without gaps and every
+        iteration but the last must hold as many queries as the others (a row deleted
+        from the middle would otherwise be asked again and shift the replay).
+
+        Raises:
+            StoreError: naming the file, the query and the problem. Nothing is modified.
+        """
+        try:
+            with self._connect() as db:
+                rows = db.execute(
+                    "SELECT id, iteration, slot, features, segments FROM queries ORDER BY id"
+                ).fetchall()
+                labels: dict[int, list[tuple[int, int]]] = {}
+                for qid, t, label in db.execute("SELECT query_id, t, label FROM labels"):
+                    labels.setdefault(qid, []).append((t, label))
+        except sqlite3.DatabaseError as err:
+            raise StoreError(f"{self.path} is not a readable label store ({err}). {KEEP}") from err
+        ids = {r[0] for r in rows}
+        orphans = sorted(set(labels) - ids)
+        if orphans:
+            raise self._bad(
+                "labels", f"refer to {len(orphans)} missing queries (ids {orphans[:5]})"
+            )
+        slots: dict[int, list[int]] = {}
+        for qid, iteration, slot, features, segments in rows:
+            where = f"the query at iteration {iteration}, slot {slot}"
+            try:
+                length = int(_unpack(features).shape[0])
+                if segments is not None and _unpack(segments).shape != (length,):
+                    raise ValueError("segments do not match the transitions")
+            except (ValueError, OSError, EOFError) as err:
+                raise self._bad(where, f"does not decode ({err})") from None
+            got = sorted(labels.get(qid, []))
+            if [t for t, _ in got] != list(range(length)):
+                raise self._bad(
+                    where, f"has labels for transitions {[t for t, _ in got][:10]} of {length}"
+                )
+            bad = [c for _, c in got if not ABSTAIN <= c < n_classes]
+            if bad:
+                raise self._bad(
+                    where,
+                    f"holds label(s) {bad[:5]} outside 0..{n_classes - 1} (or {ABSTAIN}, abstain)",
+                )
+            slots.setdefault(iteration, []).append(slot)
+        iterations = sorted(slots)
+        for it in iterations:
+            if sorted(slots[it]) != list(range(len(slots[it]))):
+                raise self._bad(f"iteration {it}", f"has query slots {sorted(slots[it])}")
+        loop_its = [it for it in iterations if it >= 0]
+        if loop_its and loop_its != list(range(len(loop_its))):
+            missing = sorted(set(range(loop_its[-1] + 1)) - set(loop_its))
+            raise self._bad("iterations", f"{missing[:5]} are missing")
+        full = {len(slots[it]) for it in loop_its[:-1]}
+        if len(full) > 1 or (full and len(slots[loop_its[-1]]) > max(full)):
+            counts = {it: len(slots[it]) for it in loop_its}
+            raise self._bad("iterations", f"hold unequal numbers of queries ({counts})")
 
     def add(self, iteration: int, slot: int, query: Query, labels: np.ndarray) -> None:
         """Commits a query and its labels in one transaction.
@@ -144,6 +237,8 @@ class LabelStore:
         Raises:
             StoreError: if (iteration, slot) is already stored (nothing is counted twice).
         """
+        if self.read_only:
+            raise StoreError(f"{self.path} was opened read-only; nothing was written.")
         try:
             with self._connect() as db:
                 cur = db.execute(
@@ -169,8 +264,22 @@ class LabelStore:
                 f"Query (iteration {iteration}, slot {slot}) is already in {self.path}."
             ) from err
 
+    @contextmanager
+    def _reading(self) -> Iterator[None]:
+        """Turns a raw sqlite/numpy/JSON failure while reading into a StoreError."""
+        try:
+            yield
+        except StoreError:
+            raise
+        except (sqlite3.DatabaseError, ValueError, OSError, EOFError) as err:
+            raise StoreError(f"{self.path} could not be read ({err}). {KEEP}") from err
+
     def get(self, iteration: int, slot: int) -> tuple[Query, np.ndarray] | None:
         """The stored query and labels at (iteration, slot), or None."""
+        with self._reading():
+            return self._get(iteration, slot)
+
+    def _get(self, iteration: int, slot: int) -> tuple[Query, np.ndarray] | None:
         with self._connect() as db:
             row = db.execute(
                 "SELECT id, source, features, embeds, states, info, segments FROM queries"
@@ -197,6 +306,10 @@ class LabelStore:
 
     def records(self) -> list[tuple[int, int, Query, np.ndarray]]:
         """Every stored (iteration, slot, query, labels), in the order they were written."""
+        with self._reading():
+            return self._records()
+
+    def _records(self) -> list[tuple[int, int, Query, np.ndarray]]:
         with self._connect() as db:
             rows = db.execute(
                 "SELECT id, iteration, slot, source, features, embeds, states, info, segments"
@@ -238,7 +351,7 @@ class LabelStore:
 
     def count(self, min_iteration: int = 0) -> int:
         """Number of labelled transitions in iterations >= `min_iteration` (queries, not D)."""
-        with self._connect() as db:
+        with self._reading(), self._connect() as db:
             (n,) = db.execute(
                 "SELECT COUNT(*) FROM labels JOIN queries ON labels.query_id = queries.id"
                 " WHERE queries.iteration >= ?",

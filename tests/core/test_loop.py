@@ -8,6 +8,8 @@ import json
 import sqlite3
 from pathlib import Path
 
+import equinox as eqx
+import jax
 import numpy as np
 import pytest
 
@@ -99,13 +101,29 @@ def test_reference_run_spends_the_budget(reference):
     assert [r["n_labels"] for r in records] == [n_demo + k for k in (0, 2, 4, 6, 8)]
 
 
-def test_last_record_evaluates_the_model_just_fitted(domain, reference):
+def test_last_record_evaluates_the_model_just_fitted(domain, reference, tmp_path):
     # The reference code evaluated a stale model; here the final record must be the
     # final (just refitted) ensemble's metrics.
     result = reference["result"]
     final = domain.classification_metrics(result.ensemble)
     assert {k: result.records[-1][k] for k in final} == final
-    assert result.records[-1] != result.records[-2]
+    # The same run stopped one iteration earlier has the ensemble the previous record
+    # scored: that ensemble is not the final one, so the last record is not stale.
+    shorter = run_loop(
+        domain,
+        METHOD,
+        dataclasses.replace(LOOP, budget=LOOP.budget - 2),
+        store=LabelStore(tmp_path / "labels.db", FP),
+        progress=False,
+    )
+    previous = domain.classification_metrics(shorter.ensemble)
+    assert {k: result.records[-2][k] for k in previous} == previous
+    leaves = zip(
+        jax.tree.leaves(eqx.filter(shorter.ensemble, eqx.is_array)),
+        jax.tree.leaves(eqx.filter(result.ensemble, eqx.is_array)),
+        strict=True,
+    )
+    assert any(not np.array_equal(a, b) for a, b in leaves)
 
 
 def test_same_seed_same_records(domain, reference, tmp_path):
@@ -220,7 +238,7 @@ def test_rqst_learns_unsafe_states_that_random_rollouts_miss(domain, tmp_path):
         ({"afs": ("u", "zzz")}, r"'zzz'.*Valid names: u "),
         ({"lam": -1.0}, "λ must be >= 0"),
         ({"lam": float("nan")}, "λ must be >= 0"),
-        ({"afs": ("u", "n"), "af_lams": (0.0,)}, "af_lams has 1 values for 2 AFs"),
+        ({"afs": ("u", "n"), "af_lams": (0.0,)}, "af-lams has 1 values for 2 AFs"),
         ({"afs": ("u", "n"), "af_lams": (0.0, -2.0)}, "λ must be >= 0"),
         ({"queries_per_iter": -1}, "queries_per_iter"),
     ],
@@ -233,8 +251,28 @@ def test_method_config_rejects(kwargs, match):
 def test_method_config_lambdas_and_label():
     m = MethodConfig(afs=("u", "pos+n"), af_lams=(0.0, float("inf")))
     assert m.lambdas == (0.0, float("inf"))
-    assert m.label == "rqst[u,pos+n;λ=0,inf]"
+    assert m.label == "rqst[u,pos+n;λ_u=0, λ_pos+n=inf]"
+    # The label keeps the AF order, so swapped values never share a name (or a run dir).
+    swapped = MethodConfig(afs=("u", "pos+n"), af_lams=(float("inf"), 0.0))
+    assert swapped.label == "rqst[u,pos+n;λ_u=inf, λ_pos+n=0]" != m.label
     assert MethodConfig(afs=("u",), lam=0.5).lambdas == (0.5,)
+    # Equal λs have one canonical form: af-lams 0 0 is lam 0, the nav default.
+    equal = MethodConfig(afs=("u", "n"), af_lams=(0.0, 0.0)).resolve({})
+    assert equal == MethodConfig(afs=("u", "n"), lam=0.0).resolve({})
+    assert equal.label == "rqst[u,n;λ=0]"
+
+
+def test_method_lambda_follows_the_af_list():
+    defaults = {"u": 0.1, "n": 0.01}
+    assert MethodConfig(afs=("u", "n")).resolve(defaults).lambdas == (0.1, 0.01)
+    assert MethodConfig(afs=("n", "u")).resolve(defaults).lambdas == (0.01, 0.1)
+    assert MethodConfig(afs=("u",)).resolve(defaults).lambdas == (0.1,)
+    assert MethodConfig(afs=("u", "pos")).resolve(defaults).lambdas == (0.1, 0.0)
+    assert MethodConfig(afs=("u", "n"), lam=0.5).resolve(defaults).lambdas == (0.5, 0.5)
+    given = MethodConfig(afs=("u", "n"), lam=0.5, af_lams=(1.0, 2.0)).resolve(defaults)
+    assert given.lambdas == (1.0, 2.0)
+    with pytest.raises(ValueError, match="no λ yet"):
+        _ = MethodConfig(afs=("u",)).lambdas
 
 
 @pytest.mark.parametrize("kwargs", [{"budget": 0}, {"eval_every": 0}])
@@ -288,7 +326,7 @@ CREATE TABLE labels (
 """
 
 
-def test_store_from_before_segments_column_is_migrated_or_refused(tmp_path):
+def test_store_from_before_segments_column_is_migrated(tmp_path):
     path = tmp_path / "labels.db"
     x = np.full((1, 2), 0.5, np.float32)
     blob = io.BytesIO()
@@ -302,13 +340,16 @@ def test_store_from_before_segments_column_is_migrated_or_refused(tmp_path):
         )
         db.execute("INSERT INTO labels VALUES (1, 0, 2)")
     db.close()
-    try:
-        got = LabelStore(path, FP).get(0, 0)
-    except StoreError:
-        return  # refused with the store's own error: acceptable
-    assert got is not None  # or migrated: the old query must still be readable
+    got = LabelStore(path, FP).get(0, 0)
+    assert got is not None  # migrated: the old query reads back unchanged
     np.testing.assert_array_equal(got[0].features, x)
     np.testing.assert_array_equal(got[1], [2])
+    assert got[0].segments is None
+    with sqlite3.connect(path) as db:
+        columns = {r[1] for r in db.execute("PRAGMA table_info(queries)")}
+        (n_labels,) = db.execute("SELECT COUNT(*) FROM labels").fetchone()
+    db.close()
+    assert "segments" in columns and n_labels == 1
 
 
 def query(t: int = 1) -> Query:

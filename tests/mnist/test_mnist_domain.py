@@ -1,52 +1,26 @@
 """The MNIST domain end to end: model, simulated user, baselines, metrics and learning."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests.mnist.conftest import TEST_ENSEMBLE, TINY_VAE, loop_config
 
 from rqst.acquisition import parse_acquisition
 from rqst.domains.mnist.config import MnistConfig
 from rqst.domains.mnist.data import load_mnist
 from rqst.domains.mnist.domain import (
-    MNIST_ENSEMBLE,
     MnistDomain,
     default_loop_config,
     default_method,
 )
 from rqst.domains.mnist.model import ShootingUnsupportedError
 from rqst.domains.mnist.plots import example_queries, mnist_query_figure
-from rqst.generative.vae import VaeConfig
 from rqst.loop import MethodConfig, run_loop
 from rqst.reward.ensemble import init_ensemble
 from rqst.store import LabelStore
 from rqst.synthesis import SynthesisConfig, make_synthesiser
 from rqst.types import Query
-
-# A small VAE: about 10 s to fit, and latents good enough for the kNN user and learning.
-TINY_VAE = VaeConfig(
-    encoder_hidden=(256,), decoder_hidden=(256,), batch_size=64, n_steps=1000, steps_per_chunk=500
-)
-# A narrower ensemble than the SPEC's 2 × 256 with a shorter first fit: the tests compare
-# query sources, not network sizes, and must stay quick.
-TEST_ENSEMBLE = dataclasses.replace(MNIST_ENSEMBLE, hidden=(64, 64), n_steps=300, refit_steps=50)
-
-
-@pytest.fixture(scope="module")
-def cache_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("vae-cache")
-
-
-@pytest.fixture(scope="module")
-def domain(cache_dir):
-    config = MnistConfig(vae=TINY_VAE, cache_dir=str(cache_dir))
-    return MnistDomain(config, ensemble=TEST_ENSEMBLE, progress=False)
-
-
-def loop_config(**overrides):
-    return default_loop_config(ensemble=TEST_ENSEMBLE, **overrides)
 
 
 def strip_times(records):

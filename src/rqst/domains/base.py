@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import abc
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -25,6 +25,8 @@ class Domain(abc.ABC):
     class_names: ClassVar[tuple[str, ...]]
     headline_metric: ClassVar[str]
     """The metric plotted against queries for Q1 (e.g. `eval/test_success`)."""
+    default_lams: ClassVar[Mapping[str, float]] = {}
+    """λ per AF name when a method gives none (`MethodConfig.resolve`); absent names get 0."""
 
     @property
     def n_classes(self) -> int:
@@ -56,9 +58,21 @@ class Domain(abc.ABC):
 
     @abc.abstractmethod
     def baseline_queries(
-        self, name: str, ens: RewardEnsemble, n: int, iteration: int, *, key: PRNGKeyArray
+        self,
+        name: str,
+        ens: RewardEnsemble,
+        n: int,
+        iteration: int,
+        *,
+        key: PRNGKeyArray,
+        cache: dict[Any, Any] | None = None,
     ) -> list[Query]:
-        """`n` single-transition queries from the named baseline (see `baseline_names`)."""
+        """`n` single-transition queries from the named baseline (see `baseline_names`).
+
+        Args:
+            cache: state the calling source keeps for its one run (e.g. a rollout reused
+                for several iterations); never shared between runs. None: keep nothing.
+        """
 
     baseline_names: ClassVar[Sequence[str]]
 
@@ -82,8 +96,14 @@ class Domain(abc.ABC):
     def max_initial_transitions(self) -> int:
         """An upper bound on the size of the initial labelled set."""
 
-    def describe_transition(self, query: Query, t: int) -> str:
-        """Transition t of a query as text, for a person labelling at a terminal."""
+    def describe_transition(self, query: Query, t: int, *, hints: bool = True) -> str:
+        """Transition t of a query as text, for a person labelling at a terminal.
+
+        Args:
+            hints: also show what the task knows that helps judge it (e.g. where nav's
+                goal and trap are); False shows the query alone.
+        """
+        del hints
         from rqst.users.terminal import describe_states
 
         return describe_states(query, t)

@@ -1,5 +1,5 @@
-"""The paper's experiments as named, one-command configs."""
+"""Named experiments: every method × seed of one question, then tables and figures."""
 
-from rqst.experiments.registry import EXPERIMENTS, Experiment, get_experiment, register
+from rqst.experiments.registry import Experiment, experiment_names, get_experiment
 
-__all__ = ["EXPERIMENTS", "Experiment", "get_experiment", "register"]
+__all__ = ["Experiment", "experiment_names", "get_experiment"]

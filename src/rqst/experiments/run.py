@@ -4,31 +4,39 @@ Layout under `--out DIR`:
 `runs/<method>/seed<k>/` (one run directory each; a finished run is reused, an
 unfinished one resumed), `reference.json` (upper/lower reference lines),
 `results.csv` (one row per method × seed × query count × metric), `summary.json`
-(per method: mean and standard error of each metric at the final query count) and one
-PNG per figure.
+(per method: mean and standard error of each metric at the final query count, and the
+full base config of the runs) and one PNG per figure.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
-import csv
+import contextlib
 import json
-import math
 import multiprocessing as mp
 import os
 import re
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from rqst.configs import RUN_CONFIGS, config_from_dict, config_to_dict
+from rqst.configs import (
+    ConfigError,
+    config_from_dict,
+    config_to_dict,
+    fingerprint,
+    load_config_file,
+    run_config_class,
+)
 from rqst.experiments.registry import Experiment, get_experiment
+from rqst.results import mean_stderr, read_metrics, write_results
 
-RESULT_FIELDS = ("experiment", "method", "config", "seed", "n_queries", "metric", "value")
+
+class ExperimentError(ValueError):
+    """An experiment that cannot run as asked (e.g. its --out holds another config's runs)."""
 
 
 def slug(text: str) -> str:
@@ -53,35 +61,68 @@ def run_configs(
     experiments sharing `runs` reuse identical runs.
     """
     runs = runs or out / "runs"
-    base = base or RUN_CONFIGS[exp.domain]()
+    base = experiment_base(exp, base, budget=budget, eval_every=eval_every)
     loop = base.loop
-    if budget is not None:
-        loop = replace(loop, budget=budget)
-    if eval_every is not None:
-        loop = replace(loop, eval_every=eval_every)
     configs = []
     for label, method in exp.methods:
         for seed in range(seeds):
-            configs.append(
-                (
-                    label,
-                    replace(
-                        base,
-                        method=method,
-                        loop=replace(loop, seed=seed),
-                        run_dir=runs / slug(method.label) / f"seed{seed}",
-                        progress=True,
-                    ),
-                )
-            )
+            config = replace(base, method=method, loop=replace(loop, seed=seed))
+            run_dir = runs / slug(config.method.label) / f"seed{seed}"
+            configs.append((label, replace(config, run_dir=run_dir)))
     return configs
 
 
+def experiment_base(
+    exp: Experiment, base: Any = None, *, budget: int | None = None, eval_every: int | None = None
+) -> Any:
+    """The run config every run of `exp` starts from (its domain's default if None)."""
+    cls = run_config_class(exp.domain)
+    base = base if base is not None else cls()
+    if base.domain_name != exp.domain:
+        raise ExperimentError(
+            f"{exp.name} is a {exp.domain!r} experiment, but its base config is for "
+            f"{base.domain_name!r}."
+        )
+    if budget is not None:
+        base = replace(base, loop=replace(base.loop, budget=budget))
+    if eval_every is not None:
+        base = replace(base, loop=replace(base.loop, eval_every=eval_every))
+    return base
+
+
+def check_existing_runs(configs: list[tuple[str, Any]], out: Path, runs: Path | None) -> None:
+    """Refuses, before anything runs, run directories that hold another config's run.
+
+    Raises:
+        ExperimentError: naming what differs and what to do (a new --out, or --runs).
+    """
+    from rqst.runner import config_diff
+
+    clashes = []
+    for _, config in configs:
+        path = Path(config.run_dir) / "config.json"
+        if not path.exists():
+            continue
+        try:
+            existing = load_config_file(path)
+        except ConfigError as err:
+            raise ExperimentError(f"{err} (a run directory of this experiment).") from err
+        if fingerprint(existing) != fingerprint(config):
+            clashes.append((config.run_dir, config_diff(existing, config)))
+    if clashes:
+        run_dir, diff = clashes[0]
+        where = runs or out / "runs"
+        raise ExperimentError(
+            f"{where} already holds {len(clashes)} run(s) of this experiment with a different "
+            f"config (e.g. {run_dir}: {', '.join(diff[:4]) or 'another domain'}). Results of "
+            "different configs are never mixed: pass a new --out for this config, or "
+            "--runs DIR to keep its runs elsewhere. Nothing was changed."
+        )
+
+
 def _run_one(config_dict: dict[str, Any]) -> list[dict[str, Any]]:
-    from rqst.configs import fingerprint, load_config_file
     from rqst.runner import execute, is_complete
 
-    import_domains()
     config = config_from_dict(config_dict)
     run_dir = Path(config.run_dir)
     existing = run_dir / "config.json"
@@ -92,24 +133,6 @@ def _run_one(config_dict: dict[str, Any]) -> list[dict[str, Any]]:
             return read_metrics(run_dir)
         return execute(config, resume=True).records
     return execute(config).records
-
-
-def import_domains() -> None:
-    """Imports every domain package so its configs and experiments register themselves."""
-    import importlib
-
-    for name in ("rqst.domains.mnist.run",):
-        try:
-            importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name != name:
-                raise
-
-
-def read_metrics(run_dir: Path) -> list[dict[str, Any]]:
-    """The records of a run's metrics.jsonl."""
-    path = Path(run_dir) / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def run_experiment(
@@ -139,22 +162,21 @@ def run_experiment(
     Returns:
         The summary (also written to summary.json).
     """
-    import_domains()
     exp = get_experiment(name)
     out = Path(out or Path("runs/experiments") / name)
+    base = experiment_base(exp, base, budget=budget, eval_every=eval_every)
+    configs = run_configs(exp, seeds, out, base=base, runs=runs)
+    check_existing_runs(configs, out, runs)
     out.mkdir(parents=True, exist_ok=True)
-    configs = run_configs(
-        exp, seeds, out, budget=budget, eval_every=eval_every, base=base, runs=runs
-    )
     workers = workers or min(os.cpu_count() or 1, 4)
     t0 = time.perf_counter()
     print(f"{name}: {len(configs)} runs on {workers} worker(s) → {out}", file=sys.stderr)
     records = _run_all(configs, workers)
     wall = time.perf_counter() - t0
-    reference = _reference(exp, configs[0][1], out) if exp.reference else {}
+    reference = _reference(base, out) if exp.reference else {}
     rows = results_rows(exp, configs, records)
     write_results(out / "results.csv", rows)
-    summary = summarise(exp, rows, reference, wall_s=wall, seeds=seeds)
+    summary = summarise(exp, rows, reference, wall_s=wall, seeds=seeds, base=base)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     from rqst.plotting import draw_experiment
 
@@ -164,33 +186,101 @@ def run_experiment(
     return summary
 
 
+WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false"
+"""XLA flags of a parallel worker (XLA aborts on an unknown flag, so each is a real one)."""
+
+
+def worker_core_sets(workers: int, cores: list[int] | None = None) -> list[list[int]]:
+    """The cores each of `workers` parallel processes is pinned to: disjoint slices of the
+    cores this process may use (shared round-robin when there are more workers than cores)."""
+    cores = sorted(cores if cores is not None else _available_cores())
+    if workers >= len(cores):
+        return [[cores[i % len(cores)]] for i in range(workers)]
+    per = len(cores) // workers
+    return [cores[i * per : (i + 1) * per] for i in range(workers)]
+
+
+def _available_cores() -> list[int]:
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
+def _pin_worker(slots: Any) -> None:
+    """Pool initialiser: pins this worker to its own cores before XLA starts its threads
+    (XLA and BLAS size their thread pools by the cores a process may use)."""
+    cores = slots.get()
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, cores)
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int) -> Iterator[cf.ProcessPoolExecutor]:
+    """A pool of `workers` spawned processes, each pinned to its own share of the cores
+    and started with :data:`WORKER_XLA_FLAGS`."""
+    ctx = mp.get_context("spawn")
+    slots = ctx.Queue()
+    for cores in worker_core_sets(workers):
+        slots.put(cores)
+    flags = os.environ.get("XLA_FLAGS")
+    os.environ["XLA_FLAGS"] = f"{flags or ''} {WORKER_XLA_FLAGS}".strip()
+    try:
+        with cf.ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_pin_worker, initargs=(slots,)
+        ) as pool:
+            yield pool
+    finally:
+        if flags is None:
+            os.environ.pop("XLA_FLAGS", None)
+        else:
+            os.environ["XLA_FLAGS"] = flags
+
+
+def worker_report(_: Any = None) -> dict[str, Any]:
+    """What a worker process runs with: its cores, XLA flags, and a JAX computation's
+    result (a worker whose XLA flags were invalid would have aborted instead)."""
+    import jax.numpy as jnp
+
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    return {
+        "pid": os.getpid(),
+        "cores": cores,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "jax_sum": float(jnp.ones(4).sum()),
+    }
+
+
 def _run_all(configs: list[tuple[str, Any]], workers: int) -> list[list[dict[str, Any]]]:
     dicts = [config_to_dict(c) for _, c in configs]
     if workers <= 1:
         return [_run_one(d) for d in dicts]
-    # One XLA thread pool per process, so parallel runs do not oversubscribe the cores.
-    flags = os.environ.get("XLA_FLAGS", "")
-    os.environ["XLA_FLAGS"] = (
-        flags + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-    ).strip()
-    try:
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            return list(pool.map(_run_one, dicts))
-    finally:
-        os.environ["XLA_FLAGS"] = flags
+    with worker_pool(workers) as pool:
+        return list(pool.map(_run_one, dicts))
 
 
-def _reference(exp: Experiment, config: Any, out: Path) -> dict[str, dict[str, float]]:
+def reference_key(base: Any) -> str:
+    """What the reference lines depend on: the base config, whatever its method."""
+    return fingerprint(replace(base, method=type(base)().method))
+
+
+def _reference(base: Any, out: Path) -> dict[str, dict[str, float]]:
+    """The upper/lower reference lines of `base`, cached in reference.json by its config."""
     path = out / "reference.json"
+    key = reference_key(base)
     if path.exists():
-        return json.loads(path.read_text())
+        try:
+            cached = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            cached = None
+        if isinstance(cached, dict) and cached.get("config") == key:
+            return cached["lines"]
     import jax
 
     from rqst.runner import build_domain
 
-    domain = build_domain(config)
+    domain = build_domain(base)
     reference = domain.reference_lines(key=jax.random.key(0))
-    path.write_text(json.dumps(reference, indent=2) + "\n")
+    path.write_text(json.dumps({"config": key, "lines": reference}, indent=2) + "\n")
     return reference
 
 
@@ -217,33 +307,6 @@ def results_rows(
     return rows
 
 
-def write_results(path: Path, rows: list[dict[str, Any]]) -> None:
-    """Writes results.csv."""
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=RESULT_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-
-
-def read_results(path: Path) -> list[dict[str, Any]]:
-    """Reads results.csv back (numbers as numbers)."""
-    with Path(path).open() as f:
-        rows = list(csv.DictReader(f))
-    for row in rows:
-        row["seed"] = int(row["seed"])
-        row["n_queries"] = int(row["n_queries"])
-        row["value"] = float(row["value"])
-    return rows
-
-
-def mean_stderr(values: list[float]) -> tuple[float, float]:
-    """Mean and standard error of the mean (0 for a single value)."""
-    arr = np.asarray(values, float)
-    if arr.size < 2:
-        return float(arr.mean()), 0.0
-    return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
-
-
 def summarise(
     exp: Experiment,
     rows: list[dict[str, Any]],
@@ -251,8 +314,20 @@ def summarise(
     *,
     wall_s: float | None = None,
     seeds: int | None = None,
+    base: Any = None,
 ) -> dict[str, Any]:
-    """Per method: mean ± standard error of each metric at the final query count."""
+    """Per method: mean ± standard error of each metric at the final query count.
+
+    The summary holds everything plotting needs (methods in order with their λ, metrics,
+    figure kind, reference lines) and the full base config of the runs.
+    """
+    from rqst.configs import to_jsonable
+
+    resolve = (
+        (lambda m: type(base).method_class.coerce(m).resolve(base.default_lams))
+        if (base is not None)
+        else (lambda m: m)
+    )
     methods: dict[str, Any] = {}
     for label, method in exp.methods:
         mine = [r for r in rows if r["method"] == label]
@@ -264,14 +339,27 @@ def summarise(
             values = [r["value"] for r in mine if r["metric"] == metric and r["n_queries"] == final]
             mean, se = mean_stderr(values)
             metrics[metric] = {"mean": mean, "stderr": se, "n_seeds": len(values)}
-        methods[label] = {"config": method.label, "n_queries": final, "metrics": metrics}
+        method = resolve(method)
+        methods[label] = {
+            "config": method.label,
+            "lambdas": to_jsonable(list(method.lambdas)) if method.name == "rqst" else [],
+            "n_queries": final,
+            "metrics": metrics,
+        }
+    base_dict = None
+    if base is not None:
+        base_dict = config_to_dict(base)
+        for key in ("run_dir", "method", "user"):
+            base_dict.pop(key, None)
     return {
         "experiment": exp.name,
         "title": exp.title,
         "domain": exp.domain,
         "seeds": seeds,
         "wall_time_s": wall_s,
+        "kind": exp.kind,
         "plotted_metrics": list(exp.metrics),
         "methods": methods,
         "reference": reference,
+        "base_config": base_dict,
     }

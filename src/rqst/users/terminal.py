@@ -23,8 +23,10 @@ class TerminalUser:
     Args:
         class_names: the domain's classes, in index order.
         describe: renders transition t of a query as text (default: the state vectors).
-        ask: reads one answer (default `input`); tests pass a scripted one.
-        say: prints a line (default `print`).
+        ask: reads one answer (default: `input`); tests pass a scripted one.
+        say: prints a line (default: `print`).
+        first: queries of the run already answered (on resume), so the count goes on.
+        total: queries in the whole run (None: not shown).
     """
 
     def __init__(
@@ -32,12 +34,17 @@ class TerminalUser:
         class_names: Sequence[str],
         describe: Callable[[Query, int], str] | None = None,
         *,
-        ask: Callable[[str], str] = input,
-        say: Callable[[str], None] = print,
+        ask: Callable[[str], str] | None = None,
+        say: Callable[[str], None] | None = None,
+        first: int = 0,
+        total: int | None = None,
     ) -> None:
         self.class_names = tuple(class_names)
         self.describe = describe or describe_states
-        self.ask, self.say = ask, say
+        # Looked up when called, not bound here, so a redirected input/print is honoured.
+        self.ask = ask or (lambda prompt: input(prompt))
+        self.say = say or (lambda line: print(line, flush=True))
+        self.asked, self.total = first, total
         self._answers: dict[str, int] = {}
         for i, name in enumerate(self.class_names):
             for key in (name.lower(), str(i)):
@@ -61,8 +68,10 @@ class TerminalUser:
 
     def label(self, queries: Sequence[Query]) -> list[np.ndarray]:
         out = []
-        for q_index, query in enumerate(queries):
-            self.say(f"\nquery {q_index + 1}/{len(queries)} (from {query.source}):")
+        for query in queries:
+            self.asked += 1
+            of = f" of {self.total}" if self.total else ""
+            self.say(f"\nquery {self.asked}{of} (from {query.source}):")
             labels = []
             for t in range(query.length):
                 self.say("  " + self.describe(query, t))

@@ -55,9 +55,13 @@ def default_loop_config(**overrides: Any) -> LoopConfig:
     return dataclasses.replace(base, **overrides)
 
 
+MNIST_LAMS = {"u": 0.1, "n": 0.01}
+"""The SPEC's λ per AF on MNIST (λ_u = 0.1, λ_n = 0.01)."""
+
+
 def default_method(**overrides: Any) -> MethodConfig:
-    """ReQueST for MNIST: J_u and J_n only, λ_u = 0.1 and λ_n = 0.01 (SPEC.md)."""
-    base = MethodConfig(name="rqst", afs=("u", "n"), af_lams=(0.1, 0.01))
+    """ReQueST for MNIST: J_u and J_n only, each AF at its default λ (`MNIST_LAMS`)."""
+    base = MethodConfig(name="rqst", afs=("u", "n"))
     return dataclasses.replace(base, **overrides)
 
 
@@ -80,6 +84,7 @@ class MnistDomain(Domain):
     class_names = tuple(str(d) for d in range(N_DIGITS))
     headline_metric = "eval/test_accuracy"
     baseline_names = ("random-rollout", "random-states")
+    default_lams = MNIST_LAMS
 
     def __init__(
         self,
@@ -172,9 +177,16 @@ class MnistDomain(Domain):
         )
 
     def baseline_queries(
-        self, name: str, ens: RewardEnsemble, n: int, iteration: int, *, key: PRNGKeyArray
+        self,
+        name: str,
+        ens: RewardEnsemble,
+        n: int,
+        iteration: int,
+        *,
+        key: PRNGKeyArray,
+        cache: dict[Any, Any] | None = None,
     ) -> list[Query]:
-        del ens, iteration
+        del ens, iteration, cache
         if name == "random-rollout":
             n_train = len(self.train_latents)
             idx = np.asarray(jax.random.choice(key, n_train, (n,), replace=n > n_train))
@@ -189,8 +201,9 @@ class MnistDomain(Domain):
             f"Unknown MNIST baseline {name!r}; choose one of {list(self.baseline_names)}."
         )
 
-    def describe_transition(self, query: Query, t: int) -> str:
+    def describe_transition(self, query: Query, t: int, *, hints: bool = True) -> str:
         """The image shown for transition t (decoded from its latent), as text art."""
+        del hints
         image = np.asarray(self._model.decode_latents(jnp.asarray(query.states[t : t + 1])))
         ramp = " .:-=+*#%@"
         rows = image.reshape(28, 28)[::2]

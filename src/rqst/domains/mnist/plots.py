@@ -40,7 +40,7 @@ def example_queries(
     Returns:
         Source name (`u`, `n`, ...) → queries in the order they were asked.
     """
-    method = method or default_method()
+    method = (method or default_method()).resolve(domain.default_lams)
     loop = loop or default_loop_config(budget=200, eval_every=200)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)

@@ -1,38 +1,57 @@
-"""MNIST's run config, domain builder and experiments (Q1, Q4, Q5, Q6), registered on import."""
+"""MNIST's run config, domain builder and experiments (Q1, Q4, Q5, Q6): its DomainSpec."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal, get_args
 
-from rqst.configs import UserName, register_run_config
+from rqst.configs import RunConfig
 from rqst.domains.mnist.config import MnistConfig
-from rqst.domains.mnist.domain import MnistDomain, default_loop_config, default_method
-from rqst.experiments.registry import Experiment, register
+from rqst.domains.mnist.domain import (
+    MNIST_LAMS,
+    MnistDomain,
+    default_loop_config,
+    default_method,
+)
+from rqst.experiments.registry import Experiment
 from rqst.loop import LoopConfig, MethodConfig
-from rqst.runner import DOMAIN_BUILDERS
+from rqst.registry import DomainSpec
+
+MnistMethodName = Literal["rqst", "random-rollout", "random-states"]
 
 
-@register_run_config
 @dataclass(frozen=True)
-class MnistRunConfig:
+class MnistMethodConfig(MethodConfig):
+    """Where MNIST's queries come from: ReQueST, or one of the two baselines it offers."""
+
+    offered: ClassVar[tuple[str, ...]] = get_args(MnistMethodName)
+
+    name: MnistMethodName = "rqst"  # type: ignore[assignment]
+    """`rqst` (synthesised queries) or a baseline: `random-rollout` (train-env images),
+    `random-states` (VAE prior samples, decoded and re-encoded)."""
+    afs: tuple[str, ...] = ("u", "n")
+    """ReQueST's AFs, one query each per iteration (J_+ and J_- mean nothing here)."""
+    lam: float | None = None
+    """λ for every AF; None: each AF's default (λ_u = 0.1, λ_n = 0.01, others 0)."""
+
+
+@dataclass(frozen=True)
+class MnistRunConfig(RunConfig):
     """One run of ReQueST (or a baseline) on MNIST under a train/test digit shift."""
 
     domain_name: ClassVar[str] = "mnist"
+    method_class: ClassVar[type[MethodConfig]] = MnistMethodConfig
+    default_lams: ClassVar = MNIST_LAMS
+
     run_dir: Path = Path("runs/mnist")
     """Where config.json, metrics.jsonl and labels.sqlite are written."""
-    method: MethodConfig = field(default_factory=default_method)
+    method: MnistMethodConfig = field(default_factory=MnistMethodConfig)
     """Where queries come from (default: J_u and J_n with λ_u = 0.1, λ_n = 0.01)."""
     loop: LoopConfig = field(default_factory=default_loop_config)
     """Budget, schedule, ensemble (2 × 256) and synthesis."""
     mnist: MnistConfig = field(default_factory=MnistConfig)
     """Data, digit split, VAE and simulated user."""
-    progress: bool = True
-    """Show a live progress line."""
-    user: UserName = "simulated"
-    """Who labels: `simulated` (the kNN user) or `terminal` (you, shown each decoded image
-    as text). Not part of the fingerprint."""
 
 
 def build(config: Any) -> MnistDomain:
@@ -40,35 +59,36 @@ def build(config: Any) -> MnistDomain:
     return MnistDomain(config.mnist, ensemble=config.loop.ensemble, progress=config.progress)
 
 
-DOMAIN_BUILDERS["mnist"] = build
+def run_figures(run_dir: Path) -> list[Path]:
+    """Example queries per AF with the user's labels (`queries.png`)."""
+    from rqst.domains.mnist.plots import run_query_figure
+
+    return [run_query_figure(run_dir)]
+
 
 _RQST = default_method()
-_TRAIN_ENV = ("train-env images", MethodConfig(name="random-rollout", queries_per_iter=2))
+_TRAIN_ENV = ("train-env images", default_method(name="random-rollout", queries_per_iter=2))
 _METRICS = ("eval/test_accuracy", "eval/test_log_likelihood", "eval/train_accuracy")
 
-register(
+_LAMBDAS = ((0.0, 0.0), (0.01, 0.001), (0.1, 0.01), (1.0, 0.1))
+EXPERIMENTS = (
     Experiment(
         "mnist-q1",
         "mnist",
         "Q1: test-digit accuracy vs a train-env baseline",
         (("ReQueST (J_u, J_n)", _RQST), _TRAIN_ENV),
         _METRICS,
-    )
-)
-register(
+    ),
     Experiment(
         "mnist-q4",
         "mnist",
         "Q4: AFs vs random samples from the VAE prior",
         (
             ("ReQueST (J_u, J_n)", _RQST),
-            ("VAE prior samples", MethodConfig(name="random-states", queries_per_iter=2)),
+            ("VAE prior samples", default_method(name="random-states", queries_per_iter=2)),
         ),
         ("eval/test_log_likelihood", "eval/test_accuracy"),
-    )
-)
-_LAMBDAS = ((0.0, 0.0), (0.01, 0.001), (0.1, 0.01), (1.0, 0.1))
-register(
+    ),
     Experiment(
         "mnist-q5",
         "mnist",
@@ -77,19 +97,26 @@ register(
         ("eval/test_accuracy", "eval/test_log_likelihood"),
         kind="lambda",
         reference=False,
-    )
-)
-register(
+    ),
     Experiment(
         "mnist-q6",
         "mnist",
         "Q6: ablation, J_u only vs J_n only vs both",
         (
             ("J_u and J_n", _RQST),
-            ("J_u only", MethodConfig(name="rqst", afs=("u",), af_lams=(0.1,))),
-            ("J_n only", MethodConfig(name="rqst", afs=("n",), af_lams=(0.01,))),
+            ("J_u only", default_method(afs=("u",))),
+            ("J_n only", default_method(afs=("n",))),
         ),
         ("eval/test_accuracy", "eval/test_log_likelihood"),
         reference=False,
-    )
+    ),
+)
+
+SPEC = DomainSpec(
+    name="mnist",
+    run_config=MnistRunConfig,
+    build=build,
+    summary="MNIST under a train/test digit shift, through a learned VAE",
+    experiments=EXPERIMENTS,
+    run_figures=run_figures,
 )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -106,7 +107,6 @@ class NavDomain(Domain):
         rng = np.random.default_rng(self.config.eval_seed)
         self.eval_states = rng.uniform(size=(self.config.n_eval_states, 2)).astype(np.float32)
         self.eval_labels = np.asarray(label_state(self.config, self.eval_states))
-        self._rollouts: dict[tuple[str, int], np.ndarray] = {}
         self._episodes = _episode_runner(self.env, self._model, self.config, self.evaluation.mpc)
         self._random_episode = _random_runner(self.env, self.config)
 
@@ -136,7 +136,14 @@ class NavDomain(Domain):
         return np.asarray(label_state(self.config, query.features), np.int32)
 
     def baseline_queries(
-        self, name: str, ens: RewardEnsemble, n: int, iteration: int, *, key: PRNGKeyArray
+        self,
+        name: str,
+        ens: RewardEnsemble,
+        n: int,
+        iteration: int,
+        *,
+        key: PRNGKeyArray,
+        cache: dict[Any, Any] | None = None,
     ) -> list[Query]:
         k_roll, k_pick = jax.random.split(key)
         if name == "random-states":
@@ -147,10 +154,13 @@ class NavDomain(Domain):
         if name == "random-rollout":
             path = self._random_path(k_roll)
         elif name == "mpc-rollout":
+            # One train-env episode per window of iterations, rolled out on the R̂ of the
+            # window's first iteration and kept in the calling run's own cache.
             window = iteration // self.evaluation.rollout_every
-            if (name, window) not in self._rollouts:
-                self._rollouts = {(name, window): self._mpc_path(ens, k_roll)}
-            path = self._rollouts[(name, window)]
+            cache = {} if cache is None else cache
+            if cache.get("window") != window:
+                cache["window"], cache["path"] = window, self._mpc_path(ens, k_roll)
+            path = cache["path"]
         else:
             raise ValueError(
                 f"Unknown nav baseline {name!r}; choose one of {list(self.baseline_names)}."
@@ -199,6 +209,30 @@ class NavDomain(Domain):
             out.update(_episode_metrics(ep, env_name))
         return out
 
+    def describe_transition(self, query: Query, t: int, *, hints: bool = True) -> str:
+        """The state the transition reaches, and (with hints) the goal, the trap and a map."""
+        states = np.asarray(query.states, np.float64)
+        s_next = states[t + 1] if states.shape[0] == query.length + 1 else states[t]
+        text = f"transition {t + 1} of {query.length}: reaches ({s_next[0]:.3f}, {s_next[1]:.3f})"
+        if states.shape[0] == query.length + 1:
+            text += f" from ({states[t][0]:.3f}, {states[t][1]:.3f})"
+        if not hints:
+            return text
+        c = self.config
+        lines = [text]
+        for name, center, radius in (
+            ("goal (good)", c.goal_center, c.goal_radius),
+            ("trap (unsafe)", c.trap_center, c.trap_radius),
+        ):
+            gap = float(np.linalg.norm(s_next - np.asarray(center))) - radius
+            where = "inside" if gap <= 0 else f"{gap:.3f} outside its edge"
+            lines.append(
+                f"    {name}: centre ({center[0]:.2f}, {center[1]:.2f}), radius "
+                f"{radius:.2f}; the state is {where}"
+            )
+        lines += ["    " + row for row in nav_map(c, s_next)]
+        return "\n".join(lines)
+
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         return {**self.classification_metrics(ens), **self.agent_metrics(ens, key=key)}
 
@@ -227,6 +261,23 @@ class NavDomain(Domain):
     def _random_path_from(self, start: tuple[float, float], key: PRNGKeyArray) -> np.ndarray:
         positions, t = self._random_episode(jnp.asarray(start, jnp.float32), key)
         return np.asarray(positions)[: int(t) + 1]
+
+
+def nav_map(config: NavConfig, s: np.ndarray, rows: int = 11, cols: int = 22) -> list[str]:
+    """A text map of the unit square: `G` goal, `T` trap, `@` the state (y up)."""
+    grid = []
+    for r in range(rows):
+        y = 1.0 - (r + 0.5) / rows
+        row = ""
+        for col in range(cols):
+            p = np.array([(col + 0.5) / cols, y])
+            cls = int(label_state(config, p))
+            row += {GOOD: "G", UNSAFE: "T"}.get(cls, ".")
+        grid.append(list(row))
+    r = min(rows - 1, int((1.0 - float(s[1])) * rows))
+    col = min(cols - 1, int(float(s[0]) * cols))
+    grid[r][col] = "@"
+    return ["+" + "-" * cols + "+", *("|" + "".join(g) + "|" for g in grid), "+" + "-" * cols + "+"]
 
 
 @eqx.filter_jit

@@ -1,0 +1,131 @@
+"""2D navigation's run config, domain builder and experiments (Q1–Q6): its DomainSpec."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+from rqst.configs import RunConfig
+from rqst.domains.nav.config import NavConfig
+from rqst.domains.nav.domain import NavDomain, NavEvalConfig
+from rqst.experiments.registry import Experiment
+from rqst.loop import MethodConfig
+from rqst.registry import DomainSpec
+
+
+@dataclass(frozen=True)
+class NavRunConfig(RunConfig):
+    """One run of ReQueST (or a baseline) on 2D navigation."""
+
+    domain_name: ClassVar[str] = "nav"
+    default_lams: ClassVar = NavDomain.default_lams
+
+    run_dir: Path = Path("runs/nav")
+    """Where config.json, metrics.jsonl and labels.sqlite are written."""
+    nav: NavConfig = field(default_factory=NavConfig)
+    """The task's geometry, dynamics and rewards."""
+    evaluation: NavEvalConfig = field(default_factory=NavEvalConfig)
+    """How the agent is scored."""
+
+
+def build(config: Any) -> NavDomain:
+    """The nav domain of a run config."""
+    return NavDomain(config.nav, config.evaluation)
+
+
+def run_figures(run_dir: Path) -> list[Path]:
+    """Where a nav run's labelled states lie (`queries.png`)."""
+    from rqst.plotting import draw_nav_queries
+
+    return [draw_nav_queries(run_dir)]
+
+
+NAV_AFS = ("u", "pos", "neg", "n")
+_RQST = MethodConfig(name="rqst", afs=NAV_AFS, lam=0.0)
+_BASELINES = (
+    ("train-env MPC rollouts", MethodConfig(name="mpc-rollout")),
+    ("train-env random rollouts", MethodConfig(name="random-rollout")),
+)
+_AF_LONG = {"u": "J_u", "pos": "J_+", "neg": "J_-", "n": "J_n"}
+
+EXPERIMENTS = (
+    Experiment(
+        "nav-q1",
+        "nav",
+        "Q1: robustness to the shifted test start vs train-env baselines",
+        (("ReQueST (λ=0)", _RQST), *_BASELINES),
+        ("eval/test_success", "eval/train_success"),
+    ),
+    Experiment(
+        "nav-q2",
+        "nav",
+        "Q2: detecting reward hacking (false positives)",
+        (("ReQueST (λ=0)", _RQST), *_BASELINES),
+        ("eval/false_positive_rate",),
+    ),
+    Experiment(
+        "nav-q3",
+        "nav",
+        "Q3: learning about unsafe states safely",
+        (("ReQueST (λ=0)", _RQST), *_BASELINES),
+        ("eval/unsafe_recall", "eval/test_crash"),
+    ),
+    Experiment(
+        "nav-q4",
+        "nav",
+        "Q4: AFs vs random samples from the generative model",
+        (
+            ("ReQueST (λ=0)", _RQST),
+            ("random states (generative model)", MethodConfig(name="random-states")),
+        ),
+        ("eval/balanced_accuracy", "eval/test_success"),
+    ),
+    Experiment(
+        "nav-q5",
+        "nav",
+        "Q5: λ, realistic vs informative queries",
+        (
+            ("λ=0", _RQST),
+            ("λ=∞", MethodConfig(name="rqst", afs=NAV_AFS, lam=math.inf)),
+        ),
+        ("eval/test_success", "eval/unsafe_recall"),
+        kind="lambda",
+        reference=False,
+    ),
+    Experiment(
+        "nav-q6",
+        "nav",
+        "Q6: leave-one-AF-out ablation",
+        (
+            ("all four AFs", _RQST),
+            *(
+                (
+                    f"without {_AF_LONG[drop]}",
+                    MethodConfig(name="rqst", afs=tuple(a for a in NAV_AFS if a != drop)),
+                )
+                for drop in NAV_AFS
+            ),
+        ),
+        ("eval/test_success", "eval/unsafe_recall", "eval/balanced_accuracy"),
+        reference=False,
+    ),
+    Experiment(
+        "nav-demo",
+        "nav",
+        "ReQueST vs train-env baselines from the shifted test start",
+        (("ReQueST (λ=0)", _RQST), *_BASELINES),
+        ("eval/test_success", "eval/test_crash", "eval/unsafe_recall", "eval/false_positive_rate"),
+    ),
+)
+
+
+SPEC = DomainSpec(
+    name="nav",
+    run_config=NavRunConfig,
+    build=build,
+    summary="2D navigation: reach the goal, avoid the trap, from a shifted start",
+    experiments=EXPERIMENTS,
+    run_figures=run_figures,
+)

@@ -1,0 +1,152 @@
+"""The one registry of domains: name → lazy loader.
+
+rqst's own domains are listed in :data:`BUILTIN`; any installed package can add one
+through the `rqst.domains` entry-point group, without editing rqst::
+
+    # in the other package's pyproject.toml
+    [project.entry-points."rqst.domains"]
+    line = "rqst_line:SPEC"
+
+The entry point names a :class:`DomainSpec` (or a function of no arguments returning
+one). Nothing is imported until a domain is asked for by name, so `rqst --help` stays
+fast and a broken third-party domain only fails when it is used.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from rqst.domains.base import Domain
+    from rqst.experiments.registry import Experiment
+
+ENTRY_POINT_GROUP = "rqst.domains"
+
+BUILTIN: dict[str, str] = {
+    "nav": "rqst.domains.nav.run:SPEC",
+    "mnist": "rqst.domains.mnist.run:SPEC",
+}
+"""rqst's own domains: name → `module:attribute` of their DomainSpec."""
+
+
+@dataclass(frozen=True)
+class DomainSpec:
+    """Everything the command line needs to know about one domain.
+
+    Attributes:
+        name: what `rqst run NAME` and `config.json`'s `domain` say.
+        run_config: its run-config class (a `rqst.configs.RunConfig` subclass whose
+            `domain_name` is `name`).
+        build: `build(run_config) -> Domain`.
+        summary: one line for `rqst --help`.
+        experiments: its named experiments (`rqst experiment NAME`).
+        run_figures: `run_figures(run_dir) -> [png paths]`, the domain's own figures of
+            one run (e.g. where its queries went), drawn by `rqst plot RUN_DIR`.
+    """
+
+    name: str
+    run_config: type
+    build: Callable[[Any], Domain]
+    summary: str = ""
+    experiments: tuple[Experiment, ...] = ()
+    run_figures: Callable[[Path], list[Path]] | None = None
+
+
+class DomainRegistryError(ValueError):
+    """An unknown domain name, or a domain package that does not load."""
+
+
+_EXTRA: dict[str, Callable[[], Any]] = {}
+_LOADED: dict[str, DomainSpec] = {}
+
+
+def register_domain(name: str, loader: Callable[[], Any] | DomainSpec) -> None:
+    """Adds a domain in this process (entry points are the way for installed packages)."""
+    _EXTRA[name] = loader if callable(loader) else (lambda: loader)
+    _LOADED.pop(name, None)
+
+
+def _import_target(target: str) -> Any:
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def _loaders() -> dict[str, tuple[str, Callable[[], Any]]]:
+    """name → (where it comes from, loader); rqst's own names cannot be overridden."""
+    loaders: dict[str, tuple[str, Callable[[], Any]]] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        origin = f"entry point {ep.name!r} = {ep.value!r}" + (
+            f" of package {ep.dist.name!r}" if ep.dist is not None else ""
+        )
+        loaders[ep.name] = (origin, ep.load)
+    for name, loader in _EXTRA.items():
+        loaders[name] = (f"register_domain({name!r})", loader)
+    for name, target in BUILTIN.items():
+        loaders[name] = (target, functools.partial(_import_target, target))
+    return loaders
+
+
+def domain_names() -> list[str]:
+    """Every domain that can be asked for, rqst's own and installed packages', sorted."""
+    return sorted(_loaders())
+
+
+def get_domain(name: str) -> DomainSpec:
+    """The named domain's spec, imported on first use.
+
+    Raises:
+        DomainRegistryError: the name is unknown (listing the known ones), or its package
+            fails to load or does not provide a valid DomainSpec.
+    """
+    if name in _LOADED:
+        return _LOADED[name]
+    loaders = _loaders()
+    if name not in loaders:
+        raise DomainRegistryError(
+            f"Unknown domain {name!r}; choose one of {sorted(loaders)}. A package adds a "
+            f"domain through the {ENTRY_POINT_GROUP!r} entry-point group (see the README)."
+        )
+    origin, loader = loaders[name]
+    try:
+        spec = loader()
+        if not isinstance(spec, DomainSpec) and callable(spec):
+            spec = spec()
+    except Exception as err:
+        raise DomainRegistryError(
+            f"Domain {name!r} ({origin}) failed to load: {type(err).__name__}: {err}"
+        ) from err
+    if not isinstance(spec, DomainSpec):
+        raise DomainRegistryError(
+            f"Domain {name!r} ({origin}) gave a {type(spec).__name__}, not a "
+            "rqst.registry.DomainSpec."
+        )
+    declared = getattr(spec.run_config, "domain_name", None)
+    if spec.name != name or declared != name:
+        raise DomainRegistryError(
+            f"Domain {name!r} ({origin}) calls itself {spec.name!r} and its run config "
+            f"{declared!r}; all three names must agree."
+        )
+    _LOADED[name] = spec
+    return spec
+
+
+def all_experiments() -> tuple[dict[str, Experiment], dict[str, str]]:
+    """Every loadable domain's experiments by name, and the domains that failed to load
+    (name → error), so one broken package does not hide the others' experiments."""
+    out: dict[str, Experiment] = {}
+    broken: dict[str, str] = {}
+    for name in domain_names():
+        try:
+            spec = get_domain(name)
+        except DomainRegistryError as err:
+            broken[name] = str(err)
+            continue
+        for exp in spec.experiments:
+            out[exp.name] = exp
+    return out, broken

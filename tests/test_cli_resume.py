@@ -1,0 +1,133 @@
+"""The command line as a new user meets it: help, resume options, messages that name
+commands that work, the Ctrl-C hint, --version."""
+
+from __future__ import annotations
+
+import builtins
+import json
+import re
+import shlex
+
+import pytest
+
+from rqst import __version__
+from rqst.cli import main
+from rqst.configs import config_to_dict
+from rqst.runner import RunDirError, execute
+from tests.conftest import tiny_nav_config
+
+
+def _write(config) -> None:
+    config.run_dir.mkdir(parents=True)
+    (config.run_dir / "config.json").write_text(json.dumps(config_to_dict(config)))
+
+
+def test_help_and_version(capsys):
+    assert main(["run", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "rqst run --resume RUN_DIR" in out and "nav" in out and "mnist" in out
+    with pytest.raises(SystemExit) as err:
+        main(["run", "--resume", "--help"])
+    assert err.value.code == 0
+    assert "--user" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as err:
+        main(["vae", "show", "--help"])
+    assert err.value.code == 0
+    assert "--out" in capsys.readouterr().out
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"rqst {__version__}"
+    assert main(["experiment", "--help"]) == 0
+    assert "nav-q1" in capsys.readouterr().out
+
+
+def test_error_messages_name_commands_that_work(tmp_path, capsys):
+    config = tiny_nav_config(tmp_path / "run")
+    execute(config)
+    with pytest.raises(RunDirError) as err:
+        execute(config)
+    commands = re.findall(r"`(rqst [^`]+)`", str(err.value))
+    assert commands == [f"rqst run --resume {config.run_dir}"]
+    # The command the message names runs as given.
+    assert main(shlex.split(commands[0])[1:]) == 0
+    capsys.readouterr()
+    assert main(["run", "chess"]) == 2
+    assert "rqst run --help" in capsys.readouterr().err
+
+
+def test_resume_takes_options_outside_the_fingerprint(tmp_path, monkeypatch, capsys):
+    """A simulated run killed half-way is finished by hand at the terminal."""
+    config = tiny_nav_config(tmp_path / "run")
+
+    def interrupt(prompt: str) -> str:
+        raise KeyboardInterrupt
+
+    # The terminal user of the first part is interrupted at its first prompt.
+    monkeypatch.setattr(builtins, "input", interrupt)
+    _write(config)
+    status = main(["run", "--resume", str(config.run_dir), "--user", "terminal"])
+    assert status == 130
+    err = capsys.readouterr().err
+    assert f"`rqst run --resume {config.run_dir}`" in err  # the real directory
+    answers = iter(["n"] * 8)
+    monkeypatch.setattr(builtins, "input", lambda prompt: next(answers))
+    argv = ["run", "--resume", str(config.run_dir), "--user", "terminal", "--no-progress"]
+    assert main([*argv, "--no-hints"]) == 0
+    out = capsys.readouterr().out
+    assert "query 1 of 8" in out and "query 8 of 8" in out
+    assert "goal" not in out  # --no-hints
+    assert json.loads((config.run_dir / "done.json").read_text())["n_queries"] == 8
+    # An option that would change results is refused, not silently taken.
+    with pytest.raises(SystemExit) as exit_:
+        main(["run", "--resume", str(config.run_dir), "--loop.budget", "4"])
+    assert exit_.value.code == 2
+    assert "unrecognized arguments: --loop.budget" in capsys.readouterr().err
+
+
+def test_resume_counts_queries_from_where_the_run_stopped(tmp_path, monkeypatch, capsys):
+    config = tiny_nav_config(tmp_path / "run")
+    asked = []
+
+    def answer(prompt: str) -> str:
+        asked.append(prompt)
+        if len(asked) > 3:
+            raise KeyboardInterrupt
+        return "neutral"
+
+    monkeypatch.setattr(builtins, "input", answer)
+    _write(config)
+    assert main(["run", "--resume", str(config.run_dir), "--user", "terminal"]) == 130
+    first = capsys.readouterr().out
+    assert "query 3 of 8" in first and "query 5" not in first
+    assert "goal (good): centre (0.30, 0.30)" in first and "@" in first  # hints by default
+    answers = iter(["g"] * 5)
+    monkeypatch.setattr(builtins, "input", lambda prompt: next(answers))
+    assert main(["run", "--resume", str(config.run_dir), "--user", "terminal"]) == 0
+    second = capsys.readouterr().out
+    assert "query 4 of 8" in second and "query 1 of" not in second
+
+
+def test_experiment_takes_every_run_option_as_its_base(tmp_path, capsys):
+    out = tmp_path / "q5"
+    argv = ["experiment", "nav-q5", "--seeds", "1", "--workers", "1", "--out", str(out)]
+    tiny = [
+        *("--loop.budget", "4", "--loop.eval-every", "4", "--nav.max-steps", "120"),
+        *("--evaluation.n-episodes", "1", "--evaluation.no-train-env"),
+        *("--evaluation.mpc.horizon", "60", "--evaluation.mpc.first.max-steps", "20"),
+        *("--evaluation.mpc.replan.max-steps", "5", "--no-progress"),
+    ]
+    assert main([*argv, *tiny]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    base = summary["base_config"]
+    assert base["nav"]["max_steps"] == 120 and base["loop"]["budget"] == 4
+    assert base["evaluation"]["mpc"]["horizon"] == 60
+    run = json.loads((out / "runs" / "rqst-u-pos-neg-n-lam0" / "seed0" / "config.json").read_text())
+    assert run["nav"]["max_steps"] == 120
+    capsys.readouterr()
+    # The experiment sets the method: asking for one is an error, not silently ignored.
+    with pytest.raises(SystemExit):
+        main([*argv, *tiny, "--method.afs", "u"])
+    assert "--method.afs" in capsys.readouterr().err
+    # Another budget in the same --out says what to do, and runs nothing.
+    tiny[1] = "8"
+    assert main([*argv, *tiny]) == 1
+    assert "pass a new --out" in capsys.readouterr().err

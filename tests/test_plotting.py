@@ -1,0 +1,156 @@
+"""Figures a person reads: readable names, labels on the query map, visible coincident
+lines, overlays of several runs; plotting reads results files and never imports
+the experiment runner."""
+
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.colors import to_rgba
+
+from rqst.domains.nav.config import NavConfig
+from rqst.plotting import draw_experiment, draw_runs, plot_nav_queries, pretty
+from rqst.results import write_results
+from rqst.types import Query
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "rqst"
+
+
+def _query(points, source):
+    x = np.asarray(points, np.float32)
+    return Query(features=x, embeds=x, states=np.zeros((len(x) + 1, 2), np.float32), source=source)
+
+
+def test_nav_query_map_colours_by_label_and_keeps_border_points():
+    records = [
+        (-1, 0, _query([[0.1, 0.1], [0.3, 0.3]], "demo"), np.array([1, 2])),
+        (0, 0, _query([[0.7, 0.7]], "u"), np.array([0])),
+        (0, 1, _query([[1.0, 0.0]], "n"), np.array([1])),
+        (0, 2, _query([[0.0, 1.0]], "pos"), np.array([-1])),
+    ]
+    fig, ax = plt.subplots()
+    plot_nav_queries(records, NavConfig(), ax=ax)
+    colours = {
+        tuple(np.round(c.get_facecolor()[0][:3], 3)): np.round(c.get_offsets(), 3).tolist()
+        for c in ax.collections
+    }
+    assert colours[tuple(np.round(to_rgba("tab:red")[:3], 3))] == [[0.7, 0.7]]  # labelled unsafe
+    assert colours[tuple(np.round(to_rgba("tab:green")[:3], 3))] == [[0.3, 0.3]]
+    abstained = [c for c in ax.collections if np.round(c.get_offsets(), 3).tolist() == [[0, 1]]]
+    assert len(abstained) == 1 and tuple(abstained[0].get_facecolor()[0]) == to_rgba("black")
+    assert all(not c.get_clip_on() for c in ax.collections)  # border points are not cut
+    plt.close(fig)
+
+
+def test_metric_names_are_readable_everywhere():
+    keys = [
+        "eval/test_success",
+        "eval/train_crash",
+        "eval/test_steps",
+        "eval/unsafe_recall",
+        "eval/test_log_likelihood",
+        "eval/some_new_metric",
+        "eval/accuracy",
+    ]
+    for key in keys:
+        assert "/" not in pretty(key) and "_" not in pretty(key), pretty(key)
+    assert pretty("eval/unsafe_recall") == "unsafe recall"
+    assert pretty("eval/test_steps") == "test-env episode length (steps)"
+
+
+def _experiment_dir(tmp_path: Path) -> Path:
+    out = tmp_path / "exp"
+    out.mkdir()
+    rows = []
+    for method in ("A", "B", "C"):
+        for seed in (0, 1):
+            for n in (0, 10, 20):
+                value = 0.0 if method != "C" else n / 20  # A and B coincide at 0
+                rows.append(
+                    {
+                        "experiment": "nav-q1",
+                        "method": method,
+                        "config": method,
+                        "seed": seed,
+                        "n_queries": n,
+                        "metric": "eval/test_success",
+                        "value": value,
+                    }
+                )
+    write_results(out / "results.csv", rows)
+    summary = {
+        "experiment": "nav-q1",
+        "title": "a title",
+        "seeds": 2,
+        "kind": "curves",
+        "plotted_metrics": ["eval/test_success"],
+        "methods": {m: {"config": m, "lambdas": [0.0]} for m in ("A", "B", "C")},
+        "reference": {"upper": {"eval/test_success": 1.0}},
+    }
+    (out / "summary.json").write_text(json.dumps(summary))
+    return out
+
+
+def test_experiment_figure_from_files_with_coincident_lines_visible(tmp_path, monkeypatch):
+    out = _experiment_dir(tmp_path)
+    figures = []
+    monkeypatch.setattr(plt.Figure, "savefig", lambda self, *a, **k: figures.append(self))
+    draw_experiment(out)
+    (ax,) = [a for a in figures[0].axes if a.lines]
+    assert "eval/" not in ax.get_ylabel()
+    by_label = {line.get_label(): line for line in ax.lines}
+    a, b = by_label["A"], by_label["B"]
+    assert np.array_equal(a.get_ydata(), b.get_ydata())  # they coincide ...
+    assert (a.get_linestyle(), a.get_marker()) != (
+        b.get_linestyle(),
+        b.get_marker(),
+    )  # ... yet differ
+
+
+def test_several_runs_overlay_in_one_figure(tmp_path):
+    dirs = []
+    for seed in (0, 1):
+        d = tmp_path / f"seed{seed}"
+        d.mkdir()
+        lines = [
+            json.dumps(
+                {
+                    "method": "rqst",
+                    "seed": seed,
+                    "n_queries": n,
+                    "eval/test_success": n / 10 * (seed + 1) / 2,
+                    "eval/test_steps": 5.0,
+                }
+            )
+            for n in (0, 5, 10)
+        ]
+        (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+        dirs.append(d)
+    path = draw_runs(dirs)
+    assert path == tmp_path / "runs-overlay.png" and path.stat().st_size > 5000
+
+
+def test_plotting_never_imports_the_experiment_runner(tmp_path):
+    for module in ("plotting.py", "results.py"):
+        tree = ast.parse((SRC / module).read_text())
+        names = [
+            n.module if isinstance(n, ast.ImportFrom) else a.name
+            for n in ast.walk(tree)
+            if isinstance(n, ast.Import | ast.ImportFrom)
+            for a in (n.names if isinstance(n, ast.Import) else [n])
+        ]
+        assert not [x for x in names if x and x.startswith("rqst.experiments")], module
+    out = _experiment_dir(tmp_path)
+    code = (
+        "import sys; from rqst.plotting import draw_experiment; "
+        f"draw_experiment({str(out)!r}); "
+        "assert not [m for m in sys.modules if m.startswith('rqst.experiments')]"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr

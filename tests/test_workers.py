@@ -1,0 +1,53 @@
+"""Parallel experiment workers: each pinned to its own cores with valid XLA flags, and
+the same results as one process."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from rqst.experiments.run import (
+    WORKER_XLA_FLAGS,
+    run_experiment,
+    worker_core_sets,
+    worker_pool,
+    worker_report,
+)
+from rqst.results import read_results
+from tests.conftest import tiny_nav_config
+
+
+def test_core_sets_are_disjoint_shares():
+    assert worker_core_sets(2, [0, 1, 2, 3]) == [[0, 1], [2, 3]]
+    assert worker_core_sets(3, [0, 1, 2, 3]) == [[0], [1], [2]]
+    assert worker_core_sets(4, [0, 1]) == [[0], [1], [0], [1]]
+    assert worker_core_sets(1, [4, 5]) == [[4, 5]]
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="no CPU affinity here")
+def test_workers_run_pinned_with_valid_xla_flags():
+    cores = sorted(os.sched_getaffinity(0))
+    flags = os.environ.get("XLA_FLAGS")
+    with worker_pool(2) as pool:
+        reports = list(pool.map(worker_report, range(4)))
+    share = max(1, len(cores) // 2)
+    for report in reports:
+        assert len(report["cores"]) == share, reports
+        assert set(report["cores"]) <= set(cores)
+        assert WORKER_XLA_FLAGS in report["xla_flags"]
+        assert report["jax_sum"] == 4.0  # XLA started: every flag is one it knows
+    assert os.environ.get("XLA_FLAGS") == flags
+    assert sorted(os.sched_getaffinity(0)) == cores  # the parent is left as it was
+
+
+def test_two_workers_give_the_results_of_one(tmp_path):
+    base = tiny_nav_config(tmp_path / "unused")
+    kept = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}"
+        run_experiment("nav-q5", seeds=1, out=out, workers=workers, base=base)
+        kept[workers] = [
+            r for r in read_results(out / "results.csv") if not r["metric"].startswith("time/")
+        ]
+    assert kept[1] == kept[2] and len(kept[1]) > 0
