@@ -131,3 +131,36 @@ def test_experiment_takes_every_run_option_as_its_base(tmp_path, capsys):
     tiny[1] = "8"
     assert main([*argv, *tiny]) == 1
     assert "pass a new --out" in capsys.readouterr().err
+
+
+def test_progress_line_never_shows_eta_nan(capsys):
+    from rqst.loop import Progress
+
+    bar = Progress("nav rqst seed 0", 8, True, ("eval/test_success",))
+    bar(0, {"eval/test_success": 0.0})
+    bar(4, {"eval/test_success": 0.5})
+    bar(8, {"eval/test_success": 1.0})
+    err = capsys.readouterr().err
+    assert "nan" not in err.lower()
+    assert err.count("ETA") == 1  # only while some of the budget is left
+
+
+def test_reference_lines_are_keyed_by_the_base_config(tmp_path):
+    from dataclasses import replace
+
+    from rqst.experiments.run import _reference, reference_key
+
+    base = tiny_nav_config(tmp_path / "unused")
+    first = _reference(base, tmp_path)
+    assert json.loads((tmp_path / "reference.json").read_text())["config"] == reference_key(base)
+    # The method does not change the bounds; the task does, and they are recomputed.
+    from rqst.loop import MethodConfig
+
+    assert reference_key(replace(base, method=MethodConfig(name="random-rollout"))) == (
+        reference_key(base)
+    )
+    moved = replace(base, nav=replace(base.nav, test_start=(0.5, 0.99)))
+    assert reference_key(moved) != reference_key(base)
+    _reference(moved, tmp_path)
+    assert json.loads((tmp_path / "reference.json").read_text())["config"] == reference_key(moved)
+    assert _reference(base, tmp_path) == first  # recomputed for base again, identically

@@ -125,3 +125,10 @@ def _baselines(domain: str) -> tuple[str, ...]:
     from rqst.domains.mnist.domain import MnistDomain
 
     return tuple(MnistDomain.baseline_names)
+
+
+def test_configs_written_before_keep_their_fingerprints():
+    """Run directories made by rqst 0.1.0 still resume: same config, same fingerprint."""
+    saved = json.loads((Path(__file__).parent / "data" / "configs-0.1.0.json").read_text())
+    for name, entry in saved.items():
+        assert fingerprint(config_from_dict(entry["config"])) == entry["fingerprint"], name

@@ -97,7 +97,8 @@ class MethodConfig:
         """The same method with its λ per AF made explicit, in one canonical form.
 
         Equal λs are written as `lam` alone (so `--method.af-lams 0 0` equals
-        `--method.lam 0`); unequal ones as `af_lams` with `lam` None.
+        `--method.lam 0`); unequal ones as `af_lams`, with `lam` left as given (it is
+        unused then; keeping it keeps the fingerprints of configs written before).
         """
         if self.af_lams:
             lams = self.af_lams
@@ -107,7 +108,7 @@ class MethodConfig:
             lams = tuple(float(defaults.get(af, 0.0)) for af in self.afs)
         if len(set(lams)) <= 1:
             return dataclasses.replace(self, lam=lams[0] if lams else 0.0, af_lams=())
-        return dataclasses.replace(self, lam=None, af_lams=tuple(lams))
+        return dataclasses.replace(self, af_lams=tuple(lams))
 
     @property
     def lambdas(self) -> tuple[float, ...]:

@@ -134,9 +134,10 @@ class LabelStore:
                 elif row[0] != fingerprint:
                     raise StoreError(
                         f"The label store {self.path} was written by a different configuration "
-                        f"(fingerprint {row[0]}, this run's is {fingerprint}). It was left "
-                        f"untouched: continue its own run with `rqst run --resume "
-                        f"{self.path.parent}`, or start this one in a new run directory."
+                        f"(fingerprint {row[0]}, this run's is {fingerprint}): it was copied "
+                        "from another run, or written by a version of rqst that fingerprints "
+                        "configs differently. It was left untouched, every label in it "
+                        "intact; start this run in a new run directory."
                     )
         except sqlite3.DatabaseError as err:
             raise StoreError(f"{self.path} is not a readable label store ({err}). {KEEP}") from err
