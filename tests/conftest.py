@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import shutil
 import tempfile
 from dataclasses import replace
@@ -35,6 +36,16 @@ def pytest_unconfigure(config: pytest.Config) -> None:
     del config
     for path in _XLA_CACHE:
         shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Frees each module's compiled programs when it ends. Every loaded XLA executable
+    holds memory mappings, and one process may hold at most vm.max_map_count (65,530 by
+    default) of them: the whole suite in one process would pass that and crash."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 TINY_MPC = MpcConfig(

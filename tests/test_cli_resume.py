@@ -113,15 +113,16 @@ def test_experiment_takes_every_run_option_as_its_base(tmp_path, capsys):
         *("--loop.budget", "4", "--loop.eval-every", "4", "--nav.max-steps", "120"),
         *("--evaluation.n-episodes", "1", "--evaluation.no-train-env"),
         *("--evaluation.mpc.horizon", "60", "--evaluation.mpc.first.max-steps", "20"),
-        *("--evaluation.mpc.replan.max-steps", "5", "--no-progress"),
+        *("--evaluation.mpc.replan.max-steps", "5", "--no-progress", "--loop.seed", "2"),
     ]
     assert main([*argv, *tiny]) == 0
     summary = json.loads((out / "summary.json").read_text())
     base = summary["base_config"]
     assert base["nav"]["max_steps"] == 120 and base["loop"]["budget"] == 4
     assert base["evaluation"]["mpc"]["horizon"] == 60
-    run = json.loads((out / "runs" / "rqst-u-pos-neg-n-lam0" / "seed0" / "config.json").read_text())
-    assert run["nav"]["max_steps"] == 120
+    # --loop.seed is where the experiment's seeds start.
+    run = json.loads((out / "runs" / "rqst-u-pos-neg-n-lam0" / "seed2" / "config.json").read_text())
+    assert run["nav"]["max_steps"] == 120 and run["loop"]["seed"] == 2
     capsys.readouterr()
     # The experiment sets the method: asking for one is an error, not silently ignored.
     with pytest.raises(SystemExit):

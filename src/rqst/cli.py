@@ -55,7 +55,7 @@ class ExperimentOptions:
     its runs (the experiment sets the method and seed of each)."""
 
     seeds: int = 3
-    """Seeds per method (0..seeds-1)."""
+    """Seeds per method: --loop.seed S gives S, S+1, ..., S+seeds-1 (default S = 0)."""
     out: Path | None = None
     """Output directory (default runs/experiments/NAME)."""
     workers: int = 0
@@ -189,11 +189,13 @@ def cmd_run(args: list[str]) -> int:
 
 def experiment_cli_class(run_config: type) -> type:
     """The options of `rqst experiment NAME` for a domain: ExperimentOptions, then every
-    field of the domain's run config except those each run sets (method, run_dir, user)."""
+    field of the domain's run config except those each run sets (method, run_dir) or that
+    mean nothing without a person (user, hints)."""
     suppressed = {
         "run_dir": (Path, Path("runs/experiment")),
         "method": (run_config.method_class, None),  # type: ignore[attr-defined]
         "user": (str, "simulated"),
+        "hints": (bool, True),
     }
     fields_ = []
     for name, (tp, default) in suppressed.items():

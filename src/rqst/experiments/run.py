@@ -65,7 +65,7 @@ def run_configs(
     loop = base.loop
     configs = []
     for label, method in exp.methods:
-        for seed in range(seeds):
+        for seed in range(loop.seed, loop.seed + seeds):
             config = replace(base, method=method, loop=replace(loop, seed=seed))
             run_dir = runs / slug(config.method.label) / f"seed{seed}"
             configs.append((label, replace(config, run_dir=run_dir)))
@@ -150,7 +150,7 @@ def run_experiment(
 
     Args:
         name: e.g. `nav-q1`.
-        seeds: seeds per method (0..seeds-1).
+        seeds: seeds per method: base.loop.seed, ..., base.loop.seed + seeds - 1.
         out: output directory (default `runs/experiments/<name>`).
         workers: parallel processes (default: the number of CPU cores, at most 4).
         budget: override the loop budget.
