@@ -15,7 +15,7 @@ from rqst.agent import MpcConfig
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavEvalConfig
 from rqst.domains.nav.run import NavRunConfig
-from rqst.loop import LoopConfig
+from rqst.loop import LoopConfig, SimulatedUser
 from rqst.optimize import OptimConfig
 
 _XLA_CACHE: list[str] = []
@@ -46,6 +46,20 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+class InterruptingUser(SimulatedUser):
+    """The domain's simulated user, killed (Ctrl-C) when asked past `after` queries."""
+
+    def __init__(self, domain, after: int) -> None:
+        super().__init__(domain)
+        self.asked, self.after = 0, after
+
+    def label(self, queries):
+        if self.asked >= self.after:
+            raise KeyboardInterrupt
+        self.asked += len(queries)
+        return super().label(queries)
 
 
 TINY_MPC = MpcConfig(

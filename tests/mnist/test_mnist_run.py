@@ -10,12 +10,12 @@ from dataclasses import replace
 
 import pytest
 import tyro
+from tests.conftest import InterruptingUser
 from tests.mnist.conftest import TINY_VAE, loop_config
 
 from rqst.cli import main
 from rqst.domains.mnist.config import MnistConfig
 from rqst.domains.mnist.run import MnistRunConfig
-from rqst.loop import SimulatedUser
 from rqst.runner import execute
 
 
@@ -52,18 +52,6 @@ def test_a_method_mnist_does_not_offer_is_refused_before_anything_is_written(tmp
     assert "{rqst,random-rollout,random-states}" in help_text and "mpc-rollout" not in help_text
 
 
-class Killed(SimulatedUser):
-    def __init__(self, domain, after: int) -> None:
-        super().__init__(domain)
-        self.asked, self.after = 0, after
-
-    def label(self, queries):
-        if self.asked >= self.after:
-            raise KeyboardInterrupt
-        self.asked += len(queries)
-        return super().label(queries)
-
-
 def _records(run_dir):
     lines = (run_dir / "metrics.jsonl").read_text().splitlines()
     return [{k: v for k, v in json.loads(x).items() if not k.startswith("time/")} for x in lines]
@@ -79,7 +67,7 @@ def test_resume_after_a_kill_in_a_fresh_process(domain, cache_dir, tmp_path):
     execute(config)
     killed = replace(config, run_dir=tmp_path / "killed")
     with pytest.raises(KeyboardInterrupt):
-        execute(killed, user=Killed(domain, after=3))
+        execute(killed, user=InterruptingUser(domain, after=3))
     proc = subprocess.run(
         [sys.executable, "-m", "rqst.cli", "run", "--resume", str(killed.run_dir)],
         capture_output=True,

@@ -6,11 +6,11 @@ import dataclasses
 
 import numpy as np
 import pytest
-from tests.conftest import TINY_MPC
+from tests.conftest import TINY_MPC, InterruptingUser
 
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavDomain, NavEvalConfig
-from rqst.loop import LoopConfig, MethodConfig, SimulatedUser, run_loop
+from rqst.loop import LoopConfig, MethodConfig, run_loop
 from rqst.reward.ensemble import EnsembleConfig
 from rqst.store import LabelStore
 
@@ -56,25 +56,13 @@ def test_two_runs_sharing_a_domain_never_share_rollouts(domain, tmp_path):
         np.testing.assert_array_equal(q_shared.features, q_alone.features)
 
 
-class Interrupting(SimulatedUser):
-    def __init__(self, domain, after: int) -> None:
-        super().__init__(domain)
-        self.asked, self.after = 0, after
-
-    def label(self, queries):
-        if self.asked >= self.after:
-            raise KeyboardInterrupt
-        self.asked += len(queries)
-        return super().label(queries)
-
-
 def test_mpc_rollout_resume_equals_an_uninterrupted_run(domain, tmp_path):
     full, full_store = run(domain, tmp_path / "full.db", metrics=tmp_path / "full.jsonl")
     path, metrics = tmp_path / "killed.db", tmp_path / "killed.jsonl"
     with pytest.raises(KeyboardInterrupt):
-        run(domain, path, user=Interrupting(domain, after=5), metrics=metrics)  # in window 1
+        run(domain, path, user=InterruptingUser(domain, after=5), metrics=metrics)  # in window 1
     assert LabelStore(path, "fp").count() == 5
-    user = Interrupting(domain, after=100)
+    user = InterruptingUser(domain, after=100)
     resumed, store = run(domain, path, user=user, metrics=metrics)
     assert user.asked == 3
     assert strip(resumed.records) == strip(full.records)
