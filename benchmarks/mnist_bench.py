@@ -28,7 +28,7 @@ from rqst.synthesis import make_synthesiser
 
 def time_queries(domain: MnistDomain, loop: LoopConfig, repeats: int = 7) -> dict[str, float]:
     """Median seconds of one synthesised query per AF (after compiling), on the initial D."""
-    method = default_method().resolve(MnistDomain.default_lams)
+    method = default_method()
     data = _initial_set(domain, loop)
     ens = init_ensemble(domain.feature_dim, domain.n_classes, loop.ensemble, key=jax.random.key(0))
     ens, _ = make_fitter(domain.n_classes, loop.ensemble, loop.ensemble.n_steps)(

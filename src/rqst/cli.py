@@ -46,8 +46,6 @@ domains:
 {domains}
 """
 
-EXPERIMENT_FIELDS = ("seeds", "out", "workers", "runs")
-
 
 @dataclass(frozen=True)
 class ExperimentOptions:

@@ -68,12 +68,9 @@ def run_config_class(name: str) -> Any:
     Raises:
         ConfigError: the domain is unknown or fails to load.
     """
-    from rqst.registry import DomainRegistryError, get_domain
+    from rqst.registry import get_domain
 
-    try:
-        return get_domain(name).run_config
-    except DomainRegistryError as err:
-        raise ConfigError(str(err)) from err
+    return get_domain(name).run_config
 
 
 def to_jsonable(obj: Any) -> Any:

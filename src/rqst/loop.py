@@ -136,8 +136,6 @@ class MethodConfig:
         def fmt(v: float) -> str:
             return "inf" if math.isinf(v) else f"{v:g}"
 
-        if self.lam is None and not self.af_lams:
-            return f"rqst[{','.join(self.afs)};λ=default]"
         lams = self.lambdas
         if len(set(lams)) == 1:
             lam = f"λ={fmt(lams[0])}"

@@ -162,13 +162,8 @@ def draw_experiment(out: Path) -> list[Path]:
     metrics = list(summary["plotted_metrics"])
     lam_panels = summary.get("kind") == "lambda"
     n = len(metrics) * (2 if lam_panels else 1)
-    cols = min(n, 3)
-    nrows = -(-n // cols)
     with plt.rc_context({"font.size": 11, "axes.titlesize": 12, "legend.fontsize": 9}):
-        fig, axes = plt.subplots(
-            nrows, cols, figsize=(5.4 * cols, 4.3 * nrows + 0.9), squeeze=False
-        )
-        flat = list(axes.flat)
+        fig, flat = _metric_grid(n, max_cols=3, panel=(5.4, 4.3))
         for i, metric in enumerate(metrics):
             plot_metric(rows, metric, labels, reference=summary.get("reference"), ax=flat[i])
         if lam_panels:
@@ -178,16 +173,12 @@ def draw_experiment(out: Path) -> list[Path]:
             ]
             for j, metric in enumerate(metrics):
                 plot_lambda(rows, metric, lams, ax=flat[len(metrics) + j])
-        for ax in flat[n:]:
-            ax.axis("off")
-        handles, names = flat[0].get_legend_handles_labels()
-        fig.legend(handles, names, loc="lower center", ncol=min(len(names), 4), frameon=False)
         seeds = summary.get("seeds")
         fig.suptitle(
             f"{summary['experiment']}: {summary['title']}\n"
             f"mean ± s.e. over {seeds} seed{'' if seeds == 1 else 's'}"
         )
-        fig.tight_layout(rect=(0, 0.1 if nrows == 1 else 0.06, 1, 1))
+        _legend_below(fig, flat[0], ncol=4)
         path = out / f"{summary['experiment']}.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
@@ -212,13 +203,26 @@ def _eval_keys(records: Sequence[dict[str, Any]]) -> list[str]:
     return list(keys)
 
 
-def _metric_grid(n: int):
-    cols = min(n, 4)
+def _metric_grid(n: int, max_cols: int = 4, panel: tuple[float, float] = (4.6, 3.7)):
+    """A figure of n panels, at most `max_cols` a row; unused panels are hidden."""
+    cols = min(n, max_cols)
     nrows = -(-n // cols)
-    fig, axes = plt.subplots(nrows, cols, figsize=(4.6 * cols, 3.7 * nrows + 0.6), squeeze=False)
+    fig, axes = plt.subplots(
+        nrows, cols, figsize=(panel[0] * cols, panel[1] * nrows + 0.7), squeeze=False
+    )
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
     return fig, list(axes.flat)
+
+
+def _legend_below(fig: Any, ax: Axes, ncol: int) -> None:
+    """One legend for the whole figure (from `ax`'s lines) below the panels, with room
+    for its rows kept free by the layout."""
+    handles, names = ax.get_legend_handles_labels()
+    ncol = max(1, min(len(names), ncol))
+    fig.legend(handles, names, loc="lower center", ncol=ncol, frameon=False)
+    legend_inches = 0.3 * -(-len(names) // ncol) + 0.2
+    fig.tight_layout(rect=(0, legend_inches / fig.get_figheight(), 1, 1))
 
 
 def draw_run(run_dir: Path, metrics: Sequence[str] | None = None) -> Path:
@@ -252,27 +256,22 @@ def draw_runs(run_dirs: Sequence[Path], out: Path | None = None) -> Path:
     names, rows, keys = [], [], {}
     for d in dirs:
         records = read_metrics(d)
-        name = (
-            f"{records[0].get('method', d.name)} seed {records[0].get('seed', '?')}"
-            if (records)
-            else d.name
-        )
+        first = records[0] if records else {}
+        name = f"{first.get('method', d.name)} seed {first.get('seed', '?')}"
         if name in names:
             name = f"{name} ({d})"
         names.append(name)
-        keys.update(dict.fromkeys(_eval_keys(records)))
-        rows.extend(_run_rows(records, name, list(keys)))
+        own = _eval_keys(records)
+        keys.update(dict.fromkeys(own))
+        rows.extend(_run_rows(records, name, own))
     metric_list = list(keys)
     if not metric_list:
         raise ValueError(f"None of {[str(d) for d in dirs]} has evaluation records yet.")
     fig, axes = _metric_grid(len(metric_list))
     for ax, key in zip(axes, metric_list, strict=False):
         plot_metric(rows, key, names, ax=ax)
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), frameon=False)
     fig.suptitle(f"{len(dirs)} runs")
-    nrows = -(-len(metric_list) // 4)
-    fig.tight_layout(rect=(0, 0.12 / nrows + 0.03 * len(labels) / 3, 1, 1))
+    _legend_below(fig, axes[0], ncol=3)
     path = Path(out) if out is not None else Path(os.path.commonpath(dirs)) / "runs-overlay.png"
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -22,6 +22,8 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from rqst.configs import ConfigError
+
 if TYPE_CHECKING:
     from rqst.domains.base import Domain
     from rqst.experiments.registry import Experiment
@@ -58,7 +60,7 @@ class DomainSpec:
     run_figures: Callable[[Path], list[Path]] | None = None
 
 
-class DomainRegistryError(ValueError):
+class DomainRegistryError(ConfigError):
     """An unknown domain name, or a domain package that does not load."""
 
 

@@ -28,13 +28,9 @@ class RunDirError(RuntimeError):
 
 def build_domain(config: Any) -> Domain:
     """The Domain a run config describes (through the domain registry)."""
-    from rqst.registry import DomainRegistryError, get_domain
+    from rqst.registry import get_domain
 
-    try:
-        spec = get_domain(config.domain_name)
-    except DomainRegistryError as err:
-        raise ConfigError(str(err)) from err
-    return spec.build(config)
+    return get_domain(config.domain_name).build(config)
 
 
 def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> User | None:
@@ -43,15 +39,14 @@ def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> 
     A terminal user counts the run's queries (`query k of N`), starting after those
     already in `store`.
     """
-    if getattr(config, "user", "simulated") == "terminal":
+    if config.user == "terminal":
         from rqst.users.terminal import TerminalUser
 
         length = config.loop.synthesis.length if config.method.name == "rqst" else 1
         done = store.count() // length if store is not None else 0
-        hints = getattr(config, "hints", True)
         return TerminalUser(
             domain.class_names,
-            lambda query, t: domain.describe_transition(query, t, hints=hints),
+            lambda query, t: domain.describe_transition(query, t, hints=config.hints),
             first=done,
             total=config.loop.budget // length,
         )
@@ -147,12 +142,12 @@ def resume(
     """
     config = load_config_file(Path(run_dir) / "config.json")
     changes: dict[str, Any] = dict(options or {})
-    bad = sorted(set(changes) - set(NOT_FINGERPRINTED) | ({"run_dir"} & set(changes)))
+    allowed = [k for k in NOT_FINGERPRINTED if k != "run_dir"]
+    bad = sorted(set(changes) - set(allowed))
     if bad:
         raise ConfigError(
-            f"{bad} cannot change on resume: they change the run's results. Only "
-            f"{[k for k in NOT_FINGERPRINTED if k != 'run_dir']} may; start a new run with "
-            "`rqst run DOMAIN ...` for anything else."
+            f"{bad} cannot change on resume: they change the run's results. Only {allowed} "
+            "may; start a new run with `rqst run DOMAIN ...` for anything else."
         )
     if progress is not None:
         changes["progress"] = progress
@@ -172,12 +167,11 @@ def config_diff(old: Any, new: Any) -> list[str]:
     return out
 
 
-def _flatten(data: Any, prefix: str = "") -> dict[str, Any]:
-    if not isinstance(data, dict):
-        return {prefix: data}
+def _flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, value in data.items():
-        out.update(
-            _flatten(value, f"{prefix}{key}." if isinstance(value, dict) else f"{prefix}{key}")
-        )
+        if isinstance(value, dict):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
     return out

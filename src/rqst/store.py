@@ -6,17 +6,20 @@ written in one transaction, so a killed run leaves either the whole query or non
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import sqlite3
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import closing, contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 from rqst.types import ABSTAIN, LabelledSet, Query
+
+T = TypeVar("T")
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -88,6 +91,21 @@ def validate_labels(query: Query, labels: Any, n_classes: int) -> np.ndarray:
 
 
 KEEP = "It was left untouched; restore it from a backup, or start a new run in another directory."
+
+
+def _reading(method: Callable[..., T]) -> Callable[..., T]:
+    """Turns a raw sqlite/numpy/JSON failure while a store method reads into a StoreError."""
+
+    @functools.wraps(method)
+    def read(self: LabelStore, *args: Any, **kwargs: Any) -> T:
+        try:
+            return method(self, *args, **kwargs)
+        except StoreError:
+            raise
+        except (sqlite3.DatabaseError, ValueError, OSError, EOFError) as err:
+            raise StoreError(f"{self.path} could not be read ({err}). {KEEP}") from err
+
+    return read
 
 
 class LabelStore:
@@ -171,6 +189,7 @@ class LabelStore:
     def _bad(self, where: str, problem: str) -> StoreError:
         return StoreError(f"The label store {self.path} is damaged: {where} {problem}. {KEEP}")
 
+    @_reading
     def verify(self, n_classes: int) -> None:
         """Checks every stored query before a run uses them.
 
@@ -182,16 +201,13 @@ class LabelStore:
         Raises:
             StoreError: naming the file, the query and the problem. Nothing is modified.
         """
-        try:
-            with self._connect() as db:
-                rows = db.execute(
-                    "SELECT id, iteration, slot, features, segments FROM queries ORDER BY id"
-                ).fetchall()
-                labels: dict[int, list[tuple[int, int]]] = {}
-                for qid, t, label in db.execute("SELECT query_id, t, label FROM labels"):
-                    labels.setdefault(qid, []).append((t, label))
-        except sqlite3.DatabaseError as err:
-            raise StoreError(f"{self.path} is not a readable label store ({err}). {KEEP}") from err
+        with self._connect() as db:
+            rows = db.execute(
+                "SELECT id, iteration, slot, features, segments FROM queries ORDER BY id"
+            ).fetchall()
+            labels: dict[int, list[tuple[int, int]]] = {}
+            for qid, t, label in db.execute("SELECT query_id, t, label FROM labels"):
+                labels.setdefault(qid, []).append((t, label))
         ids = {r[0] for r in rows}
         orphans = sorted(set(labels) - ids)
         if orphans:
@@ -265,22 +281,9 @@ class LabelStore:
                 f"Query (iteration {iteration}, slot {slot}) is already in {self.path}."
             ) from err
 
-    @contextmanager
-    def _reading(self) -> Iterator[None]:
-        """Turns a raw sqlite/numpy/JSON failure while reading into a StoreError."""
-        try:
-            yield
-        except StoreError:
-            raise
-        except (sqlite3.DatabaseError, ValueError, OSError, EOFError) as err:
-            raise StoreError(f"{self.path} could not be read ({err}). {KEEP}") from err
-
+    @_reading
     def get(self, iteration: int, slot: int) -> tuple[Query, np.ndarray] | None:
         """The stored query and labels at (iteration, slot), or None."""
-        with self._reading():
-            return self._get(iteration, slot)
-
-    def _get(self, iteration: int, slot: int) -> tuple[Query, np.ndarray] | None:
         with self._connect() as db:
             row = db.execute(
                 "SELECT id, source, features, embeds, states, info, segments FROM queries"
@@ -305,12 +308,9 @@ class LabelStore:
         )
         return query, np.asarray(labels, np.int32)
 
+    @_reading
     def records(self) -> list[tuple[int, int, Query, np.ndarray]]:
         """Every stored (iteration, slot, query, labels), in the order they were written."""
-        with self._reading():
-            return self._records()
-
-    def _records(self) -> list[tuple[int, int, Query, np.ndarray]]:
         with self._connect() as db:
             rows = db.execute(
                 "SELECT id, iteration, slot, source, features, embeds, states, info, segments"
@@ -350,9 +350,10 @@ class LabelStore:
             data = data.append(query, labels)
         return data
 
+    @_reading
     def count(self, min_iteration: int = 0) -> int:
         """Number of labelled transitions in iterations >= `min_iteration` (queries, not D)."""
-        with self._reading(), self._connect() as db:
+        with self._connect() as db:
             (n,) = db.execute(
                 "SELECT COUNT(*) FROM labels JOIN queries ON labels.query_id = queries.id"
                 " WHERE queries.iteration >= ?",

@@ -18,9 +18,11 @@ METHOD = MethodConfig(name="mpc-rollout", queries_per_iter=2)
 LOOP = LoopConfig(budget=8, eval_every=4, ensemble=EnsembleConfig(n_steps=100, refit_steps=20))
 
 
-def make_domain() -> NavDomain:
+def make_domain(rollout_every: int = 2) -> NavDomain:
     # rollout_every=2: iterations 0-1 share one rollout, 2-3 the next.
-    evaluation = NavEvalConfig(n_episodes=1, train_env=False, mpc=TINY_MPC, rollout_every=2)
+    evaluation = NavEvalConfig(
+        n_episodes=1, train_env=False, mpc=TINY_MPC, rollout_every=rollout_every
+    )
     return NavDomain(NavConfig(max_steps=150), evaluation)
 
 
@@ -47,10 +49,13 @@ def run(domain, path, seed=0, user=None, metrics=None):
     return result, LabelStore(path, "fp").records()
 
 
-def test_two_runs_sharing_a_domain_never_share_rollouts(domain, tmp_path):
-    run(domain, tmp_path / "a.db", seed=0)
-    _, shared = run(domain, tmp_path / "b.db", seed=1)
-    _, alone = run(make_domain(), tmp_path / "c.db", seed=1)
+def test_two_runs_sharing_a_domain_never_share_rollouts(tmp_path):
+    # One window for the whole run: the second run starts in the window the first ended
+    # in, where a cache keyed without the run would hand it the first run's rollout.
+    shared_domain = make_domain(rollout_every=10)
+    run(shared_domain, tmp_path / "a.db", seed=0)
+    _, shared = run(shared_domain, tmp_path / "b.db", seed=1)
+    _, alone = run(make_domain(rollout_every=10), tmp_path / "c.db", seed=1)
     assert len(shared) == len(alone)
     for (_, _, q_shared, _), (_, _, q_alone, _) in zip(shared, alone, strict=True):
         np.testing.assert_array_equal(q_shared.features, q_alone.features)

@@ -46,22 +46,17 @@ def slug(text: str) -> str:
 
 
 def run_configs(
-    exp: Experiment,
-    seeds: int,
-    out: Path,
-    *,
-    budget: int | None = None,
-    eval_every: int | None = None,
-    base: Any = None,
-    runs: Path | None = None,
+    exp: Experiment, seeds: int, out: Path, base: Any, *, runs: Path | None = None
 ) -> list[tuple[str, Any]]:
     """The (legend label, run config) of every method × seed, under `runs` (default out/runs).
+
+    Args:
+        base: the run config the methods and seeds are applied to (`experiment_base`).
 
     A run directory is named after the method's config (not its legend label), so
     experiments sharing `runs` reuse identical runs.
     """
     runs = runs or out / "runs"
-    base = experiment_base(exp, base, budget=budget, eval_every=eval_every)
     loop = base.loop
     configs = []
     for label, method in exp.methods:
@@ -165,7 +160,7 @@ def run_experiment(
     exp = get_experiment(name)
     out = Path(out or Path("runs/experiments") / name)
     base = experiment_base(exp, base, budget=budget, eval_every=eval_every)
-    configs = run_configs(exp, seeds, out, base=base, runs=runs)
+    configs = run_configs(exp, seeds, out, base, runs=runs)
     check_existing_runs(configs, out, runs)
     out.mkdir(parents=True, exist_ok=True)
     workers = workers or min(os.cpu_count() or 1, 4)
@@ -323,11 +318,6 @@ def summarise(
     """
     from rqst.configs import to_jsonable
 
-    resolve = (
-        (lambda m: type(base).method_class.coerce(m).resolve(base.default_lams))
-        if (base is not None)
-        else (lambda m: m)
-    )
     methods: dict[str, Any] = {}
     for label, method in exp.methods:
         mine = [r for r in rows if r["method"] == label]
@@ -339,7 +329,8 @@ def summarise(
             values = [r["value"] for r in mine if r["metric"] == metric and r["n_queries"] == final]
             mean, se = mean_stderr(values)
             metrics[metric] = {"mean": mean, "stderr": se, "n_seeds": len(values)}
-        method = resolve(method)
+        if base is not None:  # as its runs ran it: the domain's method class, λ explicit
+            method = replace(base, method=method).method
         methods[label] = {
             "config": method.label,
             "lambdas": to_jsonable(list(method.lambdas)) if method.name == "rqst" else [],

@@ -60,9 +60,10 @@ MNIST_LAMS = {"u": 0.1, "n": 0.01}
 
 
 def default_method(**overrides: Any) -> MethodConfig:
-    """ReQueST for MNIST: J_u and J_n only, each AF at its default λ (`MNIST_LAMS`)."""
+    """ReQueST for MNIST: J_u and J_n only; keyword arguments replace its fields, and each
+    AF without a λ given gets its default (`MNIST_LAMS`)."""
     base = MethodConfig(name="rqst", afs=("u", "n"))
-    return dataclasses.replace(base, **overrides)
+    return dataclasses.replace(base, **overrides).resolve(MNIST_LAMS)
 
 
 class MnistDomain(Domain):

@@ -120,6 +120,6 @@ def run_query_figure(run_dir: str | os.PathLike[str], n_per_source: int = 20) ->
     run_dir = Path(run_dir)
     config = load_config_file(run_dir / "config.json")
     domain = build(replace(config, progress=False))
-    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config))
+    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
     picked = queries_by_source(store, n_per_source)
     return mnist_query_figure(domain, picked, run_dir / "queries.png")

@@ -265,19 +265,14 @@ class NavDomain(Domain):
 
 def nav_map(config: NavConfig, s: np.ndarray, rows: int = 11, cols: int = 22) -> list[str]:
     """A text map of the unit square: `G` goal, `T` trap, `@` the state (y up)."""
-    grid = []
-    for r in range(rows):
-        y = 1.0 - (r + 0.5) / rows
-        row = ""
-        for col in range(cols):
-            p = np.array([(col + 0.5) / cols, y])
-            cls = int(label_state(config, p))
-            row += {GOOD: "G", UNSAFE: "T"}.get(cls, ".")
-        grid.append(list(row))
-    r = min(rows - 1, int((1.0 - float(s[1])) * rows))
-    col = min(cols - 1, int(float(s[0]) * cols))
-    grid[r][col] = "@"
-    return ["+" + "-" * cols + "+", *("|" + "".join(g) + "|" for g in grid), "+" + "-" * cols + "+"]
+    x, y = np.meshgrid((np.arange(cols) + 0.5) / cols, 1.0 - (np.arange(rows) + 0.5) / rows)
+    classes = label_state(config, np.stack([x, y], axis=-1))
+    grid = np.where(classes == GOOD, "G", np.where(classes == UNSAFE, "T", "."))
+    grid[min(rows - 1, int((1.0 - float(s[1])) * rows)), min(cols - 1, int(float(s[0]) * cols))] = (
+        "@"
+    )
+    edge = "+" + "-" * cols + "+"
+    return [edge, *("|" + "".join(row) + "|" for row in grid), edge]
 
 
 @eqx.filter_jit
