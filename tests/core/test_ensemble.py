@@ -71,6 +71,19 @@ def test_members_differ_after_init():
     assert not np.allclose(w[0], w[1])
 
 
+def test_members_draw_their_own_minibatches():
+    # Members that start identical stay identical only if they see the same batches.
+    x, y = three_bands(150, jax.random.key(0))
+    ens0 = init_ensemble(2, 3, EnsembleConfig(), key=jax.random.key(2))
+    same = jax.tree.map(lambda a: a.at[:].set(a[0]) if isinstance(a, jax.Array) else a, ens0)
+    data = LabelledSet(x, x, y, np.zeros(150, np.int32)).padded(CAPACITY)
+    for batch_size, differ in ((64, True), (0, False)):
+        ens, _ = fitter(batch_size)(same, data, key=jax.random.key(3))
+        w = np.asarray(ens.members.layers[0].weight)
+        spread = float(np.max(np.abs(w - w[:1])))
+        assert (spread > 1e-3) == differ, (batch_size, spread)
+
+
 def three_bands(n: int, key) -> tuple[np.ndarray, np.ndarray]:
     """A separable toy set: class by x-coordinate band, imbalanced (x < 0.2 is class 0)."""
     x = np.asarray(jax.random.uniform(key, (n, 2)), np.float32)

@@ -1,7 +1,8 @@
 """An ensemble of m MLP classifiers as one vmapped Equinox module.
 
-Each member is trained on all labels with its own initialisation (no bootstrap), as in
-the paper's Algorithm 1, line 12 and Lakshminarayanan et al. (2017).
+Each member is trained on all labels with its own initialisation and, where minibatches
+are used, its own minibatch draws (no bootstrap), as in the paper's Algorithm 1, line 12
+and Lakshminarayanan et al. (2017).
 """
 
 from __future__ import annotations
@@ -126,17 +127,27 @@ def class_weights(data: PaddedSet, n_classes: int, balanced: bool) -> Float[Arra
     return jnp.where(counts > 0, total / (present * jnp.maximum(counts, 1.0)), 0.0)
 
 
-def ensemble_loss(
-    ens: RewardEnsemble,
+def member_loss(
+    mlp: eqx.nn.MLP,
     features: Float[Array, "B d"],
     labels: Int[Array, " B"],
     weights: Float[Array, " B"],
 ) -> Array:
-    """Weighted cross-entropy of every member, averaged over members and weights."""
-    logits = jax.vmap(ens.logits)(features)  # [B, m, C]
-    logp = jax.nn.log_softmax(logits, axis=-1)
-    nll = -jnp.take_along_axis(logp, labels[:, None, None], axis=-1)[..., 0]  # [B, m]
-    return jnp.sum(nll * weights[:, None]) / (jnp.maximum(jnp.sum(weights), 1e-8) * nll.shape[1])
+    """Weighted cross-entropy of one member on its batch."""
+    logp = jax.nn.log_softmax(jax.vmap(mlp)(features), axis=-1)
+    nll = -jnp.take_along_axis(logp, labels[:, None], axis=-1)[:, 0]
+    return jnp.sum(nll * weights) / jnp.maximum(jnp.sum(weights), 1e-8)
+
+
+def ensemble_loss(
+    ens: RewardEnsemble,
+    features: Float[Array, "m B d"],
+    labels: Int[Array, "m B"],
+    weights: Float[Array, "m B"],
+) -> Array:
+    """Mean over members of each member's weighted cross-entropy on its own batch."""
+    losses = eqx.filter_vmap(member_loss)(ens.members, features, labels, weights)
+    return jnp.mean(losses)
 
 
 Fitter = Callable[..., tuple[RewardEnsemble, Array]]
@@ -145,10 +156,10 @@ Fitter = Callable[..., tuple[RewardEnsemble, Array]]
 def make_fitter(n_classes: int, config: EnsembleConfig, n_steps: int) -> Fitter:
     """Builds the jitted fit: `fit(ensemble, data, *, key) -> (fitted, final_loss)`.
 
-    With `batch_size > 0` each step draws a minibatch with probability proportional to
-    the class weights, which equals the class-balanced loss in expectation; with 0 it
-    uses the weighted full batch. The data are padded to a static capacity, so one
-    compiled fit serves every iteration.
+    With `batch_size > 0` each step draws, for every member separately, a minibatch with
+    probability proportional to the class weights, which equals the class-balanced loss
+    in expectation; with 0 every member uses the weighted full batch. The data are
+    padded to a static capacity, so one compiled fit serves every iteration.
 
     Args:
         n_classes: C.
@@ -168,12 +179,15 @@ def make_fitter(n_classes: int, config: EnsembleConfig, n_steps: int) -> Fitter:
         per_example = per_example * data.mask
         params, static = eqx.partition(ens, eqx.is_inexact_array)
 
+        m = config.n_members
+
         def batch(k: PRNGKeyArray) -> tuple[Array, Array, Array]:
             if config.batch_size == 0:
-                return data.features, data.labels, per_example
+                tile = lambda x: jnp.broadcast_to(x, (m, *x.shape))
+                return tile(data.features), tile(data.labels), tile(per_example)
             p = per_example / jnp.maximum(jnp.sum(per_example), 1e-8)
-            idx = jax.random.choice(k, p.shape[0], (config.batch_size,), p=p)
-            return data.features[idx], data.labels[idx], jnp.ones(config.batch_size)
+            idx = jax.random.choice(k, p.shape[0], (m, config.batch_size), p=p)
+            return data.features[idx], data.labels[idx], jnp.ones((m, config.batch_size))
 
         def step(carry, k):
             p, opt_state = carry
