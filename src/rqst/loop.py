@@ -1,9 +1,10 @@
 """Algorithm 1: propose → label → store → refit → evaluate, against interfaces only.
 
 A Domain supplies the generative model, initial data, baselines and metrics; a
-QuerySource proposes queries; a User labels them; the LabelStore keeps every label
-durably; the RewardEnsemble is refitted after every iteration and the model that was
-just fitted is the one evaluated.
+QuerySource proposes queries one at a time; a User labels each, and it joins D before
+the next is proposed (Algorithm 1, lines 4–9); the LabelStore keeps every label
+durably; the RewardEnsemble is refitted once per iteration and the model that was just
+fitted is the one evaluated.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal, Protocol, get_args
@@ -171,7 +172,11 @@ class LoopConfig:
 
 @dataclass
 class LearnerState:
-    """What a QuerySource may look at when proposing."""
+    """What a QuerySource may look at when proposing.
+
+    The loop replaces `data` after each query is labelled, so a source that reads it
+    when proposing its next query sees every label given so far, this iteration's too.
+    """
 
     ensemble: RewardEnsemble
     data: PaddedSet
@@ -179,10 +184,11 @@ class LearnerState:
 
 
 class QuerySource(Protocol):
-    """Proposes the queries of one iteration."""
+    """Proposes the queries of one iteration, one at a time."""
 
-    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> list[Query]:
-        """Returns this iteration's queries."""
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
+        """Yields this iteration's queries; each is labelled and added to `state.data`
+        before the next is asked for."""
         ...
 
 
@@ -223,8 +229,7 @@ class SynthesisSource:
             for acq, lam in zip(method.acquisitions, method.lambdas, strict=True)
         ]
 
-    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> list[Query]:
-        queries = []
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
         for i, (name, synth) in enumerate(zip(self.names, self.synths, strict=True)):
             traj, value, steps, nonfinite = synth(
                 state.ensemble, state.data, self.class_rewards, key=jax.random.fold_in(key, i)
@@ -235,8 +240,7 @@ class SynthesisSource:
                     f"{state.iteration}; those steps were skipped.",
                     file=sys.stderr,
                 )
-            queries.append(to_query(traj, name, value=float(value), steps=int(steps)))
-        return queries
+            yield to_query(traj, name, value=float(value), steps=int(steps))
 
 
 class BaselineSource:
@@ -251,8 +255,8 @@ class BaselineSource:
         self.domain, self.name, self.n = domain, name, n
         self.cache: dict[Any, Any] = {}  # this run's own (e.g. a rollout reused per window)
 
-    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> list[Query]:
-        return self.domain.baseline_queries(
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
+        yield from self.domain.baseline_queries(
             self.name, state.ensemble, self.n, state.iteration, key=key, cache=self.cache
         )
 
@@ -400,10 +404,16 @@ def run_loop(
     while n < loop.budget:
         k_prop, k_fit, k_eval = jax.random.split(jax.random.fold_in(k_loop, iteration), 3)
         state = LearnerState(ens, data.padded(capacity), iteration)
-        queries = source.propose(state, key=k_prop)
-        queries = _trim(queries, loop.budget - n)
         added = 0
-        for slot, query in enumerate(queries):
+        for slot, query in enumerate(source.propose(state, key=k_prop)):
+            if n + added + query.length > loop.budget:
+                if not added:
+                    raise ValueError(
+                        f"The next query has {query.length} transitions but only "
+                        f"{loop.budget - n} remain in the budget; make the budget a multiple "
+                        "of the query length."
+                    )
+                break  # a query is never cut: one past the budget is dropped
             stored = store.get(iteration, slot)
             if stored is not None:
                 _check_replay(stored[0], query, iteration, slot, store)
@@ -420,6 +430,7 @@ def run_loop(
                 labels = validate_labels(query, user.label([query])[0], n_classes)
                 store.add(iteration, slot, query, labels)
             data = data.append(query, labels)
+            state.data = data.padded(capacity)  # the next query is synthesised against it
             added += query.length
         previous, n = n, n + added
         if loop.ensemble.warm_start:
@@ -475,22 +486,6 @@ def _initial_data(domain: Domain, store: LabelStore, *, key: PRNGKeyArray) -> La
     for query, labels in pairs:
         data = data.append(query, labels)
     return data
-
-
-def _trim(queries: list[Query], room: int) -> list[Query]:
-    """Drops queries past the budget (a query is never cut, so the last may not fit)."""
-    kept, used = [], 0
-    for q in queries:
-        if used + q.length > room:
-            break
-        kept.append(q)
-        used += q.length
-    if not kept:
-        raise ValueError(
-            f"The next query has {queries[0].length} transitions but only {room} remain in "
-            "the budget; make the budget a multiple of the query length."
-        )
-    return kept
 
 
 def _check_replay(stored: Query, fresh: Query, iteration: int, slot: int, store: LabelStore):

@@ -227,6 +227,32 @@ def test_rqst_learns_unsafe_states_that_random_rollouts_miss(domain, tmp_path):
     assert recall["rqst"] >= recall["random-rollout"] + 0.5, recall
 
 
+def test_each_af_is_synthesised_against_the_iterations_earlier_labels(
+    domain, tmp_path, monkeypatch
+):
+    # Algorithm 1, lines 4-9: J_u's query is labelled and joins D before J_n's query is
+    # synthesised, so J_n's reference set holds it.
+    import rqst.loop
+
+    seen: list[tuple[str, int]] = []
+    make = rqst.loop.make_synthesiser
+
+    def spying(model, acq, lam, config):
+        synth = make(model, acq, lam, config)
+
+        def call(ens, ref, rewards, *, key):
+            seen.append((acq.name, int(np.asarray(ref.mask).sum())))
+            return synth(ens, ref, rewards, key=key)
+
+        return call
+
+    monkeypatch.setattr(rqst.loop, "make_synthesiser", spying)
+    loop = dataclasses.replace(LOOP, budget=4, eval_every=4)
+    result = run_loop(domain, METHOD, loop, store=LabelStore(tmp_path / "l.db", FP), progress=False)
+    n0 = result.data.n_labelled - loop.budget
+    assert seen == [("u", n0), ("n", n0 + 1), ("u", n0 + 2), ("n", n0 + 3)]
+
+
 # --- bad input ------------------------------------------------------------------------------
 
 
