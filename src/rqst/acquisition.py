@@ -123,12 +123,7 @@ class Acquisition:
         if any(n == "n" for _, n in self.terms):
             weights = novelty_weights(ref)
             if n_ref_samples and key is not None and n_ref_samples < weights.shape[0]:
-                total = jnp.sum(weights)
-                idx = jax.random.choice(
-                    key, weights.shape[0], (n_ref_samples,), p=weights / jnp.maximum(total, 1e-12)
-                )
-                ref_embeds = ref.embeds[idx]
-                weights = jnp.full((n_ref_samples,), total / n_ref_samples)
+                ref_embeds, weights = _reference_sample(ref.embeds, weights, n_ref_samples, key)
         return lambda features, embeds: self._value(
             ens, ref_embeds, weights, class_rewards, features, embeds
         )
@@ -157,6 +152,25 @@ class Acquisition:
                 value = weighted_novelty(embeds, ref_embeds, weights)
             total = total + weight * value
         return total
+
+
+def _reference_sample(
+    embeds: Float[Array, "N e"], weights: Float[Array, " N"], n: int, key: PRNGKeyArray
+) -> tuple[Float[Array, "n e"], Float[Array, " n"]]:
+    """n reference states for J_n, with weights, from the N padded ones.
+
+    While at most n states are valid this is every valid state with its exact weight;
+    beyond that, n states drawn with probability w and weighted equally, an unbiased
+    estimate (the count of valid states is only known at run time, so both are built).
+    """
+    valid = weights > 0
+    first = jnp.argsort(~valid, stable=True)[:n]  # the valid states first, in order
+    total = jnp.sum(weights)
+    drawn = jax.random.choice(key, weights.shape[0], (n,), p=weights / jnp.maximum(total, 1e-12))
+    exact = jnp.sum(valid) <= n
+    idx = jnp.where(exact, first, drawn)
+    w = jnp.where(exact, weights[first], jnp.full((n,), total / n))
+    return embeds[idx], w
 
 
 _TERM = re.compile(r"^\s*(?:(?P<w>[0-9]*\.?[0-9]+(?:e-?[0-9]+)?)\s*\*\s*)?(?P<n>[a-z]+)\s*$")

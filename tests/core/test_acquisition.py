@@ -166,6 +166,22 @@ def test_subsampled_novelty_is_unbiased(ens):
     np.testing.assert_allclose(float(acq.bind(ens, ref, rewards, 3)(q, q)), exact, rtol=1e-5)
 
 
+def test_subsampling_uses_every_state_while_few_are_labelled(ens):
+    # 7 valid states in a padded capacity of 12: 8 samples cover them all, so J_n is
+    # exact for every key (drawing 8 with replacement from 7 would not be).
+    ref = padded_ref(12)
+    assert int(ref.mask.sum()) == 7
+    acq = parse_acquisition("n")
+    q = jnp.asarray(QUERY)
+
+    @jax.jit
+    def estimate(key):
+        return acq.bind(ens, ref, jnp.asarray(CLASS_REWARDS), 8, key=key)(q, q)
+
+    values = np.asarray(jax.vmap(estimate)(jax.random.split(jax.random.key(0), 50)))
+    np.testing.assert_allclose(values, novelty_np(QUERY), rtol=1e-5)
+
+
 def test_hybrid_is_weighted_sum(ens):
     ref = padded_ref()
     rewards = jnp.asarray(CLASS_REWARDS)
