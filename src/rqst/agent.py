@@ -1,9 +1,12 @@
 """Model-predictive control on the learned reward (Eq. 6), through the dynamics model.
 
-The planner maximises Σ_t R̂ over a horizon of H steps by Adam on free action variables
-(shooting through the model's mean dynamics), from several starts: the previous plan,
-shifted (warm start), and straight-line headings spread over all directions, so a flat
-learned reward far from anything labelled cannot leave it standing still.
+The planner maximises Σ_t R̂ over a horizon of H steps, scoring every step the agent will
+visit, by Adam on free action variables (shooting through the model's mean dynamics). It
+starts from the best few of many candidate plans, scored before any gradient step: the
+previous plan, shifted (warm start), straight-line headings spread over all directions,
+and two-leg detours (one heading, then another). A flat learned reward far from anything
+labelled cannot leave it standing still, a wall or corner that passes no gradient cannot
+hold it, and a detour around the trap is among the starts whichever side it lies on.
 """
 
 from __future__ import annotations
@@ -32,14 +35,17 @@ class MpcConfig:
     """Env steps executed from each plan before replanning (warm-started)."""
     action_repeat: int = 5
     """Each planned action is held for this many steps (H / action_repeat free actions)."""
-    n_restarts: int = 4
-    """Plans optimised in parallel per replan; the best is executed."""
+    n_restarts: int = 2
+    """Plans refined by Adam in parallel per replan; the best is executed."""
+    n_candidates: int = 64
+    """Candidate plans scored per replan (half straight headings, half two-leg detours);
+    the best `n_restarts` of them (with the warm start) are the ones Adam refines."""
     first: OptimConfig = field(
-        default_factory=lambda: OptimConfig(lr=0.1, max_steps=200, tol=1e-2, patience=20)
+        default_factory=lambda: OptimConfig(lr=0.1, max_steps=100, tol=1e-2, patience=20)
     )
     """Adam settings for the first plan of an episode."""
     replan: OptimConfig = field(
-        default_factory=lambda: OptimConfig(lr=0.1, max_steps=60, tol=1e-2, patience=10)
+        default_factory=lambda: OptimConfig(lr=0.1, max_steps=30, tol=1e-2, patience=10)
     )
     """Adam settings for each warm-started replan."""
     heading_scale: float = 3.0
@@ -55,6 +61,11 @@ class MpcConfig:
             )
         if self.replan_every > self.horizon:
             raise ValueError("MpcConfig.replan_every cannot exceed the horizon.")
+        if self.n_restarts < 1 or self.n_candidates < self.n_restarts:
+            raise ValueError(
+                f"MpcConfig needs n_restarts >= 1 and n_candidates >= n_restarts, got "
+                f"n_restarts={self.n_restarts}, n_candidates={self.n_candidates}."
+            )
 
     @property
     def n_free(self) -> int:
@@ -70,19 +81,13 @@ def plan_return(
     free: Float[Array, "K a"],
     action_repeat: int,
 ) -> Float[Array, ""]:
-    """Σ_t R̂ along the plan's predicted states.
-
-    With `action_repeat = k` > 1 the reward is scored at the state ending each held action
-    (every k-th step) and counted k times: the path between two such states is a straight
-    line, and the planner then evaluates the reward model k times less often.
-    """
-    actions = jax.vmap(model.action_from_free)(free)
-    steps = jnp.repeat(actions, action_repeat, axis=0)
-    nexts = model.rollout_mean(z0, steps)[action_repeat - 1 :: action_repeat]
+    """Σ_t R̂ over every step of the plan's predicted path (each free action held
+    `action_repeat` steps), rolled out as the env steps."""
+    actions = jnp.repeat(jax.vmap(model.action_from_free)(free), action_repeat, axis=0)
+    nexts = model.rollout_mean(z0, actions)
     prevs = jnp.concatenate([z0[None], nexts[:-1]], axis=0)
     feats = jax.vmap(model.features)(prevs, actions, nexts)
-    rewards = jax.vmap(lambda x: ens.reward(x, class_rewards))(feats)
-    return action_repeat * jnp.sum(rewards)
+    return jnp.sum(jax.vmap(lambda x: ens.reward(x, class_rewards))(feats))
 
 
 def heading_starts(
@@ -93,9 +98,24 @@ def heading_starts(
     Only the first two action dimensions get a heading; the rest start at zero.
     """
     angles = 2 * jnp.pi * (jnp.arange(n) + jax.random.uniform(key, (n,))) / n
-    direction = jnp.zeros((n, action_dim)).at[:, 0].set(jnp.cos(angles))
-    direction = direction.at[:, 1].set(jnp.sin(angles)) if action_dim > 1 else direction
-    return jnp.broadcast_to(scale * direction[:, None, :], (n, n_free, action_dim))
+    return scale * _headings(angles, action_dim)[:, None, :].repeat(n_free, axis=1)
+
+
+def detour_starts(
+    n: int, n_free: int, action_dim: int, scale: float, *, key: PRNGKeyArray
+) -> Float[Array, "n K a"]:
+    """Two-leg plans: a random heading, then at a random switch point another."""
+    k_out, k_back, k_switch = jax.random.split(key, 3)
+    out = _headings(jax.random.uniform(k_out, (n,), maxval=2 * jnp.pi), action_dim)
+    back = _headings(jax.random.uniform(k_back, (n,), maxval=2 * jnp.pi), action_dim)
+    switch = jax.random.randint(k_switch, (n, 1, 1), 1, max(n_free, 2))
+    first_leg = jnp.arange(n_free)[None, :, None] < switch
+    return scale * jnp.where(first_leg, out[:, None, :], back[:, None, :])
+
+
+def _headings(angles: Float[Array, " n"], action_dim: int) -> Float[Array, "n a"]:
+    direction = jnp.zeros((angles.shape[0], action_dim)).at[:, 0].set(jnp.cos(angles))
+    return direction.at[:, 1].set(jnp.sin(angles)) if action_dim > 1 else direction
 
 
 def plan(
@@ -108,23 +128,32 @@ def plan(
     *,
     key: PRNGKeyArray,
 ) -> tuple[Float[Array, "K a"], Float[Array, ""]]:
-    """One MPC plan from z0; `warm` (if given) joins the starts and uses the replan budget.
+    """One MPC plan from z0; `warm` (if given) is always refined and the replan budget used.
 
     Returns:
         The best free action variables and their predicted return.
     """
-    n_random = config.n_restarts - (0 if warm is None else 1)
-    starts = heading_starts(
-        max(n_random, 1), config.n_free, model.action_dim, config.heading_scale, key=key
+    k_head, k_detour = jax.random.split(key)
+    n_head = config.n_candidates // 2
+    args = (config.n_free, model.action_dim, config.heading_scale)
+    candidates = jnp.concatenate(
+        [
+            heading_starts(n_head, *args, key=k_head),
+            detour_starts(config.n_candidates - n_head, *args, key=k_detour),
+        ]
     )
+
+    def score(free: Array) -> Array:
+        return plan_return(model, ens, class_rewards, z0, free, config.action_repeat)
+
+    scores = jax.vmap(score)(candidates)
+    n_best = config.n_restarts - (0 if warm is None else 1)
+    best = jax.lax.top_k(jnp.where(jnp.isfinite(scores), scores, -jnp.inf), max(n_best, 1))[1]
+    starts = candidates[best[:n_best]]
     if warm is not None:
-        starts = jnp.concatenate([warm[None], starts[:n_random]], axis=0)
+        starts = jnp.concatenate([warm[None], starts], axis=0)
     optim = config.first if warm is None else config.replan
-    result = maximize_restarts(
-        lambda f: plan_return(model, ens, class_rewards, z0, f, config.action_repeat),
-        starts,
-        optim,
-    )
+    result = maximize_restarts(score, starts, optim)
     return result.params, result.value
 
 

@@ -1,4 +1,6 @@
-"""The MPC agent on nav: plan_return by numpy, and an episode with a well-fitted reward."""
+"""The MPC agent on nav: plan_return by numpy, the exact rollout, and episodes with a
+well-fitted reward (from the test start, and on a geometry where the trap must be routed
+around)."""
 
 import equinox as eqx
 import jax
@@ -8,6 +10,7 @@ import pytest
 
 from rqst.agent import MpcConfig, heading_starts, mpc_episode, plan_return
 from rqst.domains.nav.config import NavConfig
+from rqst.domains.nav.domain import NavDomain
 from rqst.domains.nav.env import GOOD, UNSAFE, NavFunctionalEnv, label_state
 from rqst.domains.nav.model import NavModel
 from rqst.optimize import OptimConfig
@@ -34,17 +37,21 @@ def model() -> NavModel:
     )
 
 
-@pytest.fixture(scope="module")
-def oracle_ensemble():
+def _oracle(config: NavConfig):
     """EnsembleConfig defaults fitted to ground-truth labels on uniform states."""
-    n = CFG.n_upper_bound_states
+    n = config.n_upper_bound_states
     states = np.asarray(jax.random.uniform(jax.random.key(0), (n, 2)), np.float32)
-    labels = np.asarray(label_state(CFG, states), np.int32)
+    labels = np.asarray(label_state(config, states), np.int32)
     data = LabelledSet(states, states, labels, np.zeros(n, np.int32)).padded(n)
     cfg = EnsembleConfig()
     ens = init_ensemble(2, 3, cfg, key=jax.random.key(1))
     ens, _ = make_fitter(3, cfg, cfg.n_steps)(ens, data, key=jax.random.key(2))
     return ens
+
+
+@pytest.fixture(scope="module")
+def oracle_ensemble():
+    return _oracle(CFG)
 
 
 def member_probs_np(ens, x):
@@ -59,27 +66,48 @@ def member_probs_np(ens, x):
     return p / p.sum(-1, keepdims=True)
 
 
-def test_plan_return_matches_numpy(oracle_ensemble):
+def test_plan_return_scores_every_step_as_the_env_steps(oracle_ensemble):
     ens = oracle_ensemble
-    z0 = np.array([0.45, 0.4], np.float32)
-    free = np.asarray(jax.random.normal(jax.random.key(3), (8, 2)), np.float32) * 2.0
+    # Start by the right wall, heading into it: the env clips each step, so a closed form
+    # clip(s0 + Σa) would leave the wall late; and every step is scored, not only the
+    # end of each held action.
+    z0 = np.array([0.97, 0.3], np.float32)
+    free = np.array(jax.random.normal(jax.random.key(3), (16, 2)), np.float32)
+    free[:2] += [3.0, 0.2]
+    free[2:] += [-3.0, 0.0]
     repeat = 5
     got = float(
         eqx.filter_jit(plan_return)(
             model(), ens, jnp.asarray(REWARDS), jnp.asarray(z0), jnp.asarray(free), repeat
         )
     )
-    # numpy: a = v_max tanh(|v|) v/|v|, each held `repeat` steps; R̂ at the state ending each
-    # held action, counted `repeat` times. The path stays inside the square here.
-    pos, expected = z0.astype(np.float64), 0.0
+    # numpy: a = v_max tanh(|v|) v/|v|, each held `repeat` steps; R̂ at every state visited.
+    pos, expected, walled = z0.astype(np.float64), 0.0, False
     for v in free.astype(np.float64):
         a = CFG.max_speed * np.tanh(np.linalg.norm(v)) * v / np.linalg.norm(v)
         for _ in range(repeat):
+            walled |= bool(np.any(pos + a > 1.0))
             pos = np.clip(pos + a, 0.0, 1.0)
-        assert np.all((pos > 0) & (pos < 1))
-        expected += repeat * float(member_probs_np(ens, pos).mean(0) @ REWARDS)
+            expected += float(member_probs_np(ens, pos).mean(0) @ REWARDS)
+    assert walled  # the wall clips the path, so the rollout is tested there
     assert abs(expected) > 1.0  # the path visits the goal region, so the check is not 0 == 0
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_model_rollout_equals_env_steps_at_the_walls():
+    env = NavFunctionalEnv(NavConfig(max_steps=10_000))
+    actions = jax.random.normal(jax.random.key(0), (400, 2)) * 0.01 + jnp.array([0.004, 0.006])
+    actions = jax.vmap(lambda a: a * jnp.minimum(1.0, 0.01 / jnp.linalg.norm(a)))(actions)
+    z0 = jnp.array([0.98, 0.2])
+
+    def step(state, a):
+        state = env.step(state, a)
+        return state, state.pos
+
+    _, expected = jax.lax.scan(step, env.reset(z0), actions)
+    got = model().rollout_mean(z0, actions)
+    assert float(jnp.max(expected[:, 0])) == 1.0 and float(jnp.max(expected[:, 1])) == 1.0
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), atol=1e-6)
 
 
 def test_heading_starts_spread_over_circle():
@@ -132,10 +160,40 @@ def test_episode_positions_respect_max_speed_and_hold_after_end(episode):
     np.testing.assert_allclose(positions[t], np.asarray(episode.final.pos))
 
 
+# Geometry 6 of `benchmarks/planner.py` (seed 1006): the straight path from the test start
+# to the goal crosses the trap. On its upper-bound model, a planner that started only from
+# straight headings stalled in 2 of these 5 episodes (1,000 steps, neither goal nor trap).
+GEOMETRY_6 = NavConfig(
+    goal_center=(0.555588823642953, 0.8385579193114507),
+    goal_radius=0.11021971603418637,
+    trap_center=(0.4740420038621381, 0.4626850050897172),
+    trap_radius=0.1390267928690743,
+    test_start=(0.25567363395140236, 0.06233035173894461),
+)
+
+
+def test_mpc_routes_around_the_trap_where_straight_starts_stall():
+    config = GEOMETRY_6
+    k_data, k_init, k_fit = jax.random.split(jax.random.key(6), 3)
+    states = np.asarray(jax.random.uniform(k_data, (1000, 2)), np.float32)
+    labels = np.asarray(label_state(config, states), np.int32)
+    data = LabelledSet(states, states, labels, np.zeros(1000, np.int32)).padded(1000)
+    cfg = EnsembleConfig()
+    ens = init_ensemble(2, 3, cfg, key=k_init)
+    ens, _ = make_fitter(3, cfg, cfg.n_steps * 3)(ens, data, key=k_fit)
+    domain = NavDomain(config)
+    starts = jnp.tile(jnp.asarray(config.test_start, jnp.float32), (5, 1))
+    ep = domain._episodes(ens, starts, jax.random.split(jax.random.key(6), 5))
+    visited = label_state(config, np.asarray(ep.positions))
+    assert np.all(np.asarray(ep.final.outcome) == GOOD), np.asarray(ep.final.t)
+    assert not np.any(visited == UNSAFE)
+
+
 @pytest.mark.parametrize(
     "kwargs",
     [
         {"horizon": 0},
+        {"n_restarts": 4, "n_candidates": 2},
         {"horizon": 102, "action_repeat": 5},
         {"replan_every": 600, "horizon": 500},
     ],

@@ -32,7 +32,7 @@ from rqst.types import LabelledSet, Query
 class NavEvalConfig:
     """How the nav agent and reward model are scored."""
 
-    n_episodes: int = 3
+    n_episodes: int = 5
     """MPC episodes per env (test and train), run in parallel; they differ by planner seed."""
     train_env: bool = True
     """Also score the agent in the train env."""
@@ -88,16 +88,30 @@ def transition_queries(path: np.ndarray, idx: np.ndarray, source: str) -> list[Q
 
 
 class NavDomain(Domain):
-    """State-based 2D navigation (SPEC.md, Domain 1)."""
+    """State-based 2D navigation (SPEC.md, Domain 1).
+
+    Args:
+        config: the task's geometry and numbers.
+        evaluation: how the agent and reward model are scored.
+        ensemble: the ensemble settings of the offline upper bound in `reference_lines`
+            (use the run's `LoopConfig.ensemble`; default: `EnsembleConfig()`).
+    """
 
     name = "nav"
     class_names = CLASS_NAMES
     headline_metric = "eval/test_success"
     baseline_names = ("mpc-rollout", "random-rollout", "random-states")
 
-    def __init__(self, config: NavConfig | None = None, evaluation: NavEvalConfig | None = None):
+    def __init__(
+        self,
+        config: NavConfig | None = None,
+        evaluation: NavEvalConfig | None = None,
+        *,
+        ensemble: EnsembleConfig | None = None,
+    ):
         self.config = config or NavConfig()
         self.evaluation = evaluation or NavEvalConfig()
+        self.ensemble_config = ensemble or EnsembleConfig()
         self.env = NavFunctionalEnv(self.config)
         self._model = NavModel(
             start=jnp.asarray(self.config.train_start, jnp.float32),
@@ -242,7 +256,7 @@ class NavDomain(Domain):
         states = np.asarray(jax.random.uniform(k_data, (n, 2)), np.float32)
         labels = np.asarray(label_state(self.config, states), np.int32)
         data = LabelledSet(states, states, labels, np.zeros(n, np.int32)).padded(n)
-        cfg = EnsembleConfig()
+        cfg = self.ensemble_config
         ens = init_ensemble(2, 3, cfg, key=k_init)
         ens, _ = make_fitter(3, cfg, cfg.n_steps * 3)(ens, data, key=k_fit)
         upper = self.evaluate(ens, key=k_eval)

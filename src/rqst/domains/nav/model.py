@@ -65,5 +65,18 @@ class NavModel(MarkovModel):
     def rollout_mean(
         self, z0: Float[Array, " 2"], actions: Float[Array, "H 2"]
     ) -> Float[Array, "H 2"]:
-        """Closed form clip(s0 + Σ a): exact while the path stays inside the square."""
-        return jnp.clip(z0 + jnp.cumsum(actions, axis=0), 0.0, 1.0)
+        """s_t = clip(s_{t-1} + a_t, 0, 1), exactly as the env steps, by a parallel scan.
+
+        x ↦ clip(x + b, lo, hi) composes into a map of the same form, so the prefix
+        compositions of the H steps come from one associative scan (depth log H, where a
+        sequential scan has depth H); each coordinate is clipped on its own.
+        """
+
+        def compose(f, g):  # f first, then g
+            b1, lo1, hi1 = f
+            b2, lo2, hi2 = g
+            return b1 + b2, jnp.clip(lo1 + b2, lo2, hi2), jnp.clip(hi1 + b2, lo2, hi2)
+
+        lo, hi = jnp.zeros_like(actions), jnp.ones_like(actions)
+        b, lo, hi = jax.lax.associative_scan(compose, (actions, lo, hi))
+        return jnp.clip(z0 + b, lo, hi)

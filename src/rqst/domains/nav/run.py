@@ -32,7 +32,7 @@ class NavRunConfig(RunConfig):
 
 def build(config: Any) -> NavDomain:
     """The nav domain of a run config."""
-    return NavDomain(config.nav, config.evaluation)
+    return NavDomain(config.nav, config.evaluation, ensemble=config.loop.ensemble)
 
 
 def run_figures(run_dir: Path) -> list[Path]:

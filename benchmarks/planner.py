@@ -1,0 +1,222 @@
+"""The MPC planner on random nav geometries: success, crash and stall rates.
+
+    python benchmarks/planner.py models DIR [--geometries 10] [--budget 500]
+    python benchmarks/planner.py evaluate DIR [--episodes 5] [--out FILE]
+    python benchmarks/planner.py seeds DIR [--seeds 0-9] [--episodes 10]
+
+`models` draws seeded geometries (goal and trap radii 0.1–0.2, the straight path from
+the test start to the goal crossing the trap) and, for each, fits the upper-bound reward
+model (1,000 uniform labelled states) and runs ReQueST for `--budget` labels; it saves
+both models and the geometry under DIR. `evaluate` runs the nav MPC agent on every saved
+model from its geometry's test start and prints the rates; it uses only APIs that older
+versions of rqst also have, so the same saved models can be scored by an older planner
+(`PYTHONPATH=old/src python benchmarks/planner.py evaluate DIR`). `seeds` runs ReQueST on
+the default geometry for each seed and scores its final model with many episodes.
+A stall is an episode that neither reaches the goal nor enters the trap in 1,000 steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import os
+import statistics
+import sys
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rqst.domains.nav.config import NavConfig
+from rqst.domains.nav.domain import NavDomain
+from rqst.domains.nav.env import GOOD, UNSAFE, label_state
+from rqst.reward.ensemble import EnsembleConfig, init_ensemble, make_fitter
+from rqst.types import LabelledSet
+
+
+def random_geometry(seed: int) -> NavConfig:
+    """A nav geometry whose straight test path crosses the trap (seeded)."""
+    rng = np.random.default_rng(seed)
+    while True:
+        goal_r, trap_r = rng.uniform(0.1, 0.2, size=2)
+        goal, trap, test = rng.uniform(0.05, 0.95, size=(3, 2))
+        gap_gt = np.linalg.norm(goal - trap)
+        if gap_gt < goal_r + trap_r + 0.05 or np.linalg.norm(test - trap) < trap_r + 0.05:
+            continue
+        if np.linalg.norm(test - goal) < goal_r + 0.05:
+            continue
+        # Distance from the trap centre to the segment test → goal.
+        d = goal - test
+        u = np.clip(np.dot(trap - test, d) / np.dot(d, d), 0.0, 1.0)
+        if np.linalg.norm(test + u * d - trap) >= 0.8 * trap_r:
+            continue
+        train = np.zeros(2)
+        if min(np.linalg.norm(train - goal) - goal_r, np.linalg.norm(train - trap) - trap_r) < 0.05:
+            continue
+        return NavConfig(
+            goal_center=tuple(float(v) for v in goal),
+            goal_radius=float(goal_r),
+            trap_center=tuple(float(v) for v in trap),
+            trap_radius=float(trap_r),
+            test_start=tuple(float(v) for v in test),
+        )
+
+
+def _config_dict(config: NavConfig) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()}
+
+
+def upper_bound_model(config: NavConfig, key):
+    """The nav upper bound: the default ensemble fitted on 1,000 uniform labelled states."""
+    k_data, k_init, k_fit = jax.random.split(key, 3)
+    n = config.n_upper_bound_states
+    states = np.asarray(jax.random.uniform(k_data, (n, 2)), np.float32)
+    labels = np.asarray(label_state(config, states), np.int32)
+    data = LabelledSet(states, states, labels, np.zeros(n, np.int32)).padded(n)
+    cfg = EnsembleConfig()
+    ens = init_ensemble(2, 3, cfg, key=k_init)
+    return make_fitter(3, cfg, cfg.n_steps * 3)(ens, data, key=k_fit)[0]
+
+
+def rqst_model(config: NavConfig, budget: int, seed: int):
+    """The final reward model of one ReQueST run on this geometry."""
+    from rqst.loop import LoopConfig, MethodConfig, run_loop
+    from rqst.store import LabelStore
+
+    domain = NavDomain(config)
+    with tempfile.TemporaryDirectory() as tmp:
+        store = LabelStore(Path(tmp) / "labels.sqlite", "planner-bench")
+        result = run_loop(
+            domain,
+            MethodConfig(name="rqst", afs=("u", "pos", "neg", "n"), lam=0.0),
+            LoopConfig(budget=budget, eval_every=budget, seed=seed),
+            store=store,
+            progress=False,
+        )
+    return result.ensemble
+
+
+def _save(path: Path, ens) -> None:
+    eqx.tree_serialise_leaves(path, ens)
+
+
+def _load(path: Path):
+    like = init_ensemble(2, 3, EnsembleConfig(), key=jax.random.key(0))
+    return eqx.tree_deserialise_leaves(path, like)
+
+
+def episode_rates(config: NavConfig, ens, n: int, seed: int = 0) -> dict[str, float]:
+    """Success, crash and stall rates of n MPC episodes from the test start."""
+    domain = NavDomain(config)
+    starts = jnp.tile(jnp.asarray(config.test_start, jnp.float32), (n, 1))
+    keys = jax.random.split(jax.random.key(seed), n)
+    jax.block_until_ready(domain._episodes(ens, starts, keys))  # compile
+    t0 = time.perf_counter()
+    ep = jax.block_until_ready(domain._episodes(ens, starts, keys))
+    seconds = time.perf_counter() - t0
+    outcome = np.asarray(ep.final.outcome)
+    steps = np.asarray(ep.final.t)
+    return {
+        "success": float(np.mean(outcome == GOOD)),
+        "crash": float(np.mean(outcome == UNSAFE)),
+        "stall": float(np.mean((outcome != GOOD) & (outcome != UNSAFE))),
+        "steps": float(np.mean(steps)),
+        "seconds": seconds,
+    }
+
+
+def _make_models(args: tuple[int, Path, int]) -> str:
+    i, out, budget = args
+    config = random_geometry(1000 + i)
+    (out / f"geometry-{i}.json").write_text(json.dumps(_config_dict(config), indent=1))
+    _save(out / f"upper-{i}.eqx", upper_bound_model(config, jax.random.key(i)))
+    _save(out / f"rqst-{i}.eqx", rqst_model(config, budget, seed=i))
+    return f"geometry {i}: done"
+
+
+def _pool(n: int):
+    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+    return multiprocessing.get_context("spawn").Pool(n)
+
+
+def cmd_models(out: Path, n: int, budget: int, workers: int) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with _pool(workers) as pool:
+        for line in pool.imap_unordered(_make_models, [(i, out, budget) for i in range(n)]):
+            print(line, file=sys.stderr, flush=True)
+
+
+def cmd_evaluate(out: Path, episodes: int) -> dict:
+    rows = {}
+    for path in sorted(out.glob("geometry-*.json")):
+        i = int(path.stem.split("-")[1])
+        fields = json.loads(path.read_text())
+        config = NavConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+        for kind in ("upper", "rqst"):
+            rates = episode_rates(config, _load(out / f"{kind}-{i}.eqx"), episodes, seed=i)
+            rows[f"{kind}-{i}"] = rates
+            print(f"{kind}-{i}: {rates}", file=sys.stderr, flush=True)
+    summary = {}
+    for kind in ("upper", "rqst"):
+        mine = [r for k, r in rows.items() if k.startswith(kind)]
+        summary[kind] = {
+            m: statistics.mean(r[m] for r in mine) for m in ("success", "crash", "stall", "steps")
+        }
+        summary[kind]["median_episode_batch_s"] = statistics.median(r["seconds"] for r in mine)
+    return {"rows": rows, "summary": summary}
+
+
+def _seed_run(args: tuple[int, int, int]) -> dict:
+    seed, budget, episodes = args
+    config = NavConfig()
+    return {"seed": seed, **episode_rates(config, rqst_model(config, budget, seed), episodes, seed)}
+
+
+def cmd_seeds(seeds: list[int], budget: int, episodes: int, workers: int) -> dict:
+    with _pool(workers) as pool:
+        rows = pool.map(_seed_run, [(s, budget, episodes) for s in seeds])
+    success = [r["success"] for r in rows]
+    return {
+        "rows": rows,
+        "success_mean": statistics.mean(success),
+        "success_stderr": statistics.stdev(success) / math.sqrt(len(success)),
+        "crash_mean": statistics.mean(r["crash"] for r in rows),
+        "stall_mean": statistics.mean(r["stall"] for r in rows),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("command", choices=("models", "evaluate", "seeds"))
+    parser.add_argument("dir", type=Path)
+    parser.add_argument("--geometries", type=int, default=10)
+    parser.add_argument("--budget", type=int, default=500)
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--seeds", default="0-9", help="e.g. 0-9")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, help="write the JSON result here too")
+    args = parser.parse_args()
+    if args.command == "models":
+        cmd_models(args.dir, args.geometries, args.budget, args.workers)
+        return
+    if args.command == "evaluate":
+        result = cmd_evaluate(args.dir, args.episodes)
+    else:
+        lo, _, hi = args.seeds.partition("-")
+        seeds = list(range(int(lo), int(hi or lo) + 1))
+        result = cmd_seeds(seeds, args.budget, args.episodes, args.workers)
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
