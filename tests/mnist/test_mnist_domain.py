@@ -11,6 +11,7 @@ from rqst.domains.mnist.config import MnistConfig
 from rqst.domains.mnist.data import load_mnist
 from rqst.domains.mnist.domain import (
     MnistDomain,
+    balanced_subset,
     default_loop_config,
     default_method,
 )
@@ -92,11 +93,34 @@ def test_shooting_is_a_clear_error_before_anything_runs(domain, tmp_path):
     assert store.count(min_iteration=-1) == 0
 
 
-def test_initial_data_and_baselines(domain):
-    _, labels = load_mnist(None)
+def test_initial_data_is_small_and_balanced_by_default(domain):
     pairs = domain.initial_data(key=jax.random.key(0))
     n = sum(q.length for q, _ in pairs)
-    assert n == domain.max_initial_transitions == len(domain.splits.pool_train_idx)
+    assert n == domain.max_initial_transitions == 50
+    initial_labels = np.concatenate([lab for _, lab in pairs])
+    digits, counts = np.unique(initial_labels, return_counts=True)
+    assert digits.tolist() == list(domain.config.train_digits)
+    assert counts.tolist() == [10] * len(digits)
+    other = np.concatenate([q.features for q, _ in domain.initial_data(key=jax.random.key(1))])
+    assert not np.array_equal(other, np.concatenate([q.features for q, _ in pairs]))
+
+
+def test_balanced_subset():
+    labels = np.array([0] * 7 + [1] * 2 + [2] * 5)
+    idx = balanced_subset(labels, 7, key=jax.random.key(0))
+    assert np.bincount(labels[idx]).tolist() == [3, 2, 2]  # class 1 has only 2
+    assert len(set(idx.tolist())) == 7 and np.all(np.diff(idx) > 0)
+    np.testing.assert_array_equal(balanced_subset(labels, 99, key=jax.random.key(0)), np.arange(14))
+
+
+def test_initial_data_and_baselines(domain, cache_dir):
+    _, labels = load_mnist(None)
+    everything = MnistDomain(
+        MnistConfig(vae=TINY_VAE, cache_dir=str(cache_dir), n_initial=None), progress=False
+    )
+    pairs = everything.initial_data(key=jax.random.key(0))
+    n = sum(q.length for q, _ in pairs)
+    assert n == everything.max_initial_transitions == len(domain.splits.pool_train_idx)
     initial_labels = np.concatenate([lab for _, lab in pairs])
     np.testing.assert_array_equal(initial_labels, labels[domain.splits.pool_train_idx])
 
@@ -113,6 +137,25 @@ def test_initial_data_and_baselines(domain):
     np.testing.assert_allclose(np.concatenate([q.features for q in samples]), seen, atol=1e-5)
     with pytest.raises(ValueError, match="random-rollout"):
         domain.baseline_queries("mpc-rollout", ens, 1, 0, key=key)
+
+
+def test_default_synthesis_ends_by_its_tolerance_stop(domain):
+    # The step cap is a guard: the default query optimisation stops when J stops improving.
+    loop = default_loop_config()
+    method = default_method()
+    pairs = domain.initial_data(key=jax.random.key(0))
+    feats = np.concatenate([q.features for q, _ in pairs])
+    labels = np.concatenate([lab for _, lab in pairs])
+    from rqst.types import LabelledSet
+
+    data = LabelledSet(feats, feats, labels, np.arange(len(labels), dtype=np.int32)).padded(64)
+    ens = init_ensemble(8, 10, TEST_ENSEMBLE, key=jax.random.key(0))
+    rewards = jnp.asarray(domain.class_rewards)
+    for acq, lam in zip(method.acquisitions, method.lambdas, strict=True):
+        synth = make_synthesiser(domain.model, acq, lam, loop.synthesis)
+        steps = [int(synth(ens, data, rewards, key=jax.random.key(i))[2]) for i in range(3)]
+        assert all(s < loop.synthesis.optim.max_steps for s in steps), (acq.name, steps)
+        assert max(steps) > 100, (acq.name, steps)  # more than the old cap of 100 steps
 
 
 def test_evaluate_and_reference_lines(domain):

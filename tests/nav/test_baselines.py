@@ -78,3 +78,13 @@ def test_mpc_rollout_resume_equals_an_uninterrupted_run(domain, tmp_path):
         assert (it_a, slot_a) == (it_b, slot_b)
         np.testing.assert_array_equal(q_a.features, q_b.features)
         np.testing.assert_array_equal(lab_a, lab_b)
+
+
+def test_upper_bound_uses_the_runs_ensemble_config(tmp_path):
+    from rqst.domains.nav.run import NavRunConfig, build
+    from rqst.loop import LoopConfig
+    from rqst.reward.ensemble import EnsembleConfig
+
+    ensemble = EnsembleConfig(hidden=(8, 8), n_steps=50)
+    domain = build(NavRunConfig(run_dir=tmp_path, loop=LoopConfig(ensemble=ensemble)))
+    assert domain.ensemble_config == ensemble

@@ -46,8 +46,9 @@ class MnistConfig:
     """Directory of cached VAEs (keyed by VAE config, data and seed)."""
     knn_k: int = 4
     """Neighbours of the distance-weighted kNN user."""
-    n_initial: int | None = None
-    """Initial labelled images D (a random subset of the train-env pool); None = all."""
+    n_initial: int | None = 50
+    """Initial labelled images D, drawn from the train-env pool evenly over the train
+    digits (the default is 10 per train digit); None = every train-env pool image."""
     init_scale: float = 1.0
     """Std of the Gaussian that query synthesis starts z from (the prior is N(0, I))."""
 

@@ -38,10 +38,11 @@ MNIST_ENSEMBLE = EnsembleConfig(hidden=(256, 256), batch_size=128, refit_steps=2
 costliest step); over the 500 iterations of a run every label is still drawn many times."""
 
 MNIST_SYNTHESIS = SynthesisConfig(
-    length=1, n_restarts=1, optim=OptimConfig(lr=1e-2, max_steps=100, patience=50)
+    length=1, n_restarts=1, optim=OptimConfig(lr=1e-2, max_steps=3000, patience=50)
 )
-"""One image per query from one prior start; 100 Adam steps at the SPEC's lr of 1e-2 move
-z by O(1), which learned as well as 200 steps in a 200-query check, at half the cost."""
+"""One image per query from one prior start, optimised by Adam at the SPEC's lr of 1e-2
+until the tolerance stop (no gain above 1e-4 for 50 steps); the 3,000-step cap is a
+guard, not the stop."""
 
 
 def default_loop_config(**overrides: Any) -> LoopConfig:
@@ -147,12 +148,9 @@ class MnistDomain(Domain):
         return self._n_initial
 
     def initial_data(self, *, key: PRNGKeyArray) -> list[tuple[Query, np.ndarray]]:
-        """The labelled train-env images (pool images of train digits), T = 1 per image."""
-        n_train = len(self.train_latents)
-        if self._n_initial < n_train:
-            idx = np.sort(np.asarray(jax.random.permutation(key, n_train))[: self._n_initial])
-        else:
-            idx = np.arange(n_train)
+        """Labelled train-env images (pool images of train digits), T = 1 per image:
+        `n_initial` of them, spread evenly over the train digits."""
+        idx = balanced_subset(self.train_labels, self._n_initial, key=key)
         latents = self.train_latents[idx]
         # Each image is its own one-step trajectory for J_n's mean over trajectories.
         query = Query(
@@ -248,6 +246,23 @@ class MnistDomain(Domain):
             "n_initial": self._n_initial,
             "vae_path": str(self.vae_path),
         }
+
+
+def balanced_subset(labels: np.ndarray, n: int, *, key: PRNGKeyArray) -> np.ndarray:
+    """Sorted indices of `n` items (all if `n` ≥ len), spread as evenly as the classes
+    allow: a random order within each class, then classes taken round-robin."""
+    if n >= len(labels):
+        return np.arange(len(labels))
+    order = np.asarray(jax.random.permutation(key, len(labels)))
+    rank = np.empty(len(labels), np.int64)  # each item's position within its class
+    for c in np.unique(labels):
+        members = order[labels[order] == c]
+        rank[members] = np.arange(len(members))
+    # Round-robin over classes: by rank, ties broken by the random order.
+    position = np.empty(len(labels), np.int64)
+    position[order] = np.arange(len(labels))
+    chosen = np.lexsort((position, rank))[:n]
+    return np.sort(chosen)
 
 
 def _image_query(seen: np.ndarray, z: np.ndarray, source: str) -> Query:
