@@ -29,7 +29,13 @@ from rqst._tracing import note_trace
 from rqst.acquisition import Acquisition, parse_acquisition
 from rqst.domains.base import Domain
 from rqst.results import read_metrics
-from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble, make_fitter
+from rqst.reward.ensemble import (
+    EnsembleConfig,
+    RewardEnsemble,
+    init_ensemble,
+    init_optimizer,
+    make_trainer,
+)
 from rqst.store import LabelStore, StoreError, validate_labels
 from rqst.synthesis import SynthesisConfig, check_lambda, make_synthesiser, to_query
 from rqst.types import LabelledSet, PaddedSet, Query
@@ -363,10 +369,13 @@ def run_loop(
             f"({domain.max_initial_transitions})."
         )
 
-    fit_fresh = _traced(make_fitter(n_classes, loop.ensemble, loop.ensemble.n_steps), "fit")
-    fit_warm = _traced(make_fitter(n_classes, loop.ensemble, loop.ensemble.refit_steps), "refit")
+    # The first fit and fresh refits start Adam afresh; warm refits carry its state on.
+    fit_first = _traced(make_trainer(n_classes, loop.ensemble, loop.ensemble.n_steps), "fit")
+    fit_warm = _traced(make_trainer(n_classes, loop.ensemble, loop.ensemble.refit_steps), "refit")
     ens0 = init_ensemble(domain.feature_dim, n_classes, loop.ensemble, key=k_init)
-    ens, loss = fit_fresh(ens0, data.padded(capacity), key=k_fit0)
+    ens, opt_state, loss = fit_first(
+        ens0, init_optimizer(ens0, loop.ensemble), data.padded(capacity), key=k_fit0
+    )
     _check_loss(loss, "the fit on the initial data", store)
     bar = Progress(
         f"{domain.name} {method.label} seed {loop.seed}",
@@ -434,12 +443,13 @@ def run_loop(
             added += query.length
         previous, n = n, n + added
         if loop.ensemble.warm_start:
-            ens, loss = fit_warm(ens, data.padded(capacity), key=k_fit)
+            ens, opt_state, loss = fit_warm(ens, opt_state, data.padded(capacity), key=k_fit)
         else:
-            fresh_init = init_ensemble(
+            fresh = init_ensemble(
                 domain.feature_dim, n_classes, loop.ensemble, key=jax.random.fold_in(k_init, n)
             )
-            ens, loss = fit_fresh(fresh_init, data.padded(capacity), key=k_fit)
+            fresh_state = init_optimizer(fresh, loop.ensemble)
+            ens, _, loss = fit_first(fresh, fresh_state, data.padded(capacity), key=k_fit)
         _check_loss(loss, f"iteration {iteration} ({n} queries)", store)
         if n // loop.eval_every > previous // loop.eval_every or n >= loop.budget:
             evaluate(n, iteration, k_eval)
@@ -459,13 +469,13 @@ def _check_loss(loss: Any, where: str, store: LabelStore) -> None:
         )
 
 
-def _traced(fit: Callable[..., Any], name: str) -> Callable[..., Any]:
-    """Wraps a jitted fitter so each trace is counted (`rqst._tracing.TRACES`)."""
+def _traced(train: Callable[..., Any], name: str) -> Callable[..., Any]:
+    """Wraps a jitted training run so each trace is counted (`rqst._tracing.TRACES`)."""
 
     @eqx.filter_jit
-    def traced(ens: RewardEnsemble, data: PaddedSet, *, key: PRNGKeyArray):
+    def traced(ens: RewardEnsemble, opt_state: Any, data: PaddedSet, *, key: PRNGKeyArray):
         note_trace(name)
-        return fit(ens, data, key=key)
+        return train(ens, opt_state, data, key=key)
 
     return traced
 

@@ -14,7 +14,9 @@ from rqst.reward.ensemble import (
     RewardEnsemble,
     class_weights,
     init_ensemble,
+    init_optimizer,
     make_fitter,
+    make_trainer,
 )
 from rqst.types import ABSTAIN, LabelledSet, PaddedSet
 
@@ -82,6 +84,24 @@ def test_members_draw_their_own_minibatches():
         w = np.asarray(ens.members.layers[0].weight)
         spread = float(np.max(np.abs(w - w[:1])))
         assert (spread > 1e-3) == differ, (batch_size, spread)
+
+
+def test_refits_with_the_carried_optimiser_state_continue_one_optimisation():
+    # Full batch (no sampling): 2 runs of 20 steps with Adam's state carried equal one
+    # run of 40 steps; restarting Adam in between (moments at zero) does not.
+    x, y = three_bands(150, jax.random.key(0))
+    cfg = EnsembleConfig(batch_size=0)
+    ens0 = init_ensemble(2, 3, cfg, key=jax.random.key(2))
+    data = LabelledSet(x, x, y, np.zeros(150, np.int32)).padded(CAPACITY)
+    key = jax.random.key(3)
+    twenty = make_trainer(3, cfg, 20)
+    once, _, _ = make_trainer(3, cfg, 40)(ens0, init_optimizer(ens0, cfg), data, key=key)
+    half, state, _ = twenty(ens0, init_optimizer(ens0, cfg), data, key=key)
+    carried, _, _ = twenty(half, state, data, key=key)
+    restarted, _, _ = twenty(half, init_optimizer(half, cfg), data, key=key)
+    w = [np.asarray(e.members.layers[1].weight) for e in (once, carried, restarted)]
+    np.testing.assert_allclose(w[1], w[0], rtol=1e-5, atol=1e-6)
+    assert np.abs(w[2] - w[0]).max() > 1e-4
 
 
 def three_bands(n: int, key) -> tuple[np.ndarray, np.ndarray]:

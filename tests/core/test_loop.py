@@ -253,6 +253,29 @@ def test_each_af_is_synthesised_against_the_iterations_earlier_labels(
     assert seen == [("u", n0), ("n", n0 + 1), ("u", n0 + 2), ("n", n0 + 3)]
 
 
+def test_warm_refits_carry_the_optimiser_state_on(domain, tmp_path, monkeypatch):
+    import rqst.loop
+
+    counts: list[int] = []
+    make = rqst.loop.make_trainer
+
+    def spying(n_classes, config, n_steps):
+        train = make(n_classes, config, n_steps)
+
+        def call(ens, opt_state, data, *, key):
+            counts.append(int(opt_state[0].count))  # Adam's step count
+            return train(ens, opt_state, data, key=key)
+
+        return call
+
+    monkeypatch.setattr(rqst.loop, "make_trainer", spying)
+    monkeypatch.setattr(rqst.loop, "_traced", lambda train, name: train)  # spy outside jit
+    run_loop(domain, METHOD, LOOP, store=LabelStore(tmp_path / "l.db", FP), progress=False)
+    first, refit = LOOP.ensemble.n_steps, LOOP.ensemble.refit_steps
+    assert counts == [0] + [first + i * refit for i in range(len(counts) - 1)]
+    assert len(counts) == 1 + LOOP.budget // 2
+
+
 # --- bad input ------------------------------------------------------------------------------
 
 

@@ -4,7 +4,16 @@ from rqst.reward.ensemble import (
     EnsembleConfig,
     RewardEnsemble,
     init_ensemble,
+    init_optimizer,
     make_fitter,
+    make_trainer,
 )
 
-__all__ = ["EnsembleConfig", "RewardEnsemble", "init_ensemble", "make_fitter"]
+__all__ = [
+    "EnsembleConfig",
+    "RewardEnsemble",
+    "init_ensemble",
+    "init_optimizer",
+    "make_fitter",
+    "make_trainer",
+]
