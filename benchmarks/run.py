@@ -62,14 +62,7 @@ def nav_micro(repeats: int) -> list[tuple[str, float, str]]:
             repeats,
         )
         rows.append((f"nav: synthesise one query, J={name}", t, "≤ 0.05 s"))
-    refit = make_fitter(3, loop.ensemble, loop.ensemble.refit_steps)
-    rows.append(
-        (
-            "nav: warm refit of the ensemble",
-            median_time(lambda: refit(ens, padded, key=jax.random.key(2)), repeats),
-            "",
-        )
-    )
+    rows.extend(fit_rows("nav", ens, padded, 3, loop.ensemble, repeats))
     # Ground-truth-like reward so the agent behaves as after learning.
     states = np.asarray(jax.random.uniform(jax.random.key(3), (1000, 2)), np.float32)
     from rqst.domains.nav.env import label_state
@@ -108,6 +101,27 @@ def nav_micro(repeats: int) -> list[tuple[str, float, str]]:
         )
     )
     return rows
+
+
+def fit_rows(domain: str, ens, data, n_classes: int, cfg, repeats: int):
+    """The per-iteration cost of a warm refit and of the paper's fresh refit."""
+    from rqst.reward import init_optimizer, make_fitter, make_trainer
+
+    refit = make_trainer(n_classes, cfg, cfg.refit_steps)
+    state = init_optimizer(ens, cfg)
+    fresh = make_fitter(n_classes, cfg, cfg.n_steps)
+    return [
+        (
+            f"{domain}: warm refit of the ensemble ({cfg.refit_steps} steps)",
+            median_time(lambda: refit(ens, state, data, key=jax.random.key(2)), repeats),
+            "",
+        ),
+        (
+            f"{domain}: fresh refit, the paper's ({cfg.n_steps} steps)",
+            median_time(lambda: fresh(ens, data, key=jax.random.key(2)), max(repeats // 2, 1)),
+            "",
+        ),
+    ]
 
 
 def nav_run() -> tuple[str, float, str]:
@@ -160,6 +174,14 @@ def mnist(repeats: int, run: bool) -> list[tuple[str, float, str]]:
         for key, value in time_queries(domain, loop, repeats=max(repeats, 3)).items():
             if key.startswith("query_s/"):
                 rows.append((f"mnist: synthesise one query, J={key[8:]}", value, "≤ 0.05 s"))
+            elif key.startswith("query_steps/"):
+                rows.append((f"mnist: Adam steps of one query, J={key[12:]}", value, "count"))
+        from mnist_bench import _initial_set
+        from rqst.reward import init_ensemble
+
+        data = _initial_set(domain, loop)
+        ens = init_ensemble(domain.feature_dim, 10, loop.ensemble, key=jax.random.key(0))
+        rows.extend(fit_rows("mnist", ens, data, 10, loop.ensemble, repeats))
         if run:
             report = time_runs(domain, loop, Path(tmp))
             rows.append(
@@ -192,7 +214,10 @@ def main() -> None:
     width = max(len(r[0]) for r in rows)
     print(f"\n{'benchmark':<{width}}  {'median':>10}  target")
     for name, seconds, target in rows:
-        shown = f"{seconds * 1000:.1f} ms" if seconds < 1 else f"{seconds:.1f} s"
+        if target == "count":
+            shown, target = f"{seconds:.0f}", ""
+        else:
+            shown = f"{seconds * 1000:.1f} ms" if seconds < 1 else f"{seconds:.1f} s"
         print(f"{name:<{width}}  {shown:>10}  {target}")
 
 
