@@ -128,7 +128,16 @@ def _baselines(domain: str) -> tuple[str, ...]:
 
 
 def test_configs_written_before_keep_their_fingerprints():
-    """Run directories made by rqst 0.1.0 still resume: same config, same fingerprint."""
-    saved = json.loads((Path(__file__).parent / "data" / "configs-0.1.0.json").read_text())
+    """Run directories of this algorithm version resume: same config, same fingerprint."""
+    saved = json.loads((Path(__file__).parent / "data" / "configs-0.2.0.json").read_text())
     for name, entry in saved.items():
         assert fingerprint(config_from_dict(entry["config"])) == entry["fingerprint"], name
+
+
+def test_runs_of_an_earlier_algorithm_are_refused_not_replayed():
+    """rqst 0.1.0 configs still load, but their results came from an earlier algorithm
+    (RESULTS_VERSION), so their fingerprints, and with them their stores, differ."""
+    saved = json.loads((Path(__file__).parent / "data" / "configs-0.1.0.json").read_text())
+    for name, entry in saved.items():
+        config = config_from_dict(entry["config"])
+        assert fingerprint(config) != entry["fingerprint"], name

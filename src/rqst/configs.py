@@ -22,6 +22,12 @@ from rqst.loop import LoopConfig, MethodConfig
 
 UserName = Literal["simulated", "terminal"]
 
+RESULTS_VERSION = 2
+"""Raised whenever the same config gives different results (2: Algorithm 1's order,
+per-member minibatches, carried optimiser state, the planner). Part of every
+fingerprint, so a run directory written by an earlier algorithm is refused on resume
+instead of replayed into a mismatch."""
+
 NOT_FINGERPRINTED = ("run_dir", "progress", "user", "hints")
 """Run-config fields that change where and how a run is shown, never its results: they
 are left out of the fingerprint and may be changed on `rqst run --resume`."""
@@ -172,11 +178,12 @@ def config_from_dict(data: dict[str, Any]) -> Any:
 
 
 def fingerprint(config: Any) -> str:
-    """A short hash of everything in a run config that changes results."""
+    """A short hash of everything in a run config that changes results, and of the
+    algorithm's version (:data:`RESULTS_VERSION`)."""
     data = config_to_dict(config)
     for key in NOT_FINGERPRINTED:
         data.pop(key, None)
-    text = json.dumps(data, sort_keys=True)
+    text = json.dumps({"results_version": RESULTS_VERSION, **data}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
