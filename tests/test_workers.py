@@ -41,7 +41,7 @@ def test_workers_run_pinned_with_valid_xla_flags():
     assert sorted(os.sched_getaffinity(0)) == cores  # the parent is left as it was
 
 
-def test_two_workers_give_the_results_of_one(tmp_path):
+def test_two_workers_give_the_results_of_one_and_share_compiled_programs(tmp_path):
     base = tiny_nav_config(tmp_path / "unused")
     kept = {}
     for workers in (1, 2):
@@ -51,3 +51,5 @@ def test_two_workers_give_the_results_of_one(tmp_path):
             r for r in read_results(out / "results.csv") if not r["metric"].startswith("time/")
         ]
     assert kept[1] == kept[2] and len(kept[1]) > 0
+    # The workers shared a compilation cache: the second run of a program loads it.
+    assert any((tmp_path / "w2" / "runs" / ".xla-cache").iterdir())

@@ -166,7 +166,7 @@ def run_experiment(
     workers = workers or min(os.cpu_count() or 1, 4)
     t0 = time.perf_counter()
     print(f"{name}: {len(configs)} runs on {workers} worker(s) → {out}", file=sys.stderr)
-    records = _run_all(configs, workers)
+    records = _run_all(configs, workers, cache=(runs or out / "runs") / ".xla-cache")
     wall = time.perf_counter() - t0
     reference = _reference(base, out) if exp.reference else {}
     rows = results_rows(exp, configs, records)
@@ -201,18 +201,32 @@ def _available_cores() -> list[int]:
     return list(range(os.cpu_count() or 1))
 
 
-def _pin_worker(slots: Any) -> None:
+def _pin_worker(slots: Any, cache: Path | None = None) -> None:
     """Pool initialiser: pins this worker to its own cores before XLA starts its threads
-    (XLA and BLAS size their thread pools by the cores a process may use)."""
+    (XLA and BLAS size their thread pools by the cores a process may use), and points
+    JAX's persistent compilation cache at `cache`."""
     cores = slots.get()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, cores)
+    if cache is not None:
+        enable_compile_cache(cache)
+
+
+def enable_compile_cache(path: Path) -> None:
+    """Keeps compiled XLA programs in `path`, so the runs of an experiment compile each
+    program (the agent's episode runner, the fits, the synthesisers) once, not once per
+    run. A compiled program is the same program: results do not change."""
+    import jax
+
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 @contextlib.contextmanager
-def worker_pool(workers: int) -> Iterator[cf.ProcessPoolExecutor]:
-    """A pool of `workers` spawned processes, each pinned to its own share of the cores
-    and started with :data:`WORKER_XLA_FLAGS`."""
+def worker_pool(workers: int, cache: Path | None = None) -> Iterator[cf.ProcessPoolExecutor]:
+    """A pool of `workers` spawned processes, each pinned to its own share of the cores,
+    started with :data:`WORKER_XLA_FLAGS` and sharing the compilation cache `cache`."""
     ctx = mp.get_context("spawn")
     slots = ctx.Queue()
     for cores in worker_core_sets(workers):
@@ -221,7 +235,7 @@ def worker_pool(workers: int) -> Iterator[cf.ProcessPoolExecutor]:
     os.environ["XLA_FLAGS"] = f"{flags or ''} {WORKER_XLA_FLAGS}".strip()
     try:
         with cf.ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_pin_worker, initargs=(slots,)
+            workers, mp_context=ctx, initializer=_pin_worker, initargs=(slots, cache)
         ) as pool:
             yield pool
     finally:
@@ -245,11 +259,13 @@ def worker_report(_: Any = None) -> dict[str, Any]:
     }
 
 
-def _run_all(configs: list[tuple[str, Any]], workers: int) -> list[list[dict[str, Any]]]:
+def _run_all(
+    configs: list[tuple[str, Any]], workers: int, cache: Path | None = None
+) -> list[list[dict[str, Any]]]:
     dicts = [config_to_dict(c) for _, c in configs]
     if workers <= 1:
         return [_run_one(d) for d in dicts]
-    with worker_pool(workers) as pool:
+    with worker_pool(workers, cache) as pool:
         return list(pool.map(_run_one, dicts))
 
 
