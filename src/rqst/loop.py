@@ -373,9 +373,8 @@ def run_loop(
     fit_first = _traced(make_trainer(n_classes, loop.ensemble, loop.ensemble.n_steps), "fit")
     fit_warm = _traced(make_trainer(n_classes, loop.ensemble, loop.ensemble.refit_steps), "refit")
     ens0 = init_ensemble(domain.feature_dim, n_classes, loop.ensemble, key=k_init)
-    ens, opt_state, loss = fit_first(
-        ens0, init_optimizer(ens0, loop.ensemble), data.padded(capacity), key=k_fit0
-    )
+    padded = data.padded(capacity)  # D at the static capacity, re-padded only when D grows
+    ens, opt_state, loss = fit_first(ens0, init_optimizer(ens0, loop.ensemble), padded, key=k_fit0)
     _check_loss(loss, "the fit on the initial data", store)
     bar = Progress(
         f"{domain.name} {method.label} seed {loop.seed}",
@@ -412,7 +411,7 @@ def run_loop(
     evaluate(0, -1, jax.random.fold_in(k_loop, 2**31))
     while n < loop.budget:
         k_prop, k_fit, k_eval = jax.random.split(jax.random.fold_in(k_loop, iteration), 3)
-        state = LearnerState(ens, data.padded(capacity), iteration)
+        state = LearnerState(ens, padded, iteration)
         added = 0
         for slot, query in enumerate(source.propose(state, key=k_prop)):
             if n + added + query.length > loop.budget:
@@ -439,17 +438,17 @@ def run_loop(
                 labels = validate_labels(query, user.label([query])[0], n_classes)
                 store.add(iteration, slot, query, labels)
             data = data.append(query, labels)
-            state.data = data.padded(capacity)  # the next query is synthesised against it
+            padded = state.data = data.padded(capacity)  # the next query sees this label
             added += query.length
         previous, n = n, n + added
         if loop.ensemble.warm_start:
-            ens, opt_state, loss = fit_warm(ens, opt_state, data.padded(capacity), key=k_fit)
+            ens, opt_state, loss = fit_warm(ens, opt_state, padded, key=k_fit)
         else:
             fresh = init_ensemble(
                 domain.feature_dim, n_classes, loop.ensemble, key=jax.random.fold_in(k_init, n)
             )
             fresh_state = init_optimizer(fresh, loop.ensemble)
-            ens, _, loss = fit_first(fresh, fresh_state, data.padded(capacity), key=k_fit)
+            ens, _, loss = fit_first(fresh, fresh_state, padded, key=k_fit)
         _check_loss(loss, f"iteration {iteration} ({n} queries)", store)
         if n // loop.eval_every > previous // loop.eval_every or n >= loop.budget:
             evaluate(n, iteration, k_eval)
