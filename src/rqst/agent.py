@@ -98,7 +98,8 @@ def heading_starts(
     Only the first two action dimensions get a heading; the rest start at zero.
     """
     angles = 2 * jnp.pi * (jnp.arange(n) + jax.random.uniform(key, (n,))) / n
-    return scale * _headings(angles, action_dim)[:, None, :].repeat(n_free, axis=1)
+    straight = scale * _headings(angles, action_dim)[:, None, :]
+    return jnp.broadcast_to(straight, (n, n_free, action_dim))
 
 
 def detour_starts(
@@ -147,11 +148,10 @@ def plan(
         return plan_return(model, ens, class_rewards, z0, free, config.action_repeat)
 
     scores = jax.vmap(score)(candidates)
-    n_best = config.n_restarts - (0 if warm is None else 1)
-    best = jax.lax.top_k(jnp.where(jnp.isfinite(scores), scores, -jnp.inf), max(n_best, 1))[1]
-    starts = candidates[best[:n_best]]
-    if warm is not None:
-        starts = jnp.concatenate([warm[None], starts], axis=0)
+    scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
+    starts = candidates[jax.lax.top_k(scores, config.n_restarts)[1]]
+    if warm is not None:  # the warm start takes the last of the best candidates' places
+        starts = jnp.concatenate([warm[None], starts[:-1]], axis=0)
     optim = config.first if warm is None else config.replan
     result = maximize_restarts(score, starts, optim)
     return result.params, result.value
