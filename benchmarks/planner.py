@@ -36,9 +36,8 @@ import numpy as np
 
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavDomain
-from rqst.domains.nav.env import GOOD, UNSAFE, label_state
-from rqst.reward.ensemble import EnsembleConfig, init_ensemble, make_fitter
-from rqst.types import LabelledSet
+from rqst.domains.nav.env import GOOD, UNSAFE
+from rqst.reward.ensemble import EnsembleConfig, init_ensemble
 
 
 def random_geometry(seed: int) -> NavConfig:
@@ -73,24 +72,11 @@ def _config_dict(config: NavConfig) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()}
 
 
-def upper_bound_model(config: NavConfig, key):
-    """The nav upper bound: the default ensemble fitted on 1,000 uniform labelled states."""
-    k_data, k_init, k_fit = jax.random.split(key, 3)
-    n = config.n_upper_bound_states
-    states = np.asarray(jax.random.uniform(k_data, (n, 2)), np.float32)
-    labels = np.asarray(label_state(config, states), np.int32)
-    data = LabelledSet(states, states, labels, np.zeros(n, np.int32)).padded(n)
-    cfg = EnsembleConfig()
-    ens = init_ensemble(2, 3, cfg, key=k_init)
-    return make_fitter(3, cfg, cfg.n_steps * 3)(ens, data, key=k_fit)[0]
-
-
-def rqst_model(config: NavConfig, budget: int, seed: int):
-    """The final reward model of one ReQueST run on this geometry."""
+def rqst_model(domain: NavDomain, budget: int, seed: int):
+    """The final reward model of one ReQueST run on this domain's geometry."""
     from rqst.loop import LoopConfig, MethodConfig, run_loop
     from rqst.store import LabelStore
 
-    domain = NavDomain(config)
     with tempfile.TemporaryDirectory() as tmp:
         store = LabelStore(Path(tmp) / "labels.sqlite", "planner-bench")
         result = run_loop(
@@ -112,12 +98,12 @@ def _load(path: Path):
     return eqx.tree_deserialise_leaves(path, like)
 
 
-def episode_rates(config: NavConfig, ens, n: int, seed: int = 0) -> dict[str, float]:
-    """Success, crash and stall rates of n MPC episodes from the test start."""
-    domain = NavDomain(config)
-    starts = jnp.tile(jnp.asarray(config.test_start, jnp.float32), (n, 1))
+def episode_rates(domain: NavDomain, ens, n: int, seed: int = 0) -> dict[str, float]:
+    """Success, crash and stall rates of n MPC episodes from the test start (the first
+    call on a domain compiles its episode runner; the timed call is the second)."""
+    starts = jnp.tile(jnp.asarray(domain.config.test_start, jnp.float32), (n, 1))
     keys = jax.random.split(jax.random.key(seed), n)
-    jax.block_until_ready(domain._episodes(ens, starts, keys))  # compile
+    jax.block_until_ready(domain._episodes(ens, starts, keys))
     t0 = time.perf_counter()
     ep = jax.block_until_ready(domain._episodes(ens, starts, keys))
     seconds = time.perf_counter() - t0
@@ -133,11 +119,13 @@ def episode_rates(config: NavConfig, ens, n: int, seed: int = 0) -> dict[str, fl
 
 
 def _make_models(args: tuple[int, Path, int]) -> str:
+    from rqst.domains.nav.domain import fit_upper_bound  # here: `evaluate` runs on older rqst
+
     i, out, budget = args
     config = random_geometry(1000 + i)
     (out / f"geometry-{i}.json").write_text(json.dumps(_config_dict(config), indent=1))
-    _save(out / f"upper-{i}.eqx", upper_bound_model(config, jax.random.key(i)))
-    _save(out / f"rqst-{i}.eqx", rqst_model(config, budget, seed=i))
+    _save(out / f"upper-{i}.eqx", fit_upper_bound(config, EnsembleConfig(), jax.random.key(i)))
+    _save(out / f"rqst-{i}.eqx", rqst_model(NavDomain(config), budget, seed=i))
     return f"geometry {i}: done"
 
 
@@ -159,8 +147,9 @@ def cmd_evaluate(out: Path, episodes: int) -> dict:
         i = int(path.stem.split("-")[1])
         fields = json.loads(path.read_text())
         config = NavConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+        domain = NavDomain(config)  # one episode runner per geometry, compiled once
         for kind in ("upper", "rqst"):
-            rates = episode_rates(config, _load(out / f"{kind}-{i}.eqx"), episodes, seed=i)
+            rates = episode_rates(domain, _load(out / f"{kind}-{i}.eqx"), episodes, seed=i)
             rows[f"{kind}-{i}"] = rates
             print(f"{kind}-{i}: {rates}", file=sys.stderr, flush=True)
     summary = {}
@@ -175,8 +164,8 @@ def cmd_evaluate(out: Path, episodes: int) -> dict:
 
 def _seed_run(args: tuple[int, int, int]) -> dict:
     seed, budget, episodes = args
-    config = NavConfig()
-    return {"seed": seed, **episode_rates(config, rqst_model(config, budget, seed), episodes, seed)}
+    domain = NavDomain()
+    return {"seed": seed, **episode_rates(domain, rqst_model(domain, budget, seed), episodes, seed)}
 
 
 def cmd_seeds(seeds: list[int], budget: int, episodes: int, workers: int) -> dict:

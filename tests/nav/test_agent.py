@@ -10,7 +10,7 @@ import pytest
 
 from rqst.agent import MpcConfig, heading_starts, mpc_episode, plan_return
 from rqst.domains.nav.config import NavConfig
-from rqst.domains.nav.domain import NavDomain
+from rqst.domains.nav.domain import NavDomain, fit_upper_bound
 from rqst.domains.nav.env import GOOD, UNSAFE, NavFunctionalEnv, label_state
 from rqst.domains.nav.model import NavModel
 from rqst.optimize import OptimConfig
@@ -174,13 +174,7 @@ GEOMETRY_6 = NavConfig(
 
 def test_mpc_routes_around_the_trap_where_straight_starts_stall():
     config = GEOMETRY_6
-    k_data, k_init, k_fit = jax.random.split(jax.random.key(6), 3)
-    states = np.asarray(jax.random.uniform(k_data, (1000, 2)), np.float32)
-    labels = np.asarray(label_state(config, states), np.int32)
-    data = LabelledSet(states, states, labels, np.zeros(1000, np.int32)).padded(1000)
-    cfg = EnsembleConfig()
-    ens = init_ensemble(2, 3, cfg, key=k_init)
-    ens, _ = make_fitter(3, cfg, cfg.n_steps * 3)(ens, data, key=k_fit)
+    ens = fit_upper_bound(config, EnsembleConfig(), jax.random.key(6))
     domain = NavDomain(config)
     starts = jnp.tile(jnp.asarray(config.test_start, jnp.float32), (5, 1))
     ep = domain._episodes(ens, starts, jax.random.split(jax.random.key(6), 5))

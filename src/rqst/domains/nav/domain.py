@@ -251,14 +251,8 @@ class NavDomain(Domain):
         return {**self.classification_metrics(ens), **self.agent_metrics(ens, key=key)}
 
     def reference_lines(self, *, key: PRNGKeyArray) -> dict[str, dict[str, float]]:
-        k_data, k_init, k_fit, k_eval, k_rand = jax.random.split(key, 5)
-        n = self.config.n_upper_bound_states
-        states = np.asarray(jax.random.uniform(k_data, (n, 2)), np.float32)
-        labels = np.asarray(label_state(self.config, states), np.int32)
-        data = LabelledSet(states, states, labels, np.zeros(n, np.int32)).padded(n)
-        cfg = self.ensemble_config
-        ens = init_ensemble(2, 3, cfg, key=k_init)
-        ens, _ = make_fitter(3, cfg, cfg.n_steps * 3)(ens, data, key=k_fit)
+        k_upper, k_eval, k_rand = jax.random.split(key, 3)
+        ens = fit_upper_bound(self.config, self.ensemble_config, k_upper)
         upper = self.evaluate(ens, key=k_eval)
         lower: dict[str, float] = {}
         for i, (env_name, start) in enumerate(
@@ -275,6 +269,20 @@ class NavDomain(Domain):
     def _random_path_from(self, start: tuple[float, float], key: PRNGKeyArray) -> np.ndarray:
         positions, t = self._random_episode(jnp.asarray(start, jnp.float32), key)
         return np.asarray(positions)[: int(t) + 1]
+
+
+def fit_upper_bound(
+    config: NavConfig, ensemble: EnsembleConfig, key: PRNGKeyArray
+) -> RewardEnsemble:
+    """The offline upper-bound reward model: `ensemble` fitted for 3 × n_steps on
+    `config.n_upper_bound_states` uniformly drawn states with their true labels."""
+    k_data, k_init, k_fit = jax.random.split(key, 3)
+    n = config.n_upper_bound_states
+    states = np.asarray(jax.random.uniform(k_data, (n, 2)), np.float32)
+    labels = np.asarray(label_state(config, states), np.int32)
+    data = LabelledSet(states, states, labels, np.zeros(n, np.int32)).padded(n)
+    ens = init_ensemble(2, 3, ensemble, key=k_init)
+    return make_fitter(3, ensemble, ensemble.n_steps * 3)(ens, data, key=k_fit)[0]
 
 
 def nav_map(config: NavConfig, s: np.ndarray, rows: int = 11, cols: int = 22) -> list[str]:
