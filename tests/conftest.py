@@ -15,6 +15,7 @@ from rqst.agent import MpcConfig
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavEvalConfig
 from rqst.domains.nav.run import NavRunConfig
+from rqst.experiments.run import enable_compile_cache
 from rqst.loop import LoopConfig, SimulatedUser
 from rqst.optimize import OptimConfig
 
@@ -27,9 +28,7 @@ def pytest_configure(config: pytest.Config) -> None:
     compiles each program once. Tracing, which the compile-once tests count, is unchanged."""
     del config
     _XLA_CACHE.append(tempfile.mkdtemp(prefix="rqst-xla-"))
-    jax.config.update("jax_compilation_cache_dir", _XLA_CACHE[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    enable_compile_cache(Path(_XLA_CACHE[0]), min_compile_time_s=0.0)
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:

@@ -134,9 +134,10 @@ def test_configs_written_before_keep_their_fingerprints():
         assert fingerprint(config_from_dict(entry["config"])) == entry["fingerprint"], name
 
 
-def test_runs_of_an_earlier_algorithm_are_refused_not_replayed():
+def test_configs_of_an_earlier_algorithm_get_new_fingerprints():
     """rqst 0.1.0 configs still load, but their results came from an earlier algorithm
-    (RESULTS_VERSION), so their fingerprints, and with them their stores, differ."""
+    (RESULTS_VERSION), so their fingerprints differ and their stores are refused on
+    resume (the mismatch itself: test_fingerprint_mismatch_is_refused)."""
     saved = json.loads((Path(__file__).parent / "data" / "configs-0.1.0.json").read_text())
     for name, entry in saved.items():
         config = config_from_dict(entry["config"])

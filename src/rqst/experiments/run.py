@@ -212,15 +212,17 @@ def _pin_worker(slots: Any, cache: Path | None = None) -> None:
         enable_compile_cache(cache)
 
 
-def enable_compile_cache(path: Path) -> None:
-    """Keeps compiled XLA programs in `path`, so the runs of an experiment compile each
-    program (the agent's episode runner, the fits, the synthesisers) once, not once per
-    run. A compiled program is the same program: results do not change."""
+def enable_compile_cache(path: Path, min_compile_time_s: float = 1.0) -> None:
+    """Keeps compiled XLA programs that took at least `min_compile_time_s` to compile in
+    `path`, so the runs of an experiment compile each program (the agent's episode
+    runner, the fits, the synthesisers) once, not once per run. A compiled program is
+    the same program: results do not change."""
     import jax
 
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_time_s)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 @contextlib.contextmanager
