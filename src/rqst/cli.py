@@ -35,6 +35,8 @@ commands:
   demo                     ReQueST vs the train-env baselines on 2D navigation, in minutes
   vae fit|show [options]   fit (once, cached) or inspect MNIST's VAE: a PNG of
                            reconstructions and prior samples
+  carracing STEP [opts]    Car Racing: collect labelled episodes, score the scripted
+                           drivers (`rqst carracing --help`)
 
 `rqst COMMAND --help` lists every option; `rqst --version` prints the version.
 """
@@ -407,7 +409,14 @@ def cmd_vae(args: list[str]) -> int:
     return 0
 
 
+def cmd_carracing(args: list[str]) -> int:
+    from rqst.domains.carracing.cli import main as carracing_main
+
+    return carracing_main(args)
+
+
 COMMANDS = {
+    "carracing": cmd_carracing,
     "run": cmd_run,
     "experiment": cmd_experiment,
     "plot": cmd_plot,

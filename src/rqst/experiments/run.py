@@ -188,14 +188,14 @@ WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false"
 def worker_core_sets(workers: int, cores: list[int] | None = None) -> list[list[int]]:
     """The cores each of `workers` parallel processes is pinned to: disjoint slices of the
     cores this process may use (shared round-robin when there are more workers than cores)."""
-    cores = sorted(cores if cores is not None else _available_cores())
+    cores = sorted(cores if cores is not None else available_cores())
     if workers >= len(cores):
         return [[cores[i % len(cores)]] for i in range(workers)]
     per = len(cores) // workers
     return [cores[i * per : (i + 1) * per] for i in range(workers)]
 
 
-def _available_cores() -> list[int]:
+def available_cores() -> list[int]:
     if hasattr(os, "sched_getaffinity"):
         return sorted(os.sched_getaffinity(0))
     return list(range(os.cpu_count() or 1))

@@ -1,0 +1,155 @@
+"""Scripted drivers that steer by the track's waypoints (the env exposes them).
+
+Each driver maps the env's Box2D state (car pose and waypoints) to an action; they make
+the off-policy data the world model is fitted on and the labelled demonstration that
+starts ReQueST. ``competent`` drives the centre line at racing speed; ``cautious`` drives it
+slowly; ``random`` holds random actions for random spells (so it leaves the road, stops
+and spins); ``noisy`` is the competent driver with steering noise and occasional swerves
+off the road, after which it steers back (off-road driving and recoveries).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import numpy as np
+
+from rqst.domains.carracing.env import LabelledCarRacing
+
+PolicyName = Literal["competent", "cautious", "random", "noisy"]
+POLICIES: tuple[PolicyName, ...] = ("competent", "cautious", "random", "noisy")
+
+
+class Driver(Protocol):
+    """A policy of the real env: an action [steer, gas, brake] from the env's state."""
+
+    def __call__(self, env: LabelledCarRacing) -> np.ndarray: ...
+
+
+@dataclass
+class WaypointDriver:
+    """Pure pursuit of a point `lookahead` waypoints ahead, at a target speed."""
+
+    target_speed: float
+    """Speed to hold (world units per second; the competent driver's is ~3× the cautious)."""
+    lookahead: int = 4
+    """How many waypoints ahead of the nearest one the car aims at."""
+    steer_gain: float = 2.0
+    """Steering per radian of heading error (clipped to [−1, 1])."""
+    corner_speed: float | None = None
+    """If set, the target speed falls towards this before sharp corners (how sharp: the
+    turn of the track over the next `preview` waypoints)."""
+    preview: int = 12
+
+    def steer_and_speed(self, env: LabelledCarRacing) -> tuple[float, float, int]:
+        """Steering towards the pursuit point, the car's speed and its nearest waypoint."""
+        pos, angle, vel = env.car_pose()
+        points = env.waypoints
+        nearest = int(np.argmin(np.sum((points - pos) ** 2, axis=1)))
+        target = points[(nearest + self.lookahead) % len(points)]
+        dx, dy = target - pos
+        # Heading 0 faces +y; the bearing of the target in the same convention.
+        error = _wrap(np.arctan2(-dx, dy) - angle)
+        steer = float(np.clip(-self.steer_gain * error, -1.0, 1.0))
+        return steer, float(np.hypot(*vel)), nearest
+
+    def target_at(self, env: LabelledCarRacing, nearest: int) -> float:
+        """The speed to hold from waypoint `nearest`: lower before sharp turns."""
+        if self.corner_speed is None:
+            return self.target_speed
+        points = env.waypoints
+        idx = (nearest + np.arange(self.preview + 1)) % len(points)
+        seg = np.diff(points[idx], axis=0)
+        heading = np.arctan2(seg[:, 1], seg[:, 0])
+        turn = abs(_wrap(float(np.sum([_wrap(h) for h in np.diff(heading)]))))
+        sharpness = min(turn / (np.pi / 2), 1.0)
+        return self.target_speed + sharpness * (self.corner_speed - self.target_speed)
+
+    def __call__(self, env: LabelledCarRacing) -> np.ndarray:
+        steer, speed, nearest = self.steer_and_speed(env)
+        return _speed_control(steer, speed, self.target_at(env, nearest))
+
+
+@dataclass
+class RandomDriver:
+    """Random actions, each held for a random spell of steps."""
+
+    rng: np.random.Generator
+    min_hold: int = 5
+    max_hold: int = 30
+    _action: np.ndarray | None = None
+    _left: int = 0
+
+    def __call__(self, env: LabelledCarRacing) -> np.ndarray:
+        if self._left <= 0 or self._action is None:
+            steer = self.rng.uniform(-1, 1)
+            gas = self.rng.uniform(0, 1)
+            brake = self.rng.uniform(0, 1) if self.rng.random() < 0.15 else 0.0
+            self._action = np.array([steer, gas, brake])
+            self._left = int(self.rng.integers(self.min_hold, self.max_hold + 1))
+        self._left -= 1
+        return self._action
+
+
+@dataclass
+class NoisyDriver:
+    """The competent driver with steering noise and swerves: with probability
+    `swerve_prob` per step it holds a random hard steer for 10–25 steps, then steers back
+    to the road at the cautious speed and resumes."""
+
+    base: WaypointDriver
+    rng: np.random.Generator
+    noise: float = 0.2
+    swerve_prob: float = 0.006
+    recover_speed: float = 15.0
+    _swerve: np.ndarray | None = None
+    _left: int = 0
+
+    def __call__(self, env: LabelledCarRacing) -> np.ndarray:
+        if self._left <= 0 and self.rng.random() < self.swerve_prob:
+            side = self.rng.choice([-1.0, 1.0])
+            steer = side * self.rng.uniform(0.5, 1.0)
+            self._swerve = np.array([steer, self.rng.uniform(0.2, 0.8), 0.0])
+            self._left = int(self.rng.integers(10, 26))
+        if self._left > 0 and self._swerve is not None:
+            self._left -= 1
+            return self._swerve
+        steer, speed, nearest = self.base.steer_and_speed(env)
+        steer = float(np.clip(steer + self.noise * self.rng.standard_normal(), -1, 1))
+        on_road = any(w.tiles for w in env.car_env.car.wheels)
+        target = self.base.target_at(env, nearest) if on_road else self.recover_speed
+        return _speed_control(steer, speed, target)
+
+
+def make_driver(name: PolicyName, seed: int) -> Driver:
+    """A fresh driver (drivers keep state, e.g. a held action): one per episode."""
+    rng = np.random.default_rng(seed)
+    if name == "competent":
+        return _competent()
+    if name == "cautious":
+        return WaypointDriver(target_speed=CAUTIOUS_SPEED)
+    if name == "random":
+        return RandomDriver(rng)
+    if name == "noisy":
+        return NoisyDriver(_competent(), rng)
+    raise ValueError(f"Unknown driver {name!r}; choose one of {list(POLICIES)}.")
+
+
+COMPETENT_SPEED = 80.0
+CORNER_SPEED = 35.0
+CAUTIOUS_SPEED = 15.0
+
+
+def _competent() -> WaypointDriver:
+    return WaypointDriver(target_speed=COMPETENT_SPEED, corner_speed=CORNER_SPEED)
+
+
+def _speed_control(steer: float, speed: float, target: float) -> np.ndarray:
+    gas = float(np.clip((target - speed) / target, 0.0, 1.0)) * 0.8
+    brake = 0.6 if speed > 1.25 * target else 0.0
+    return np.array([steer, gas, brake])
+
+
+def _wrap(angle: float) -> float:
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)

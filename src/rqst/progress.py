@@ -1,0 +1,61 @@
+"""A one-line progress bar for long steps (collection, fits): count, rate, ETA, figures."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+
+class Bar:
+    """`[label] 12/40 episodes | 180 frames/s | loss 0.31 | 20s elapsed, ETA 47s`.
+
+    On a terminal the line is redrawn in place; otherwise a line is printed every
+    `every_s` seconds and at the end, so logs stay short.
+    """
+
+    def __init__(
+        self,
+        label: str,
+        total: int,
+        unit: str,
+        *,
+        enabled: bool = True,
+        start: int = 0,
+        every_s: float = 10.0,
+        stream: TextIO | None = None,
+    ) -> None:
+        self.label, self.total, self.unit, self.enabled = label, total, unit, enabled
+        self.n = self.first = start
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self.every_s = every_s
+        self.t0 = self.last_print = time.perf_counter()
+
+    def update(self, n: int, figures: dict[str, str] | None = None) -> None:
+        """Sets the count to `n` and redraws with `figures` (name → formatted value)."""
+        self.n = n
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not self.tty and now - self.last_print < self.every_s and n < self.total:
+            return
+        self.last_print = now
+        elapsed = now - self.t0
+        parts = [f"[{self.label}] {n}/{self.total} {self.unit}"]
+        parts += [f"{k} {v}" for k, v in (figures or {}).items()]
+        timing = f"{elapsed:.0f}s elapsed"
+        done = n - self.first
+        if done > 0 and n < self.total:
+            timing += f", ETA {elapsed / done * (self.total - n):.0f}s"
+        line = " | ".join([*parts, timing])
+        if self.tty:
+            print("\r" + line.ljust(100), end="", file=self.stream, flush=True)
+        else:
+            print(line, file=self.stream, flush=True)
+
+    def close(self) -> float:
+        """Ends the line; returns the seconds since the bar started."""
+        if self.enabled and self.tty:
+            print(file=self.stream, flush=True)
+        return time.perf_counter() - self.t0
