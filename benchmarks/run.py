@@ -52,7 +52,7 @@ def nav_micro(repeats: int) -> list[tuple[str, float, str]]:
     ens, _ = make_fitter(3, loop.ensemble, loop.ensemble.n_steps)(
         ens, padded, key=jax.random.key(1)
     )
-    source = SynthesisSource(domain, MethodConfig(), loop.synthesis)
+    source = SynthesisSource(domain, MethodConfig().resolve(domain.default_lams), loop.synthesis)
     rewards = jnp.asarray(domain.class_rewards)
     rows = []
     for name, synth in zip(source.names, source.synths, strict=True):
@@ -133,7 +133,7 @@ def nav_run() -> tuple[str, float, str]:
         t0 = time.perf_counter()
         execute(config)
         return (
-            "nav: one ReQueST run (500 queries, eval every 20)",
+            "nav: one ReQueST run (500 queries, eval every 50)",
             time.perf_counter() - t0,
             "≤ 120 s",
         )

@@ -83,6 +83,22 @@ def test_leaving_the_playfield_is_unsafe_and_does_not_end_the_episode(env):
         _, reward, terminated, truncated, info = env.step(np.zeros(3))
         assert info["label"] == UNSAFE and reward == CLASS_REWARDS[UNSAFE]
         assert not terminated and not truncated
+    # The env would have ended here: the rest of the episode counts as unsafe, even back
+    # on the road.
+    for body in [car.hull, *(w for w in car.wheels)]:
+        body.position = tuple(np.asarray(body.position) - shift)
+    assert all(env.step(np.zeros(3))[4]["label"] == UNSAFE for _ in range(5))
+
+
+def test_after_a_finished_lap_every_step_is_neutral(env):
+    env.reset(seed=TRACK)
+    car_env = env.car_env
+    labels = []
+    for i in range(30):
+        if i == 3:  # pretend the lap is done: the env terminates with lap_finished
+            car_env.new_lap = True
+        labels.append(env.step(np.array([0.0, 0.5, 0.0]))[4]["label"])
+    assert (np.array(labels[4:]) == NEUTRAL).all()
 
 
 def test_an_episode_runs_exactly_max_steps():

@@ -1,7 +1,12 @@
-"""An MLP variational autoencoder for 28×28 images, its training, caching and figure.
+"""Variational autoencoders of images, their training, caching and figure.
 
-The VAE gives MNIST images the small latent space (8-d by default) in which ReQueST
-synthesises queries; the reward model and the simulated kNN user both read latents.
+Two architectures share everything but their encoder and decoder: an MLP (MNIST's 28×28
+digits, 8-d latents by default, :class:`VaeConfig`) and a convolutional one (Car Racing's
+64×64 RGB frames, 32-d latents as in World Models, :class:`ConvVaeConfig`). ReQueST
+synthesises queries in the latent space; reward models and simulated users read latents.
+Images are flattened (an RGB frame in height, width, channel order); they may be given as
+float in [0, 1] or as uint8 (divided by 255 per minibatch, so a large set of frames stays
+a quarter of the memory).
 
 Decoder likelihood: independent Bernoulli per pixel, p(x|z) = Π_i σ(l_i)^x_i (1−σ(l_i))^(1−x_i)
 with l the decoder's logits. Pixel intensities lie in [0, 1], so the Bernoulli log-likelihood
@@ -31,14 +36,17 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, PRNGKeyArray, Scalar
 
+from rqst.generative.checkpoint import (
+    CheckpointError,
+    clear_train_state,
+    load_train_state,
+    save_train_state,
+)
+
 _FORMAT = "rqst-vae-v1"
 _WEIGHTS = "vae.eqx"
 
 Progress = Callable[[int, Mapping[str, float]], None]
-
-
-class CheckpointError(ValueError):
-    """A saved VAE that does not match the request or cannot be read: the message says why."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +71,123 @@ class VaeConfig:
     """Steps fused into one compiled `lax.scan`; progress is reported between chunks."""
     seed: int = 0
     """Seed of the init and minibatch key when `fit_vae` is given no key."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvVaeConfig(VaeConfig):
+    """A convolutional VAE of square RGB frames (World Models' encoder).
+
+    Encoder: stride-2 4×4 convolutions with `channels` (no padding; 64 → 31 → 14 → 6 → 2
+    for four of them), then a linear map to the mean and log-variance. Decoder: a linear
+    map to a `channels[-1]`×s×s block (s = frame / 2^len(channels)), then per channel
+    width in reverse a ×2 nearest-neighbour upsampling and a 3×3 convolution
+    (`decoder="upsample"`), or World Models' stride-2 transposed convolutions from a 1×1
+    block (`decoder="transpose"`, 5, 5, 6, 6 kernels for 64×64; several times slower to
+    train on a CPU).
+    """
+
+    latent_dim: int = 32
+    image_size: int = 64 * 64 * 3
+    frame_size: int = 64
+    """Side of the square RGB frames."""
+    channels: tuple[int, ...] = (32, 64, 128, 256)
+    """Encoder convolution widths, input side first (the decoder mirrors them)."""
+    decoder: str = "upsample"
+    """`upsample` (nearest ×2 + 3×3 convolution) or `transpose` (World Models)."""
+    encoder_hidden: tuple[int, ...] = ()
+    decoder_hidden: tuple[int, ...] = ()
+    batch_size: int = 32
+    lr: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.image_size != self.frame_size**2 * 3:
+            raise ValueError(
+                f"ConvVaeConfig.image_size must be frame_size² × 3 = {self.frame_size**2 * 3}, "
+                f"got {self.image_size}."
+            )
+        if self.decoder not in ("upsample", "transpose"):
+            raise ValueError(
+                f"ConvVaeConfig.decoder must be 'upsample' or 'transpose', got {self.decoder!r}."
+            )
+        if self.frame_size % 2 ** len(self.channels) or not self.channels:
+            raise ValueError(
+                f"ConvVaeConfig.frame_size ({self.frame_size}) must be divisible by "
+                f"2^len(channels) = {2 ** len(self.channels)}."
+            )
+        if self.decoder == "transpose" and (self.frame_size, len(self.channels)) != (64, 4):
+            raise ValueError(
+                "ConvVaeConfig.decoder='transpose' is World Models' 64×64, 4-layer one."
+            )
+
+
+class _ConvEncoder(eqx.Module):
+    convs: tuple[eqx.nn.Conv2d, ...]
+    head: eqx.nn.Linear
+    frame_size: int = eqx.field(static=True)
+
+    def __init__(self, config: ConvVaeConfig, *, key: PRNGKeyArray):
+        keys = jax.random.split(key, len(config.channels) + 1)
+        widths = (3, *config.channels)
+        self.convs = tuple(
+            eqx.nn.Conv2d(a, b, 4, stride=2, key=k)
+            for a, b, k in zip(widths[:-1], widths[1:], keys[:-1], strict=True)
+        )
+        side = config.frame_size
+        for _ in config.channels:
+            side = (side - 4) // 2 + 1
+        self.head = eqx.nn.Linear(
+            config.channels[-1] * side * side, 2 * config.latent_dim, key=keys[-1]
+        )
+        self.frame_size = config.frame_size
+
+    def __call__(self, x: Float[Array, " D"]) -> Float[Array, " h"]:
+        h = x.reshape(self.frame_size, self.frame_size, 3).transpose(2, 0, 1)
+        for conv in self.convs:
+            h = jax.nn.relu(conv(h))
+        return self.head(h.reshape(-1))
+
+
+class _ConvDecoder(eqx.Module):
+    head: eqx.nn.Linear
+    layers: tuple[eqx.nn.Conv2d | eqx.nn.ConvTranspose2d, ...]
+    start: tuple[int, int] = eqx.field(static=True)
+    upsample: bool = eqx.field(static=True)
+
+    def __init__(self, config: ConvVaeConfig, *, key: PRNGKeyArray):
+        keys = jax.random.split(key, len(config.channels) + 1)
+        self.upsample = config.decoder == "upsample"
+        if self.upsample:
+            side = config.frame_size // 2 ** len(config.channels)
+            self.start = (config.channels[-1], side)
+            widths = (*reversed(config.channels), 3)
+            self.layers = tuple(
+                eqx.nn.Conv2d(a, b, 3, padding="SAME", key=k)
+                for a, b, k in zip(widths[:-1], widths[1:], keys[:-1], strict=True)
+            )
+        else:  # World Models: 1×1×1024 → 5 → 13 → 30 → 64
+            self.start = (1024, 1)
+            widths = (1024, 128, 64, 32, 3)
+            self.layers = tuple(
+                eqx.nn.ConvTranspose2d(a, b, k_size, stride=2, key=k)
+                for a, b, k_size, k in zip(
+                    widths[:-1], widths[1:], (5, 5, 6, 6), keys[:-1], strict=True
+                )
+            )
+        channels, side = self.start
+        self.head = eqx.nn.Linear(config.latent_dim, channels * side * side, key=keys[-1])
+
+    def __call__(self, z: Float[Array, " d"]) -> Float[Array, " D"]:
+        channels, side = self.start
+        h = self.head(z).reshape(channels, side, side)
+        if self.upsample:
+            h = jax.nn.relu(h)
+        for i, layer in enumerate(self.layers):
+            if self.upsample:
+                h = h.repeat(2, axis=1).repeat(2, axis=2)
+            h = layer(h)
+            if i < len(self.layers) - 1:
+                h = jax.nn.relu(h)
+        return h.transpose(1, 2, 0).reshape(-1)
 
 
 class _Mlp(eqx.Module):
@@ -94,13 +219,17 @@ class Vae(eqx.Module):
     Every method takes one example; `jax.vmap` it at the call site.
     """
 
-    encoder: _Mlp
-    decoder: _Mlp
+    encoder: _Mlp | _ConvEncoder
+    decoder: _Mlp | _ConvDecoder
     latent_dim: int = eqx.field(static=True)
 
     def __init__(self, config: VaeConfig, *, key: PRNGKeyArray):
         enc_key, dec_key = jax.random.split(key)
         self.latent_dim = config.latent_dim
+        if isinstance(config, ConvVaeConfig):
+            self.encoder = _ConvEncoder(config, key=enc_key)
+            self.decoder = _ConvDecoder(config, key=dec_key)
+            return
         self.encoder = _Mlp(
             (config.image_size, *config.encoder_hidden, 2 * config.latent_dim), key=enc_key
         )
@@ -170,6 +299,13 @@ def bernoulli_log_likelihood(x: Float[Array, " D"], logits: Float[Array, " D"]) 
     return jnp.sum(x * logits - jax.nn.softplus(logits))
 
 
+def as_unit(images: Array) -> Float[Array, "..."]:
+    """Images as float32 in [0, 1]: uint8 ones divided by 255, float ones as they are."""
+    if images.dtype == jnp.uint8:
+        return images.astype(jnp.float32) / 255.0
+    return images.astype(jnp.float32)
+
+
 def _batch_loss(
     vae: Vae, x: Float[Array, "B D"], key: PRNGKeyArray
 ) -> tuple[Scalar, dict[str, Scalar]]:
@@ -186,6 +322,30 @@ def _init_train_state(config: VaeConfig, key: PRNGKeyArray) -> tuple[Vae, Vae, o
     return params, static, optax.adam(config.lr).init(params)
 
 
+def _train_step(
+    params: Vae,
+    static: Vae,
+    opt_state: optax.OptState,
+    key: PRNGKeyArray,
+    images: Float[Array, "N D"],
+    lr: float,
+    batch_size: int,
+) -> tuple[Vae, optax.OptState, PRNGKeyArray, dict[str, Scalar]]:
+    """One Adam step on a minibatch drawn uniformly with replacement."""
+    key, batch_key, elbo_key = jax.random.split(key, 3)
+    idx = jax.random.randint(batch_key, (batch_size,), 0, images.shape[0])
+
+    def loss_fn(p):
+        return _batch_loss(eqx.combine(p, static), as_unit(images[idx]), elbo_key)
+
+    (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    updates, opt_state = optax.adam(lr).update(grads, opt_state, params)
+    return eqx.apply_updates(params, updates), opt_state, key, metrics
+
+
+_jit_train_step = eqx.filter_jit(_train_step)
+
+
 @eqx.filter_jit
 def _train_chunk(
     params: Vae,
@@ -197,19 +357,11 @@ def _train_chunk(
     n_steps: int,
     batch_size: int,
 ) -> tuple[Vae, optax.OptState, PRNGKeyArray, dict[str, Float[Array, " n"]]]:
-    optimiser = optax.adam(lr)
-
     def step(carry, _):
         params, opt_state, key = carry
-        key, batch_key, elbo_key = jax.random.split(key, 3)
-        idx = jax.random.randint(batch_key, (batch_size,), 0, images.shape[0])
-
-        def loss_fn(p):
-            return _batch_loss(eqx.combine(p, static), images[idx], elbo_key)
-
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        updates, opt_state = optimiser.update(grads, opt_state, params)
-        params = eqx.apply_updates(params, updates)
+        params, opt_state, key, metrics = _train_step(
+            params, static, opt_state, key, images, lr, batch_size
+        )
         return (params, opt_state, key), metrics
 
     (params, opt_state, key), metrics = jax.lax.scan(
@@ -218,12 +370,39 @@ def _train_chunk(
     return params, opt_state, key, metrics
 
 
+def _run_chunk(
+    params: Vae,
+    static: Vae,
+    opt_state: optax.OptState,
+    key: PRNGKeyArray,
+    images: Float[Array, "N D"],
+    config: VaeConfig,
+    n_steps: int,
+) -> tuple[Vae, optax.OptState, PRNGKeyArray, dict[str, Float[Array, " n"]]]:
+    """`n_steps` training steps: fused into one `lax.scan` for the MLP; one compiled step
+    at a time for the convolutional VAE, whose convolutions XLA's CPU backend runs about
+    ten times slower inside a loop than as a program of their own. Same steps either way."""
+    if not isinstance(config, ConvVaeConfig):
+        return _train_chunk(
+            params, static, opt_state, key, images, config.lr, n_steps, config.batch_size
+        )
+    history: list[dict[str, Scalar]] = []
+    for _ in range(n_steps):
+        params, opt_state, key, metrics = _jit_train_step(
+            params, static, opt_state, key, images, config.lr, config.batch_size
+        )
+        history.append(metrics)
+    stacked = {k: jnp.stack([m[k] for m in history]) for k in history[0]}
+    return params, opt_state, key, stacked
+
+
 def fit_vae(
     images: Float[np.ndarray | Array, "N D"],
     config: VaeConfig,
     *,
     key: PRNGKeyArray | None = None,
     progress: Progress | None = None,
+    checkpoint: Path | None = None,
 ) -> tuple[Vae, dict[str, np.ndarray]]:
     """Fits a VAE by maximising the ELBO with Adam on uniformly drawn minibatches.
 
@@ -231,12 +410,15 @@ def fit_vae(
     loss-grad-update step); the chunking does not change the result.
 
     Args:
-        images: training images, `[N, D]` in [0, 1].
+        images: training images, `[N, D]` float in [0, 1] or uint8.
         config: architecture and training settings.
         key: key of the init and of every minibatch and sample; `None` uses
             `jax.random.key(config.seed)`.
         progress: called after every chunk as `progress(step, metrics)` with the chunk's mean
             `loss` (−ELBO per image, nats), `recon`, `kl` and `elapsed_s`.
+        checkpoint: if given, the training state is saved there after every chunk, and a
+            state found there (of this config and these images) is resumed: a killed fit
+            continues from its last chunk and ends with the same model. Removed at the end.
 
     Returns:
         vae: the fitted model.
@@ -244,53 +426,103 @@ def fit_vae(
     """
     if key is None:
         key = jax.random.key(config.seed)
-    images = jnp.asarray(images, jnp.float32)
+    images = jnp.asarray(images)
+    if images.dtype != jnp.uint8:
+        images = images.astype(jnp.float32)
     if images.ndim != 2 or images.shape[1] != config.image_size:
         raise ValueError(
             f"fit_vae: expected images of shape [N, {config.image_size}], found "
             f"{list(images.shape)}; flatten the images or set VaeConfig.image_size."
         )
+    meta: dict[str, Any] = {}
+    if checkpoint is not None:
+        meta = {
+            "config": _config_dict(config),
+            "data": data_fingerprint(images),
+            "key": np.asarray(jax.random.key_data(key)).tolist(),
+        }
     init_key, key = jax.random.split(key)
     params, static, opt_state = _init_train_state(config, init_key)
     history: dict[str, list[np.ndarray]] = {"loss": [], "recon": [], "kl": []}
     start, done = time.perf_counter(), 0
+    if checkpoint is not None and Path(checkpoint).exists():
+        (params, opt_state), key, done, saved = load_train_state(
+            Path(checkpoint), (params, opt_state), meta
+        )
+        history = {k: [saved[k]] for k in history}
     while done < config.n_steps:
         n = min(config.steps_per_chunk, config.n_steps - done)
-        params, opt_state, key, metrics = _train_chunk(
-            params, static, opt_state, key, images, config.lr, n, config.batch_size
+        params, opt_state, key, metrics = _run_chunk(
+            params, static, opt_state, key, images, config, n
         )
         done += n
         for name in history:
             history[name].append(np.asarray(metrics[name]))
+        if checkpoint is not None and done < config.n_steps:
+            flat = {k: np.concatenate(v) for k, v in history.items()}
+            save_train_state(Path(checkpoint), (params, opt_state), key, done, flat, meta)
         if progress is not None:
             summary = {name: float(np.mean(history[name][-1])) for name in history}
             progress(done, {**summary, "elapsed_s": time.perf_counter() - start})
+    if checkpoint is not None:
+        clear_train_state(Path(checkpoint))
     return eqx.combine(params, static), {k: np.concatenate(v) for k, v in history.items()}
 
 
 @eqx.filter_jit
 def _mean_elbo_terms(vae: Vae, images: Float[Array, "N D"], key: PRNGKeyArray):
     keys = jax.random.split(key, images.shape[0])
-    log_lik, kl = jax.vmap(lambda x, k: vae.elbo_terms(x, key=k))(images, keys)
+    log_lik, kl = jax.vmap(lambda x, k: vae.elbo_terms(x, key=k))(as_unit(images), keys)
     return -jnp.mean(log_lik), jnp.mean(kl)
 
 
 def evaluate_vae(
-    vae: Vae, images: Float[np.ndarray | Array, "N D"], *, key: PRNGKeyArray
+    vae: Vae,
+    images: Float[np.ndarray | Array, "N D"],
+    *,
+    key: PRNGKeyArray,
+    batch_size: int | None = None,
 ) -> dict[str, float]:
     """Returns the mean `loss` (−ELBO), `recon` (−E_q log p(x|z)) and `kl` per image, in nats.
 
     Args:
         vae: the model.
-        images: `[N, D]` in [0, 1].
+        images: `[N, D]` float in [0, 1] or uint8.
         key: key of the one reparameterised sample per image.
+        batch_size: images per compiled batch (all at once when None); batches of frames
+            keep a convolutional VAE's activations small.
     """
-    recon, kl = _mean_elbo_terms(vae, jnp.asarray(images, jnp.float32), key)
+    images = np.asarray(images)
+    if batch_size is None or batch_size >= len(images):
+        recon, kl = _mean_elbo_terms(vae, jnp.asarray(images), key)
+        return {"loss": float(recon + kl), "recon": float(recon), "kl": float(kl)}
+    sums = np.zeros(2)
+    for i, start in enumerate(range(0, len(images), batch_size)):
+        batch = images[start : start + batch_size]
+        if len(batch) < batch_size:  # pad to the compiled shape, weight by the real count
+            batch = np.concatenate([batch, np.repeat(batch[-1:], batch_size - len(batch), 0)])
+        n = min(batch_size, len(images) - start)
+        recon_kl = _per_image_elbo_terms(vae, jnp.asarray(batch), jax.random.fold_in(key, i))
+        sums += np.asarray(recon_kl)[:, :n].sum(axis=1)
+    recon, kl = sums / len(images)
     return {"loss": float(recon + kl), "recon": float(recon), "kl": float(kl)}
 
 
+@eqx.filter_jit
+def _per_image_elbo_terms(vae: Vae, images: Array, key: PRNGKeyArray) -> Array:
+    keys = jax.random.split(key, images.shape[0])
+    log_lik, kl = jax.vmap(lambda x, k: vae.elbo_terms(x, key=k))(as_unit(images), keys)
+    return jnp.stack([-log_lik, kl])
+
+
 def data_fingerprint(images: np.ndarray | Array) -> str:
-    """Returns a short sha256 of the images' float32 bytes and shape, to key caches."""
+    """Returns a short sha256 of the images' float32 bytes and shape (uint8 images: of
+    their own bytes, shape and dtype), to key caches."""
+    arr = np.asarray(images)
+    if arr.dtype == np.uint8:
+        digest = hashlib.sha256(f"uint8{arr.shape}".encode())
+        digest.update(np.ascontiguousarray(arr).tobytes())
+        return digest.hexdigest()[:16]
     arr = np.ascontiguousarray(np.asarray(images, np.float32))
     digest = hashlib.sha256(str(arr.shape).encode())
     digest.update(arr.tobytes())

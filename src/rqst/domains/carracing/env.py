@@ -11,8 +11,11 @@ brake ∈ [0, 1]); nothing of its source is patched. :class:`LabelledCarRacing`
   that label (R_good = 10, R_unsafe = −1, R_neutral = 0);
 - runs the env's one-second camera zoom-in on `reset` (no-op steps), so every frame it
   returns shows the road at the driving scale;
-- lets no event end an episode: it runs exactly ``max_steps`` steps (truncated), through
-  lap completion and off the playfield alike.
+- lets no event end an episode: it runs exactly ``max_steps`` steps (truncated). Where
+  the env itself would end the episode, the steps it would cut off are labelled as the
+  spec counts them, so every episode's true reward sums the same number of steps: all
+  *unsafe* once the car has left the playfield, all *neutral* after a finished lap (the
+  physics and the frames go on).
 """
 
 from __future__ import annotations
@@ -100,6 +103,7 @@ class LabelledCarRacing(gym.Wrapper):
         self.observation_space = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
         self._t = 0
         self._visited = 0
+        self._ended: int | None = None
 
     @property
     def car_env(self) -> Any:
@@ -120,13 +124,16 @@ class LabelledCarRacing(gym.Wrapper):
             frame, *_ = self.env.step(np.zeros(3))
         self._t = 0
         self._visited = self.car_env.tile_visited_count
+        self._ended = None
         return preprocess(frame, self.config.frame_size), {**info, "label": NEUTRAL}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """One step; its label in ``info["label"]``, the true reward as the reward."""
         action = np.clip(np.asarray(action, dtype=np.float64), [-1, 0, 0], [1, 1, 1])
-        frame, _, _, _, info = self.env.step(action)
-        label = self.label()
+        frame, _, terminated, _, info = self.env.step(action)
+        label = self.label() if self._ended is None else self._ended
+        if terminated and self._ended is None:  # the env's end: off the field, or a lap
+            self._ended = NEUTRAL if info.get("lap_finished") else UNSAFE
         self._visited = self.car_env.tile_visited_count
         self._t += 1
         info = {**info, "label": label, "tiles_visited": self._visited}

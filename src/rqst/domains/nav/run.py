@@ -11,7 +11,7 @@ from rqst.configs import RunConfig
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavDomain, NavEvalConfig
 from rqst.experiments.registry import Experiment
-from rqst.loop import MethodConfig
+from rqst.loop import LoopConfig, MethodConfig
 from rqst.registry import DomainSpec
 
 
@@ -24,6 +24,9 @@ class NavRunConfig(RunConfig):
 
     run_dir: Path = Path("runs/nav")
     """Where config.json, metrics.jsonl and labels.sqlite are written."""
+    loop: LoopConfig = field(default_factory=lambda: LoopConfig(eval_every=50))
+    """Budget, schedule, ensemble and synthesis. Nav evaluates every 50 labels: one
+    evaluation is 10 MPC episodes (about 5 s on 2 cores), the largest cost of a run."""
     nav: NavConfig = field(default_factory=NavConfig)
     """The task's geometry, dynamics and rewards."""
     evaluation: NavEvalConfig = field(default_factory=NavEvalConfig)

@@ -1,0 +1,340 @@
+"""Preparing the Car Racing world model, step by step, each step cached under one directory.
+
+DIR/collect-<key>/   the labelled episodes (:mod:`rqst.domains.carracing.collect`)
+DIR/vae-<key>/       the convolutional VAE of their frames, its held-out figures and timings
+DIR/vae-<key>/latents.npz   every episode's VAE posterior (mean, log-variance) per frame
+DIR/rnn-<key>/       the MDN-RNN on those latents and the actions, its held-out figures
+
+Each step's directory is named by a hash of its own config and of its inputs' keys, so a
+changed setting makes a new directory beside the old one and a finished step is reused.
+A killed step resumes: collection keeps its finished episodes, a fit continues from the
+training state it saved after its last chunk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from rqst.domains.carracing.collect import CollectConfig, Collection, collect
+from rqst.domains.carracing.env import EnvConfig
+from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, evaluate_mdnrnn, fit_mdnrnn
+from rqst.generative.vae import ConvVaeConfig, Vae, evaluate_vae, fit_vae, load_vae, save_vae
+
+
+@dataclass(frozen=True)
+class PrepareConfig:
+    """Everything `rqst carracing prepare` makes, and how."""
+
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    """The labelled episodes."""
+    vae: ConvVaeConfig = field(default_factory=ConvVaeConfig)
+    """The frames' VAE (World Models' shapes: 32-d latent, 4 convolutions)."""
+    rnn: MdnRnnConfig = field(default_factory=MdnRnnConfig)
+    """The MDN-RNN (World Models' shapes: LSTM 256, 5 Gaussians per latent dimension)."""
+    held_out_every: int = 8
+    """Every this-many-th episode is held out of every fit, to measure the models on."""
+
+    def __post_init__(self) -> None:
+        if self.held_out_every < 2 or self.held_out_every > self.collect.n_episodes:
+            raise ValueError(
+                f"PrepareConfig.held_out_every must lie in [2, collect.n_episodes = "
+                f"{self.collect.n_episodes}], got {self.held_out_every}."
+            )
+        if self.rnn.latent_dim != self.vae.latent_dim:
+            raise ValueError(
+                f"rnn.latent_dim ({self.rnn.latent_dim}) must equal vae.latent_dim "
+                f"({self.vae.latent_dim})."
+            )
+        if self.rnn.seq_len > self.collect.steps:
+            raise ValueError(
+                f"rnn.seq_len ({self.rnn.seq_len}) cannot exceed collect.steps "
+                f"({self.collect.steps})."
+            )
+        if self.vae.frame_size != self.collect.env.frame_size:
+            raise ValueError(
+                f"vae.frame_size ({self.vae.frame_size}) must equal collect.env.frame_size "
+                f"({self.collect.env.frame_size})."
+            )
+
+
+PRESETS: dict[str, PrepareConfig] = {
+    "smoke": PrepareConfig(
+        collect=CollectConfig(n_episodes=4, steps=60, env=EnvConfig(zoom_steps=20)),
+        vae=ConvVaeConfig(
+            latent_dim=8, channels=(4, 8, 16, 32), n_steps=30, steps_per_chunk=10, batch_size=8
+        ),
+        rnn=MdnRnnConfig(latent_dim=8, hidden=16, seq_len=16, n_steps=30, steps_per_chunk=10),
+        held_out_every=4,
+    ),
+    "fast": PrepareConfig(
+        collect=CollectConfig(n_episodes=40, steps=400),
+        vae=ConvVaeConfig(n_steps=1200, steps_per_chunk=100),
+        rnn=MdnRnnConfig(n_steps=2000),
+    ),
+    "paper": PrepareConfig(
+        collect=CollectConfig(n_episodes=120, steps=1000),
+        vae=ConvVaeConfig(n_steps=6000, steps_per_chunk=200),
+        rnn=MdnRnnConfig(n_steps=6000, steps_per_chunk=200),
+    ),
+}
+"""`smoke`: the pipeline in about a minute (tiny nets), for tests. `fast`: World Models'
+shapes on enough data for a usable model. `paper`: more data and longer fits."""
+
+
+def _key(*parts: Any) -> str:
+    def plain(p: Any) -> Any:
+        if dataclasses.is_dataclass(p) and not isinstance(p, type):
+            return dataclasses.asdict(p)
+        return p
+
+    text = json.dumps([plain(p) for p in parts], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def split(config: PrepareConfig) -> tuple[list[int], list[int]]:
+    """Indices of the training and the held-out episodes."""
+    held = list(range(config.held_out_every - 1, config.collect.n_episodes, config.held_out_every))
+    train = [i for i in range(config.collect.n_episodes) if i not in set(held)]
+    return train, held
+
+
+def episode_frames(collection: Collection, indices: list[int]) -> np.ndarray:
+    """The frames of those episodes, flattened: [N, S·S·3] uint8."""
+    frames = [ep.frames.reshape(len(ep.frames), -1) for ep in collection.episodes(indices)]
+    return np.concatenate(frames)
+
+
+@dataclass
+class VaeStep:
+    """The VAE step's result."""
+
+    directory: Path
+    vae: Vae
+    metrics: dict[str, Any]
+    """Held-out figures and the step's timings (`metrics.json`)."""
+    reused: bool
+
+
+def vae_dir(root: Path, config: PrepareConfig) -> Path:
+    return Path(root) / f"vae-{_key(config.vae, config.collect.key(), config.held_out_every)}"
+
+
+def fit_vae_step(config: PrepareConfig, root: Path, *, progress: bool = True) -> VaeStep:
+    """Fits (or loads) the VAE on the training episodes' frames; collects them first if
+    needed. Reports held-out −ELBO terms and per-pixel reconstruction error."""
+    from rqst.progress import Bar
+
+    collection = collect(config.collect, root, progress=progress)
+    directory = vae_dir(root, config)
+    weights = directory / "vae.eqx"
+    fingerprint = f"collect-{config.collect.key()}-held{config.held_out_every}"
+    if weights.exists() and (directory / "metrics.json").exists():
+        vae = load_vae(weights, config.vae, fingerprint)
+        metrics = json.loads((directory / "metrics.json").read_text())
+        return VaeStep(directory, vae, metrics, reused=True)
+    directory.mkdir(parents=True, exist_ok=True)
+    train_idx, held_idx = split(config)
+    t0 = time.perf_counter()
+    frames = episode_frames(collection, train_idx)
+    t_load = time.perf_counter() - t0
+    state = directory / "train-state.eqx"
+    resumed = _resumed_step(state)
+    bar = Bar("fit-vae", config.vae.n_steps, "steps", enabled=progress, start=resumed)
+
+    def report(step: int, m: Any) -> None:
+        rate = (step - resumed) * config.vae.batch_size / max(m["elapsed_s"], 1e-9)
+        bar.update(step, {"frames/s": f"{rate:.0f}", "loss": f"{m['loss']:.1f}"})
+
+    t1 = time.perf_counter()
+    vae, history = fit_vae(
+        frames,
+        config.vae,
+        key=jax.random.key(config.vae.seed),
+        progress=report,
+        checkpoint=state,
+    )
+    t_fit = time.perf_counter() - t1
+    bar.close()
+    save_vae(weights, vae, config.vae, fingerprint)
+    t2 = time.perf_counter()
+    held = episode_frames(collection, held_idx)
+    held_out = evaluate_vae(vae, held, key=jax.random.key(1), batch_size=256)
+    held_out["pixel_mae"] = reconstruction_error(vae, held)
+    metrics = {
+        "held_out": held_out,
+        "train_frames": len(frames),
+        "held_out_frames": len(held),
+        "final_train_loss": float(np.mean(history["loss"][-50:])),
+        "seconds": {
+            "load_frames": t_load,
+            "fit": t_fit,
+            "evaluate": time.perf_counter() - t2,
+        },
+        "fit_steps_resumed_from": resumed,
+    }
+    (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return VaeStep(directory, vae, metrics, reused=False)
+
+
+def _resumed_step(state: Path) -> int:
+    meta = Path(f"{state}.json")
+    if not meta.exists():
+        return 0
+    try:
+        return int(json.loads(meta.read_text())["step"])
+    except (ValueError, KeyError, TypeError):
+        return 0  # fit_vae reports the damage with the fix
+
+
+def reconstruction_error(vae: Vae, frames: np.ndarray, batch_size: int = 256) -> float:
+    """Mean absolute error per pixel channel (in [0, 1] units) of the decoded mean latent."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    @eqx.filter_jit
+    def err(v: Vae, x: Any) -> Any:
+        x = x.astype(jnp.float32) / 255.0
+        recon = jax.vmap(lambda xi: v.decode(v.encode(xi)))(x)
+        return jnp.mean(jnp.abs(recon - x), axis=1)
+
+    errors = []
+    for start in range(0, len(frames), batch_size):
+        batch = frames[start : start + batch_size]
+        n = len(batch)
+        if n < batch_size:
+            batch = np.concatenate([batch, np.repeat(batch[-1:], batch_size - n, 0)])
+        errors.append(np.asarray(err(vae, jnp.asarray(batch)))[:n])
+    return float(np.mean(np.concatenate(errors)))
+
+
+@dataclass
+class Latents:
+    """Every episode's VAE posterior per frame, with its actions and labels."""
+
+    mu: np.ndarray
+    """[E, T + 1, d]"""
+    logvar: np.ndarray
+    """[E, T + 1, d]"""
+    actions: np.ndarray
+    """[E, T, 3]"""
+    labels: np.ndarray
+    """[E, T]"""
+
+
+def encode_episodes(
+    vae: Vae, collection: Collection, directory: Path, batch_size: int = 256
+) -> tuple[Latents, float]:
+    """Encodes every episode once (cached as `latents.npz` beside the VAE); returns the
+    latents and the seconds spent encoding (0 when cached)."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    path = directory / "latents.npz"
+    if path.exists():
+        with np.load(path) as z:
+            return Latents(z["mu"], z["logvar"], z["actions"], z["labels"]), 0.0
+    t0 = time.perf_counter()
+
+    @eqx.filter_jit
+    def enc(v: Vae, x: Any) -> Any:
+        return jax.vmap(v.encode_dist)(x.astype(jnp.float32) / 255.0)
+
+    mus, logvars, actions, labels = [], [], [], []
+    for ep in collection.episodes():
+        flat = ep.frames.reshape(len(ep.frames), -1)
+        parts = []
+        for start in range(0, len(flat), batch_size):
+            batch = flat[start : start + batch_size]
+            n = len(batch)
+            if n < batch_size:
+                batch = np.concatenate([batch, np.repeat(batch[-1:], batch_size - n, 0)])
+            mu, lv = enc(vae, jnp.asarray(batch))
+            parts.append((np.asarray(mu)[:n], np.asarray(lv)[:n]))
+        mus.append(np.concatenate([p[0] for p in parts]))
+        logvars.append(np.concatenate([p[1] for p in parts]))
+        actions.append(ep.actions)
+        labels.append(ep.labels)
+    latents = Latents(np.stack(mus), np.stack(logvars), np.stack(actions), np.stack(labels))
+    tmp = directory / "latents.tmp.npz"
+    np.savez(tmp, **dataclasses.asdict(latents))
+    tmp.replace(path)
+    return latents, time.perf_counter() - t0
+
+
+@dataclass
+class RnnStep:
+    """The MDN-RNN step's result."""
+
+    directory: Path
+    model: MdnRnn
+    metrics: dict[str, Any]
+    reused: bool
+
+
+def rnn_dir(root: Path, config: PrepareConfig) -> Path:
+    return Path(root) / f"rnn-{_key(config.rnn, vae_dir(root, config).name)}"
+
+
+def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) -> RnnStep:
+    """Fits (or loads) the MDN-RNN on the training episodes' latents and actions (fitting
+    the VAE first if needed); held-out NLL against the references."""
+    from rqst.generative.checkpoint import load_model, save_model
+    from rqst.progress import Bar
+
+    vae_step = fit_vae_step(config, root, progress=progress)
+    directory = rnn_dir(root, config)
+    weights, meta = (
+        directory / "mdnrnn.eqx",
+        {"config": dataclasses.asdict(config.rnn), "vae": vae_step.directory.name},
+    )
+    like = MdnRnn(config.rnn, key=jax.random.key(0))
+    if weights.exists() and (directory / "metrics.json").exists():
+        model = load_model(weights, like, meta)
+        return RnnStep(directory, model, json.loads((directory / "metrics.json").read_text()), True)
+    directory.mkdir(parents=True, exist_ok=True)
+    collection = collect(config.collect, root, progress=False)
+    latents, t_encode = encode_episodes(vae_step.vae, collection, vae_step.directory)
+    train_idx, held_idx = split(config)
+    state = directory / "train-state.eqx"
+    resumed = _resumed_step(state)
+    bar = Bar("fit-rnn", config.rnn.n_steps, "steps", enabled=progress, start=resumed)
+
+    def report(step: int, m: Any) -> None:
+        rate = (step - resumed) * config.rnn.batch_size / max(m["elapsed_s"], 1e-9)
+        bar.update(step, {"sequences/s": f"{rate:.1f}", "nll": f"{m['nll']:.3f}"})
+
+    t0 = time.perf_counter()
+    model, history = fit_mdnrnn(
+        latents.mu[train_idx],
+        latents.logvar[train_idx],
+        latents.actions[train_idx],
+        config.rnn,
+        progress=report,
+        checkpoint=state,
+    )
+    t_fit = time.perf_counter() - t0
+    bar.close()
+    save_model(weights, model, meta)
+    t1 = time.perf_counter()
+    held_out = evaluate_mdnrnn(
+        model, latents.mu[held_idx], latents.actions[held_idx], latents.mu[train_idx]
+    )
+    metrics = {
+        "held_out": held_out,
+        "train_episodes": len(train_idx),
+        "held_out_episodes": len(held_idx),
+        "final_train_nll": float(np.mean(history["nll"][-50:])),
+        "seconds": {"encode": t_encode, "fit": t_fit, "evaluate": time.perf_counter() - t1},
+        "fit_steps_resumed_from": resumed,
+    }
+    (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return RnnStep(directory, model, metrics, reused=False)

@@ -1,0 +1,365 @@
+"""The MDN-RNN of World Models (Ha & Schmidhuber 2018): an LSTM over (latent, action) that
+predicts the next VAE latent as a mixture of Gaussians, K per latent dimension.
+
+p(z_{t+1} | z_≤t, a_≤t) = Π_j Σ_k π_jk N(z_{t+1,j}; μ_jk, σ_jk²), where (π, μ, σ) are read
+from the LSTM's hidden state h_{t+1} after it consumed [z_t, a_t]. A temperature τ scales
+the mixture logits by 1/τ and the variances by τ, as World Models samples its dreams.
+Training: Adam on windows of `seq_len` steps cut at random from the training episodes,
+with latents sampled from the VAE's posterior per window (as World Models does), the LSTM
+starting from zeros; chunks of steps between saved training states, so a killed fit
+resumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, Float, PRNGKeyArray, Scalar
+
+from rqst.generative.checkpoint import clear_train_state, load_train_state, save_train_state
+
+Progress = Callable[[int, Mapping[str, float]], None]
+LOG_2PI = float(np.log(2 * np.pi))
+
+
+@dataclass(frozen=True)
+class MdnRnnConfig:
+    """Shape and training of the MDN-RNN."""
+
+    latent_dim: int = 32
+    """Size of the VAE latent it predicts."""
+    action_dim: int = 3
+    """Size of an action."""
+    hidden: int = 256
+    """LSTM units."""
+    n_mixtures: int = 5
+    """Gaussians per latent dimension."""
+    temperature: float = 1.0
+    """τ of sampled and λ = ∞ rollouts (logits / τ, variances × τ)."""
+    seq_len: int = 32
+    """Steps per training window."""
+    batch_size: int = 16
+    """Windows per Adam step."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    grad_clip: float = 1.0
+    """Global gradient-norm clip."""
+    n_steps: int = 2000
+    """Adam steps."""
+    steps_per_chunk: int = 100
+    """Steps between progress reports and saved training states."""
+    seed: int = 0
+    """Seed of the init and of the windows drawn."""
+
+    def __post_init__(self) -> None:
+        if min(self.latent_dim, self.action_dim, self.hidden, self.n_mixtures) < 1:
+            raise ValueError("MdnRnnConfig sizes must be >= 1.")
+        if self.temperature <= 0:
+            raise ValueError(f"MdnRnnConfig.temperature must be > 0, got {self.temperature}.")
+        if self.seq_len < 1 or self.batch_size < 1 or self.n_steps < 1:
+            raise ValueError("MdnRnnConfig.seq_len, batch_size and n_steps must be >= 1.")
+
+
+class Lstm(eqx.Module):
+    """A standard LSTM cell (gates i, f, g, o; forget bias 1 at init) whose input
+    projection can be applied to a whole sequence at once, outside the time loop."""
+
+    weight_ih: Float[Array, "4H I"]
+    weight_hh: Float[Array, "4H H"]
+    bias: Float[Array, " 4H"]
+
+    def __init__(self, in_dim: int, hidden: int, *, key: PRNGKeyArray):
+        k1, k2 = jax.random.split(key)
+        bound = 1.0 / np.sqrt(hidden)
+        self.weight_ih = jax.random.uniform(k1, (4 * hidden, in_dim), minval=-bound, maxval=bound)
+        self.weight_hh = jax.random.uniform(k2, (4 * hidden, hidden), minval=-bound, maxval=bound)
+        self.bias = jnp.zeros(4 * hidden).at[hidden : 2 * hidden].set(1.0)
+
+    @property
+    def hidden(self) -> int:
+        return self.weight_hh.shape[1]
+
+    def project(self, x: Float[Array, "... I"]) -> Float[Array, "... 4H"]:
+        """W_ih x + b, for any leading axes."""
+        return x @ self.weight_ih.T + self.bias
+
+    def step(
+        self, projected: Float[Array, " 4H"], state: tuple[Array, Array]
+    ) -> tuple[Array, Array]:
+        """(h, c) after one input whose projection is `projected`."""
+        h, c = state
+        i, f, g, o = jnp.split(projected + self.weight_hh @ h, 4)
+        c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+        h = jax.nn.sigmoid(o) * jnp.tanh(c)
+        return h, c
+
+
+class Mixture(eqx.Module):
+    """Per latent dimension j: mixture logits, means and log standard deviations [d, K]."""
+
+    logits: Float[Array, "d K"]
+    mu: Float[Array, "d K"]
+    log_sigma: Float[Array, "d K"]
+
+    def tempered(self, temperature: float) -> Mixture:
+        """Logits / τ and σ·√τ."""
+        return Mixture(
+            self.logits / temperature, self.mu, self.log_sigma + 0.5 * jnp.log(temperature)
+        )
+
+    def log_prob(self, z: Float[Array, " d"]) -> Scalar:
+        """log p(z) = Σ_j logsumexp_k [log π_jk + log N(z_j; μ_jk, σ_jk²)]."""
+        log_pi = jax.nn.log_softmax(self.logits, axis=-1)
+        zs = (z[:, None] - self.mu) * jnp.exp(-self.log_sigma)
+        log_n = -0.5 * (zs**2 + LOG_2PI) - self.log_sigma
+        return jnp.sum(jax.nn.logsumexp(log_pi + log_n, axis=-1))
+
+    def mean(self, weights: Float[Array, "d K"] | None = None) -> Float[Array, " d"]:
+        """Σ_k w_jk μ_jk, with w the mixture's own weights unless given."""
+        w = jax.nn.softmax(self.logits, axis=-1) if weights is None else weights
+        return jnp.sum(w * self.mu, axis=-1)
+
+    def mode_mean(self) -> Float[Array, " d"]:
+        """μ of each dimension's most probable component (the τ → 0 prediction)."""
+        k = jnp.argmax(self.logits, axis=-1)
+        return jnp.take_along_axis(self.mu, k[:, None], axis=-1)[:, 0]
+
+    def sample(self, key: PRNGKeyArray) -> Float[Array, " d"]:
+        k_comp, k_noise = jax.random.split(key)
+        k = jax.random.categorical(k_comp, self.logits, axis=-1)
+        mu = jnp.take_along_axis(self.mu, k[:, None], axis=-1)[:, 0]
+        sigma = jnp.exp(jnp.take_along_axis(self.log_sigma, k[:, None], axis=-1)[:, 0])
+        return mu + sigma * jax.random.normal(k_noise, mu.shape)
+
+
+class MdnRnn(eqx.Module):
+    """LSTM over [z_t, a_t] → (h, c); the mixture of z_{t+1} from h."""
+
+    lstm: Lstm
+    head: eqx.nn.Linear
+    latent_dim: int = eqx.field(static=True)
+    n_mixtures: int = eqx.field(static=True)
+
+    def __init__(self, config: MdnRnnConfig, *, key: PRNGKeyArray):
+        k1, k2 = jax.random.split(key)
+        self.lstm = Lstm(config.latent_dim + config.action_dim, config.hidden, key=k1)
+        out = 3 * config.latent_dim * config.n_mixtures
+        self.head = eqx.nn.Linear(config.hidden, out, key=k2)
+        self.latent_dim, self.n_mixtures = config.latent_dim, config.n_mixtures
+
+    def initial_state(self) -> tuple[Array, Array]:
+        h = jnp.zeros(self.lstm.hidden)
+        return h, h
+
+    def mixture(self, h: Float[Array, " H"]) -> Mixture:
+        """The mixture of the next latent read from hidden state h."""
+        out = self.head(h).reshape(3, self.latent_dim, self.n_mixtures)
+        return Mixture(out[0], out[1], jnp.clip(out[2], -7.0, 3.0))
+
+    def step(
+        self, state: tuple[Array, Array], z: Float[Array, " d"], a: Float[Array, " a"]
+    ) -> tuple[tuple[Array, Array], Mixture]:
+        """Consumes (z_t, a_t); returns the new state and the mixture of z_{t+1}."""
+        state = self.lstm.step(self.lstm.project(jnp.concatenate([z, a])), state)
+        return state, self.mixture(state[0])
+
+    def hidden_states(
+        self, z: Float[Array, "T d"], a: Float[Array, "T a"], state: tuple[Array, Array] | None
+    ) -> Float[Array, "T H"]:
+        """h_{t+1} after each (z_t, a_t), from `state` (zeros if None)."""
+        projected = self.lstm.project(jnp.concatenate([z, a], axis=-1))
+
+        def one(s, p):
+            s = self.lstm.step(p, s)
+            return s, s[0]
+
+        return jax.lax.scan(one, self.initial_state() if state is None else state, projected)[1]
+
+    def sequence_log_prob(
+        self, z: Float[Array, "T1 d"], a: Float[Array, "T a"]
+    ) -> Float[Array, " T"]:
+        """log p(z_{t+1} | z_≤t, a_≤t) for t = 0..T−1, the LSTM starting from zeros."""
+        hs = self.hidden_states(z[:-1], a, None)
+        return jax.vmap(lambda h, zn: self.mixture(h).log_prob(zn))(hs, z[1:])
+
+
+def _window_batch(
+    mu: Array, logvar: Array, actions: Array, key: PRNGKeyArray, batch: int, length: int
+) -> tuple[Array, Array]:
+    k_ep, k_start, k_eps = jax.random.split(key, 3)
+    n_ep, n_steps = actions.shape[0], actions.shape[1]
+    ep = jax.random.randint(k_ep, (batch,), 0, n_ep)
+    start = jax.random.randint(k_start, (batch,), 0, n_steps - length + 1)
+    t = start[:, None] + jnp.arange(length + 1)[None]
+    z_mu, z_lv = mu[ep[:, None], t], logvar[ep[:, None], t]
+    z = z_mu + jnp.exp(0.5 * z_lv) * jax.random.normal(k_eps, z_mu.shape)
+    return z, actions[ep[:, None], t[:, :-1]]
+
+
+def _optimizer(config: MdnRnnConfig) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(config.grad_clip), optax.adam(config.lr))
+
+
+@eqx.filter_jit
+def _train_step(
+    params: MdnRnn,
+    static: MdnRnn,
+    opt_state: optax.OptState,
+    key: PRNGKeyArray,
+    data: tuple[Array, Array, Array],
+    config: MdnRnnConfig,
+) -> tuple[MdnRnn, optax.OptState, PRNGKeyArray, Scalar]:
+    key, k_batch = jax.random.split(key)
+    z, a = _window_batch(*data, k_batch, config.batch_size, config.seq_len)
+
+    def loss_fn(p: MdnRnn) -> Scalar:
+        model = eqx.combine(p, static)
+        logp = jax.vmap(model.sequence_log_prob)(z, a)
+        return -jnp.mean(logp) / config.latent_dim
+
+    loss, grads = eqx.filter_value_and_grad(loss_fn)(params)
+    updates, opt_state = _optimizer(config).update(grads, opt_state, params)
+    return eqx.apply_updates(params, updates), opt_state, key, loss
+
+
+def fit_mdnrnn(
+    mu: Float[np.ndarray, "E T1 d"],
+    logvar: Float[np.ndarray, "E T1 d"],
+    actions: Float[np.ndarray, "E T a"],
+    config: MdnRnnConfig,
+    *,
+    progress: Progress | None = None,
+    checkpoint: Path | None = None,
+) -> tuple[MdnRnn, dict[str, np.ndarray]]:
+    """Fits the MDN-RNN on episodes of VAE posteriors (mean, log-variance) and actions.
+
+    Args:
+        mu, logvar: the VAE posterior of every frame of E equal-length episodes.
+        actions: the actions between them.
+        config: shape and training.
+        progress: called after every chunk as `progress(step, {"nll", "elapsed_s"})` with
+            the chunk's mean negative log-likelihood per latent dimension (nats).
+        checkpoint: where the training state is saved after every chunk and resumed from.
+
+    Returns:
+        The model and the per-step training loss (`nll`).
+    """
+    if actions.shape[1] < config.seq_len:
+        raise ValueError(
+            f"fit_mdnrnn: episodes have {actions.shape[1]} steps, fewer than seq_len = "
+            f"{config.seq_len}; collect longer episodes or lower seq_len."
+        )
+    if mu.shape[-1] != config.latent_dim or actions.shape[-1] != config.action_dim:
+        raise ValueError(
+            f"fit_mdnrnn: latents of size {mu.shape[-1]} and actions of size "
+            f"{actions.shape[-1]} do not match the config ({config.latent_dim}, "
+            f"{config.action_dim})."
+        )
+    data = (
+        jnp.asarray(mu, jnp.float32),
+        jnp.asarray(logvar, jnp.float32),
+        jnp.asarray(actions, jnp.float32),
+    )
+    key = jax.random.key(config.seed)
+    init_key, key = jax.random.split(key)
+    params, static = eqx.partition(MdnRnn(config, key=init_key), eqx.is_array)
+    opt_state = _optimizer(config).init(params)
+    done, losses = 0, np.zeros(0, np.float32)
+    meta = {
+        "config": json.loads(json.dumps(dataclasses.asdict(config))),
+        "data": _fingerprint(mu, logvar, actions),
+    }
+    if checkpoint is not None and Path(checkpoint).exists():
+        (params, opt_state), key, done, saved = load_train_state(
+            Path(checkpoint), (params, opt_state), meta
+        )
+        losses = saved["nll"]
+    start = time.perf_counter()
+    history = [losses]
+    while done < config.n_steps:
+        n = min(config.steps_per_chunk, config.n_steps - done)
+        chunk = []
+        for _ in range(n):
+            params, opt_state, key, loss = _train_step(params, static, opt_state, key, data, config)
+            chunk.append(loss)
+        history.append(np.asarray(jnp.stack(chunk)))
+        done += n
+        if not np.all(np.isfinite(history[-1])):
+            raise FloatingPointError(
+                f"fit_mdnrnn: the loss became non-finite by step {done}; lower "
+                f"MdnRnnConfig.lr (now {config.lr}) or grad_clip (now {config.grad_clip})."
+            )
+        if checkpoint is not None and done < config.n_steps:
+            flat = {"nll": np.concatenate(history)}
+            save_train_state(Path(checkpoint), (params, opt_state), key, done, flat, meta)
+        if progress is not None:
+            progress(
+                done, {"nll": float(np.mean(history[-1])), "elapsed_s": time.perf_counter() - start}
+            )
+    if checkpoint is not None:
+        clear_train_state(Path(checkpoint))
+    return eqx.combine(params, static), {"nll": np.concatenate(history)}
+
+
+def _fingerprint(*arrays: np.ndarray) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    for arr in arrays:
+        arr = np.ascontiguousarray(np.asarray(arr, np.float32))
+        digest.update(str(arr.shape).encode())
+        digest.update(arr.tobytes())
+    return digest.hexdigest()[:16]
+
+
+@eqx.filter_jit
+def _episode_scores(model: MdnRnn, z: Array, a: Array) -> dict[str, Array]:
+    """Per episode: mean NLL per dimension, and squared errors of three predictors."""
+
+    def one(z, a):
+        hs = model.hidden_states(z[:-1], a, None)
+        mix = jax.vmap(model.mixture)(hs)
+        nll = -jax.vmap(lambda m, zn: m.log_prob(zn))(mix, z[1:])
+        target = z[1:]
+        return {
+            "nll": jnp.mean(nll) / z.shape[-1],
+            "mse_mean": jnp.mean((jax.vmap(lambda m: m.mean())(mix) - target) ** 2),
+            "mse_mode": jnp.mean((jax.vmap(lambda m: m.mode_mean())(mix) - target) ** 2),
+            "mse_copy": jnp.mean((z[:-1] - target) ** 2),
+        }
+
+    return jax.vmap(one)(z, a)
+
+
+def evaluate_mdnrnn(
+    model: MdnRnn, mu: np.ndarray, actions: np.ndarray, train_mu: np.ndarray
+) -> dict[str, float]:
+    """Held-out next-latent figures on whole episodes (LSTM from zeros at their start).
+
+    `nll`: the MDN's negative log-likelihood per latent dimension (nats). References: a
+    "copy the last latent" predictor as a Gaussian z_{t+1} ~ N(z_t, s²) with s² per
+    dimension fitted on the training episodes (`nll_copy`), and the squared errors of the
+    mixture mean (`mse_mean`), of τ → 0, each dimension's most probable component's mean
+    (`mse_mode`), and of copying the last latent (`mse_copy`).
+    """
+    scores = {
+        k: float(np.mean(v))
+        for k, v in _episode_scores(
+            model, jnp.asarray(mu, jnp.float32), jnp.asarray(actions, jnp.float32)
+        ).items()
+    }
+    step_var = np.var(np.diff(train_mu, axis=1).reshape(-1, train_mu.shape[-1]), axis=0) + 1e-6
+    diff = np.diff(mu, axis=1)
+    nll_copy = 0.5 * (diff**2 / step_var + np.log(step_var) + LOG_2PI)
+    scores["nll_copy"] = float(np.mean(nll_copy))
+    return scores

@@ -1,0 +1,76 @@
+"""The smoke preset end to end (collect → VAE → MDN-RNN), caching, and damaged models."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rqst.cli import main
+from rqst.domains.carracing.prepare import (
+    PRESETS,
+    PrepareConfig,
+    fit_rnn_step,
+    rnn_dir,
+    vae_dir,
+)
+from rqst.generative.checkpoint import CheckpointError
+
+SMOKE = PRESETS["smoke"]
+
+
+@pytest.fixture(scope="module")
+def prepared(tmp_path_factory):
+    root = tmp_path_factory.mktemp("prep")
+    assert (
+        main(["carracing", "fit-rnn", "--preset", "smoke", "--out", str(root), "--no-progress"])
+        == 0
+    )
+    return root
+
+
+def test_the_smoke_preset_makes_every_step_with_finite_figures(prepared):
+    vae = json.loads((vae_dir(prepared, SMOKE) / "metrics.json").read_text())
+    rnn = json.loads((rnn_dir(prepared, SMOKE) / "metrics.json").read_text())
+    assert vae["train_frames"] == 3 * 61 and vae["held_out_frames"] == 61
+    assert all(np.isfinite(v) for v in vae["held_out"].values())
+    assert all(np.isfinite(v) for v in rnn["held_out"].values())
+    with np.load(vae_dir(prepared, SMOKE) / "latents.npz") as z:
+        assert z["mu"].shape == (4, 61, SMOKE.vae.latent_dim)
+        assert z["actions"].shape == (4, 60, 3)
+
+
+def test_a_finished_step_is_reused(prepared, capsys):
+    assert (
+        main(["carracing", "fit-rnn", "--preset", "smoke", "--out", str(prepared), "--no-progress"])
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "(cached)" in out
+
+
+def test_a_changed_setting_makes_a_new_step_directory(prepared):
+    import dataclasses
+
+    other = dataclasses.replace(SMOKE, rnn=dataclasses.replace(SMOKE.rnn, hidden=8))
+    assert rnn_dir(prepared, other) != rnn_dir(prepared, SMOKE)
+    assert vae_dir(prepared, other) == vae_dir(prepared, SMOKE)
+
+
+def test_a_truncated_model_is_named_with_the_fix(prepared, tmp_path):
+    import shutil
+
+    root = tmp_path / "copy"
+    shutil.copytree(prepared, root)
+    weights = rnn_dir(root, SMOKE) / "mdnrnn.eqx"
+    weights.write_bytes(weights.read_bytes()[:64])
+    with pytest.raises(CheckpointError, match=r"mdnrnn\.eqx.*truncated.*delete"):
+        fit_rnn_step(SMOKE, root, progress=False)
+
+
+def test_inconsistent_prepare_configs_are_refused():
+    import dataclasses
+
+    with pytest.raises(ValueError, match="latent_dim"):
+        PrepareConfig(rnn=dataclasses.replace(SMOKE.rnn, latent_dim=5))

@@ -1,0 +1,136 @@
+"""The MDN-RNN: mixture density against scipy, the LSTM step against numpy, a tiny fit
+that beats copying the last latent, and a resumed fit."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from rqst.generative.mdnrnn import (
+    Lstm,
+    MdnRnn,
+    MdnRnnConfig,
+    Mixture,
+    evaluate_mdnrnn,
+    fit_mdnrnn,
+)
+
+
+def test_mixture_log_density_matches_scipy():
+    rng = np.random.default_rng(0)
+    d, k = 3, 4
+    logits, mu, log_sigma = rng.normal(size=(3, d, k))
+    z = rng.normal(size=d)
+    pi = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    expected = sum(
+        np.log(
+            sum(
+                pi[j, i] * stats.norm.pdf(z[j], mu[j, i], np.exp(log_sigma[j, i])) for i in range(k)
+            )
+        )
+        for j in range(d)
+    )
+    mix = Mixture(jnp.asarray(logits), jnp.asarray(mu), jnp.asarray(log_sigma))
+    np.testing.assert_allclose(mix.log_prob(jnp.asarray(z)), expected, rtol=1e-5)
+
+
+def test_temperature_scales_logits_and_variances():
+    mix = Mixture(jnp.array([[1.0, -1.0]]), jnp.array([[0.0, 2.0]]), jnp.array([[0.0, 0.5]]))
+    hot = mix.tempered(2.0)
+    np.testing.assert_allclose(hot.logits, mix.logits / 2)
+    np.testing.assert_allclose(jnp.exp(2 * hot.log_sigma), 2 * jnp.exp(2 * mix.log_sigma))
+    np.testing.assert_allclose(mix.mode_mean(), [0.0])
+
+
+def test_lstm_step_matches_a_numpy_step():
+    cell = Lstm(3, 4, key=jax.random.key(0))
+    rng = np.random.default_rng(1)
+    x, h, c = rng.normal(size=3), rng.normal(size=4), rng.normal(size=4)
+    w_ih, w_hh, b = (np.asarray(cell.weight_ih), np.asarray(cell.weight_hh), np.asarray(cell.bias))
+    sig = lambda v: 1 / (1 + np.exp(-v))
+    gates = w_ih @ x + w_hh @ h + b
+    i, f, g, o = np.split(gates, 4)
+    c_np = sig(f) * c + sig(i) * np.tanh(g)
+    h_np = sig(o) * np.tanh(c_np)
+    h_j, c_j = cell.step(cell.project(jnp.asarray(x)), (jnp.asarray(h), jnp.asarray(c)))
+    np.testing.assert_allclose(h_j, h_np, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(c_j, c_np, rtol=1e-5, atol=1e-6)
+    assert np.allclose(b[4:8], 1.0)  # forget-gate bias starts at 1
+
+
+def test_sequence_log_prob_equals_stepping_one_at_a_time():
+    config = MdnRnnConfig(latent_dim=2, action_dim=1, hidden=8, n_mixtures=3)
+    model = MdnRnn(config, key=jax.random.key(0))
+    z = jax.random.normal(jax.random.key(1), (6, 2))
+    a = jax.random.normal(jax.random.key(2), (5, 1))
+    state, expected = model.initial_state(), []
+    for t in range(5):
+        state, mix = model.step(state, z[t], a[t])
+        expected.append(mix.log_prob(z[t + 1]))
+    np.testing.assert_allclose(model.sequence_log_prob(z, a), expected, rtol=1e-5)
+
+
+TINY = MdnRnnConfig(
+    latent_dim=2,
+    action_dim=1,
+    hidden=16,
+    n_mixtures=2,
+    seq_len=8,
+    batch_size=8,
+    lr=1e-2,
+    n_steps=300,
+    steps_per_chunk=100,
+)
+
+
+def _episodes(n: int, key: int):
+    """z_{t+1} = 0.9 z_t + a_t (both dims), small noise; the action is random."""
+    rng = np.random.default_rng(key)
+    a = rng.uniform(-1, 1, size=(n, 30, 1))
+    z = np.zeros((n, 31, 2))
+    z[:, 0] = rng.normal(size=(n, 2))
+    for t in range(30):
+        z[:, t + 1] = 0.9 * z[:, t] + a[:, t] + 0.05 * rng.normal(size=(n, 2))
+    return z.astype(np.float32), np.full_like(z, -8.0, np.float32), a.astype(np.float32)
+
+
+def test_a_tiny_fit_predicts_better_than_copying_the_last_latent():
+    mu, logvar, a = _episodes(20, 0)
+    model, history = fit_mdnrnn(mu, logvar, a, TINY)
+    assert np.isfinite(history["nll"]).all()
+    held_mu, _, held_a = _episodes(5, 1)
+    scores = evaluate_mdnrnn(model, held_mu, held_a, mu)
+    assert scores["nll"] < scores["nll_copy"] - 0.5, scores
+    assert scores["mse_mean"] < 0.5 * scores["mse_copy"], scores
+
+
+class _Kill(Exception):
+    pass
+
+
+def test_a_killed_fit_resumes_to_the_same_model(tmp_path):
+    mu, logvar, a = _episodes(6, 2)
+    config = dataclasses.replace(TINY, n_steps=30, steps_per_chunk=10)
+    whole, h_whole = fit_mdnrnn(mu, logvar, a, config)
+
+    def kill(step, metrics):
+        if step == 20:
+            raise _Kill
+
+    state = tmp_path / "state.eqx"
+    with pytest.raises(_Kill):
+        fit_mdnrnn(mu, logvar, a, config, checkpoint=state, progress=kill)
+    resumed, h_resumed = fit_mdnrnn(mu, logvar, a, config, checkpoint=state)
+    np.testing.assert_array_equal(h_resumed["nll"], h_whole["nll"])
+    np.testing.assert_array_equal(resumed.head.weight, whole.head.weight)
+
+
+def test_episodes_shorter_than_a_window_are_refused():
+    mu, logvar, a = _episodes(2, 0)
+    with pytest.raises(ValueError, match="seq_len"):
+        fit_mdnrnn(mu, logvar, a, dataclasses.replace(TINY, seq_len=40))
