@@ -1,4 +1,5 @@
-"""The smoke preset end to end (collect → VAE → MDN-RNN), caching, and damaged models."""
+"""The smoke preset end to end (collect → VAE → MDN-RNN → simulated user → figures),
+caching, and damaged models."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from rqst.domains.carracing.prepare import (
     PrepareConfig,
     fit_rnn_step,
     rnn_dir,
+    user_dir,
     vae_dir,
 )
 from rqst.generative.checkpoint import CheckpointError
@@ -24,7 +26,7 @@ SMOKE = PRESETS["smoke"]
 def prepared(tmp_path_factory):
     root = tmp_path_factory.mktemp("prep")
     assert (
-        main(["carracing", "fit-rnn", "--preset", "smoke", "--out", str(root), "--no-progress"])
+        main(["carracing", "prepare", "--preset", "smoke", "--out", str(root), "--no-progress"])
         == 0
     )
     return root
@@ -36,6 +38,11 @@ def test_the_smoke_preset_makes_every_step_with_finite_figures(prepared):
     assert vae["train_frames"] == 3 * 61 and vae["held_out_frames"] == 61
     assert all(np.isfinite(v) for v in vae["held_out"].values())
     assert all(np.isfinite(v) for v in rnn["held_out"].values())
+    user = json.loads((user_dir(prepared, SMOKE) / "metrics.json").read_text())
+    matrix = np.array(user["held_out_confusion"]["rows_true_cols_predicted"])
+    assert matrix.sum() == 60 and matrix.shape == (3, 3)
+    summary = json.loads((prepared / "prepare.json").read_text())
+    assert list(summary["steps"]) == ["collect", "fit-vae", "fit-rnn", "fit-user"]
     with np.load(vae_dir(prepared, SMOKE) / "latents.npz") as z:
         assert z["mu"].shape == (4, 61, SMOKE.vae.latent_dim)
         assert z["actions"].shape == (4, 60, 3)
@@ -74,3 +81,31 @@ def test_inconsistent_prepare_configs_are_refused():
 
     with pytest.raises(ValueError, match="latent_dim"):
         PrepareConfig(rnn=dataclasses.replace(SMOKE.rnn, latent_dim=5))
+
+
+def test_show_writes_the_figure_and_the_dream_gif(prepared, tmp_path):
+    png, gif = tmp_path / "wm.png", tmp_path / "dream.gif"
+    assert (
+        main(
+            [
+                "carracing",
+                "show",
+                "--preset",
+                "smoke",
+                "--out",
+                str(prepared),
+                "--png",
+                str(png),
+                "--gif",
+                str(gif),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    from PIL import Image
+
+    with Image.open(png) as im:
+        assert im.size[0] > 500
+    with Image.open(gif) as im:
+        assert im.n_frames >= 40  # the 50-step dream (the smoke episodes are 60 steps)

@@ -1,5 +1,7 @@
 """`rqst carracing ...`: collect labelled episodes, and watch or score the scripted drivers.
 
+rqst carracing prepare [--preset smoke|fast|paper] [--out DIR] [--prepare.* ...]
+rqst carracing show [--preset ...] [--out DIR] [--png PATH] [--gif PATH]
 rqst carracing collect [--preset smoke|fast|paper] [--out DIR] [--collect.n-episodes N ...]
 rqst carracing fit-vae [--preset smoke|fast|paper] [--out DIR] [--prepare.vae.n-steps N ...]
 rqst carracing fit-rnn [--preset smoke|fast|paper] [--out DIR] [--prepare.rnn.n-steps N ...]
@@ -13,7 +15,7 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import tyro
@@ -28,12 +30,17 @@ PresetName = Literal["smoke", "fast", "paper"]
 USAGE = """usage: rqst carracing STEP [options]   (`rqst carracing STEP --help` lists them)
 
 steps:
+  prepare   all of collect, fit-vae, fit-rnn and fit-user, with the time of each
   collect   drive the scripted policies on fresh tracks in parallel processes and store
             each labelled episode (64×64 frames, actions, true labels); resumable
   fit-vae   fit the convolutional VAE on the collected frames (collecting them first
             if needed); held-out reconstruction figures; resumable
   fit-rnn   fit the MDN-RNN on the VAE latents of the episodes and their actions
             (fitting the VAE first if needed); held-out NLL; resumable
+  fit-user  fit the simulated user (a classifier of labelled transitions from their
+            frames' latents, with context); held-out accuracy per class
+  show      figures to judge the world model by eye: frames and reconstructions, a
+            rollout beside its 50-step dream (PNG and GIF), frames of each class
   drive     score a scripted driver on the fixed evaluation tracks by the true reward,
             and write a GIF of its first episode
 """
@@ -65,6 +72,19 @@ class PrepareArgs:
     """Data, models and their training (the preset's, unless set here)."""
     progress: bool = True
     """Show progress bars."""
+
+
+@dataclass(frozen=True)
+class ShowArgs(PrepareArgs):
+    """Figures to judge the prepared world model by eye (preparing what is missing)."""
+
+    png: Path = Path("world-model.png")
+    """Real frames over VAE reconstructions, a real rollout over its 50-step dream, and
+    frames of each label class."""
+    gif: Path = Path("dream.gif")
+    """The real rollout beside the dream, as an animation."""
+    temperature: float = 1.0
+    """τ of the dream."""
 
 
 @dataclass(frozen=True)
@@ -119,16 +139,83 @@ def cmd_collect(args: list[str]) -> int:
     return 0
 
 
-def _prepare_args(step: str, args: list[str]) -> PrepareArgs:
+def _prepare_args(step: str, args: list[str], cls: type = PrepareArgs) -> Any:
     preset, rest = _preset(args)
     return tyro.cli(
-        PrepareArgs,
+        cls,
         args=rest,
-        default=PrepareArgs(prepare=PRESETS[preset]),
+        default=cls(prepare=PRESETS[preset]),
         prog=f"rqst carracing {step}",
-        description=(PrepareArgs.__doc__ or "")
+        description=(cls.__doc__ or "")
         + f" --preset {'|'.join(PRESETS)} picks the defaults (now: {preset}).",
     )
+
+
+def cmd_prepare(args: list[str]) -> int:
+    import time
+
+    from rqst.domains.carracing.collect import collect
+    from rqst.domains.carracing.prepare import fit_rnn_step, fit_user_step, fit_vae_step
+
+    opts = _prepare_args("prepare", args)
+    config, root = opts.prepare, opts.out
+    t0 = time.perf_counter()
+    collection = collect(config.collect, root, progress=opts.progress)
+    t1 = time.perf_counter()
+    vae = fit_vae_step(config, root, progress=opts.progress)
+    t2 = time.perf_counter()
+    rnn = fit_rnn_step(config, root, progress=opts.progress)
+    t3 = time.perf_counter()
+    user = fit_user_step(config, root, progress=opts.progress)
+    t4 = time.perf_counter()
+    rows = [
+        ("collect", t1 - t0, collection.newly_collected == 0, collection.directory),
+        ("fit-vae", t2 - t1, vae.reused, vae.directory),
+        ("fit-rnn", t3 - t2, rnn.reused, rnn.directory),
+        ("fit-user", t4 - t3, user.reused, user.directory),
+    ]
+    print(f"\nprepared under {root}:")
+    for name, seconds, cached, directory in rows:
+        state = "cached" if cached else f"{seconds:.0f} s"
+        print(f"  {name:<9} {state:>8}   {directory.name}")
+    print(f"  total     {t4 - t0:>6.0f} s")
+    vh, rh = vae.metrics["held_out"], rnn.metrics["held_out"]
+    print(f"VAE held-out: mean absolute pixel error {vh['pixel_mae']:.3f}, −ELBO {vh['loss']:.1f}")
+    print(f"MDN-RNN held-out: NLL {rh['nll']:.3f} nats/dim (copy-last {rh['nll_copy']:.3f})")
+    acc = user.metrics["held_out_accuracy"]
+    print(
+        "simulated user held-out accuracy: "
+        + ", ".join(f"{c} {'-' if v is None else f'{v:.3f}'}" for c, v in acc.items())
+    )
+    summary = {
+        "steps": {n: {"seconds": s, "cached": c, "directory": d.name} for n, s, c, d in rows},
+        "vae": vae.metrics,
+        "rnn": rnn.metrics,
+        "user": user.metrics,
+    }
+    (Path(root) / "prepare.json").write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_show(args: list[str]) -> int:
+    from rqst.domains.carracing.collect import collect
+    from rqst.domains.carracing.plots import dream_gif, world_model_figure
+    from rqst.domains.carracing.prepare import encode_episodes, fit_rnn_step, fit_vae_step, split
+
+    opts = _prepare_args("show", args, ShowArgs)
+    config = opts.prepare
+    rnn = fit_rnn_step(config, opts.out, progress=opts.progress)
+    vae = fit_vae_step(config, opts.out, progress=False)
+    collection = collect(config.collect, opts.out, progress=False)
+    latents, _ = encode_episodes(vae.vae, collection, vae.directory)
+    _, held = split(config)
+    episodes = list(collection.episodes(held))
+    mu = latents.mu[held]
+    print(
+        world_model_figure(vae.vae, rnn.model, episodes, mu, opts.png, temperature=opts.temperature)
+    )
+    print(dream_gif(vae.vae, rnn.model, episodes[0], mu[0], opts.gif, temperature=opts.temperature))
+    return 0
 
 
 def cmd_fit_vae(args: list[str]) -> int:
@@ -173,6 +260,25 @@ def cmd_fit_rnn(args: list[str]) -> int:
     return 0
 
 
+def cmd_fit_user(args: list[str]) -> int:
+    from rqst.domains.carracing.prepare import fit_user_step
+
+    opts = _prepare_args("fit-user", args)
+    result = fit_user_step(opts.prepare, opts.out, progress=opts.progress)
+    m = result.metrics
+    print(f"simulated user: {result.directory}" + (" (cached)" if result.reused else ""))
+    acc = ", ".join(
+        f"{c} {'-' if v is None else f'{v:.3f}'}" for c, v in m["held_out_accuracy"].items()
+    )
+    print(f"held-out accuracy per class: {acc}")
+    conf = m["held_out_confusion"]
+    print("confusion (rows: true, columns: predicted " + " / ".join(conf["classes"]) + "):")
+    for name, row in zip(conf["classes"], conf["rows_true_cols_predicted"], strict=True):
+        print(f"  {name:<8} " + " ".join(f"{v:>7d}" for v in row))
+    print(f"time: fit {m['seconds']['fit']:.0f} s on {m['train_transitions']} transitions")
+    return 0
+
+
 def cmd_drive(args: list[str]) -> int:
     from rqst.domains.carracing.collect import score_driver
     from rqst.domains.carracing.plots import write_gif
@@ -204,9 +310,12 @@ def cmd_drive(args: list[str]) -> int:
 
 
 STEPS = {
+    "prepare": cmd_prepare,
     "collect": cmd_collect,
     "fit-vae": cmd_fit_vae,
     "fit-rnn": cmd_fit_rnn,
+    "fit-user": cmd_fit_user,
+    "show": cmd_show,
     "drive": cmd_drive,
 }
 

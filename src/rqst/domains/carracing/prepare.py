@@ -4,6 +4,7 @@ DIR/collect-<key>/   the labelled episodes (:mod:`rqst.domains.carracing.collect
 DIR/vae-<key>/       the convolutional VAE of their frames, its held-out figures and timings
 DIR/vae-<key>/latents.npz   every episode's VAE posterior (mean, log-variance) per frame
 DIR/rnn-<key>/       the MDN-RNN on those latents and the actions, its held-out figures
+DIR/user-<key>/      the simulated user: a classifier of labelled transitions from latents
 
 Each step's directory is named by a hash of its own config and of its inputs' keys, so a
 changed setting makes a new directory beside the old one and a finished step is reused.
@@ -25,7 +26,14 @@ import jax
 import numpy as np
 
 from rqst.domains.carracing.collect import CollectConfig, Collection, collect
-from rqst.domains.carracing.env import EnvConfig
+from rqst.domains.carracing.env import CLASS_NAMES, EnvConfig
+from rqst.domains.carracing.user import (
+    UserConfig,
+    UserModel,
+    confusion,
+    fit_user,
+    transition_features,
+)
 from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, evaluate_mdnrnn, fit_mdnrnn
 from rqst.generative.vae import ConvVaeConfig, Vae, evaluate_vae, fit_vae, load_vae, save_vae
 
@@ -40,6 +48,8 @@ class PrepareConfig:
     """The frames' VAE (World Models' shapes: 32-d latent, 4 convolutions)."""
     rnn: MdnRnnConfig = field(default_factory=MdnRnnConfig)
     """The MDN-RNN (World Models' shapes: LSTM 256, 5 Gaussians per latent dimension)."""
+    user: UserConfig = field(default_factory=UserConfig)
+    """The simulated user of synthetic transitions."""
     held_out_every: int = 8
     """Every this-many-th episode is held out of every fit, to measure the models on."""
 
@@ -73,6 +83,7 @@ PRESETS: dict[str, PrepareConfig] = {
             latent_dim=8, channels=(4, 8, 16, 32), n_steps=30, steps_per_chunk=10, batch_size=8
         ),
         rnn=MdnRnnConfig(latent_dim=8, hidden=16, seq_len=16, n_steps=30, steps_per_chunk=10),
+        user=UserConfig(width=16, n_steps=50),
         held_out_every=4,
     ),
     "fast": PrepareConfig(
@@ -299,7 +310,8 @@ def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
     like = MdnRnn(config.rnn, key=jax.random.key(0))
     if weights.exists() and (directory / "metrics.json").exists():
         model = load_model(weights, like, meta)
-        return RnnStep(directory, model, json.loads((directory / "metrics.json").read_text()), True)
+        metrics = json.loads((directory / "metrics.json").read_text())
+        return RnnStep(directory, model, metrics, reused=True)
     directory.mkdir(parents=True, exist_ok=True)
     collection = collect(config.collect, root, progress=False)
     latents, t_encode = encode_episodes(vae_step.vae, collection, vae_step.directory)
@@ -338,3 +350,71 @@ def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
     }
     (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return RnnStep(directory, model, metrics, reused=False)
+
+
+@dataclass
+class UserStep:
+    """The simulated-user step's result."""
+
+    directory: Path
+    model: UserModel
+    metrics: dict[str, Any]
+    reused: bool
+
+
+def user_dir(root: Path, config: PrepareConfig) -> Path:
+    return Path(root) / f"user-{_key(config.user, vae_dir(root, config).name)}"
+
+
+def _features(latents: Latents, indices: list[int], context: int) -> tuple[Any, Any]:
+    import jax.numpy as jnp
+
+    feats = [np.asarray(transition_features(jnp.asarray(latents.mu[i]), context)) for i in indices]
+    return np.concatenate(feats), np.concatenate([latents.labels[i] for i in indices])
+
+
+def fit_user_step(config: PrepareConfig, root: Path, *, progress: bool = True) -> UserStep:
+    """Fits (or loads) the simulated user on the training episodes' labelled transitions
+    (from VAE latents, as a person would see them decoded); held-out confusion matrix."""
+    from rqst.generative.checkpoint import load_model, save_model
+
+    vae_step = fit_vae_step(config, root, progress=progress)
+    directory = user_dir(root, config)
+    weights = directory / "user.eqx"
+    meta = {"config": dataclasses.asdict(config.user), "vae": vae_step.directory.name}
+    n_classes = len(CLASS_NAMES)
+    in_dim = config.user.context * config.vae.latent_dim
+    if weights.exists() and (directory / "metrics.json").exists():
+        like = UserModel(in_dim, n_classes, config.user, key=jax.random.key(0))
+        model = load_model(weights, like, meta)
+        return UserStep(
+            directory, model, json.loads((directory / "metrics.json").read_text()), True
+        )
+    directory.mkdir(parents=True, exist_ok=True)
+    collection = collect(config.collect, root, progress=False)
+    latents, _ = encode_episodes(vae_step.vae, collection, vae_step.directory)
+    train_idx, held_idx = split(config)
+    x, y = _features(latents, train_idx, config.user.context)
+    t0 = time.perf_counter()
+    model, losses = fit_user(x, y, n_classes, config.user)
+    t_fit = time.perf_counter() - t0
+    save_model(weights, model, meta)
+    hx, hy = _features(latents, held_idx, config.user.context)
+    matrix, recall = confusion(model, hx, hy, n_classes)
+    metrics = {
+        "held_out_accuracy": {c: _finite(r) for c, r in zip(CLASS_NAMES, recall, strict=True)},
+        "held_out_confusion": {
+            "classes": list(CLASS_NAMES),
+            "rows_true_cols_predicted": matrix.tolist(),
+        },
+        "train_transitions": len(y),
+        "train_counts": np.bincount(y, minlength=n_classes).tolist(),
+        "final_train_loss": float(np.mean(losses[-100:])),
+        "seconds": {"fit": t_fit},
+    }
+    (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return UserStep(directory, model, metrics, reused=False)
+
+
+def _finite(x: float) -> float | None:
+    return None if not np.isfinite(x) else float(x)
