@@ -196,6 +196,7 @@ def main() -> None:
     parser.add_argument("--skip-run", action="store_true", help="skip the 500-query run")
     parser.add_argument("--skip-experiment", action="store_true", help="skip nav-q1 and mnist-q1")
     parser.add_argument("--skip-mnist", action="store_true", help="skip the MNIST figures")
+    parser.add_argument("--skip-carracing", action="store_true", help="skip the Car Racing figures")
     args = parser.parse_args()
     print(
         f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, "
@@ -211,11 +212,17 @@ def main() -> None:
         rows.extend(mnist(args.repeats, run=not args.skip_run))
         if not args.skip_experiment:
             rows.append(experiment("mnist-q1", "≤ 600 s"))
+    if not args.skip_carracing:
+        from carracing_bench import rows as carracing_rows
+
+        rows.extend(carracing_rows(args.repeats))
     width = max(len(r[0]) for r in rows)
     print(f"\n{'benchmark':<{width}}  {'median':>10}  target")
     for name, seconds, target in rows:
         if target == "count":
             shown, target = f"{seconds:.0f}", ""
+        elif target == "rate":
+            shown, target = f"{seconds:.1f} /s", ""
         else:
             shown = f"{seconds * 1000:.1f} ms" if seconds < 1 else f"{seconds:.1f} s"
         print(f"{name:<{width}}  {shown:>10}  {target}")

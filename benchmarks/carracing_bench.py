@@ -1,0 +1,131 @@
+"""Car Racing speed figures for `make bench`: env steps/s, world-model training throughput,
+and where a VAE step's time goes."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Row = tuple[str, float, str]
+
+
+def _median(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def env_rows(steps: int = 300) -> list[Row]:
+    """Steps per second with rendering: one process, and every core collecting."""
+    from rqst.domains.carracing.collect import CollectConfig, collect
+    from rqst.domains.carracing.drivers import make_driver
+    from rqst.domains.carracing.env import LabelledCarRacing
+    from rqst.experiments.run import available_cores
+
+    env = LabelledCarRacing()
+    env.reset(seed=0)
+    driver = make_driver("competent", 0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        env.step(driver(env))
+    one = steps / (time.perf_counter() - t0)
+    env.close()
+    n_workers = len(available_cores())
+    with tempfile.TemporaryDirectory() as tmp:
+        config = CollectConfig(n_episodes=2 * n_workers, steps=steps)
+        result = collect(config, Path(tmp), workers=n_workers, progress=False)
+        every = config.n_episodes * steps / result.seconds
+    return [
+        ("carracing: env steps/s with rendering, one process", one, "rate"),
+        (f"carracing: env steps/s collecting on {n_workers} workers", every, "rate"),
+    ]
+
+
+def vae_rows(repeats: int) -> list[Row]:
+    """Training frames/s of the default VAE and its step split into forward and backward,
+    and the cost of loading frames from episode files."""
+    from rqst.domains.carracing.collect import Episode, load_episode, save_episode
+    from rqst.generative.vae import (
+        ConvVaeConfig,
+        _batch_loss,
+        _init_train_state,
+        _run_chunk,
+    )
+
+    config = ConvVaeConfig()
+    rng = np.random.default_rng(0)
+    frames = jnp.asarray(rng.integers(0, 256, (2000, config.image_size), dtype=np.uint8))
+    params, static, opt = _init_train_state(config, jax.random.key(0))
+    n = 5
+
+    def chunk():
+        out = _run_chunk(params, static, opt, jax.random.key(1), frames, config, n)
+        jax.block_until_ready(out[0])
+
+    step_s = _median(chunk, repeats) / n
+    x = frames[: config.batch_size].astype(jnp.float32) / 255
+    vae = eqx.combine(params, static)
+    fwd = eqx.filter_jit(lambda v, x: _batch_loss(v, x, jax.random.key(0))[0])
+    both = eqx.filter_jit(
+        eqx.filter_value_and_grad(lambda v, x: _batch_loss(v, x, jax.random.key(0))[0])
+    )
+    fwd_s = _median(lambda: jax.block_until_ready(fwd(vae, x)), repeats)
+    both_s = _median(lambda: jax.block_until_ready(both(vae, x)), repeats)
+    ep = Episode(
+        frames=rng.integers(0, 256, (401, 64, 64, 3), dtype=np.uint8),
+        actions=np.zeros((400, 3), np.float32),
+        labels=np.ones(400, np.int8),
+        track_seed=0,
+        policy="competent",
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "ep.npz"
+        save_episode(path, ep, "k")
+        load_s = _median(lambda: load_episode(path, "k"), repeats) / 401
+    return [
+        ("carracing: VAE training, frames/s (batch 32, 64×64)", config.batch_size / step_s, "rate"),
+        ("carracing: VAE step: forward (loss only)", fwd_s, ""),
+        ("carracing: VAE step: forward + backward", both_s, ""),
+        ("carracing: VAE step: whole Adam step", step_s, ""),
+        ("carracing: loading one frame from its episode file", load_s, ""),
+    ]
+
+
+def rnn_rows(repeats: int) -> list[Row]:
+    """Training sequences/s of the default MDN-RNN (32-step windows, batch 16)."""
+    from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, _optimizer, _train_step
+
+    config = MdnRnnConfig()
+    rng = np.random.default_rng(0)
+    mu = jnp.asarray(rng.normal(size=(8, 401, 32)), jnp.float32)
+    data = (mu, jnp.full_like(mu, -4.0), jnp.asarray(rng.uniform(size=(8, 400, 3)), jnp.float32))
+    params, static = eqx.partition(MdnRnn(config, key=jax.random.key(0)), eqx.is_array)
+    opt = _optimizer(config).init(params)
+
+    def step():
+        out = _train_step(params, static, opt, jax.random.key(1), data, config)
+        jax.block_until_ready(out[0])
+
+    step_s = _median(step, repeats)
+    return [
+        (
+            "carracing: MDN-RNN training, sequences/s (32 steps, batch 16)",
+            config.batch_size / step_s,
+            "rate",
+        ),
+        ("carracing: MDN-RNN Adam step", step_s, ""),
+    ]
+
+
+def rows(repeats: int) -> list[Row]:
+    return [*env_rows(), *vae_rows(repeats), *rnn_rows(repeats)]
