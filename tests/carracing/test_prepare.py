@@ -109,3 +109,15 @@ def test_show_writes_the_figure_and_the_dream_gif(prepared, tmp_path):
         assert im.size[0] > 500
     with Image.open(gif) as im:
         assert im.n_frames >= 40  # the 50-step dream (the smoke episodes are 60 steps)
+
+
+def test_a_foreign_model_file_is_refused(prepared, tmp_path):
+    import shutil
+
+    root = tmp_path / "copy"
+    shutil.copytree(prepared, root)
+    rnn, user = rnn_dir(root, SMOKE), user_dir(root, SMOKE)
+    for suffix in ("", ".json"):  # the simulated user's model where the MDN-RNN's belongs
+        shutil.copy(user / f"user.eqx{suffix}", rnn / f"mdnrnn.eqx{suffix}")
+    with pytest.raises(CheckpointError, match=r"mdnrnn\.eqx.*another config.*delete"):
+        fit_rnn_step(SMOKE, root, progress=False)
