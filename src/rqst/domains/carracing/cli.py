@@ -70,6 +70,8 @@ class PrepareArgs:
     """The preparation directory."""
     prepare: PrepareConfig = field(default_factory=lambda: PRESETS["fast"])
     """Data, models and their training (the preset's, unless set here)."""
+    workers: int = 0
+    """Collection processes, one env each (0: one per core)."""
     progress: bool = True
     """Show progress bars."""
 
@@ -160,7 +162,7 @@ def cmd_prepare(args: list[str]) -> int:
     opts = _prepare_args("prepare", args)
     config, root = opts.prepare, opts.out
     t0 = time.perf_counter()
-    collection = collect(config.collect, root, progress=opts.progress)
+    collection = collect(config.collect, root, workers=opts.workers, progress=opts.progress)
     t1 = time.perf_counter()
     vae = fit_vae_step(config, root, progress=opts.progress)
     t2 = time.perf_counter()
