@@ -496,23 +496,34 @@ def evaluate_vae(
     if batch_size is None or batch_size >= len(images):
         recon, kl = _mean_elbo_terms(vae, jnp.asarray(images), key)
         return {"loss": float(recon + kl), "recon": float(recon), "kl": float(kl)}
-    sums = np.zeros(2)
-    for i, start in enumerate(range(0, len(images), batch_size)):
-        batch = images[start : start + batch_size]
-        if len(batch) < batch_size:  # pad to the compiled shape, weight by the real count
-            batch = np.concatenate([batch, np.repeat(batch[-1:], batch_size - len(batch), 0)])
-        n = min(batch_size, len(images) - start)
-        recon_kl = _per_image_elbo_terms(vae, jnp.asarray(batch), jax.random.fold_in(key, i))
-        sums += np.asarray(recon_kl)[:, :n].sum(axis=1)
-    recon, kl = sums / len(images)
+    terms = map_batches(
+        lambda batch, i: _per_image_elbo_terms(vae, batch, jax.random.fold_in(key, i)),
+        images,
+        batch_size,
+    )
+    recon, kl = np.mean(terms, axis=0)
     return {"loss": float(recon + kl), "recon": float(recon), "kl": float(kl)}
+
+
+def map_batches(fn: Callable[[Array, int], Any], x: np.ndarray, batch_size: int) -> Any:
+    """`fn(batch, i)` over consecutive batches of `x`, outputs concatenated on their
+    leading axis. The last batch is padded to `batch_size` by repeating its last row (so
+    one compiled shape serves every batch) and its padding is cut from the output."""
+    outs = []
+    for i, start in enumerate(range(0, len(x), batch_size)):
+        batch = x[start : start + batch_size]
+        n = len(batch)
+        if n < batch_size:
+            batch = np.concatenate([batch, np.repeat(batch[-1:], batch_size - n, axis=0)])
+        outs.append(jax.tree.map(lambda a, n=n: np.asarray(a)[:n], fn(jnp.asarray(batch), i)))
+    return jax.tree.map(lambda *parts: np.concatenate(parts), *outs)
 
 
 @eqx.filter_jit
 def _per_image_elbo_terms(vae: Vae, images: Array, key: PRNGKeyArray) -> Array:
     keys = jax.random.split(key, images.shape[0])
     log_lik, kl = jax.vmap(lambda x, k: vae.elbo_terms(x, key=k))(as_unit(images), keys)
-    return jnp.stack([-log_lik, kl])
+    return jnp.stack([-log_lik, kl], axis=1)
 
 
 def data_fingerprint(images: np.ndarray | Array) -> str:

@@ -209,14 +209,18 @@ def cmd_show(args: list[str]) -> int:
     rnn = fit_rnn_step(config, opts.out, progress=opts.progress)
     vae = fit_vae_step(config, opts.out, progress=False)
     collection = collect(config.collect, opts.out, progress=False)
-    latents, _ = encode_episodes(vae.vae, collection, vae.directory)
+    latents, _ = encode_episodes(vae.model, collection, vae.directory)
     _, held = split(config)
     episodes = list(collection.episodes(held))
     mu = latents.mu[held]
     print(
-        world_model_figure(vae.vae, rnn.model, episodes, mu, opts.png, temperature=opts.temperature)
+        world_model_figure(
+            vae.model, rnn.model, episodes, mu, opts.png, temperature=opts.temperature
+        )
     )
-    print(dream_gif(vae.vae, rnn.model, episodes[0], mu[0], opts.gif, temperature=opts.temperature))
+    print(
+        dream_gif(vae.model, rnn.model, episodes[0], mu[0], opts.gif, temperature=opts.temperature)
+    )
     return 0
 
 

@@ -20,7 +20,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import jax
 import numpy as np
@@ -35,7 +35,15 @@ from rqst.domains.carracing.user import (
     transition_features,
 )
 from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, evaluate_mdnrnn, fit_mdnrnn
-from rqst.generative.vae import ConvVaeConfig, Vae, evaluate_vae, fit_vae, load_vae, save_vae
+from rqst.generative.vae import (
+    ConvVaeConfig,
+    Vae,
+    evaluate_vae,
+    fit_vae,
+    load_vae,
+    map_batches,
+    save_vae,
+)
 
 
 @dataclass(frozen=True)
@@ -124,14 +132,17 @@ def episode_frames(collection: Collection, indices: list[int]) -> np.ndarray:
     return np.concatenate(frames)
 
 
+M = TypeVar("M")
+
+
 @dataclass
-class VaeStep:
-    """The VAE step's result."""
+class StepResult(Generic[M]):
+    """What a fit step made: its directory, its model, the held-out figures and timings
+    it wrote to `metrics.json`, and whether it was reused from an earlier run."""
 
     directory: Path
-    vae: Vae
+    model: M
     metrics: dict[str, Any]
-    """Held-out figures and the step's timings (`metrics.json`)."""
     reused: bool
 
 
@@ -139,7 +150,7 @@ def vae_dir(root: Path, config: PrepareConfig) -> Path:
     return Path(root) / f"vae-{_key(config.vae, config.collect.key(), config.held_out_every)}"
 
 
-def fit_vae_step(config: PrepareConfig, root: Path, *, progress: bool = True) -> VaeStep:
+def fit_vae_step(config: PrepareConfig, root: Path, *, progress: bool = True) -> StepResult[Vae]:
     """Fits (or loads) the VAE on the training episodes' frames; collects them first if
     needed. Reports held-out −ELBO terms and per-pixel reconstruction error."""
     from rqst.progress import Bar
@@ -151,7 +162,7 @@ def fit_vae_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
     if weights.exists() and (directory / "metrics.json").exists():
         vae = load_vae(weights, config.vae, fingerprint)
         metrics = json.loads((directory / "metrics.json").read_text())
-        return VaeStep(directory, vae, metrics, reused=True)
+        return StepResult(directory, vae, metrics, reused=True)
     directory.mkdir(parents=True, exist_ok=True)
     train_idx, held_idx = split(config)
     t0 = time.perf_counter()
@@ -193,7 +204,7 @@ def fit_vae_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
         "fit_steps_resumed_from": resumed,
     }
     (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    return VaeStep(directory, vae, metrics, reused=False)
+    return StepResult(directory, vae, metrics, reused=False)
 
 
 def _resumed_step(state: Path) -> int:
@@ -217,14 +228,7 @@ def reconstruction_error(vae: Vae, frames: np.ndarray, batch_size: int = 256) ->
         recon = jax.vmap(lambda xi: v.decode(v.encode(xi)))(x)
         return jnp.mean(jnp.abs(recon - x), axis=1)
 
-    errors = []
-    for start in range(0, len(frames), batch_size):
-        batch = frames[start : start + batch_size]
-        n = len(batch)
-        if n < batch_size:
-            batch = np.concatenate([batch, np.repeat(batch[-1:], batch_size - n, 0)])
-        errors.append(np.asarray(err(vae, jnp.asarray(batch)))[:n])
-    return float(np.mean(np.concatenate(errors)))
+    return float(np.mean(map_batches(lambda b, i: err(vae, b), frames, batch_size)))
 
 
 @dataclass
@@ -261,17 +265,11 @@ def encode_episodes(
 
     mus, logvars, actions, labels = [], [], [], []
     for ep in collection.episodes():
-        flat = ep.frames.reshape(len(ep.frames), -1)
-        parts = []
-        for start in range(0, len(flat), batch_size):
-            batch = flat[start : start + batch_size]
-            n = len(batch)
-            if n < batch_size:
-                batch = np.concatenate([batch, np.repeat(batch[-1:], batch_size - n, 0)])
-            mu, lv = enc(vae, jnp.asarray(batch))
-            parts.append((np.asarray(mu)[:n], np.asarray(lv)[:n]))
-        mus.append(np.concatenate([p[0] for p in parts]))
-        logvars.append(np.concatenate([p[1] for p in parts]))
+        mu, logvar = map_batches(
+            lambda b, i: enc(vae, b), ep.frames.reshape(len(ep.frames), -1), batch_size
+        )
+        mus.append(mu)
+        logvars.append(logvar)
         actions.append(ep.actions)
         labels.append(ep.labels)
     latents = Latents(np.stack(mus), np.stack(logvars), np.stack(actions), np.stack(labels))
@@ -281,21 +279,11 @@ def encode_episodes(
     return latents, time.perf_counter() - t0
 
 
-@dataclass
-class RnnStep:
-    """The MDN-RNN step's result."""
-
-    directory: Path
-    model: MdnRnn
-    metrics: dict[str, Any]
-    reused: bool
-
-
 def rnn_dir(root: Path, config: PrepareConfig) -> Path:
     return Path(root) / f"rnn-{_key(config.rnn, vae_dir(root, config).name)}"
 
 
-def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) -> RnnStep:
+def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) -> StepResult[MdnRnn]:
     """Fits (or loads) the MDN-RNN on the training episodes' latents and actions (fitting
     the VAE first if needed); held-out NLL against the references."""
     from rqst.generative.checkpoint import load_model, save_model
@@ -311,10 +299,10 @@ def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
     if weights.exists() and (directory / "metrics.json").exists():
         model = load_model(weights, like, meta)
         metrics = json.loads((directory / "metrics.json").read_text())
-        return RnnStep(directory, model, metrics, reused=True)
+        return StepResult(directory, model, metrics, reused=True)
     directory.mkdir(parents=True, exist_ok=True)
     collection = collect(config.collect, root, progress=False)
-    latents, t_encode = encode_episodes(vae_step.vae, collection, vae_step.directory)
+    latents, t_encode = encode_episodes(vae_step.model, collection, vae_step.directory)
     train_idx, held_idx = split(config)
     state = directory / "train-state.eqx"
     resumed = _resumed_step(state)
@@ -349,17 +337,7 @@ def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
         "fit_steps_resumed_from": resumed,
     }
     (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    return RnnStep(directory, model, metrics, reused=False)
-
-
-@dataclass
-class UserStep:
-    """The simulated-user step's result."""
-
-    directory: Path
-    model: UserModel
-    metrics: dict[str, Any]
-    reused: bool
+    return StepResult(directory, model, metrics, reused=False)
 
 
 def user_dir(root: Path, config: PrepareConfig) -> Path:
@@ -373,7 +351,9 @@ def _features(latents: Latents, indices: list[int], context: int) -> tuple[Any, 
     return np.concatenate(feats), np.concatenate([latents.labels[i] for i in indices])
 
 
-def fit_user_step(config: PrepareConfig, root: Path, *, progress: bool = True) -> UserStep:
+def fit_user_step(
+    config: PrepareConfig, root: Path, *, progress: bool = True
+) -> StepResult[UserModel]:
     """Fits (or loads) the simulated user on the training episodes' labelled transitions
     (from VAE latents, as a person would see them decoded); held-out confusion matrix."""
     from rqst.generative.checkpoint import load_model, save_model
@@ -387,12 +367,12 @@ def fit_user_step(config: PrepareConfig, root: Path, *, progress: bool = True) -
     if weights.exists() and (directory / "metrics.json").exists():
         like = UserModel(in_dim, n_classes, config.user, key=jax.random.key(0))
         model = load_model(weights, like, meta)
-        return UserStep(
+        return StepResult(
             directory, model, json.loads((directory / "metrics.json").read_text()), True
         )
     directory.mkdir(parents=True, exist_ok=True)
     collection = collect(config.collect, root, progress=False)
-    latents, _ = encode_episodes(vae_step.vae, collection, vae_step.directory)
+    latents, _ = encode_episodes(vae_step.model, collection, vae_step.directory)
     train_idx, held_idx = split(config)
     x, y = _features(latents, train_idx, config.user.context)
     t0 = time.perf_counter()
@@ -413,7 +393,7 @@ def fit_user_step(config: PrepareConfig, root: Path, *, progress: bool = True) -
         "seconds": {"fit": t_fit},
     }
     (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    return UserStep(directory, model, metrics, reused=False)
+    return StepResult(directory, model, metrics, reused=False)
 
 
 def _finite(x: float) -> float | None:
