@@ -93,6 +93,15 @@ def load_train_state(
     return tree, jax.random.wrap_key_data(key_data), step, history
 
 
+def saved_step(path: Path) -> int:
+    """The step a saved training state resumes from (0 when there is none, or when its
+    metadata is unreadable: loading it then reports the damage with the fix)."""
+    try:
+        return int(json.loads(_meta_path(Path(path)).read_text())["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
 def clear_train_state(path: Path) -> None:
     """Removes a training state once its fit is saved as a model."""
     for p in (Path(path), _meta_path(Path(path))):

@@ -27,6 +27,7 @@ import optax
 from jaxtyping import Array, Float, PRNGKeyArray, Scalar
 
 from rqst.generative.checkpoint import clear_train_state, load_train_state, save_train_state
+from rqst.generative.vae import data_fingerprint
 
 Progress = Callable[[int, Mapping[str, float]], None]
 LOG_2PI = float(np.log(2 * np.pi))
@@ -277,7 +278,7 @@ def fit_mdnrnn(
     done, losses = 0, np.zeros(0, np.float32)
     meta = {
         "config": json.loads(json.dumps(dataclasses.asdict(config))),
-        "data": _fingerprint(mu, logvar, actions),
+        "data": [data_fingerprint(a) for a in (mu, logvar, actions)],
     }
     if checkpoint is not None and Path(checkpoint).exists():
         (params, opt_state), key, done, saved = load_train_state(
@@ -309,17 +310,6 @@ def fit_mdnrnn(
     if checkpoint is not None:
         clear_train_state(Path(checkpoint))
     return eqx.combine(params, static), {"nll": np.concatenate(history)}
-
-
-def _fingerprint(*arrays: np.ndarray) -> str:
-    import hashlib
-
-    digest = hashlib.sha256()
-    for arr in arrays:
-        arr = np.ascontiguousarray(np.asarray(arr, np.float32))
-        digest.update(str(arr.shape).encode())
-        digest.update(arr.tobytes())
-    return digest.hexdigest()[:16]
 
 
 @eqx.filter_jit

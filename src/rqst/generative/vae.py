@@ -381,7 +381,8 @@ def _run_chunk(
 ) -> tuple[Vae, optax.OptState, PRNGKeyArray, dict[str, Float[Array, " n"]]]:
     """`n_steps` training steps: fused into one `lax.scan` for the MLP; one compiled step
     at a time for the convolutional VAE, whose convolutions XLA's CPU backend runs about
-    ten times slower inside a loop than as a program of their own. Same steps either way."""
+    nine times slower inside a loop (3.6 s against 0.4 s per step of 32 frames) than as a
+    program of their own. Same steps either way."""
     if not isinstance(config, ConvVaeConfig):
         return _train_chunk(
             params, static, opt_state, key, images, config.lr, n_steps, config.batch_size
@@ -469,13 +470,6 @@ def fit_vae(
     return eqx.combine(params, static), {k: np.concatenate(v) for k, v in history.items()}
 
 
-@eqx.filter_jit
-def _mean_elbo_terms(vae: Vae, images: Float[Array, "N D"], key: PRNGKeyArray):
-    keys = jax.random.split(key, images.shape[0])
-    log_lik, kl = jax.vmap(lambda x, k: vae.elbo_terms(x, key=k))(as_unit(images), keys)
-    return -jnp.mean(log_lik), jnp.mean(kl)
-
-
 def evaluate_vae(
     vae: Vae,
     images: Float[np.ndarray | Array, "N D"],
@@ -494,10 +488,12 @@ def evaluate_vae(
     """
     images = np.asarray(images)
     if batch_size is None or batch_size >= len(images):
-        recon, kl = _mean_elbo_terms(vae, jnp.asarray(images), key)
-        return {"loss": float(recon + kl), "recon": float(recon), "kl": float(kl)}
+        batch_size = len(images)
+    one = batch_size == len(images)  # all at once, from `key` itself
     terms = map_batches(
-        lambda batch, i: _per_image_elbo_terms(vae, batch, jax.random.fold_in(key, i)),
+        lambda batch, i: _per_image_elbo_terms(
+            vae, batch, key if one else jax.random.fold_in(key, i)
+        ),
         images,
         batch_size,
     )

@@ -200,15 +200,20 @@ def cmd_prepare(args: list[str]) -> int:
 
 
 def cmd_show(args: list[str]) -> int:
-    from rqst.domains.carracing.collect import collect
     from rqst.domains.carracing.plots import dream_gif, world_model_figure
-    from rqst.domains.carracing.prepare import encode_episodes, fit_rnn_step, fit_vae_step, split
+    from rqst.domains.carracing.prepare import (
+        collected,
+        encode_episodes,
+        fit_rnn_step,
+        fit_vae_step,
+        split,
+    )
 
     opts = _prepare_args("show", args, ShowArgs)
     config = opts.prepare
     rnn = fit_rnn_step(config, opts.out, progress=opts.progress)
     vae = fit_vae_step(config, opts.out, progress=False)
-    collection = collect(config.collect, opts.out, progress=False)
+    collection = collected(config, opts.out)
     latents, _ = encode_episodes(vae.model, collection, vae.directory)
     _, held = split(config)
     episodes = list(collection.episodes(held))

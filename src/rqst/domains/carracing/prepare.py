@@ -25,7 +25,7 @@ from typing import Any, Generic, TypeVar
 import jax
 import numpy as np
 
-from rqst.domains.carracing.collect import CollectConfig, Collection, collect
+from rqst.domains.carracing.collect import CollectConfig, Collection, collect, collection_dir
 from rqst.domains.carracing.env import CLASS_NAMES, EnvConfig
 from rqst.domains.carracing.user import (
     UserConfig,
@@ -34,6 +34,7 @@ from rqst.domains.carracing.user import (
     fit_user,
     transition_features,
 )
+from rqst.generative.checkpoint import saved_step
 from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, evaluate_mdnrnn, fit_mdnrnn
 from rqst.generative.vae import (
     ConvVaeConfig,
@@ -126,6 +127,12 @@ def split(config: PrepareConfig) -> tuple[list[int], list[int]]:
     return train, held
 
 
+def collected(config: PrepareConfig, root: Path) -> Collection:
+    """The collection a finished `fit_vae_step` has already collected and checked (its
+    episode files are checked again as they are loaded)."""
+    return Collection(collection_dir(root, config.collect), config.collect)
+
+
 def episode_frames(collection: Collection, indices: list[int]) -> np.ndarray:
     """The frames of those episodes, flattened: [N, S·S·3] uint8."""
     frames = [ep.frames.reshape(len(ep.frames), -1) for ep in collection.episodes(indices)]
@@ -169,7 +176,7 @@ def fit_vae_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
     frames = episode_frames(collection, train_idx)
     t_load = time.perf_counter() - t0
     state = directory / "train-state.eqx"
-    resumed = _resumed_step(state)
+    resumed = saved_step(state)
     bar = Bar("fit-vae", config.vae.n_steps, "steps", enabled=progress, start=resumed)
 
     def report(step: int, m: Any) -> None:
@@ -205,16 +212,6 @@ def fit_vae_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
     }
     (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return StepResult(directory, vae, metrics, reused=False)
-
-
-def _resumed_step(state: Path) -> int:
-    meta = Path(f"{state}.json")
-    if not meta.exists():
-        return 0
-    try:
-        return int(json.loads(meta.read_text())["step"])
-    except (ValueError, KeyError, TypeError):
-        return 0  # fit_vae reports the damage with the fix
 
 
 def reconstruction_error(vae: Vae, frames: np.ndarray, batch_size: int = 256) -> float:
@@ -301,11 +298,11 @@ def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
         metrics = json.loads((directory / "metrics.json").read_text())
         return StepResult(directory, model, metrics, reused=True)
     directory.mkdir(parents=True, exist_ok=True)
-    collection = collect(config.collect, root, progress=False)
+    collection = collected(config, root)
     latents, t_encode = encode_episodes(vae_step.model, collection, vae_step.directory)
     train_idx, held_idx = split(config)
     state = directory / "train-state.eqx"
-    resumed = _resumed_step(state)
+    resumed = saved_step(state)
     bar = Bar("fit-rnn", config.rnn.n_steps, "steps", enabled=progress, start=resumed)
 
     def report(step: int, m: Any) -> None:
@@ -371,7 +368,7 @@ def fit_user_step(
             directory, model, json.loads((directory / "metrics.json").read_text()), True
         )
     directory.mkdir(parents=True, exist_ok=True)
-    collection = collect(config.collect, root, progress=False)
+    collection = collected(config, root)
     latents, _ = encode_episodes(vae_step.model, collection, vae_step.directory)
     train_idx, held_idx = split(config)
     x, y = _features(latents, train_idx, config.user.context)
