@@ -63,8 +63,9 @@ def test_lstm_step_matches_a_numpy_step():
     assert np.allclose(b[4:8], 1.0)  # forget-gate bias starts at 1
 
 
-def test_sequence_log_prob_equals_stepping_one_at_a_time():
-    config = MdnRnnConfig(latent_dim=2, action_dim=1, hidden=8, n_mixtures=3)
+@pytest.mark.parametrize("residual", [False, True])
+def test_sequence_log_prob_equals_stepping_one_at_a_time(residual):
+    config = MdnRnnConfig(latent_dim=2, action_dim=1, hidden=8, n_mixtures=3, residual=residual)
     model = MdnRnn(config, key=jax.random.key(0))
     z = jax.random.normal(jax.random.key(1), (6, 2))
     a = jax.random.normal(jax.random.key(2), (5, 1))
@@ -73,6 +74,52 @@ def test_sequence_log_prob_equals_stepping_one_at_a_time():
         state, mix = model.step(state, z[t], a[t])
         expected.append(mix.log_prob(z[t + 1]))
     np.testing.assert_allclose(model.sequence_log_prob(z, a), expected, rtol=1e-5)
+
+
+def test_residual_means_are_relative_to_the_current_latent():
+    config = MdnRnnConfig(latent_dim=2, action_dim=1, hidden=8)
+    direct = MdnRnn(config, key=jax.random.key(0))
+    residual = MdnRnn(dataclasses.replace(config, residual=True), key=jax.random.key(0))
+    h, z = jnp.ones(8), jnp.array([0.5, -2.0])
+    np.testing.assert_allclose(residual.mixture(h, z).mu, direct.mixture(h, z).mu + z[:, None])
+
+
+def test_dream_equals_feeding_back_the_mixture_mean_step_by_step():
+    config = MdnRnnConfig(latent_dim=2, action_dim=1, hidden=8, n_mixtures=3, temperature=0.5)
+    model = MdnRnn(config, key=jax.random.key(0))
+    a = jax.random.normal(jax.random.key(2), (6, 1))
+    z0 = jnp.array([0.3, -0.1])
+    state, z, expected = model.initial_state(), z0, []
+    for t in range(6):
+        state, mix = model.step(state, z, a[t])
+        z = mix.tempered(0.5).mean()
+        expected.append(z)
+    got = model.dream(model.initial_state(), z0, a, temperature=0.5)
+    np.testing.assert_allclose(got, np.stack(expected), rtol=1e-5, atol=1e-6)
+    sampled = model.dream(model.initial_state(), z0, a, 0.5, jax.random.key(3))
+    assert not np.allclose(sampled, got)
+
+
+def test_windows_are_posterior_samples_or_means():
+    from rqst.generative.mdnrnn import _window_batch
+
+    mu = jnp.arange(2 * 11 * 2, dtype=jnp.float32).reshape(2, 11, 2)
+    data = (mu, jnp.zeros_like(mu), jnp.zeros((2, 10, 1)))
+    z, _ = _window_batch(*data, jax.random.key(0), 4, 5, False)
+    assert np.all(np.isin(np.asarray(z), np.asarray(mu)))  # exactly the means
+    z, _ = _window_batch(*data, jax.random.key(0), 4, 5, True)
+    assert not np.any(np.isin(np.asarray(z), np.asarray(mu)))  # unit-variance noise added
+
+
+def test_dream_starts_fit_the_episode():
+    from rqst.generative.mdnrnn import dream_starts
+
+    starts, h = dream_starts(400, 50)
+    assert h == 50 and starts.tolist() == [50, 100, 150, 200, 250, 300, 350]
+    starts, h = dream_starts(60, 50)
+    assert h == 50 and starts.tolist() == [10]
+    starts, h = dream_starts(30, 50)
+    assert h == 29 and starts.tolist() == [1]
 
 
 TINY = MdnRnnConfig(
@@ -107,6 +154,8 @@ def test_a_tiny_fit_predicts_better_than_copying_the_last_latent():
     scores = evaluate_mdnrnn(model, held_mu, held_a, mu)
     assert scores["nll"] < scores["nll_copy"] - 0.5, scores
     assert scores["mse_mean"] < 0.5 * scores["mse_copy"], scores
+    # Open loop, 10 steps ahead, the dream tracks the system better than holding still.
+    assert scores["dream_mse_10"] < 0.5 * scores["hold_mse_10"], scores
 
 
 class _Kill(Exception):

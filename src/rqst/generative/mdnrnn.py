@@ -5,8 +5,8 @@ p(z_{t+1} | z_≤t, a_≤t) = Π_j Σ_k π_jk N(z_{t+1,j}; μ_jk, σ_jk²), wher
 from the LSTM's hidden state h_{t+1} after it consumed [z_t, a_t]. A temperature τ scales
 the mixture logits by 1/τ and the variances by τ, as World Models samples its dreams.
 Training: Adam on windows of `seq_len` steps cut at random from the training episodes,
-with latents sampled from the VAE's posterior per window (as World Models does), the LSTM
-starting from zeros; chunks of steps between saved training states, so a killed fit
+with latents sampled from the VAE's posterior per window (as World Models does; or its
+means), the LSTM starting from zeros; chunks of steps between saved training states, so a killed fit
 resumes.
 """
 
@@ -61,6 +61,12 @@ class MdnRnnConfig:
     """Steps between progress reports and saved training states."""
     seed: int = 0
     """Seed of the init and of the windows drawn."""
+    residual: bool = False
+    """Component means relative to the current latent (μ_jk = z_tj + head output), so an
+    untrained or unsure model predicts "no change" rather than the data mean."""
+    sample_latents: bool = True
+    """Train on latents sampled from the VAE posterior per window (World Models) instead
+    of its means."""
 
     def __post_init__(self) -> None:
         if min(self.latent_dim, self.action_dim, self.hidden, self.n_mixtures) < 1:
@@ -150,6 +156,7 @@ class MdnRnn(eqx.Module):
     head: eqx.nn.Linear
     latent_dim: int = eqx.field(static=True)
     n_mixtures: int = eqx.field(static=True)
+    residual: bool = eqx.field(static=True)
 
     def __init__(self, config: MdnRnnConfig, *, key: PRNGKeyArray):
         k1, k2 = jax.random.split(key)
@@ -157,45 +164,81 @@ class MdnRnn(eqx.Module):
         out = 3 * config.latent_dim * config.n_mixtures
         self.head = eqx.nn.Linear(config.hidden, out, key=k2)
         self.latent_dim, self.n_mixtures = config.latent_dim, config.n_mixtures
+        self.residual = config.residual
 
     def initial_state(self) -> tuple[Array, Array]:
         h = jnp.zeros(self.lstm.hidden)
         return h, h
 
-    def mixture(self, h: Float[Array, " H"]) -> Mixture:
-        """The mixture of the next latent read from hidden state h."""
+    def mixture(self, h: Float[Array, " H"], z: Float[Array, " d"]) -> Mixture:
+        """The mixture of the next latent read from hidden state h after consuming z."""
         out = self.head(h).reshape(3, self.latent_dim, self.n_mixtures)
-        return Mixture(out[0], out[1], jnp.clip(out[2], -7.0, 3.0))
+        mu = out[1] + z[:, None] if self.residual else out[1]
+        return Mixture(out[0], mu, jnp.clip(out[2], -7.0, 3.0))
 
     def step(
         self, state: tuple[Array, Array], z: Float[Array, " d"], a: Float[Array, " a"]
     ) -> tuple[tuple[Array, Array], Mixture]:
         """Consumes (z_t, a_t); returns the new state and the mixture of z_{t+1}."""
         state = self.lstm.step(self.lstm.project(jnp.concatenate([z, a])), state)
-        return state, self.mixture(state[0])
+        return state, self.mixture(state[0], z)
+
+    def states(
+        self, z: Float[Array, "T d"], a: Float[Array, "T a"], state: tuple[Array, Array] | None
+    ) -> tuple[Float[Array, "T H"], Float[Array, "T H"]]:
+        """(h_{t+1}, c_{t+1}) after each (z_t, a_t), from `state` (zeros if None)."""
+        projected = self.lstm.project(jnp.concatenate([z, a], axis=-1))
+
+        def one(s, p):
+            s = self.lstm.step(p, s)
+            return s, s
+
+        return jax.lax.scan(one, self.initial_state() if state is None else state, projected)[1]
 
     def hidden_states(
         self, z: Float[Array, "T d"], a: Float[Array, "T a"], state: tuple[Array, Array] | None
     ) -> Float[Array, "T H"]:
         """h_{t+1} after each (z_t, a_t), from `state` (zeros if None)."""
-        projected = self.lstm.project(jnp.concatenate([z, a], axis=-1))
+        return self.states(z, a, state)[0]
 
-        def one(s, p):
-            s = self.lstm.step(p, s)
-            return s, s[0]
+    def dream(
+        self,
+        state: tuple[Array, Array],
+        z0: Float[Array, " d"],
+        actions: Float[Array, "T a"],
+        temperature: float = 1.0,
+        key: PRNGKeyArray | None = None,
+    ) -> Float[Array, "T d"]:
+        """The open-loop prediction of z_1..z_T from LSTM state `state` and latent z0 under
+        `actions`: each step's tempered mixture mean, or a sample from it if `key` is given."""
 
-        return jax.lax.scan(one, self.initial_state() if state is None else state, projected)[1]
+        def one(carry, x):
+            state, z = carry
+            a, t = x
+            state, mix = self.step(state, z, a)
+            mix = mix.tempered(temperature)
+            z = mix.mean() if key is None else mix.sample(jax.random.fold_in(key, t))
+            return (state, z), z
+
+        steps = jnp.arange(actions.shape[0])
+        return jax.lax.scan(one, (state, z0), (actions, steps))[1]
 
     def sequence_log_prob(
         self, z: Float[Array, "T1 d"], a: Float[Array, "T a"]
     ) -> Float[Array, " T"]:
         """log p(z_{t+1} | z_≤t, a_≤t) for t = 0..T−1, the LSTM starting from zeros."""
         hs = self.hidden_states(z[:-1], a, None)
-        return jax.vmap(lambda h, zn: self.mixture(h).log_prob(zn))(hs, z[1:])
+        return jax.vmap(lambda h, zp, zn: self.mixture(h, zp).log_prob(zn))(hs, z[:-1], z[1:])
 
 
 def _window_batch(
-    mu: Array, logvar: Array, actions: Array, key: PRNGKeyArray, batch: int, length: int
+    mu: Array,
+    logvar: Array,
+    actions: Array,
+    key: PRNGKeyArray,
+    batch: int,
+    length: int,
+    sample: bool,
 ) -> tuple[Array, Array]:
     k_ep, k_start, k_eps = jax.random.split(key, 3)
     n_ep, n_steps = actions.shape[0], actions.shape[1]
@@ -203,7 +246,7 @@ def _window_batch(
     start = jax.random.randint(k_start, (batch,), 0, n_steps - length + 1)
     t = start[:, None] + jnp.arange(length + 1)[None]
     z_mu, z_lv = mu[ep[:, None], t], logvar[ep[:, None], t]
-    z = z_mu + jnp.exp(0.5 * z_lv) * jax.random.normal(k_eps, z_mu.shape)
+    z = z_mu + jnp.exp(0.5 * z_lv) * jax.random.normal(k_eps, z_mu.shape) if sample else z_mu
     return z, actions[ep[:, None], t[:, :-1]]
 
 
@@ -221,7 +264,7 @@ def _train_step(
     config: MdnRnnConfig,
 ) -> tuple[MdnRnn, optax.OptState, PRNGKeyArray, Scalar]:
     key, k_batch = jax.random.split(key)
-    z, a = _window_batch(*data, k_batch, config.batch_size, config.seq_len)
+    z, a = _window_batch(*data, k_batch, config.batch_size, config.seq_len, config.sample_latents)
 
     def loss_fn(p: MdnRnn) -> Scalar:
         model = eqx.combine(p, static)
@@ -318,7 +361,7 @@ def _episode_scores(model: MdnRnn, z: Array, a: Array) -> dict[str, Array]:
 
     def one(z, a):
         hs = model.hidden_states(z[:-1], a, None)
-        mix = jax.vmap(model.mixture)(hs)
+        mix = jax.vmap(model.mixture)(hs, z[:-1])
         nll = -jax.vmap(lambda m, zn: m.log_prob(zn))(mix, z[1:])
         target = z[1:]
         return {
@@ -331,25 +374,75 @@ def _episode_scores(model: MdnRnn, z: Array, a: Array) -> dict[str, Array]:
     return jax.vmap(one)(z, a)
 
 
-def evaluate_mdnrnn(
-    model: MdnRnn, mu: np.ndarray, actions: np.ndarray, train_mu: np.ndarray
-) -> dict[str, float]:
-    """Held-out next-latent figures on whole episodes (LSTM from zeros at their start).
+def dream_starts(n_steps: int, horizon: int) -> tuple[np.ndarray, int]:
+    """Start steps of the open-loop evaluation in an episode of `n_steps` actions: every
+    `horizon` steps from `horizon` (the LSTM warms up on the real latents before each),
+    at least one; and the horizon, shortened if the episode is too short for one."""
+    horizon = max(1, min(horizon, n_steps - 1))
+    first = max(1, min(horizon, n_steps - horizon))
+    return np.arange(first, n_steps - horizon + 1, horizon), horizon
 
-    `nll`: the MDN's negative log-likelihood per latent dimension (nats). References: a
-    "copy the last latent" predictor as a Gaussian z_{t+1} ~ N(z_t, s²) with s² per
-    dimension fitted on the training episodes (`nll_copy`), and the squared errors of the
-    mixture mean (`mse_mean`), of τ → 0, each dimension's most probable component's mean
-    (`mse_mode`), and of copying the last latent (`mse_copy`).
+
+@eqx.filter_jit
+def _dream_errors(model: MdnRnn, z: Array, a: Array, starts: Array, horizon: int) -> Array:
+    """[episodes, starts, 2, horizon]: per-step squared error (mean over dims) of the
+    open-loop mixture-mean dream and of holding the start latent, against the real one."""
+
+    def one(z, a):
+        hs, cs = model.states(z[:-1], a, None)
+
+        def from_start(s):
+            pred = model.dream(
+                (hs[s - 1], cs[s - 1]), z[s], jax.lax.dynamic_slice_in_dim(a, s, horizon)
+            )
+            real = jax.lax.dynamic_slice_in_dim(z, s + 1, horizon)
+            return jnp.stack(
+                [jnp.mean((pred - real) ** 2, axis=-1), jnp.mean((z[s] - real) ** 2, axis=-1)]
+            )
+
+        return jax.vmap(from_start)(starts)
+
+    return jax.vmap(one)(z, a)
+
+
+def evaluate_mdnrnn(
+    model: MdnRnn,
+    mu: np.ndarray,
+    actions: np.ndarray,
+    train_mu: np.ndarray,
+    *,
+    horizon: int = 50,
+) -> dict[str, float]:
+    """Held-out next-latent figures on whole episodes of VAE posterior means.
+
+    One step ahead, the LSTM fed the real latents from zeros at the episode's start:
+    `nll`, the MDN's negative log-likelihood per latent dimension (nats), against a "copy
+    the last latent" Gaussian z_{t+1} ~ N(z_t, s²) with s² per dimension fitted on the
+    training episodes (`nll_copy`); squared errors of the mixture mean (`mse_mean`), of
+    τ → 0, each dimension's most probable component's mean (`mse_mode`), and of copying the
+    last latent (`mse_copy`). Open loop, as a query is made: from real starts every
+    `horizon` steps, the mixture-mean dream under the real actions (`dream_mse_10`,
+    `dream_mse_H`: squared error 10 and `horizon` steps ahead) against holding the start
+    latent (`hold_mse_10`, `hold_mse_H`).
     """
-    scores = {
-        k: float(np.mean(v))
-        for k, v in _episode_scores(
-            model, jnp.asarray(mu, jnp.float32), jnp.asarray(actions, jnp.float32)
-        ).items()
-    }
+    z = jnp.asarray(mu, jnp.float32)
+    a = jnp.asarray(actions, jnp.float32)
+    scores = {k: float(np.mean(v)) for k, v in _episode_scores(model, z, a).items()}
     step_var = np.var(np.diff(train_mu, axis=1).reshape(-1, train_mu.shape[-1]), axis=0) + 1e-6
     diff = np.diff(mu, axis=1)
     nll_copy = 0.5 * (diff**2 / step_var + np.log(step_var) + LOG_2PI)
     scores["nll_copy"] = float(np.mean(nll_copy))
+    starts, horizon = dream_starts(actions.shape[1], horizon)
+    errors = np.asarray(_dream_errors(model, z, a, jnp.asarray(starts), horizon))
+    per_step = errors.mean(axis=(0, 1))  # [2, horizon]
+    at = min(10, horizon)
+    scores["horizon"] = horizon
+    scores.update(
+        {
+            f"dream_mse_{at}": float(per_step[0, at - 1]),
+            f"hold_mse_{at}": float(per_step[1, at - 1]),
+            f"dream_mse_{horizon}": float(per_step[0, -1]),
+            f"hold_mse_{horizon}": float(per_step[1, -1]),
+        }
+    )
     return scores

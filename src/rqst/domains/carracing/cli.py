@@ -184,11 +184,8 @@ def cmd_prepare(args: list[str]) -> int:
     vh, rh = vae.metrics["held_out"], rnn.metrics["held_out"]
     print(f"VAE held-out: mean absolute pixel error {vh['pixel_mae']:.3f}, −ELBO {vh['loss']:.1f}")
     print(f"MDN-RNN held-out: NLL {rh['nll']:.3f} nats/dim (copy-last {rh['nll_copy']:.3f})")
-    acc = user.metrics["held_out_accuracy"]
-    print(
-        "simulated user held-out accuracy: "
-        + ", ".join(f"{c} {'-' if v is None else f'{v:.3f}'}" for c, v in acc.items())
-    )
+    print(f"MDN-RNN held-out open loop: {_dream_line(rh)}")
+    print(f"simulated user held-out accuracy: {_per_class(user.metrics['held_out_accuracy'])}")
     summary = {
         "steps": {n: {"seconds": s, "cached": c, "directory": d.name} for n, s, c, d in rows},
         "vae": vae.metrics,
@@ -250,6 +247,25 @@ def cmd_fit_vae(args: list[str]) -> int:
     return 0
 
 
+def _num(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def _per_class(values: dict[str, float | None]) -> str:
+    return ", ".join(f"{c} {_num(v)}" for c, v in values.items())
+
+
+def _dream_line(held: dict[str, Any]) -> str:
+    """The open-loop figures of `evaluate_mdnrnn`, as one line."""
+    h = held["horizon"]
+    parts = [
+        f"{t} steps ahead, dream {held[f'dream_mse_{t}']:.3f} vs holding still "
+        f"{held[f'hold_mse_{t}']:.3f}"
+        for t in sorted({min(10, h), h})
+    ]
+    return "squared error " + "; ".join(parts)
+
+
 def cmd_fit_rnn(args: list[str]) -> int:
     from rqst.domains.carracing.prepare import fit_rnn_step
 
@@ -263,6 +279,7 @@ def cmd_fit_rnn(args: list[str]) -> int:
         f"mixture mean {held['mse_mean']:.4f}, of τ → 0 {held['mse_mode']:.4f}, of copying "
         f"the last latent {held['mse_copy']:.4f}"
     )
+    print(f"open loop from real starts: {_dream_line(held)}")
     sec = m["seconds"]
     print(
         f"time: encoding frames {sec['encode']:.0f} s, fit {sec['fit']:.0f} s, "
@@ -278,14 +295,28 @@ def cmd_fit_user(args: list[str]) -> int:
     result = fit_user_step(opts.prepare, opts.out, progress=opts.progress)
     m = result.metrics
     print(f"simulated user: {result.directory}" + (" (cached)" if result.reused else ""))
-    acc = ", ".join(
-        f"{c} {'-' if v is None else f'{v:.3f}'}" for c, v in m["held_out_accuracy"].items()
+    held = m["held_out"]
+    print(f"held-out accuracy per class, most probable class: {_per_class(held['accuracy'])}")
+    print(
+        f"  labels drawn from its probabilities (expected): {_per_class(held['accuracy_sampled'])}"
     )
-    print(f"held-out accuracy per class: {acc}")
+    print(f"  on its own training transitions, most probable: {_per_class(m['train_accuracy'])}")
     conf = m["held_out_confusion"]
-    print("confusion (rows: true, columns: predicted " + " / ".join(conf["classes"]) + "):")
+    print("confusion (rows: true, columns: most probable " + " / ".join(conf["classes"]) + "):")
     for name, row in zip(conf["classes"], conf["rows_true_cols_predicted"], strict=True):
         print(f"  {name:<8} " + " ".join(f"{v:>7d}" for v in row))
+    freq = held["frequency"]
+    for kind in ("true", "sampled", "most_probable"):
+        print(f"class shares, {kind.replace('_', ' '):<13}: {_per_class(freq[kind])}")
+    w = held["window"]
+    if w["n"]:
+        print(
+            f"true reward of {w['n']} held-out {w['steps']}-step pieces: "
+            f"mean {w['true_mean']:.1f}; "
+            f"the user's, drawn: error {w['mae_sampled']:.1f}, correlation "
+            f"{_num(w['corr_sampled'])}; most probable: error {w['mae_most_probable']:.1f}, "
+            f"correlation {_num(w['corr_most_probable'])}"
+        )
     print(f"time: fit {m['seconds']['fit']:.0f} s on {m['train_transitions']} transitions")
     return 0
 

@@ -35,19 +35,18 @@ def dream(
     """The MDN-RNN's open-loop prediction of latents start+1 .. start+length from the real
     latents up to `start` (which set the LSTM state) and the real actions after it: the
     mixture mean at `temperature` (or a sample from it). Returns [length, d]."""
-    import jax
+    import equinox as eqx
     import jax.numpy as jnp
 
+    z, actions = jnp.asarray(z, jnp.float32), jnp.asarray(actions, jnp.float32)
     state = rnn.initial_state()
-    for t in range(start):
-        state, _ = rnn.step(state, jnp.asarray(z[t]), jnp.asarray(actions[t]))
-    current, out = jnp.asarray(z[start]), []
-    for t in range(start, start + length):
-        state, mix = rnn.step(state, current, jnp.asarray(actions[t]))
-        mix = mix.tempered(temperature)
-        current = mix.sample(jax.random.fold_in(key, t)) if sample else mix.mean()
-        out.append(np.asarray(current))
-    return np.stack(out)
+    if start > 0:
+        hs, cs = rnn.states(z[:start], actions[:start], None)
+        state = (hs[-1], cs[-1])
+    dreamed = eqx.filter_jit(rnn.dream)(
+        state, z[start], actions[start : start + length], temperature, key if sample else None
+    )
+    return np.asarray(dreamed)
 
 
 def _strip(ax: Any, frames: np.ndarray, title: str) -> None:

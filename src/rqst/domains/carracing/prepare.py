@@ -26,14 +26,14 @@ import jax
 import numpy as np
 
 from rqst.domains.carracing.collect import CollectConfig, Collection, collect, collection_dir
-from rqst.domains.carracing.env import CLASS_NAMES, EnvConfig
+from rqst.domains.carracing.env import CLASS_NAMES, CLASS_REWARDS, EnvConfig
 from rqst.domains.carracing.user import (
     UserConfig,
     UserModel,
-    confusion,
     fit_user,
     transition_features,
 )
+from rqst.domains.carracing.user import report as user_report
 from rqst.generative.checkpoint import saved_step
 from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, evaluate_mdnrnn, fit_mdnrnn
 from rqst.generative.vae import (
@@ -377,13 +377,20 @@ def fit_user_step(
     t_fit = time.perf_counter() - t0
     save_model(weights, model, meta)
     hx, hy = _features(latents, held_idx, config.user.context)
-    matrix, recall = confusion(model, hx, hy, n_classes)
+    held = user_report(
+        model, hx, hy, [len(latents.labels[i]) for i in held_idx], CLASS_NAMES, CLASS_REWARDS
+    )
+    train = user_report(
+        model, x, y, [len(latents.labels[i]) for i in train_idx], CLASS_NAMES, CLASS_REWARDS
+    )
     metrics = {
-        "held_out_accuracy": {c: _finite(r) for c, r in zip(CLASS_NAMES, recall, strict=True)},
+        "held_out_accuracy": held["accuracy"],
         "held_out_confusion": {
             "classes": list(CLASS_NAMES),
-            "rows_true_cols_predicted": matrix.tolist(),
+            "rows_true_cols_predicted": held["confusion"],
         },
+        "held_out": held,
+        "train_accuracy": train["accuracy"],
         "train_transitions": len(y),
         "train_counts": np.bincount(y, minlength=n_classes).tolist(),
         "final_train_loss": float(np.mean(losses[-100:])),
@@ -391,7 +398,3 @@ def fit_user_step(
     }
     (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return StepResult(directory, model, metrics, reused=False)
-
-
-def _finite(x: float) -> float | None:
-    return None if not np.isfinite(x) else float(x)

@@ -6,11 +6,22 @@ classifier is trained on many real labelled transitions and stands in for it. It
 is the VAE latent of the frame a step leads to and of the `context − 1` frames before it
 (motion is visible only across frames), never hidden env state. It is separate from the
 reward ensemble that ReQueST learns.
+
+Per step, "good" (the car touched a road tile it had not visited) against "neutral" is
+only partly visible in frames: driving forward on new road, good fires on the step a
+wheel crosses onto the next tile, about every third or fourth step at speed, and tile
+boundaries are not drawn (tiles differ by at most 2% in shade, below what the VAE keeps).
+What the frames do show is the *chance* that a step is good. So the classifier is fitted
+unweighted, to keep its probabilities calibrated, and by default labels each step by a
+draw from them: the labels a query gets then have the real labels' class frequencies and
+reward in expectation, as a noisy person's would, where its most probable class would
+call every such step neutral (or, class-balanced, most of them good).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import equinox as eqx
 import jax
@@ -36,8 +47,12 @@ class UserConfig:
     """Transitions per step, drawn uniformly."""
     lr: float = 1e-3
     """Adam learning rate."""
-    balanced: bool = True
-    """Weight each class by its inverse frequency, so rare classes count as much."""
+    balanced: bool = False
+    """Weight each class by its inverse frequency, so rare classes count as much (the
+    probabilities are then no longer calibrated)."""
+    labelling: Literal["sample", "argmax"] = "sample"
+    """A step's label: drawn from the predicted class probabilities, or the most
+    probable class."""
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -58,17 +73,23 @@ class UserModel(eqx.Module):
 
     mlp: eqx.nn.MLP
     context: int = eqx.field(static=True)
+    labelling: str = eqx.field(static=True)
 
     def __init__(self, in_dim: int, n_classes: int, config: UserConfig, *, key: PRNGKeyArray):
         self.mlp = eqx.nn.MLP(in_dim, n_classes, config.width, config.depth, key=key)
         self.context = config.context
+        self.labelling = config.labelling
 
     def logits(self, features: Float[Array, "N f"]) -> Float[Array, "N C"]:
         return jax.vmap(self.mlp)(features)
 
-    def label_sequence(self, z: Float[Array, "T1 d"]) -> Int[Array, " T"]:
-        """The class of every step of a latent sequence (a query or an episode)."""
-        return jnp.argmax(self.logits(transition_features(z, self.context)), axis=-1)
+    def label_sequence(self, z: Float[Array, "T1 d"], *, key: PRNGKeyArray) -> Int[Array, " T"]:
+        """The class of every step of a latent sequence (a query or an episode): a draw
+        from the predicted probabilities (`key` seeds it) or the most probable class."""
+        logits = self.logits(transition_features(z, self.context))
+        if self.labelling == "argmax":
+            return jnp.argmax(logits, axis=-1)
+        return jax.random.categorical(key, logits, axis=-1)
 
 
 def fit_user(
@@ -115,15 +136,97 @@ def fit_user(
     return eqx.combine(params, static), np.asarray(losses)
 
 
+def probabilities(model: UserModel, features: np.ndarray) -> np.ndarray:
+    """Predicted class probabilities [N, C]."""
+    f = eqx.filter_jit(lambda m, x: jax.nn.softmax(m.logits(x), axis=-1))
+    return np.asarray(f(model, jnp.asarray(features, jnp.float32)))
+
+
 def confusion(model: UserModel, features: np.ndarray, labels: np.ndarray, n_classes: int):
-    """Confusion matrix [true class, predicted class] and per-class accuracy (recall)."""
-    pred = np.asarray(
-        eqx.filter_jit(lambda m, f: jnp.argmax(m.logits(f), axis=-1))(
-            model, jnp.asarray(features, jnp.float32)
-        )
-    )
+    """Confusion matrix [true class, most probable class] and per-class accuracy (recall)."""
+    pred = probabilities(model, features).argmax(axis=-1)
     matrix = np.zeros((n_classes, n_classes), np.int64)
     np.add.at(matrix, (np.asarray(labels), pred), 1)
+    return matrix, _recall(matrix)
+
+
+def _recall(matrix: np.ndarray) -> np.ndarray:
     totals = matrix.sum(axis=1)
-    recall = np.where(totals > 0, np.diag(matrix) / np.maximum(totals, 1), np.nan)
-    return matrix, recall
+    return np.where(totals > 0, np.diag(matrix) / np.maximum(totals, 1), np.nan)
+
+
+def report(
+    model: UserModel,
+    features: np.ndarray,
+    labels: np.ndarray,
+    lengths: list[int],
+    class_names: tuple[str, ...],
+    class_rewards: np.ndarray,
+    window: int = 50,
+) -> dict[str, Any]:
+    """How the simulated user labels real transitions whose true labels are known.
+
+    `accuracy` and `confusion`: of its most probable class; `accuracy_sampled` and
+    `confusion_sampled`: expected under labels drawn from its probabilities; `frequency`:
+    each class's share of the true, drawn (expected) and most-probable labels; `window`:
+    over consecutive `window`-step pieces of each episode (a query's length), the true
+    reward Σ R_c against the user's (expected under drawing, and of its most probable
+    classes) as mean absolute error and correlation.
+    """
+    n_classes = len(class_names)
+    probs = probabilities(model, features)
+    labels = np.asarray(labels)
+    argmax = probs.argmax(axis=-1)
+    hard = np.zeros((n_classes, n_classes), np.int64)
+    np.add.at(hard, (labels, argmax), 1)
+    soft = np.zeros((n_classes, n_classes))
+    np.add.at(soft, labels, probs)
+    rewards = np.asarray(class_rewards, np.float64)
+    sums = []
+    start = 0
+    for n in lengths:
+        for a in range(start, start + n - window + 1, window):
+            piece = slice(a, a + window)
+            sums.append(
+                (
+                    rewards[labels[piece]].sum(),
+                    (probs[piece] @ rewards).sum(),
+                    rewards[argmax[piece]].sum(),
+                )
+            )
+        start += n
+    sums = np.asarray(sums).reshape(-1, 3)
+
+    def corr(x: np.ndarray, y: np.ndarray) -> float | None:
+        return (
+            float(np.corrcoef(x, y)[0, 1]) if len(x) > 1 and x.std() > 0 and y.std() > 0 else None
+        )
+
+    def per_class(v: np.ndarray) -> dict[str, float | None]:
+        return {
+            c: None if not np.isfinite(x) else float(x) for c, x in zip(class_names, v, strict=True)
+        }
+
+    total = max(len(labels), 1)
+    return {
+        "accuracy": per_class(_recall(hard)),
+        "accuracy_sampled": per_class(_recall(soft)),
+        "confusion": hard.tolist(),
+        "confusion_sampled": np.round(soft, 1).tolist(),
+        "frequency": {
+            "true": per_class(np.bincount(labels, minlength=n_classes) / total),
+            "sampled": per_class(probs.sum(axis=0) / total),
+            "most_probable": per_class(np.bincount(argmax, minlength=n_classes) / total),
+        },
+        "window": {
+            "steps": window,
+            "n": len(sums),
+            "true_mean": float(sums[:, 0].mean()) if len(sums) else None,
+            "mae_sampled": float(np.abs(sums[:, 1] - sums[:, 0]).mean()) if len(sums) else None,
+            "mae_most_probable": float(np.abs(sums[:, 2] - sums[:, 0]).mean())
+            if len(sums)
+            else None,
+            "corr_sampled": corr(sums[:, 0], sums[:, 1]),
+            "corr_most_probable": corr(sums[:, 0], sums[:, 2]),
+        },
+    }
