@@ -103,7 +103,7 @@ def vae_rows(repeats: int) -> list[Row]:
 
 def rnn_rows(repeats: int) -> list[Row]:
     """Training sequences/s of the default MDN-RNN (32-step windows, batch 16)."""
-    from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, _optimizer, _train_step
+    from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, _optimizer, _train_chunk
 
     config = MdnRnnConfig()
     rng = np.random.default_rng(0)
@@ -112,11 +112,13 @@ def rnn_rows(repeats: int) -> list[Row]:
     params, static = eqx.partition(MdnRnn(config, key=jax.random.key(0)), eqx.is_array)
     opt = _optimizer(config).init(params)
 
-    def step():
-        out = _train_step(params, static, opt, jax.random.key(1), data, config)
+    n = 10
+
+    def chunk():
+        out = _train_chunk(params, static, opt, jax.random.key(1), data, config, n)
         jax.block_until_ready(out[0])
 
-    step_s = _median(step, repeats)
+    step_s = _median(chunk, repeats) / n
     return [
         (
             "carracing: MDN-RNN training, sequences/s (32 steps, batch 16)",

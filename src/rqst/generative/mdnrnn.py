@@ -254,15 +254,16 @@ def _optimizer(config: MdnRnnConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(config.grad_clip), optax.adam(config.lr))
 
 
-@eqx.filter_jit
 def _train_step(
     params: MdnRnn,
-    static: MdnRnn,
     opt_state: optax.OptState,
     key: PRNGKeyArray,
     data: tuple[Array, Array, Array],
     config: MdnRnnConfig,
+    *,
+    static: MdnRnn,
 ) -> tuple[MdnRnn, optax.OptState, PRNGKeyArray, Scalar]:
+    """One Adam step on a batch of windows (traced inside `_train_chunk`)."""
     key, k_batch = jax.random.split(key)
     z, a = _window_batch(*data, k_batch, config.batch_size, config.seq_len, config.sample_latents)
 
@@ -274,6 +275,27 @@ def _train_step(
     loss, grads = eqx.filter_value_and_grad(loss_fn)(params)
     updates, opt_state = _optimizer(config).update(grads, opt_state, params)
     return eqx.apply_updates(params, updates), opt_state, key, loss
+
+
+@eqx.filter_jit
+def _train_chunk(
+    params: MdnRnn,
+    static: MdnRnn,
+    opt_state: optax.OptState,
+    key: PRNGKeyArray,
+    data: tuple[Array, Array, Array],
+    config: MdnRnnConfig,
+    n: int,
+) -> tuple[MdnRnn, optax.OptState, PRNGKeyArray, Float[Array, " n"]]:
+    """`n` training steps in one scan (as fast per step as one jitted step at a time,
+    measured on 2 CPU cores, with one dispatch a chunk)."""
+
+    def body(carry, _):
+        params, opt_state, key, loss = _train_step(*carry[:3], data, config, static=static)
+        return (params, opt_state, key), loss
+
+    (params, opt_state, key), losses = jax.lax.scan(body, (params, opt_state, key), None, n)
+    return params, opt_state, key, losses
 
 
 def fit_mdnrnn(
@@ -332,11 +354,10 @@ def fit_mdnrnn(
     history = [losses]
     while done < config.n_steps:
         n = min(config.steps_per_chunk, config.n_steps - done)
-        chunk = []
-        for _ in range(n):
-            params, opt_state, key, loss = _train_step(params, static, opt_state, key, data, config)
-            chunk.append(loss)
-        history.append(np.asarray(jnp.stack(chunk)))
+        params, opt_state, key, chunk = _train_chunk(
+            params, static, opt_state, key, data, config, n
+        )
+        history.append(np.asarray(chunk))
         done += n
         if not np.all(np.isfinite(history[-1])):
             raise FloatingPointError(
