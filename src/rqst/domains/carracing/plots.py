@@ -38,13 +38,13 @@ def dream(
     import equinox as eqx
     import jax.numpy as jnp
 
-    z, actions = jnp.asarray(z, jnp.float32), jnp.asarray(actions, jnp.float32)
+    zs, acts = jnp.asarray(z, jnp.float32), jnp.asarray(actions, jnp.float32)
     state = rnn.initial_state()
     if start > 0:
-        hs, cs = rnn.states(z[:start], actions[:start], None)
+        hs, cs = rnn.states(zs[:start], acts[:start], None)
         state = (hs[-1], cs[-1])
     dreamed = eqx.filter_jit(rnn.dream)(
-        state, z[start], actions[start : start + length], temperature, key if sample else None
+        state, zs[start], acts[start : start + length], temperature, key if sample else None
     )
     return np.asarray(dreamed)
 

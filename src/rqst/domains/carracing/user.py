@@ -161,7 +161,7 @@ def report(
     labels: np.ndarray,
     lengths: list[int],
     class_names: tuple[str, ...],
-    class_rewards: np.ndarray,
+    class_rewards: Any,
     window: int = 50,
 ) -> dict[str, Any]:
     """How the simulated user labels real transitions whose true labels are known.
@@ -182,12 +182,12 @@ def report(
     soft = np.zeros((n_classes, n_classes))
     np.add.at(soft, labels, probs)
     rewards = np.asarray(class_rewards, np.float64)
-    sums = []
+    pieces: list[tuple[float, float, float]] = []
     start = 0
     for n in lengths:
         for a in range(start, start + n - window + 1, window):
             piece = slice(a, a + window)
-            sums.append(
+            pieces.append(
                 (
                     rewards[labels[piece]].sum(),
                     (probs[piece] @ rewards).sum(),
@@ -195,7 +195,7 @@ def report(
                 )
             )
         start += n
-    sums = np.asarray(sums).reshape(-1, 3)
+    sums = np.asarray(pieces, np.float64).reshape(-1, 3)
 
     def corr(x: np.ndarray, y: np.ndarray) -> float | None:
         return (
