@@ -1,0 +1,197 @@
+"""The Car Racing MPC driver: plans through the MDN-RNN on the learned reward, drives the
+real env, and is scored by the env's true reward.
+
+Every `replan_every` steps it maximises Σ_t R̂([z_{t+1}, h_{t+1}]) over a horizon of H
+actions rolled through the world model's mean dynamics, by Adam from the best few of
+several candidate plans scored first: the previous plan shifted (warm start) and a few
+primitive action sequences (straight, left, right, brake, coast). Between plans it
+encodes each real frame with the VAE and advances the LSTM state on the real latent and
+the action taken, as World Models' controller does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, PRNGKeyArray
+
+from rqst.domains.carracing.model import WorldModel, action_from_free, free_from_action
+from rqst.optimize import OptimConfig, maximize_restarts
+from rqst.reward.ensemble import RewardEnsemble
+
+PRIMITIVES = np.array(
+    [[0.0, 1.0, 0.0], [-1.0, 0.5, 0.0], [1.0, 0.5, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]],
+    np.float32,
+)
+"""Constant (steer, gas, brake) plans among the candidates: straight at full gas, left,
+right, brake, coast."""
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    """The MPC driver's planner."""
+
+    horizon: int = 50
+    """H, actions planned ahead."""
+    replan_every: int = 4
+    """Env steps executed from each plan before replanning."""
+    n_restarts: int = 3
+    """Plans refined by Adam in parallel (the best candidates, the warm start among them)."""
+    first: OptimConfig = field(
+        default_factory=lambda: OptimConfig(lr=0.1, max_steps=40, tol=1e-2, patience=10)
+    )
+    """Adam settings for an episode's first plan."""
+    replan: OptimConfig = field(
+        default_factory=lambda: OptimConfig(lr=0.1, max_steps=12, tol=1e-2, patience=6)
+    )
+    """Adam settings for each warm-started replan."""
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or not 1 <= self.replan_every <= self.horizon:
+            raise ValueError(
+                f"DriverConfig needs horizon >= 1 and 1 <= replan_every <= horizon, got "
+                f"horizon={self.horizon}, replan_every={self.replan_every}."
+            )
+        if not 1 <= self.n_restarts <= len(PRIMITIVES) + 1:
+            raise ValueError(
+                f"DriverConfig.n_restarts must be in 1..{len(PRIMITIVES) + 1}, got "
+                f"{self.n_restarts}."
+            )
+
+
+def plan_return(
+    model: WorldModel,
+    ens: RewardEnsemble,
+    class_rewards: Float[Array, " C"],
+    s0: Float[Array, " s"],
+    free: Float[Array, "H 3"],
+) -> Float[Array, ""]:
+    """Σ_t R̂ along the world model's rollout of the plan from state s0."""
+    feats = model.rollout(s0, action_from_free(free))
+    return jnp.sum(jax.vmap(lambda x: ens.reward(x, class_rewards))(feats))
+
+
+def plan(
+    model: WorldModel,
+    ens: RewardEnsemble,
+    class_rewards: Float[Array, " C"],
+    s0: Float[Array, " s"],
+    warm: Float[Array, "H 3"] | None,
+    config: DriverConfig,
+) -> tuple[Float[Array, "H 3"], Float[Array, ""]]:
+    """One plan from s0: the best `n_restarts` candidates refined by Adam.
+
+    Returns:
+        The free action variables of the best plan and its predicted return.
+    """
+    prims = free_from_action(jnp.asarray(PRIMITIVES), eps=1e-2)
+    candidates = jnp.broadcast_to(prims[:, None, :], (len(PRIMITIVES), config.horizon, 3))
+    if warm is not None:
+        candidates = jnp.concatenate([warm[None], candidates], axis=0)
+
+    def score(free: Array) -> Array:
+        return plan_return(model, ens, class_rewards, s0, free)
+
+    scores = jax.vmap(score)(candidates)
+    scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
+    starts = candidates[jax.lax.top_k(scores, config.n_restarts)[1]]
+    if warm is not None:  # the warm start is always refined
+        starts = jnp.concatenate([warm[None], starts[:-1]], axis=0)
+    optim = config.first if warm is None else config.replan
+    result = maximize_restarts(score, starts, optim)
+    return result.params, result.value
+
+
+def shift(free: Float[Array, "H 3"], n: int) -> Float[Array, "H 3"]:
+    """The plan `n` steps on: its tail, padded by repeating the last action."""
+    return jnp.concatenate([free[n:], jnp.broadcast_to(free[-1:], (n, free.shape[-1]))], axis=0)
+
+
+class Drive(NamedTuple):
+    """One episode of the MPC driver in the real env."""
+
+    true_reward: float
+    labels: np.ndarray
+    """The true class of every step."""
+    frames: np.ndarray
+    """[T + 1, S, S, 3] uint8 frames."""
+    actions: np.ndarray
+    """[T, 3] the actions taken."""
+    n_plans: int
+
+
+class MpcDriver(eqx.Module):
+    """Jitted pieces of the driver: encode a frame, advance the LSTM, plan."""
+
+    vae: Any
+    model: WorldModel
+    config: DriverConfig = eqx.field(static=True)
+
+    @eqx.filter_jit
+    def encode(self, frame: Array) -> Array:
+        """The VAE posterior mean of a uint8 frame."""
+        return self.vae.encode_dist(frame.reshape(-1).astype(jnp.float32) / 255.0)[0]
+
+    @eqx.filter_jit
+    def advance(self, state: tuple[Array, Array], z: Array, a: Array) -> tuple[Array, Array]:
+        """The LSTM state after consuming (z, a)."""
+        return self.model.rnn.step(state, z, a)[0]
+
+    @eqx.filter_jit
+    def plan(
+        self,
+        ens: RewardEnsemble,
+        class_rewards: Array,
+        z: Array,
+        state: tuple[Array, Array],
+        previous: Array | None,
+    ) -> tuple[Array, Array]:
+        """A plan from the current latent and LSTM state, warm-started from the previous
+        plan shifted by the steps executed since (None: the episode's first plan)."""
+        s0 = jnp.concatenate([z, state[0], state[1]])
+        warm = None if previous is None else shift(previous, self.config.replan_every)
+        return plan(self.model, ens, class_rewards, s0, warm, self.config)
+
+    def drive(
+        self,
+        env: Any,
+        ens: RewardEnsemble,
+        class_rewards: Float[np.ndarray, " C"],
+        *,
+        track_seed: int,
+        key: PRNGKeyArray | None = None,
+    ) -> Drive:
+        """One episode on the track `track_seed`, scored by the env's true reward."""
+        del key
+        rewards = jnp.asarray(class_rewards, jnp.float32)
+        frame, _ = env.reset(seed=track_seed)
+        frames, actions, labels = [frame], [], []
+        state = self.model.rnn.initial_state()
+        free, n_plans, since = None, 0, self.config.replan_every
+        total, done = 0.0, False
+        while not done:
+            z = self.encode(jnp.asarray(frame))
+            if since >= self.config.replan_every:
+                free, _ = self.plan(ens, rewards, z, state, free)
+                n_plans, since = n_plans + 1, 0
+            a = np.asarray(action_from_free(free[since]))
+            frame, reward, terminated, truncated, info = env.step(a.astype(np.float64))
+            state = self.advance(state, z, jnp.asarray(a))
+            since += 1
+            total += float(reward)
+            frames.append(frame)
+            actions.append(a)
+            labels.append(int(info["label"]))
+            done = terminated or truncated
+        return Drive(
+            true_reward=total,
+            labels=np.asarray(labels, np.int64),
+            frames=np.stack(frames),
+            actions=np.stack(actions).astype(np.float32),
+            n_plans=n_plans,
+        )
