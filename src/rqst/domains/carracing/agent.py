@@ -172,11 +172,12 @@ class MpcDriver(eqx.Module):
         frame, _ = env.reset(seed=track_seed)
         frames, actions, labels = [frame], [], []
         state = self.model.rnn.initial_state()
-        free, n_plans, since = None, 0, self.config.replan_every
+        free: Array | None = None
+        n_plans, since = 0, self.config.replan_every
         total, done = 0.0, False
         while not done:
             z = self.encode(jnp.asarray(frame))
-            if since >= self.config.replan_every:
+            if free is None or since >= self.config.replan_every:
                 free, _ = self.plan(ens, rewards, z, state, free)
                 n_plans, since = n_plans + 1, 0
             a = np.asarray(action_from_free(free[since]))
