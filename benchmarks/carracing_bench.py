@@ -97,7 +97,7 @@ def vae_rows(repeats: int) -> list[Row]:
         ("carracing: VAE step: forward (loss only)", fwd_s, ""),
         ("carracing: VAE step: forward + backward", both_s, ""),
         ("carracing: VAE step: whole Adam step", step_s, ""),
-        ("carracing: loading one frame from its episode file", load_s, ""),
+        ("carracing: frames loaded per second from episode files", 1.0 / load_s, "rate"),
     ]
 
 
