@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from rqst.generative.base import MarkovModel
-from rqst.optimize import OptimConfig, maximize_restarts
+from rqst.optimize import OptimConfig, refine_best
 from rqst.reward.ensemble import RewardEnsemble
 
 
@@ -147,13 +147,8 @@ def plan(
     def score(free: Array) -> Array:
         return plan_return(model, ens, class_rewards, z0, free, config.action_repeat)
 
-    scores = jax.vmap(score)(candidates)
-    scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
-    starts = candidates[jax.lax.top_k(scores, config.n_restarts)[1]]
-    if warm is not None:  # the warm start takes the last of the best candidates' places
-        starts = jnp.concatenate([warm[None], starts[:-1]], axis=0)
     optim = config.first if warm is None else config.replan
-    result = maximize_restarts(score, starts, optim)
+    result = refine_best(score, candidates, config.n_restarts, warm, optim)
     return result.params, result.value
 
 

@@ -163,3 +163,22 @@ def maximize_restarts(
         n_steps=jnp.max(results.n_steps),
         nonfinite=jnp.max(results.nonfinite),
     )
+
+
+def refine_best(
+    objective: Callable[[PyTree], Float[Array, ""]],
+    candidates: PyTree,
+    n_starts: int,
+    warm: PyTree | None,
+    config: OptimConfig,
+) -> OptimResult:
+    """Scores every candidate (leading axis), then runs :func:`maximize_restarts` from the
+    best `n_starts` of them; a warm start, if given, always takes the last of those places.
+    """
+    scores = jax.vmap(objective)(candidates)
+    scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
+    best = jax.lax.top_k(scores, n_starts)[1]
+    starts = jax.tree.map(lambda c: c[best], candidates)
+    if warm is not None:
+        starts = jax.tree.map(lambda w, s: jnp.concatenate([w[None], s[:-1]], axis=0), warm, starts)
+    return maximize_restarts(objective, starts, config)

@@ -108,3 +108,19 @@ def test_maximize_works_in_float64():
         res = maximize(lambda x: -jnp.sum((x - 1.0) ** 2), jnp.zeros(2, jnp.float64), OptimConfig())
         assert res.value.dtype == jnp.float64
         np.testing.assert_allclose(np.asarray(res.params), 1.0, atol=1e-3)
+
+
+def test_refine_best_starts_from_the_best_candidates_and_always_the_warm_start():
+    from rqst.optimize import refine_best
+
+    def objective(x):
+        return -jnp.sum((x - 2.0) ** 2)
+
+    candidates = jnp.array([[10.0], [1.5], [jnp.nan], [-4.0], [2.7]])
+    config = OptimConfig(lr=0.1, max_steps=1, patience=1)
+    # One Adam step (0.1) from the two best, 1.5 and 2.7 (never the NaN one): 1.6 wins.
+    result = refine_best(objective, candidates, 2, None, config)
+    assert float(result.params[0]) == pytest.approx(1.6, abs=1e-3)
+    # With one start, the warm start takes its place however badly it scores.
+    result = refine_best(objective, candidates, 1, jnp.array([50.0]), config)
+    assert float(result.params[0]) == pytest.approx(49.9, abs=1e-3)

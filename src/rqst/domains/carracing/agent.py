@@ -21,7 +21,7 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from rqst.domains.carracing.model import WorldModel, action_from_free, free_from_action
-from rqst.optimize import OptimConfig, maximize_restarts
+from rqst.optimize import OptimConfig, refine_best
 from rqst.reward.ensemble import RewardEnsemble
 
 PRIMITIVES = np.array(
@@ -41,7 +41,8 @@ class DriverConfig:
     replan_every: int = 4
     """Env steps executed from each plan before replanning."""
     n_restarts: int = 3
-    """Plans refined by Adam in parallel (the best candidates, the warm start among them)."""
+    """Plans refined by Adam in parallel: the best primitive plans, and the warm start in
+    place of the last of them."""
     first: OptimConfig = field(
         default_factory=lambda: OptimConfig(lr=0.1, max_steps=40, tol=1e-2, patience=10)
     )
@@ -57,10 +58,9 @@ class DriverConfig:
                 f"DriverConfig needs horizon >= 1 and 1 <= replan_every <= horizon, got "
                 f"horizon={self.horizon}, replan_every={self.replan_every}."
             )
-        if not 1 <= self.n_restarts <= len(PRIMITIVES) + 1:
+        if not 1 <= self.n_restarts <= len(PRIMITIVES):
             raise ValueError(
-                f"DriverConfig.n_restarts must be in 1..{len(PRIMITIVES) + 1}, got "
-                f"{self.n_restarts}."
+                f"DriverConfig.n_restarts must be in 1..{len(PRIMITIVES)}, got {self.n_restarts}."
             )
 
 
@@ -84,26 +84,20 @@ def plan(
     warm: Float[Array, "H 3"] | None,
     config: DriverConfig,
 ) -> tuple[Float[Array, "H 3"], Float[Array, ""]]:
-    """One plan from s0: the best `n_restarts` candidates refined by Adam.
+    """One plan from s0: the best `n_restarts` primitive plans (the warm start, if any,
+    in place of the last) refined by Adam.
 
     Returns:
         The free action variables of the best plan and its predicted return.
     """
     prims = free_from_action(jnp.asarray(PRIMITIVES), eps=1e-2)
     candidates = jnp.broadcast_to(prims[:, None, :], (len(PRIMITIVES), config.horizon, 3))
-    if warm is not None:
-        candidates = jnp.concatenate([warm[None], candidates], axis=0)
 
     def score(free: Array) -> Array:
         return plan_return(model, ens, class_rewards, s0, free)
 
-    scores = jax.vmap(score)(candidates)
-    scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
-    starts = candidates[jax.lax.top_k(scores, config.n_restarts)[1]]
-    if warm is not None:  # the warm start is always refined
-        starts = jnp.concatenate([warm[None], starts[:-1]], axis=0)
     optim = config.first if warm is None else config.replan
-    result = maximize_restarts(score, starts, optim)
+    result = refine_best(score, candidates, config.n_restarts, warm, optim)
     return result.params, result.value
 
 
