@@ -152,6 +152,12 @@ def plan(
     return result.params, result.value
 
 
+def shift(free: Float[Array, "K a"], n: int) -> Float[Array, "K a"]:
+    """The plan `n` free actions on: its tail, padded by repeating the last action."""
+    tail = jnp.broadcast_to(free[-1:], (n, free.shape[-1]))
+    return jnp.concatenate([free[n:], tail], axis=0)
+
+
 class FunctionalEnv(eqx.Module):
     """A pure-JAX env the agent can be rolled out in, vectorised over episodes."""
 
@@ -219,10 +225,6 @@ def mpc_episode(
         )
         return state, positions
 
-    def shift(free):
-        tail = jnp.broadcast_to(free[-1:], (n_shift, free.shape[-1]))
-        return jnp.concatenate([free[n_shift:], tail], axis=0)
-
     k_first, k_loop = jax.random.split(key)
     free, _ = plan(model, ens, class_rewards, env.observe(state0), None, config, key=k_first)
     state, positions = execute(state0, positions0, free)
@@ -238,7 +240,7 @@ def mpc_episode(
             ens,
             class_rewards,
             env.observe(state),
-            shift(free),
+            shift(free, n_shift),
             config,
             key=jax.random.fold_in(k_loop, i),
         )

@@ -8,13 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from rqst.agent import shift
 from rqst.domains.carracing.agent import (
     PRIMITIVES,
     DriverConfig,
     MpcDriver,
     plan,
     plan_return,
-    shift,
 )
 from rqst.domains.carracing.env import CLASS_REWARDS, EnvConfig, LabelledCarRacing
 from rqst.domains.carracing.model import WorldModel, free_from_action

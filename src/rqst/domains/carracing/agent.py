@@ -18,8 +18,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, Float
 
+from rqst.agent import shift
 from rqst.domains.carracing.model import WorldModel, action_from_free, free_from_action
 from rqst.optimize import OptimConfig, refine_best
 from rqst.reward.ensemble import RewardEnsemble
@@ -101,11 +102,6 @@ def plan(
     return result.params, result.value
 
 
-def shift(free: Float[Array, "H 3"], n: int) -> Float[Array, "H 3"]:
-    """The plan `n` steps on: its tail, padded by repeating the last action."""
-    return jnp.concatenate([free[n:], jnp.broadcast_to(free[-1:], (n, free.shape[-1]))], axis=0)
-
-
 class Drive(NamedTuple):
     """One episode of the MPC driver in the real env."""
 
@@ -158,23 +154,23 @@ class MpcDriver(eqx.Module):
         class_rewards: Float[np.ndarray, " C"],
         *,
         track_seed: int,
-        key: PRNGKeyArray | None = None,
     ) -> Drive:
         """One episode on the track `track_seed`, scored by the env's true reward."""
-        del key
         rewards = jnp.asarray(class_rewards, jnp.float32)
         frame, _ = env.reset(seed=track_seed)
         frames, actions, labels = [frame], [], []
         state = self.model.rnn.initial_state()
         free: Array | None = None
+        plan_actions = np.zeros((0, 3), np.float32)
         n_plans, since = 0, self.config.replan_every
         total, done = 0.0, False
         while not done:
             z = self.encode(jnp.asarray(frame))
             if free is None or since >= self.config.replan_every:
                 free, _ = self.plan(ens, rewards, z, state, free)
+                plan_actions = np.asarray(action_from_free(free[: self.config.replan_every]))
                 n_plans, since = n_plans + 1, 0
-            a = np.asarray(action_from_free(free[since]))
+            a = plan_actions[since]
             frame, reward, terminated, truncated, info = env.step(a.astype(np.float64))
             state = self.advance(state, z, jnp.asarray(a))
             since += 1
