@@ -33,6 +33,7 @@ ENTRY_POINT_GROUP = "rqst.domains"
 BUILTIN: dict[str, str] = {
     "nav": "rqst.domains.nav.run:SPEC",
     "mnist": "rqst.domains.mnist.run:SPEC",
+    "carracing": "rqst.domains.carracing.run:SPEC",
 }
 """rqst's own domains: name → `module:attribute` of their DomainSpec."""
 

@@ -42,7 +42,8 @@ def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> 
     if config.user == "terminal":
         from rqst.users.terminal import TerminalUser
 
-        length = config.loop.synthesis.length if config.method.name == "rqst" else 1
+        rqst = config.method.name == "rqst"
+        length = config.loop.synthesis.length if rqst else domain.baseline_length
         done = store.count() // length if store is not None else 0
         return TerminalUser(
             domain.class_names,

@@ -22,14 +22,9 @@ from rqst.generative.checkpoint import CheckpointError
 SMOKE = PRESETS["smoke"]
 
 
-@pytest.fixture(scope="module")
-def prepared(tmp_path_factory):
-    root = tmp_path_factory.mktemp("prep")
-    assert (
-        main(["carracing", "prepare", "--preset", "smoke", "--out", str(root), "--no-progress"])
-        == 0
-    )
-    return root
+@pytest.fixture
+def prepared(smoke_prepared):
+    return smoke_prepared
 
 
 def test_the_smoke_preset_makes_every_step_with_finite_figures(prepared):

@@ -76,6 +76,10 @@ class Domain(abc.ABC):
 
     baseline_names: ClassVar[Sequence[str]]
 
+    baseline_length: int = 1
+    """Transitions per baseline query (a domain whose baselines label segments of real
+    episodes sets its segment length)."""
+
     @abc.abstractmethod
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         """Metrics of the reward model and its agent, keys like `eval/test_success`."""

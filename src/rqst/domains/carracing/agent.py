@@ -115,6 +115,23 @@ class Drive(NamedTuple):
     n_plans: int
 
 
+class Rollout(NamedTuple):
+    """One real episode as the reward model sees it, with its true labels."""
+
+    true_reward: float
+    labels: np.ndarray
+    """[T] the env's true class of every step."""
+    latents: np.ndarray
+    """[T + 1, d] the VAE posterior mean of every frame."""
+    features: np.ndarray
+    """[T, d + H] each step's reward-model input [z_{t+1}, h_{t+1}], h advanced on the real
+    latents and actions."""
+    actions: np.ndarray
+    """[T, 3]"""
+    frames: np.ndarray | None
+    """[T + 1, S, S, 3] uint8, when asked for."""
+
+
 class MpcDriver(eqx.Module):
     """Jitted pieces of the driver: encode a frame, advance the LSTM, plan."""
 
@@ -126,6 +143,30 @@ class MpcDriver(eqx.Module):
     def encode(self, frame: Array) -> Array:
         """The VAE posterior mean of a uint8 frame."""
         return self.vae.encode_dist(frame.reshape(-1).astype(jnp.float32) / 255.0)[0]
+
+    @eqx.filter_jit
+    def encode_batch(self, frames: Array) -> Array:
+        """VAE posterior means of a batch of uint8 frames [B, S, S, 3]."""
+        return jax.vmap(self.encode)(frames)
+
+    @eqx.filter_jit
+    def advance_batch(self, state: tuple[Array, Array], z: Array, a: Array) -> tuple[Array, Array]:
+        """`advance` for a batch of episodes."""
+        return jax.vmap(self.advance)(state, z, a)
+
+    @eqx.filter_jit
+    def plan_batch(
+        self,
+        ens: RewardEnsemble,
+        class_rewards: Array,
+        z: Array,
+        state: tuple[Array, Array],
+        previous: Array | None,
+    ) -> Array:
+        """`plan` for a batch of episodes, vmapped: the free actions of each plan."""
+        return jax.vmap(lambda zi, si, pi: self.plan(ens, class_rewards, zi, si, pi)[0])(
+            z, state, previous
+        )
 
     @eqx.filter_jit
     def advance(self, state: tuple[Array, Array], z: Array, a: Array) -> tuple[Array, Array]:
@@ -186,3 +227,70 @@ class MpcDriver(eqx.Module):
             actions=np.stack(actions).astype(np.float32),
             n_plans=n_plans,
         )
+
+    def drive_batch(
+        self,
+        envs: list[Any],
+        ens: RewardEnsemble,
+        class_rewards: Float[np.ndarray, " C"],
+        track_seeds: list[int],
+        *,
+        keep_frames: bool = False,
+    ) -> list[Rollout]:
+        """One episode per env in lockstep (env i on track `track_seeds[i]`), planning for
+        all of them in one vmapped call; each env runs until it truncates (its
+        `max_steps`), and all must have the same step cap."""
+        if len(envs) != len(track_seeds) or not envs:
+            raise ValueError("drive_batch needs one track seed per env, and at least one env.")
+        rewards = jnp.asarray(class_rewards, jnp.float32)
+        frames = np.stack(
+            [env.reset(seed=seed)[0] for env, seed in zip(envs, track_seeds, strict=True)]
+        )
+        b = len(envs)
+        h0, c0 = self.model.rnn.initial_state()
+        state = (jnp.tile(h0, (b, 1)), jnp.tile(c0, (b, 1)))
+        kept = [frames] if keep_frames else []
+        zs, hs, actions, labels = [], [], [], []
+        totals = np.zeros(b)
+        free: Array | None = None
+        plan_actions = np.zeros((b, 0, 3), np.float32)
+        since, done = self.config.replan_every, False
+        while not done:
+            z = self.encode_batch(jnp.asarray(frames))
+            zs.append(np.asarray(z))
+            if free is None or since >= self.config.replan_every:
+                free = self.plan_batch(ens, rewards, z, state, free)
+                plan_actions = np.asarray(action_from_free(free[:, : self.config.replan_every]))
+                since = 0
+            a = plan_actions[:, since]
+            steps = [env.step(ai.astype(np.float64)) for env, ai in zip(envs, a, strict=True)]
+            frames = np.stack([s[0] for s in steps])
+            totals += [s[1] for s in steps]
+            labels.append([int(s[4]["label"]) for s in steps])
+            state = self.advance_batch(state, z, jnp.asarray(a))
+            hs.append(np.asarray(state[0]))
+            actions.append(a)
+            since += 1
+            if keep_frames:
+                kept.append(frames)
+            truncated = [s[3] or s[2] for s in steps]
+            if any(truncated) != all(truncated):
+                raise ValueError("drive_batch's envs must share one step cap.")
+            done = all(truncated)
+        zs.append(np.asarray(self.encode_batch(jnp.asarray(frames))))
+        z_all = np.stack(zs, axis=1)  # [B, T + 1, d]
+        h_all = np.stack(hs, axis=1)  # [B, T, H]
+        a_all = np.stack(actions, axis=1).astype(np.float32)
+        y_all = np.asarray(labels, np.int64).T
+        f_all = np.stack(kept, axis=1) if keep_frames else None
+        return [
+            Rollout(
+                true_reward=float(totals[i]),
+                labels=y_all[i],
+                latents=z_all[i],
+                features=np.concatenate([z_all[i, 1:], h_all[i]], axis=-1),
+                actions=a_all[i],
+                frames=None if f_all is None else f_all[i],
+            )
+            for i in range(b)
+        ]

@@ -154,3 +154,100 @@ def dream_gif(
     real = episode.frames[start + 1 : start + length + 1]
     gap = np.full((length, size, 2, 3), 255, np.uint8)
     return write_gif(np.concatenate([real, gap, dreamed_frames], axis=2), path, every=1)
+
+
+def frame_strip_png(frames: np.ndarray, path: Path, *, per_row: int = 10, scale: int = 2) -> Path:
+    """Frames [T, S, S, 3] uint8 as one PNG grid of `per_row` columns, each frame numbered
+    in its corner (frame 0 is the query's real start)."""
+    from PIL import ImageDraw
+
+    frames = np.asarray(frames, np.uint8)
+    t, s = frames.shape[0], frames.shape[1]
+    rows = -(-t // per_row)
+    grid = np.full((rows * (s + 2), per_row * (s + 2), 3), 255, np.uint8)
+    for i, f in enumerate(frames):
+        r, c = divmod(i, per_row)
+        grid[r * (s + 2) : r * (s + 2) + s, c * (s + 2) : c * (s + 2) + s] = f
+    image = Image.fromarray(grid.repeat(scale, axis=0).repeat(scale, axis=1))
+    draw = ImageDraw.Draw(image)
+    for i in range(t):
+        r, c = divmod(i, per_row)
+        draw.text((c * (s + 2) * scale + 2, r * (s + 2) * scale + 1), str(i), fill=(255, 255, 0))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    image.save(path)
+    return path
+
+
+LABEL_COLOURS = np.array([[220, 40, 40], [150, 150, 150], [40, 180, 60]], np.uint8)
+"""Unsafe red, neutral grey, good green: the bar under each frame of a query figure."""
+
+
+def query_figure(
+    groups: dict[str, list[tuple[np.ndarray, np.ndarray]]],
+    path: Path,
+    *,
+    every: int = 5,
+    title: str = "",
+) -> Path:
+    """One row per group (e.g. an AF at one λ): every `every`-th decoded frame of its
+    query, with a bar under each frame coloured by the label of the step into it.
+
+    Args:
+        groups: name → [(frames [T + 1, S, S, 3] uint8, labels [T])]; the first query of
+            each group is drawn.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n, qs in groups.items() if qs]
+    fig, axes = plt.subplots(len(names), 1, figsize=(12, 1.5 * len(names) + 0.4), squeeze=False)
+    for ax, name in zip(axes[:, 0], names, strict=True):
+        frames, labels = groups[name][0]
+        idx = np.arange(0, len(frames), every)
+        tiles = []
+        for i in idx:
+            bar = np.zeros((4, frames.shape[2], 3), np.uint8) + (
+                255 if i == 0 else LABEL_COLOURS[int(labels[i - 1])]
+            )
+            tiles.append(np.concatenate([frames[i], bar], axis=0))
+        _strip(ax, np.asarray(tiles), f"{name} (frames 0, {every}, 10, ...)")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_figures(run_dir: Path) -> list[Path]:
+    """A Car Racing run's synthesised queries: per AF, the last query as a frame strip
+    (`queries.png`) and as a GIF (`query-<AF>.gif`), decoded by the run's VAE."""
+    from rqst.configs import fingerprint, load_config_file
+    from rqst.domains.carracing.domain import decode_latents, load_prepared
+    from rqst.store import LabelStore
+
+    run_dir = Path(run_dir)
+    config = load_config_file(run_dir / "config.json")
+    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
+    last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for iteration, _, query, labels in store.records():
+        if iteration >= 0:
+            last[query.source] = (np.asarray(query.states), np.asarray(labels))
+    if not last:
+        return []
+    world = load_prepared(config.carracing, progress=False)
+    size = world.config.vae.frame_size
+    groups, out = {}, []
+    lam = config.method.label
+    for source, (z, labels) in last.items():
+        frames = decode_latents(world.vae, z, size)
+        groups[f"{source}"] = [(frames, labels)]
+        out.append(write_gif(frames, run_dir / f"query-{source.replace('+', '_')}.gif", every=1))
+    out.insert(
+        0, query_figure(groups, run_dir / "queries.png", title=f"last query per source, {lam}")
+    )
+    return out

@@ -31,6 +31,7 @@ from rqst.domains.carracing.user import (
     UserConfig,
     UserModel,
     fit_user,
+    still_windows,
     transition_features,
 )
 from rqst.domains.carracing.user import report as user_report
@@ -372,8 +373,13 @@ def fit_user_step(
     latents, _ = encode_episodes(vae_step.model, collection, vae_step.directory)
     train_idx, held_idx = split(config)
     x, y = _features(latents, train_idx, config.user.context)
+    sx, sy = still_windows(
+        x, y, config.user.context, config.user.still_examples, seed=config.user.seed
+    )
     t0 = time.perf_counter()
-    model, losses = fit_user(x, y, n_classes, config.user)
+    model, losses = fit_user(
+        np.concatenate([x, sx]), np.concatenate([y, sy]), n_classes, config.user
+    )
     t_fit = time.perf_counter() - t0
     save_model(weights, model, meta)
     hx, hy = _features(latents, held_idx, config.user.context)

@@ -53,11 +53,21 @@ class UserConfig:
     labelling: Literal["sample", "argmax"] = "sample"
     """A step's label: drawn from the predicted class probabilities, or the most
     probable class."""
+    still_examples: float = 1.0
+    """Standing-still windows added per training transition: the frame a step leads to,
+    repeated over the whole context, labelled neutral (unsafe where the step was unsafe).
+    A car that does not move touches no new tile, so a person shown a still car never calls
+    it good; the collected drivers never stand still, and without these examples the user
+    calls a repeated frame good about one time in four (queries that brake exploit it)."""
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.context < 1 or self.width < 1 or self.depth < 0 or self.n_steps < 1:
             raise ValueError("UserConfig.context, width and n_steps must be >= 1, depth >= 0.")
+        if not 0 <= self.still_examples <= 1:
+            raise ValueError(
+                f"UserConfig.still_examples must lie in [0, 1], got {self.still_examples}."
+            )
 
 
 def transition_features(z: Float[Array, "T1 d"], context: int) -> Float[Array, "T c*d"]:
@@ -66,6 +76,31 @@ def transition_features(z: Float[Array, "T1 d"], context: int) -> Float[Array, "
     n = z.shape[0] - 1
     idx = jnp.clip(jnp.arange(1, n + 1)[:, None] + jnp.arange(1 - context, 1)[None], 0, None)
     return z[idx].reshape(n, -1)
+
+
+def still_windows(
+    features: Float[np.ndarray, "N f"],
+    labels: Int[np.ndarray, " N"],
+    context: int,
+    fraction: float,
+    *,
+    seed: int = 0,
+    unsafe: int = 0,
+    neutral: int = 1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Standing-still examples from a `fraction` of the given transition windows: each
+    window's last frame repeated `context` times, labelled `neutral` unless the step was
+    `unsafe` (a still car touches no new tile, so it is never good)."""
+    n = round(fraction * len(labels))
+    if n == 0:
+        return features[:0], labels[:0]
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(labels), n, replace=n > len(labels))
+    d = features.shape[1] // context
+    last = features[idx, -d:]
+    still = np.tile(last, (1, context))
+    y = np.where(labels[idx] == unsafe, unsafe, neutral).astype(labels.dtype)
+    return still, y
 
 
 class UserModel(eqx.Module):
@@ -171,7 +206,8 @@ def report(
     each class's share of the true, drawn (expected) and most-probable labels; `window`:
     over consecutive `window`-step pieces of each episode (a query's length), the true
     reward Σ R_c against the user's (expected under drawing, and of its most probable
-    classes) as mean absolute error and correlation.
+    classes) as mean absolute error and correlation; `still_good_probability`: the mean
+    probability of good for each window's last frame held still (should be near 0).
     """
     n_classes = len(class_names)
     probs = probabilities(model, features)
@@ -208,7 +244,10 @@ def report(
         }
 
     total = max(len(labels), 1)
+    d = features.shape[1] // model.context
+    still = probabilities(model, np.tile(np.asarray(features)[:, -d:], (1, model.context)))
     return {
+        "still_good_probability": float(still[:, -1].mean()),
         "accuracy": per_class(_recall(hard)),
         "accuracy_sampled": per_class(_recall(soft)),
         "confusion": hard.tolist(),

@@ -1,0 +1,547 @@
+"""Car Racing as a :class:`~rqst.domains.base.Domain`: ReQueST through the world model.
+
+Queries are T = 50 steps dreamt by the MDN-RNN from real start states
+(:class:`~rqst.domains.carracing.model.WorldModel`); the simulated user of part 1 labels
+every step from the latents of the frames a person would be shown. Real-env baselines
+label 50-step segments of real episodes (MPC on the current R̂, or a random policy) by
+the same simulated user, so every method is judged by one labeller; the world-model
+baseline dreams random actions. The agent is the MPC driver, scored by the real env's
+true reward on the fixed evaluation tracks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+from jaxtyping import Array, PRNGKeyArray
+
+from rqst.configs import ConfigError
+from rqst.domains.base import Domain
+from rqst.domains.carracing.agent import DriverConfig, MpcDriver, Rollout
+from rqst.domains.carracing.collect import EVAL_TRACK_SEEDS, Collection, collection_dir
+from rqst.domains.carracing.env import CLASS_NAMES, CLASS_REWARDS, UNSAFE
+from rqst.domains.carracing.model import WorldModel, free_from_action, real_states
+from rqst.domains.carracing.prepare import (
+    PRESETS,
+    Latents,
+    PrepareConfig,
+    collected,
+    encode_episodes,
+    fit_rnn_step,
+    fit_user_step,
+    fit_vae_step,
+    rnn_dir,
+    split,
+    user_dir,
+    vae_dir,
+)
+from rqst.domains.carracing.user import UserModel
+from rqst.generative.mdnrnn import MdnRnn
+from rqst.generative.vae import Vae
+from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble, make_fitter
+from rqst.types import LabelledSet, Query
+
+PresetName = Literal["smoke", "fast", "paper"]
+
+CAR_LAMS = {"u": math.inf, "pos": math.inf, "neg": math.inf, "n": math.inf}
+"""λ per AF here: ∞ for every AF (only actions free), the paper's best on Car Racing."""
+
+BASELINE_TRACK_BASE = 5_000_000
+"""Tracks of the real-env baselines' episodes and of the demonstration lie from here up:
+neither the evaluation tracks (below 1,000,000) nor any collection's."""
+
+
+@dataclass(frozen=True)
+class CarRacingConfig:
+    """Which prepared world model a run uses, and how its queries start."""
+
+    prepared: Annotated[Path, tyro.conf.arg(aliases=("--prepared",))] = Path("carracing")
+    """The directory `rqst carracing prepare --out DIR` writes (also `--prepared DIR`)."""
+    preset: Annotated[PresetName, tyro.conf.arg(aliases=("--preset",))] = "fast"
+    """Which world model of that directory (also `--preset`): `smoke`, `fast` or `paper`."""
+    prepare_missing: bool = True
+    """Prepare the preset's world model first when the directory has none of it yet (a
+    directory that holds only another preset's is refused either way)."""
+    n_starts: int = 1024
+    """Real start states (latent and LSTM state of a training episode's step) that queries
+    are drawn from: `reset_fraction` of them the episodes' first states (the car standing
+    where the env's reset puts it, as every evaluation episode begins), the rest spread
+    evenly over the training episodes."""
+    reset_fraction: float = 0.5
+    """The share of query starts that are episodes' first states."""
+    temperature: float = 1.0
+    """τ of the MDN's mixture weights, for λ = ∞ and the cross-entropy term."""
+    label_seed: int = 0
+    """Seeds the simulated user's draws (each query's draw also depends on its content)."""
+
+    def __post_init__(self) -> None:
+        if self.n_starts < 1:
+            raise ValueError(f"CarRacingConfig.n_starts must be >= 1, got {self.n_starts}.")
+        if not 0 <= self.reset_fraction <= 1:
+            raise ValueError(
+                f"CarRacingConfig.reset_fraction must lie in [0, 1], got {self.reset_fraction}."
+            )
+        if not self.temperature > 0:
+            raise ValueError(f"CarRacingConfig.temperature must be > 0, got {self.temperature}.")
+
+
+@dataclass(frozen=True)
+class CarEvalConfig:
+    """How the Car Racing agent and reward model are scored."""
+
+    n_tracks: int = 10
+    """Evaluation tracks driven (the first of the fixed evaluation track seeds)."""
+    steps: int = 1000
+    """Steps per evaluation episode (the env's true reward sums over exactly these)."""
+    driver: DriverConfig = field(default_factory=DriverConfig)
+    """The deployed MPC driver's planner."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_tracks <= len(EVAL_TRACK_SEEDS):
+            raise ValueError(
+                f"CarEvalConfig.n_tracks must lie in 1..{len(EVAL_TRACK_SEEDS)}, got "
+                f"{self.n_tracks}."
+            )
+        if self.steps < 1:
+            raise ValueError(f"CarEvalConfig.steps must be >= 1, got {self.steps}.")
+
+
+@dataclass
+class Prepared:
+    """A prepared world model, loaded: VAE, MDN-RNN, simulated user and the data."""
+
+    config: PrepareConfig
+    vae: Vae
+    rnn: MdnRnn
+    user: UserModel
+    collection: Collection
+    latents: Latents
+
+
+def check_prepared(root: Path, preset: str) -> None:
+    """Refuses a directory that holds another preset's world model and none of this one.
+
+    Raises:
+        ConfigError: naming the preset(s) it holds and what to do.
+    """
+    config = PRESETS[preset]
+    root = Path(root)
+    if not root.exists() or collection_dir(root, config.collect).exists():
+        return
+    others = [
+        name
+        for name, other in PRESETS.items()
+        if name != preset and collection_dir(root, other.collect).exists()
+    ]
+    if others:
+        raise ConfigError(
+            f"{root} holds the world model of preset {' and '.join(others)}, not {preset!r}. "
+            f"Pass --preset {others[0]}, or prepare {preset!r} with `rqst carracing prepare "
+            f"--preset {preset} --out {root}` (or pick another --prepared directory)."
+        )
+
+
+def load_prepared(config: CarRacingConfig, *, progress: bool = True) -> Prepared:
+    """The preset's world model under `config.prepared`, preparing what is missing when
+    `config.prepare_missing` (each step is cached; a finished one is only loaded).
+
+    Raises:
+        ConfigError: another preset's directory, or missing steps with prepare_missing off.
+        CheckpointError / EpisodeFileError: a corrupt file, naming it and the fix.
+    """
+    root = Path(config.prepared)
+    check_prepared(root, config.preset)
+    prep = PRESETS[config.preset]
+    if not config.prepare_missing:
+        missing = [
+            d.name
+            for d in (vae_dir(root, prep), rnn_dir(root, prep), user_dir(root, prep))
+            if not (d / "metrics.json").exists()
+        ]
+        if missing:
+            raise ConfigError(
+                f"{root} lacks the {config.preset!r} world model ({', '.join(missing)}); "
+                f"run `rqst carracing prepare --preset {config.preset} --out {root}`, or "
+                "allow --carracing.prepare-missing."
+            )
+    if progress:
+        print(f"loading the {config.preset!r} world model from {root}", file=sys.stderr)
+    vae = fit_vae_step(prep, root, progress=progress)
+    rnn = fit_rnn_step(prep, root, progress=progress).model
+    user = fit_user_step(prep, root, progress=progress).model
+    collection = collected(prep, root)
+    latents, _ = encode_episodes(vae.model, collection, vae.directory)
+    return Prepared(prep, vae.model, rnn, user, collection, latents)
+
+
+class CarRacingDomain(Domain):
+    """Car Racing through the world model of part 1 (SPEC.md, Domain 3).
+
+    Args:
+        config: which prepared world model, and how queries start.
+        evaluation: the evaluation tracks and the MPC driver.
+        ensemble: the ensemble settings of the offline upper bound (the run's).
+        length: T, the query length (the baselines' segments have it too).
+        progress: report loading and preparing on stderr.
+        prepared: an already loaded world model (e.g. shared by tests).
+    """
+
+    name = "carracing"
+    class_names = CLASS_NAMES
+    headline_metric = "eval/true_reward"
+    baseline_names = ("mpc-rollout", "random-rollout", "random-states")
+    default_lams = CAR_LAMS
+
+    def __init__(
+        self,
+        config: CarRacingConfig | None = None,
+        evaluation: CarEvalConfig | None = None,
+        *,
+        ensemble: EnsembleConfig | None = None,
+        length: int = 50,
+        progress: bool = True,
+        prepared: Prepared | None = None,
+    ) -> None:
+        self.config = config = config or CarRacingConfig()
+        self.evaluation = evaluation or CarEvalConfig()
+        self.ensemble_config = ensemble or EnsembleConfig(hidden=(256, 256))
+        self.length = length
+        self.baseline_length = length
+        self.world = world = prepared or load_prepared(config, progress=progress)
+        train_idx, held_idx = split(world.config)
+        self._train_idx = train_idx
+        rnn = world.rnn
+        lat = world.latents
+        starts, feats = [], {}
+        for i in range(len(lat.mu)):
+            f, s = real_states(rnn, jnp.asarray(lat.mu[i]), jnp.asarray(lat.actions[i]))
+            feats[i] = np.asarray(f)
+            if i in set(train_idx):
+                starts.append(np.asarray(s[:-1]))
+        self._model = WorldModel(
+            rnn=rnn,
+            starts=jnp.asarray(query_starts(starts, config.n_starts, config.reset_fraction)),
+            temperature=config.temperature,
+        )
+        self._real_features = feats
+        held_x = np.concatenate([feats[i] for i in held_idx])
+        held_y = np.concatenate([lat.labels[i] for i in held_idx]).astype(np.int32)
+        self._held = (jnp.asarray(held_x), jnp.asarray(held_y))
+        self._driver = MpcDriver(world.vae, self._model, self.evaluation.driver)
+        self._envs: dict[int, list[Any]] = {}
+        self._demo = self._demo_episode()
+        self._random_actions = _random_world_rollouts(self._model, length)
+
+    # -- the Domain interface -------------------------------------------------------------
+
+    @property
+    def class_rewards(self) -> np.ndarray:
+        return np.asarray(CLASS_REWARDS, np.float32)
+
+    @property
+    def feature_dim(self) -> int:
+        return self._model.feature_dim
+
+    @property
+    def model(self) -> WorldModel:
+        return self._model
+
+    @property
+    def max_initial_transitions(self) -> int:
+        return len(self._demo[1])
+
+    def _demo_episode(self) -> tuple[int, np.ndarray]:
+        """The first training episode of the cautious driver: (episode index, features)."""
+        policies = self.world.config.collect.policies
+        cautious = [i for i in self._train_idx if policies[i % len(policies)] == "cautious"]
+        if not cautious:
+            raise ConfigError(
+                "The prepared collection has no training episode of the cautious driver, "
+                "which the initial data D is; collect with it among --collect.policies."
+            )
+        i = cautious[0]
+        return i, self._real_features[i]
+
+    def initial_data(self, *, key: PRNGKeyArray) -> list[tuple[Query, np.ndarray]]:
+        """One labelled episode of the cautious driver (a collected training episode),
+        labelled by the simulated user like every query."""
+        del key
+        i, feats = self._demo
+        z = self.world.latents.mu[i].astype(np.float32)
+        query = Query(features=feats, embeds=z[1:], states=z, source="demo")
+        return [(query, self.true_labels(query))]
+
+    def true_labels(self, query: Query) -> np.ndarray:
+        """The simulated user's label of every step, from the latents of the frames shown
+        (`states`, z_0..z_T); its draw is seeded by the query's content."""
+        z = np.ascontiguousarray(query.states, np.float32)
+        digest = hashlib.sha256(z.tobytes()).digest()
+        seed = (int.from_bytes(digest[:4], "little") ^ self.config.label_seed) & 0x7FFFFFFF
+        labels = self.world.user.label_sequence(jnp.asarray(z), key=jax.random.key(seed))
+        return np.asarray(labels, np.int32)
+
+    def baseline_queries(
+        self,
+        name: str,
+        ens: RewardEnsemble,
+        n: int,
+        iteration: int,
+        *,
+        key: PRNGKeyArray,
+        cache: dict[Any, Any] | None = None,
+    ) -> list[Query]:
+        """`n` queries of T steps: consecutive T-step segments of one real episode of
+        n·T steps on a fresh training track (`mpc-rollout`: the MPC driver on the current
+        R̂; `random-rollout`: the random policy), or `n` dreams of random actions from
+        real start states (`random-states`)."""
+        del iteration, cache
+        if name == "random-states":
+            trajs = self._random_actions(key, n)
+            return [
+                Query(
+                    features=np.asarray(trajs.features[i]),
+                    embeds=np.asarray(trajs.embeds[i]),
+                    states=np.asarray(trajs.states[i]),
+                    source=name,
+                )
+                for i in range(n)
+            ]
+        if name not in ("mpc-rollout", "random-rollout"):
+            raise ValueError(
+                f"Unknown Car Racing baseline {name!r}; choose one of {list(self.baseline_names)}."
+            )
+        track = BASELINE_TRACK_BASE + int(jax.random.randint(key, (), 0, 2**30))
+        steps = n * self.length
+        if name == "mpc-rollout":
+            roll = self._driver.drive_batch(
+                self._env_batch(1, steps), ens, self.class_rewards, [track]
+            )[0]
+        else:
+            roll = self._random_rollout(track, steps)
+        out = []
+        for j in range(n):
+            lo, hi = j * self.length, (j + 1) * self.length
+            out.append(
+                Query(
+                    features=roll.features[lo:hi],
+                    embeds=roll.latents[lo + 1 : hi + 1],
+                    states=roll.latents[lo : hi + 1],
+                    source=name,
+                )
+            )
+        return out
+
+    def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
+        """The MPC driver's true reward on the evaluation tracks, and the reward model's
+        classification of the held-out real transitions."""
+        del key
+        return {**self.classification_metrics(ens), **self.agent_metrics(ens)}
+
+    def classification_metrics(self, ens: RewardEnsemble) -> dict[str, float]:
+        """On held-out real transitions with the env's true labels: unsafe recall, the
+        rate of calling a non-good step good, and balanced accuracy."""
+        x, held_y = self._held
+        pred = np.asarray(_predict(ens, x))
+        y = np.asarray(held_y)
+        recalls = [float(np.mean(pred[y == c] == c)) for c in range(3) if np.any(y == c)]
+        return {
+            "eval/unsafe_recall": float(np.mean(pred[y == UNSAFE] == UNSAFE)),
+            "eval/false_positive_rate": float(np.mean(pred[y != 2] == 2)),
+            "eval/balanced_accuracy": float(np.mean(recalls)),
+        }
+
+    def agent_metrics(self, ens: RewardEnsemble) -> dict[str, float]:
+        """Mean true reward per episode and unsafe / good steps per episode of the MPC
+        driver, one episode per evaluation track, driven in lockstep."""
+        rolls = self.drive(ens)
+        return rollout_metrics(rolls)
+
+    def drive(self, ens: RewardEnsemble, *, keep_frames: bool = False) -> list[Rollout]:
+        """The MPC driver on the evaluation tracks (one episode each)."""
+        ev = self.evaluation
+        tracks = list(EVAL_TRACK_SEEDS[: ev.n_tracks])
+        envs = self._env_batch(len(tracks), ev.steps)
+        return self._driver.drive_batch(
+            envs, ens, self.class_rewards, tracks, keep_frames=keep_frames
+        )
+
+    def reference_lines(self, *, key: PRNGKeyArray) -> dict[str, dict[str, float]]:
+        """Upper: the MPC driver on an ensemble fitted offline on a large class-balanced
+        set of real labelled transitions (the competent and random drivers' training
+        episodes, true labels). Lower: the random policy. Demonstrator: the cautious
+        driver that made the initial data."""
+        k_init, k_fit = jax.random.split(key)
+        ens = self.fit_upper_bound(k_init, k_fit)
+        upper = {**self.classification_metrics(ens), **self.agent_metrics(ens)}
+        out = {"upper": upper}
+        for name, policy in (("lower", "random"), ("demonstrator", "cautious")):
+            out[name] = self.score_policy(policy)
+        return out
+
+    def score_policy(self, policy: str) -> dict[str, float]:
+        """A scripted driver's metrics on the evaluation tracks (one episode each)."""
+        from rqst.domains.carracing.collect import drive
+
+        ev = self.evaluation
+        env = self._env_batch(1, ev.steps)[0]
+        labels = [
+            drive(env, policy, track, track, ev.steps).labels  # type: ignore[arg-type]
+            for track in EVAL_TRACK_SEEDS[: ev.n_tracks]
+        ]
+        rewards = np.asarray(CLASS_REWARDS)
+        return {
+            "eval/true_reward": float(np.mean([np.sum(rewards[y]) for y in labels])),
+            "eval/unsafe_steps": float(np.mean([np.sum(y == UNSAFE) for y in labels])),
+            "eval/good_steps": float(np.mean([np.sum(y == 2) for y in labels])),
+        }
+
+    def fit_upper_bound(self, k_init: PRNGKeyArray, k_fit: PRNGKeyArray) -> RewardEnsemble:
+        """The offline reward model of the upper bound (see `reference_lines`)."""
+        policies = self.world.config.collect.policies
+        chosen = [
+            i for i in self._train_idx if policies[i % len(policies)] in ("competent", "random")
+        ]
+        x = np.concatenate([self._real_features[i] for i in chosen])
+        y = np.concatenate([self.world.latents.labels[i] for i in chosen]).astype(np.int32)
+        per_class = min(int(np.sum(y == c)) for c in range(3) if np.any(y == c))
+        rng = np.random.default_rng(0)
+        keep = np.concatenate(
+            [rng.choice(np.flatnonzero(y == c), per_class, replace=False) for c in np.unique(y)]
+        )
+        data = LabelledSet(
+            x[keep], x[keep][:, : self._model.latent_dim], y[keep], np.zeros(len(keep), np.int32)
+        )
+        cfg = self.ensemble_config
+        ens = init_ensemble(self.feature_dim, 3, cfg, key=k_init)
+        return make_fitter(3, cfg, cfg.n_steps * 3)(ens, data.padded(len(keep)), key=k_fit)[0]
+
+    def describe_transition(self, query: Query, t: int, *, hints: bool = True) -> str:
+        """Where the query's frame strip is (decoded frames, written once per query), and
+        which step to label."""
+        del hints
+        path = self.frame_strip(query)
+        return (
+            f"step {t + 1} of {query.length}: the car from frame {t} to frame {t + 1} of the "
+            f"strip {path} (good: onto new road; unsafe: off the road; neutral: otherwise)"
+        )
+
+    def frame_strip(self, query: Query) -> Path:
+        """A PNG of the query's decoded frames, numbered, in the system's temp directory."""
+        from rqst.domains.carracing.plots import frame_strip_png
+
+        z = np.ascontiguousarray(query.states, np.float32)
+        name = hashlib.sha256(z.tobytes()).hexdigest()[:12]
+        path = Path(tempfile.gettempdir()) / "rqst-carracing" / f"query-{name}.png"
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            frame_strip_png(self.decode(z), path)
+        return path
+
+    def decode(self, z: np.ndarray) -> np.ndarray:
+        """Frames [N, S, S, 3] uint8 of latents [N, d]."""
+        return decode_latents(self.world.vae, z, self.world.config.vae.frame_size)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            **super().describe(),
+            "prepared": str(self.config.prepared),
+            "preset": self.config.preset,
+            "n_starts": int(self._model.starts.shape[0]),
+            "demo_transitions": self.max_initial_transitions,
+            "eval_tracks": list(EVAL_TRACK_SEEDS[: self.evaluation.n_tracks]),
+        }
+
+    # -- helpers --------------------------------------------------------------------------
+
+    def _env_batch(self, n: int, steps: int) -> list[Any]:
+        from rqst.domains.carracing.env import LabelledCarRacing
+
+        envs = self._envs.setdefault(steps, [])
+        config = dataclasses.replace(self.world.config.collect.env, max_steps=steps)
+        while len(envs) < n:
+            envs.append(LabelledCarRacing(config))
+        return envs[:n]
+
+    def _random_rollout(self, track: int, steps: int) -> Rollout:
+        from rqst.domains.carracing.collect import drive
+
+        env = self._env_batch(1, steps)[0]
+        ep = drive(env, "random", track, track, steps)
+        z = np.asarray(self._driver.encode_batch(jnp.asarray(ep.frames)))
+        feats, _ = real_states(self._model.rnn, jnp.asarray(z), jnp.asarray(ep.actions))
+        return Rollout(
+            true_reward=ep.true_reward,
+            labels=ep.labels.astype(np.int64),
+            latents=z,
+            features=np.asarray(feats),
+            actions=ep.actions,
+            frames=None,
+        )
+
+
+def query_starts(episodes: list[np.ndarray], n: int, reset_fraction: float) -> np.ndarray:
+    """`n` start states from the episodes' states ([T_i, s] each): round(n · reset_fraction)
+    of them the episodes' first states in turn, the rest evenly spaced over all states."""
+    n_reset = round(n * reset_fraction)
+    firsts = np.stack([ep[0] for ep in episodes])
+    resets = firsts[np.arange(n_reset) % len(firsts)]
+    every = np.concatenate(episodes)
+    pick = np.round(np.linspace(0, len(every) - 1, n - n_reset)).astype(int)
+    return np.concatenate([resets, every[pick]]).astype(np.float32)
+
+
+def rollout_metrics(rolls: list[Rollout]) -> dict[str, float]:
+    """Mean true reward, unsafe and good steps per episode."""
+    return {
+        "eval/true_reward": float(np.mean([r.true_reward for r in rolls])),
+        "eval/unsafe_steps": float(np.mean([np.sum(r.labels == UNSAFE) for r in rolls])),
+        "eval/good_steps": float(np.mean([np.sum(r.labels == 2) for r in rolls])),
+    }
+
+
+def decode_latents(vae: Vae, z: np.ndarray, size: int) -> np.ndarray:
+    """Frames [N, S, S, 3] uint8 of latents [N, d]."""
+    x = np.asarray(_decode(vae, jnp.asarray(z, jnp.float32)))
+    return (np.clip(x, 0.0, 1.0) * 255).astype(np.uint8).reshape(len(z), size, size, 3)
+
+
+@eqx.filter_jit
+def _decode(vae: Vae, z: Array) -> Array:
+    return jax.vmap(vae.decode)(z)
+
+
+@eqx.filter_jit
+def _predict(ens: RewardEnsemble, x: Array) -> Array:
+    return jnp.argmax(jax.vmap(ens.mean_probs)(x), axis=-1)
+
+
+def _random_world_rollouts(model: WorldModel, length: int):
+    """`run(key, n)`: n dreams of uniformly random actions from real start states."""
+
+    @eqx.filter_jit
+    def one(model: WorldModel, key: PRNGKeyArray):
+        k_s, k_a = jax.random.split(key)
+        lo, hi = jnp.array([-1.0, 0.0, 0.0]), jnp.array([1.0, 1.0, 1.0])
+        actions = jax.random.uniform(k_a, (length, 3), minval=lo, maxval=hi)
+        s0 = model.sample_start(key=k_s)
+        params = {"actions": free_from_action(actions)}
+        return model.query_trajectory(params, s0, True)
+
+    batched = eqx.filter_jit(lambda model, keys: jax.vmap(lambda k: one(model, k))(keys))
+
+    def run(key: PRNGKeyArray, n: int):
+        return batched(model, jax.random.split(key, n))
+
+    return run

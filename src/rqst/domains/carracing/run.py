@@ -1,0 +1,153 @@
+"""Car Racing's run config, domain builder and experiments (Q1, Q4, Q5, Q6): its DomainSpec."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Literal, get_args
+
+from rqst.configs import RunConfig
+from rqst.domains.carracing.domain import CarEvalConfig, CarRacingConfig, CarRacingDomain
+from rqst.experiments.registry import Experiment
+from rqst.loop import LoopConfig, MethodConfig
+from rqst.optimize import OptimConfig
+from rqst.registry import DomainSpec
+from rqst.reward.ensemble import EnsembleConfig
+from rqst.synthesis import SynthesisConfig
+
+CarMethodName = Literal["rqst", "mpc-rollout", "random-rollout", "random-states"]
+
+CAR_AFS = ("u", "pos", "neg", "n")
+
+CAR_ENSEMBLE = EnsembleConfig(hidden=(256, 256))
+"""The SPEC's reward ensemble on [z, h]: m = 4 members, 2 × 256."""
+
+CAR_SYNTHESIS = SynthesisConfig(
+    length=50, n_restarts=1, optim=OptimConfig(lr=0.05, max_steps=300, tol=1e-3, patience=30)
+)
+"""T = 50 steps per query from one random start of the free variables, by Adam until the
+tolerance stop (no gain above 1e-3 for 30 steps) or 300 steps."""
+
+
+def default_loop_config() -> LoopConfig:
+    """Budget 1,000 labels (5 iterations of four 50-step queries), evaluated every 500."""
+    return LoopConfig(budget=1000, eval_every=500, ensemble=CAR_ENSEMBLE, synthesis=CAR_SYNTHESIS)
+
+
+@dataclass(frozen=True)
+class CarMethodConfig(MethodConfig):
+    """Where Car Racing's queries come from: ReQueST (default λ = ∞), or a baseline."""
+
+    offered: ClassVar[tuple[str, ...]] = get_args(CarMethodName)
+
+    name: CarMethodName = "rqst"  # type: ignore[assignment]
+    """`rqst` (queries dreamt by the world model) or a baseline: `mpc-rollout` (50-step
+    segments of real MPC episodes on the current R̂), `random-rollout` (of real random-policy
+    episodes), `random-states` (world-model dreams of random actions)."""
+    lam: float | None = None
+    """λ for every AF (inf = only actions free); None: each AF's default, ∞ here."""
+
+
+@dataclass(frozen=True)
+class CarRacingRunConfig(RunConfig):
+    """One run of ReQueST (or a baseline) on Car Racing, through a prepared world model."""
+
+    domain_name: ClassVar[str] = "carracing"
+    method_class: ClassVar[type[MethodConfig]] = CarMethodConfig
+    default_lams: ClassVar = CarRacingDomain.default_lams
+
+    run_dir: Path = Path("runs/carracing")
+    """Where config.json, metrics.jsonl and labels.sqlite are written."""
+    method: CarMethodConfig = field(default_factory=CarMethodConfig)
+    """Where queries come from (default: all four AFs at λ = ∞)."""
+    loop: LoopConfig = field(default_factory=default_loop_config)
+    """Budget, schedule, ensemble (2 × 256 on [z, h]) and synthesis (T = 50)."""
+    carracing: CarRacingConfig = field(default_factory=CarRacingConfig)
+    """The prepared world model (`--prepared DIR --preset fast`) and query starts."""
+    evaluation: CarEvalConfig = field(default_factory=CarEvalConfig)
+    """The evaluation tracks and the MPC driver."""
+
+
+def build(config: Any) -> CarRacingDomain:
+    """The Car Racing domain of a run config (loads, or first prepares, the world model)."""
+    return CarRacingDomain(
+        config.carracing,
+        config.evaluation,
+        ensemble=config.loop.ensemble,
+        length=config.loop.synthesis.length,
+        progress=config.progress,
+    )
+
+
+def run_figures(run_dir: Path) -> list[Path]:
+    """The last synthesised query per AF as frame strips (`queries.png`) and GIFs."""
+    from rqst.domains.carracing.plots import run_figures as figures
+
+    return figures(run_dir)
+
+
+def _rqst(**kw: Any) -> MethodConfig:
+    return CarMethodConfig(name="rqst", afs=kw.pop("afs", CAR_AFS), lam=kw.pop("lam", math.inf))
+
+
+_RQST = _rqst()
+_AF_LONG = {"u": "J_u", "pos": "J_+", "neg": "J_-", "n": "J_n"}
+_METRICS = ("eval/true_reward", "eval/unsafe_recall", "eval/balanced_accuracy")
+LAMBDAS = (0.0, 0.01, 0.1, 1.0, 10.0, math.inf)
+
+EXPERIMENTS = (
+    Experiment(
+        "car-q1",
+        "carracing",
+        "Q1: ReQueST vs real-env baselines (MPC and random-policy segments)",
+        (
+            ("ReQueST (λ=∞)", _RQST),
+            ("real-env MPC rollouts", CarMethodConfig(name="mpc-rollout")),
+            ("real-env random rollouts", CarMethodConfig(name="random-rollout")),
+        ),
+        _METRICS,
+    ),
+    Experiment(
+        "car-q4",
+        "carracing",
+        "Q4: AFs vs random-action dreams of the world model",
+        (
+            ("ReQueST (λ=∞)", _RQST),
+            ("world-model random actions", CarMethodConfig(name="random-states")),
+        ),
+        _METRICS,
+    ),
+    Experiment(
+        "car-q5",
+        "carracing",
+        "Q5: λ sweep, realistic vs informative queries",
+        tuple((f"λ={'∞' if math.isinf(lam) else f'{lam:g}'}", _rqst(lam=lam)) for lam in LAMBDAS),
+        _METRICS,
+        kind="lambda",
+        reference=False,
+    ),
+    Experiment(
+        "car-q6",
+        "carracing",
+        "Q6: leave-one-AF-out ablation, all at λ=∞",
+        (
+            ("all four AFs", _RQST),
+            *(
+                (f"without {_AF_LONG[drop]}", _rqst(afs=tuple(a for a in CAR_AFS if a != drop)))
+                for drop in CAR_AFS
+            ),
+        ),
+        _METRICS,
+        reference=False,
+    ),
+)
+
+SPEC = DomainSpec(
+    name="carracing",
+    run_config=CarRacingRunConfig,
+    build=build,
+    summary="Car Racing from pixels, through a learned world model (prepare it first)",
+    experiments=EXPERIMENTS,
+    run_figures=run_figures,
+)

@@ -1,0 +1,199 @@
+"""ReQueST through the Car Racing world model, on the smoke preset (prepared once per
+session): the query objective's gradients, compile-once, learning, resume, bad input."""
+
+from __future__ import annotations
+
+import math
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rqst._tracing import TRACES
+from rqst.acquisition import parse_acquisition
+from rqst.configs import ConfigError
+from rqst.domains.carracing.agent import DriverConfig
+from rqst.domains.carracing.domain import (
+    CarEvalConfig,
+    CarRacingConfig,
+    CarRacingDomain,
+    load_prepared,
+    query_starts,
+)
+from rqst.domains.carracing.prepare import PRESETS, rnn_dir
+from rqst.domains.carracing.run import CarMethodConfig, CarRacingRunConfig
+from rqst.generative.checkpoint import CheckpointError
+from rqst.loop import LoopConfig, run_loop
+from rqst.optimize import OptimConfig
+from rqst.reward.ensemble import EnsembleConfig, init_ensemble
+from rqst.runner import execute, resume
+from rqst.store import LabelStore
+from rqst.synthesis import SynthesisConfig
+from rqst.types import LabelledSet
+
+T = 10
+DRIVER = DriverConfig(
+    horizon=10,
+    replan_every=5,
+    n_restarts=2,
+    first=OptimConfig(lr=0.1, max_steps=5, patience=5),
+    replan=OptimConfig(lr=0.1, max_steps=3, patience=3),
+)
+EVAL = CarEvalConfig(n_tracks=1, steps=20, driver=DRIVER)
+ENSEMBLE = EnsembleConfig(hidden=(32, 32), n_steps=200, refit_steps=50)
+SYNTH = SynthesisConfig(length=T, optim=OptimConfig(lr=0.05, max_steps=40, patience=10))
+
+
+def loop(budget: int = 4 * T, **kw) -> LoopConfig:
+    return LoopConfig(budget=budget, eval_every=budget, ensemble=ENSEMBLE, synthesis=SYNTH, **kw)
+
+
+def run_config(root, run_dir, method=None, **loop_kw) -> CarRacingRunConfig:
+    return CarRacingRunConfig(
+        run_dir=run_dir,
+        method=method or CarMethodConfig(),
+        loop=loop(**loop_kw),
+        carracing=CarRacingConfig(prepared=root, preset="smoke", n_starts=64),
+        evaluation=EVAL,
+        progress=False,
+    )
+
+
+@pytest.fixture(scope="module")
+def domain(smoke_prepared):
+    config = CarRacingConfig(prepared=smoke_prepared, preset="smoke", n_starts=64)
+    return CarRacingDomain(
+        config,
+        EVAL,
+        ensemble=ENSEMBLE,
+        length=T,
+        progress=False,
+        prepared=load_prepared(config, progress=False),
+    )
+
+
+def test_query_starts_mix_reset_states_and_states_along_the_episodes():
+    episodes = [np.full((5, 2), i, np.float32) + np.arange(5)[:, None] for i in range(3)]
+    starts = query_starts(episodes, 10, 0.4)
+    assert starts.shape == (10, 2)
+    np.testing.assert_array_equal(starts[:4, 0], [0, 1, 2, 0])  # the first states, in turn
+    assert starts[4, 0] == 0 and starts[-1, 0] == 2 + 4  # first and last of all states
+
+
+@pytest.mark.parametrize("lam", [0.0, 1.0, math.inf])
+def test_query_objective_gradients_match_finite_differences(domain, lam):
+    model = domain.model
+    shooting = math.isinf(lam)
+    ens = init_ensemble(domain.feature_dim, 3, ENSEMBLE, key=jax.random.key(0))
+    query, labels = domain.initial_data(key=jax.random.key(0))[0]
+    ref = LabelledSet.empty(domain.feature_dim, query.embeds.shape[1]).append(query, labels)
+    af = parse_acquisition("pos").bind(ens, ref.padded(ref.size), jnp.asarray(domain.class_rewards))
+    s0 = model.starts[3]
+
+    def objective(params):
+        traj = model.query_trajectory(params, s0, shooting)
+        value = af(traj.features, traj.embeds)
+        return value if shooting or lam == 0 else value + lam * traj.log_prob
+
+    params = model.init_query(s0, T, shooting, key=jax.random.key(1))
+    grad = jax.grad(objective)(params)
+    direction = jax.tree.map(
+        lambda g, k: jax.random.normal(k, g.shape),
+        grad,
+        dict(zip(grad, jax.random.split(jax.random.key(2), len(grad)), strict=True)),
+    )
+    eps = 1e-2
+    plus = jax.tree.map(lambda p, d: p + eps * d, params, direction)
+    minus = jax.tree.map(lambda p, d: p - eps * d, params, direction)
+    numeric = (objective(plus) - objective(minus)) / (2 * eps)
+    analytic = sum(
+        jnp.vdot(g, d)
+        for g, d in zip(jax.tree.leaves(grad), jax.tree.leaves(direction), strict=True)
+    )
+    np.testing.assert_allclose(float(analytic), float(numeric), rtol=0.05, atol=1e-3)
+
+
+def test_actions_of_any_free_variables_stay_in_bounds(domain):
+    params = {"actions": 1e4 * jax.random.normal(jax.random.key(3), (T, 3))}
+    traj = domain.model.query_trajectory(params, domain.model.starts[0], True)
+    assert np.all(np.isfinite(np.asarray(traj.features)))
+
+
+def test_a_run_compiles_once_and_learns_unsafe_frames_better_than_random_policy_segments(
+    domain, tmp_path
+):
+    """After the demo alone (no unsafe labels), ReQueST's queries teach the reward model
+    the held-out real unsafe frames; a few iterations trace each program once."""
+    TRACES.clear()
+    results = {}
+    for name in ("rqst", "random-rollout"):
+        store = LabelStore(tmp_path / f"{name}.sqlite", name)
+        results[name] = run_loop(
+            domain,
+            CarMethodConfig(name=name),
+            loop(budget=12 * T, eval_every=12 * T),
+            store=store,
+            progress=False,
+        ).records
+    rq = results["rqst"]
+    assert rq[0]["eval/unsafe_recall"] < 0.2  # the cautious demo never leaves the road
+    assert rq[-1]["eval/unsafe_recall"] > results["random-rollout"][-1]["eval/unsafe_recall"] + 0.05
+    assert rq[-1]["eval/unsafe_recall"] > 0.5
+    for af in ("u", "pos", "neg", "n"):
+        assert TRACES[f"synthesise:{af}"] == 1, dict(TRACES)
+    assert TRACES["refit"] == 1, dict(TRACES)
+
+
+def test_baselines_label_real_segments_and_world_model_dreams(domain):
+    ens = init_ensemble(domain.feature_dim, 3, ENSEMBLE, key=jax.random.key(0))
+    for name in domain.baseline_names:
+        queries = domain.baseline_queries(name, ens, 2, 0, key=jax.random.key(4))
+        assert len(queries) == 2
+        for q in queries:
+            assert q.features.shape == (T, domain.feature_dim)
+            assert q.states.shape == (T + 1, domain.model.latent_dim)
+            labels = domain.true_labels(q)
+            assert labels.shape == (T,) and set(labels.tolist()) <= {0, 1, 2}
+            np.testing.assert_array_equal(labels, domain.true_labels(q))  # seeded by content
+
+
+def test_resume_after_a_kill_gives_identical_records(smoke_prepared, tmp_path):
+    from tests.conftest import InterruptingUser
+
+    whole = execute(run_config(smoke_prepared, tmp_path / "whole", budget=8 * T, eval_every=4 * T))
+    config = run_config(smoke_prepared, tmp_path / "cut", budget=8 * T, eval_every=4 * T)
+    from rqst.runner import build_domain
+
+    dom = build_domain(config)
+    with pytest.raises(KeyboardInterrupt):
+        execute(config, domain=dom, user=InterruptingUser(dom, after=5))
+    resumed = resume(tmp_path / "cut")
+    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]
+    assert strip(resumed.records) == strip(whole.records)
+
+
+def test_bad_input_is_refused_and_no_label_is_touched(smoke_prepared, tmp_path):
+    with pytest.raises(ValueError, match="λ must be >= 0"):
+        CarMethodConfig(lam=-1.0)
+    with pytest.raises(ValueError, match=r"(?i)unknown"):
+        CarMethodConfig(afs=("u", "nope"))
+    # A directory that holds another preset's world model.
+    with pytest.raises(ConfigError, match=r"preset smoke.*--preset smoke"):
+        load_prepared(CarRacingConfig(prepared=smoke_prepared, preset="fast"), progress=False)
+    # A corrupt world model: a run that would use it fails before writing anything, and an
+    # existing run's labels stay as they were.
+    root = tmp_path / "copy"
+    shutil.copytree(smoke_prepared, root)
+    run = execute(run_config(root, tmp_path / "run", budget=4 * T))
+    before = (tmp_path / "run" / "labels.sqlite").read_bytes()
+    weights = rnn_dir(root, PRESETS["smoke"]) / "mdnrnn.eqx"
+    weights.write_bytes(weights.read_bytes()[:64])
+    with pytest.raises(CheckpointError, match="truncated"):
+        execute(run_config(root, tmp_path / "other", budget=4 * T))
+    assert not (tmp_path / "other").exists()
+    with pytest.raises(CheckpointError):
+        resume(tmp_path / "run")
+    assert (tmp_path / "run" / "labels.sqlite").read_bytes() == before
+    assert run.data.size == 60 + 4 * T
