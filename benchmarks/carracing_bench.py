@@ -129,5 +129,130 @@ def rnn_rows(repeats: int) -> list[Row]:
     ]
 
 
-def rows(repeats: int) -> list[Row]:
-    return [*env_rows(), *vae_rows(repeats), *rnn_rows(repeats)]
+EXPERIMENT_FLAGS = (
+    "--evaluation.n-tracks",
+    "5",
+    "--evaluation.steps",
+    "500",
+    "--loop.eval-every",
+    "1000",
+)
+"""The evaluation the Car Racing experiments are run with here (5 tracks × 500 steps,
+at 0 and 1,000 labels): see the README."""
+
+
+def domain_rows(repeats: int, prepared: Path, experiment: bool) -> list[Row]:
+    """ReQueST through the `fast` world model under `prepared` (prepared first if
+    missing): one 50-step query per AF, the MPC driver's control rate, one evaluation,
+    one run, and (with `experiment`) `car-q1 --seeds 3`."""
+    import dataclasses
+    import subprocess
+    import sys
+
+    from rqst.domains.carracing.domain import CarEvalConfig, CarRacingConfig
+    from rqst.domains.carracing.run import CarRacingRunConfig, build
+    from rqst.loop import make_source
+    from rqst.reward.ensemble import init_ensemble
+    from rqst.types import LabelledSet
+
+    config = CarRacingRunConfig(carracing=CarRacingConfig(prepared=prepared), progress=False)
+    domain = build(config)
+    query, labels = domain.initial_data(key=jax.random.key(0))[0]
+    data = LabelledSet.empty(domain.feature_dim, query.embeds.shape[1]).append(query, labels)
+    padded = data.padded(domain.capacity(config.loop.budget))
+    ens = init_ensemble(domain.feature_dim, 3, config.loop.ensemble, key=jax.random.key(1))
+    source = make_source(domain, config.method, config.loop)
+    out: list[Row] = []
+    for i, af in enumerate(config.method.afs):
+        synth = source.synths[i]  # type: ignore[attr-defined]
+        rewards = jnp.asarray(domain.class_rewards)
+        keys = iter(range(10_000))
+
+        def one(synth=synth, rewards=rewards, keys=keys) -> None:
+            jax.block_until_ready(synth(ens, padded, rewards, key=jax.random.key(next(keys))))
+
+        out.append(
+            (
+                f"carracing: synthesise one 50-step query, J_{af} (λ = ∞)",
+                _median(one, repeats),
+                "≤ 2 s",
+            )
+        )
+    for n in (1, 5):
+        envs = domain._env_batch(n, 100)
+        tracks = [100 + i for i in range(n)]
+        domain._driver.drive_batch(envs, ens, domain.class_rewards, tracks)  # compile
+        t0 = time.perf_counter()
+        domain._driver.drive_batch(envs, ens, domain.class_rewards, tracks)
+        rate = n * 100 / (time.perf_counter() - t0)
+        out.append(
+            (
+                f"carracing: MPC control, env steps/s ({n} track(s) in lockstep)",
+                rate,
+                "≥ 10 /s" if n == 1 else "rate",
+            )
+        )
+    for tracks, steps in ((5, 500), (10, 1000)):
+        domain.evaluation = CarEvalConfig(n_tracks=tracks, steps=steps)
+        t0 = time.perf_counter()
+        domain.agent_metrics(ens)
+        out.append(
+            (
+                f"carracing: one evaluation ({tracks} tracks × {steps} steps)",
+                time.perf_counter() - t0,
+                "",
+            )
+        )
+    with tempfile.TemporaryDirectory() as tmp:
+        from rqst.runner import execute
+
+        run = dataclasses.replace(
+            config,
+            run_dir=Path(tmp) / "run",
+            evaluation=CarEvalConfig(n_tracks=5, steps=500),
+        )
+        t0 = time.perf_counter()
+        execute(run, domain=domain)
+        out.append(
+            (
+                "carracing: one ReQueST run (1,000 labels, 2 evaluations of 5 × 500)",
+                time.perf_counter() - t0,
+                "",
+            )
+        )
+        if experiment:
+            t0 = time.perf_counter()
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "rqst.cli",
+                    "experiment",
+                    "car-q1",
+                    "--seeds",
+                    "3",
+                    "--prepared",
+                    str(prepared),
+                    "--out",
+                    str(Path(tmp) / "q1"),
+                    *EXPERIMENT_FLAGS,
+                ],
+                check=True,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+            out.append(
+                (
+                    "`rqst experiment car-q1 --seeds 3` wall time (fast world model)",
+                    time.perf_counter() - t0,
+                    "",
+                )
+            )
+    return out
+
+
+def rows(repeats: int, prepared: Path | None = None, experiment: bool = True) -> list[Row]:
+    out = [*env_rows(), *vae_rows(repeats), *rnn_rows(repeats)]
+    if prepared is not None:
+        out.extend(domain_rows(repeats, prepared, experiment))
+    return out

@@ -197,6 +197,17 @@ def main() -> None:
     parser.add_argument("--skip-experiment", action="store_true", help="skip nav-q1 and mnist-q1")
     parser.add_argument("--skip-mnist", action="store_true", help="skip the MNIST figures")
     parser.add_argument("--skip-carracing", action="store_true", help="skip the Car Racing figures")
+    parser.add_argument(
+        "--carracing-prepared",
+        type=Path,
+        default=Path("runs/carracing"),
+        help="the Car Racing world models' directory (its `fast` one is prepared when missing)",
+    )
+    parser.add_argument(
+        "--skip-carracing-domain",
+        action="store_true",
+        help="skip ReQueST through the Car Racing world model (queries, MPC, runs, car-q1)",
+    )
     args = parser.parse_args()
     print(
         f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, "
@@ -215,7 +226,8 @@ def main() -> None:
     if not args.skip_carracing:
         from carracing_bench import rows as carracing_rows
 
-        rows.extend(carracing_rows(args.repeats))
+        prepared = None if args.skip_carracing_domain else args.carracing_prepared
+        rows.extend(carracing_rows(args.repeats, prepared, experiment=not args.skip_experiment))
     width = max(len(r[0]) for r in rows)
     print(f"\n{'benchmark':<{width}}  {'median':>10}  target")
     for name, seconds, target in rows:

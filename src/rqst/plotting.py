@@ -74,6 +74,14 @@ def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str):
     return xs, mean, se
 
 
+REFERENCE_STYLES = {
+    "upper": ("--", "upper bound"),
+    "lower": (":", "lower bound"),
+    "demonstrator": ("-.", "demonstrator"),
+}
+"""Line style and legend label of each named reference line (others: dash-dot, by name)."""
+
+
 def plot_metric(
     rows: Sequence[dict[str, Any]],
     metric: str,
@@ -100,10 +108,11 @@ def plot_metric(
             **style,
         )
         ax.fill_between(xs, mean - se, mean + se, color=style["color"], alpha=0.2, lw=0)
-    for name, dash in (("upper", "--"), ("lower", ":")):
-        value = (reference or {}).get(name, {}).get(metric)
+    for name, lines in (reference or {}).items():
+        value = lines.get(metric)
         if value is not None:
-            ax.axhline(value, color="black", ls=dash, lw=1, label=f"{name} bound")
+            dash, label = REFERENCE_STYLES.get(name, ("-.", name))
+            ax.axhline(value, color="black", ls=dash, lw=1, label=label)
     ax.set_xlabel("labelled queries (transitions)")
     ax.set_ylabel(pretty(metric))
     ax.margins(x=0.02, y=0.06)

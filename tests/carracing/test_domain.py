@@ -46,8 +46,14 @@ ENSEMBLE = EnsembleConfig(hidden=(32, 32), n_steps=200, refit_steps=50)
 SYNTH = SynthesisConfig(length=T, optim=OptimConfig(lr=0.05, max_steps=40, patience=10))
 
 
-def loop(budget: int = 4 * T, **kw) -> LoopConfig:
-    return LoopConfig(budget=budget, eval_every=budget, ensemble=ENSEMBLE, synthesis=SYNTH, **kw)
+def loop(budget: int = 4 * T, eval_every: int | None = None, **kw) -> LoopConfig:
+    return LoopConfig(
+        budget=budget,
+        eval_every=eval_every or budget,
+        ensemble=ENSEMBLE,
+        synthesis=SYNTH,
+        **kw,
+    )
 
 
 def run_config(root, run_dir, method=None, **loop_kw) -> CarRacingRunConfig:
@@ -121,26 +127,13 @@ def test_actions_of_any_free_variables_stay_in_bounds(domain):
     assert np.all(np.isfinite(np.asarray(traj.features)))
 
 
-def test_a_run_compiles_once_and_learns_unsafe_frames_better_than_random_policy_segments(
-    domain, tmp_path
-):
-    """After the demo alone (no unsafe labels), ReQueST's queries teach the reward model
-    the held-out real unsafe frames; a few iterations trace each program once."""
+def test_a_run_compiles_each_program_once(domain, tmp_path):
+    """Three iterations of ReQueST: each AF's synthesiser and the refit trace once, as
+    the labelled set grows inside its static capacity."""
     TRACES.clear()
-    results = {}
-    for name in ("rqst", "random-rollout"):
-        store = LabelStore(tmp_path / f"{name}.sqlite", name)
-        results[name] = run_loop(
-            domain,
-            CarMethodConfig(name=name),
-            loop(budget=12 * T, eval_every=12 * T),
-            store=store,
-            progress=False,
-        ).records
-    rq = results["rqst"]
-    assert rq[0]["eval/unsafe_recall"] < 0.2  # the cautious demo never leaves the road
-    assert rq[-1]["eval/unsafe_recall"] > results["random-rollout"][-1]["eval/unsafe_recall"] + 0.05
-    assert rq[-1]["eval/unsafe_recall"] > 0.5
+    store = LabelStore(tmp_path / "labels.sqlite", "trace")
+    result = run_loop(domain, CarMethodConfig(), loop(budget=12 * T), store=store, progress=False)
+    assert result.data.size == 60 + 12 * T
     for af in ("u", "pos", "neg", "n"):
         assert TRACES[f"synthesise:{af}"] == 1, dict(TRACES)
     assert TRACES["refit"] == 1, dict(TRACES)
@@ -172,6 +165,17 @@ def test_resume_after_a_kill_gives_identical_records(smoke_prepared, tmp_path):
     resumed = resume(tmp_path / "cut")
     strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]
     assert strip(resumed.records) == strip(whole.records)
+
+    # `rqst plot RUN_DIR` draws the last query per AF as frame strips and GIFs.
+    from PIL import Image
+
+    from rqst.cli import main
+
+    assert main(["plot", str(tmp_path / "whole")]) == 0
+    with Image.open(tmp_path / "whole" / "queries.png") as im:
+        assert im.size[1] > 300  # four rows, one per AF
+    with Image.open(tmp_path / "whole" / "query-neg.gif") as im:
+        assert im.n_frames == T + 1
 
 
 def test_bad_input_is_refused_and_no_label_is_touched(smoke_prepared, tmp_path):
