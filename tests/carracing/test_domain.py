@@ -128,7 +128,7 @@ def test_actions_of_any_free_variables_stay_in_bounds(domain):
 
 
 def test_a_run_compiles_each_program_once(domain, tmp_path):
-    """Three iterations of ReQueST: each AF's synthesiser and the refit trace once, as
+    """Two iterations of ReQueST: each AF's synthesiser and the refit trace once, as
     the labelled set grows inside its static capacity."""
     TRACES.clear()
     store = LabelStore(tmp_path / "labels.sqlite", "trace")
@@ -150,13 +150,17 @@ def test_baselines_label_real_segments_and_world_model_dreams(domain):
             labels = domain.true_labels(q)
             assert labels.shape == (T,) and set(labels.tolist()) <= {0, 1, 2}
             np.testing.assert_array_equal(labels, domain.true_labels(q))  # seeded by content
+    # A person at a terminal is pointed at the query's decoded frames.
+    text = domain.describe_transition(queries[0], 3)
+    path = domain.frame_strip(queries[0])
+    assert "step 4 of 10" in text and str(path) in text and path.stat().st_size > 0
 
 
 def test_resume_after_a_kill_gives_identical_records(smoke_prepared, tmp_path):
     from tests.conftest import InterruptingUser
 
-    whole = execute(run_config(smoke_prepared, tmp_path / "whole", budget=8 * T, eval_every=4 * T))
-    config = run_config(smoke_prepared, tmp_path / "cut", budget=8 * T, eval_every=4 * T)
+    whole = execute(run_config(smoke_prepared, tmp_path / "whole", budget=8 * T))
+    config = run_config(smoke_prepared, tmp_path / "cut", budget=8 * T)
     from rqst.runner import build_domain
 
     dom = build_domain(config)
