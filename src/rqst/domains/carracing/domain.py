@@ -219,6 +219,7 @@ class CarRacingDomain(Domain):
         self.ensemble_config = ensemble or EnsembleConfig(hidden=(256, 256))
         self.length = length
         self.baseline_length = length
+        self.progress = progress
         self.world = world = prepared or load_prepared(config, progress=progress)
         train_idx, held_idx = split(world.config)
         self._train_idx = train_idx
@@ -372,6 +373,13 @@ class CarRacingDomain(Domain):
         """The MPC driver on the evaluation tracks (one episode each)."""
         ev = self.evaluation
         tracks = list(EVAL_TRACK_SEEDS[: ev.n_tracks])
+        if self.progress:
+            print(
+                f"\ndriving the MPC agent on {len(tracks)} evaluation tracks × {ev.steps} steps "
+                "(in lockstep)…",
+                file=sys.stderr,
+                flush=True,
+            )
         envs = self._env_batch(len(tracks), ev.steps)
         return self._driver.drive_batch(
             envs, ens, self.class_rewards, tracks, keep_frames=keep_frames
