@@ -122,6 +122,10 @@ def _baselines(domain: str) -> tuple[str, ...]:
         from rqst.domains.nav.domain import NavDomain
 
         return tuple(NavDomain.baseline_names)
+    if domain == "carracing":
+        from rqst.domains.carracing.domain import CarRacingDomain
+
+        return tuple(CarRacingDomain.baseline_names)
     from rqst.domains.mnist.domain import MnistDomain
 
     return tuple(MnistDomain.baseline_names)

@@ -317,7 +317,7 @@ def cmd_fit_user(args: list[str]) -> int:
             f"{_num(w['corr_sampled'])}; most probable: error {w['mae_most_probable']:.1f}, "
             f"correlation {_num(w['corr_most_probable'])}"
         )
-    if "still_good_probability" in held:
+    if held.get("still_good_probability") is not None:
         print(
             "probability of good for a held-out frame held still (a car that does not move): "
             f"{held['still_good_probability']:.3f}"

@@ -244,10 +244,13 @@ def report(
         }
 
     total = max(len(labels), 1)
-    d = features.shape[1] // model.context
-    still = probabilities(model, np.tile(np.asarray(features)[:, -d:], (1, model.context)))
+    d, rest = divmod(features.shape[1], model.context)
+    still_good = None
+    if d and not rest:  # features are `context` frames' latents
+        still = probabilities(model, np.tile(np.asarray(features)[:, -d:], (1, model.context)))
+        still_good = float(still[:, -1].mean())
     return {
-        "still_good_probability": float(still[:, -1].mean()),
+        "still_good_probability": still_good,
         "accuracy": per_class(_recall(hard)),
         "accuracy_sampled": per_class(_recall(soft)),
         "confusion": hard.tolist(),
