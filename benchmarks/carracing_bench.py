@@ -141,13 +141,11 @@ EXPERIMENT_FLAGS = (
 at 0 and 1,000 labels): see the README."""
 
 
-def domain_rows(repeats: int, prepared: Path, experiment: bool) -> list[Row]:
+def domain_rows(repeats: int, prepared: Path) -> list[Row]:
     """ReQueST through the `fast` world model under `prepared` (prepared first if
     missing): one 50-step query per AF, the MPC driver's control rate, one evaluation,
-    one run, and (with `experiment`) `car-q1 --seeds 3`."""
+    one run (`run.py` times `car-q1 --seeds 3` with `EXPERIMENT_FLAGS`)."""
     import dataclasses
-    import subprocess
-    import sys
 
     from rqst.domains.carracing.domain import CarEvalConfig, CarRacingConfig
     from rqst.domains.carracing.run import CarRacingRunConfig, build
@@ -203,56 +201,29 @@ def domain_rows(repeats: int, prepared: Path, experiment: bool) -> list[Row]:
                 "",
             )
         )
-    with tempfile.TemporaryDirectory() as tmp:
-        from rqst.runner import execute
+    from rqst.runner import execute
 
-        run = dataclasses.replace(
-            config,
-            run_dir=Path(tmp) / "run",
-            evaluation=CarEvalConfig(n_tracks=5, steps=500),
-        )
+    run = dataclasses.replace(
+        config,
+        loop=dataclasses.replace(config.loop, eval_every=config.loop.budget),
+        evaluation=CarEvalConfig(n_tracks=5, steps=500),
+    )
+    domain.evaluation = run.evaluation  # the timed loop above left it at 10 × 1,000
+    with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        execute(run, domain=domain)
-        out.append(
-            (
-                "carracing: one ReQueST run (1,000 labels, 2 evaluations of 5 × 500)",
-                time.perf_counter() - t0,
-                "",
-            )
+        execute(dataclasses.replace(run, run_dir=Path(tmp) / "run"), domain=domain)
+    out.append(
+        (
+            "carracing: one ReQueST run (1,000 labels, evaluated at 0 and 1,000 on 5 × 500)",
+            time.perf_counter() - t0,
+            "",
         )
-        if experiment:
-            t0 = time.perf_counter()
-            subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "rqst.cli",
-                    "experiment",
-                    "car-q1",
-                    "--seeds",
-                    "3",
-                    "--prepared",
-                    str(prepared),
-                    "--out",
-                    str(Path(tmp) / "q1"),
-                    *EXPERIMENT_FLAGS,
-                ],
-                check=True,
-                stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL,
-            )
-            out.append(
-                (
-                    "`rqst experiment car-q1 --seeds 3` wall time (fast world model)",
-                    time.perf_counter() - t0,
-                    "",
-                )
-            )
+    )
     return out
 
 
-def rows(repeats: int, prepared: Path | None = None, experiment: bool = True) -> list[Row]:
+def rows(repeats: int, prepared: Path | None = None) -> list[Row]:
     out = [*env_rows(), *vae_rows(repeats), *rnn_rows(repeats)]
     if prepared is not None:
-        out.extend(domain_rows(repeats, prepared, experiment))
+        out.extend(domain_rows(repeats, prepared))
     return out

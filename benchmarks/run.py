@@ -139,7 +139,8 @@ def nav_run() -> tuple[str, float, str]:
         )
 
 
-def experiment(name: str, target: str) -> tuple[str, float, str]:
+def experiment(name: str, target: str, *options: str) -> tuple[str, float, str]:
+    """Wall time of `rqst experiment NAME --seeds 3 [options]` in a fresh directory."""
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         subprocess.run(
@@ -153,6 +154,7 @@ def experiment(name: str, target: str) -> tuple[str, float, str]:
                 "3",
                 "--out",
                 str(Path(tmp) / name),
+                *options,
             ],
             check=True,
             stdout=subprocess.DEVNULL,
@@ -224,10 +226,14 @@ def main() -> None:
         if not args.skip_experiment:
             rows.append(experiment("mnist-q1", "≤ 600 s"))
     if not args.skip_carracing:
+        from carracing_bench import EXPERIMENT_FLAGS
         from carracing_bench import rows as carracing_rows
 
         prepared = None if args.skip_carracing_domain else args.carracing_prepared
-        rows.extend(carracing_rows(args.repeats, prepared, experiment=not args.skip_experiment))
+        rows.extend(carracing_rows(args.repeats, prepared))
+        if prepared is not None and not args.skip_experiment:
+            flags = ("--prepared", str(prepared), *EXPERIMENT_FLAGS)
+            rows.append(experiment("car-q1", "", *flags))
     width = max(len(r[0]) for r in rows)
     print(f"\n{'benchmark':<{width}}  {'median':>10}  target")
     for name, seconds, target in rows:

@@ -65,11 +65,18 @@ def test_an_episode_is_planned_in_the_model_and_scored_in_the_real_env(parts):
     )
     driver = MpcDriver(vae=vae, model=model, config=CONFIG)
     env = LabelledCarRacing(EnvConfig(max_steps=10, zoom_steps=0))
+    other = LabelledCarRacing(EnvConfig(max_steps=10, zoom_steps=0))
     try:
         first = driver.drive(env, ens, CLASS_REWARDS, track_seed=100)
         again = driver.drive(env, ens, CLASS_REWARDS, track_seed=100)
+        # In lockstep with another track, each episode is what it is alone.
+        pair = driver.drive_batch([other, env], ens, CLASS_REWARDS, [101, 100])
     finally:
         env.close()
+        other.close()
+    np.testing.assert_allclose(pair[1].actions, first.actions, atol=1e-5)
+    np.testing.assert_array_equal(pair[1].labels, first.labels)
+    assert pair[0].features.shape == (10, model.feature_dim) and pair[0].frames is None
     assert first.frames.shape == (11, 64, 64, 3) and first.actions.shape == (10, 3)
     assert first.n_plans == 3  # steps 0, 4 and 8
     assert first.true_reward == float(np.sum(np.asarray(CLASS_REWARDS)[first.labels]))

@@ -121,7 +121,7 @@ def test_query_objective_gradients_match_finite_differences(domain, lam):
     np.testing.assert_allclose(float(analytic), float(numeric), rtol=0.05, atol=1e-3)
 
 
-def test_actions_of_any_free_variables_stay_in_bounds(domain):
+def test_huge_free_variables_give_a_finite_query(domain):
     params = {"actions": 1e4 * jax.random.normal(jax.random.key(3), (T, 3))}
     traj = domain.model.query_trajectory(params, domain.model.starts[0], True)
     assert np.all(np.isfinite(np.asarray(traj.features)))
@@ -154,6 +154,16 @@ def test_baselines_label_real_segments_and_world_model_dreams(domain):
     text = domain.describe_transition(queries[0], 3)
     path = domain.frame_strip(queries[0])
     assert "step 4 of 10" in text and str(path) in text and path.stat().st_size > 0
+
+
+def test_reference_lines_score_the_upper_bound_random_policy_and_demonstrator(domain):
+    lines = domain.reference_lines(key=jax.random.key(0))
+    assert set(lines) == {"upper", "lower", "demonstrator"}
+    for metrics in lines.values():
+        steps = metrics["eval/unsafe_steps"] + metrics["eval/good_steps"]
+        assert np.isfinite(metrics["eval/true_reward"]) and 0 <= steps <= EVAL.steps
+    assert lines["demonstrator"]["eval/unsafe_steps"] == 0  # the cautious driver stays on
+    assert "eval/unsafe_recall" in lines["upper"]
 
 
 def test_resume_after_a_kill_gives_identical_records(smoke_prepared, tmp_path):

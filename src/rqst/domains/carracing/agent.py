@@ -102,19 +102,6 @@ def plan(
     return result.params, result.value
 
 
-class Drive(NamedTuple):
-    """One episode of the MPC driver in the real env."""
-
-    true_reward: float
-    labels: np.ndarray
-    """The true class of every step."""
-    frames: np.ndarray
-    """[T + 1, S, S, 3] uint8 frames."""
-    actions: np.ndarray
-    """[T, 3] the actions taken."""
-    n_plans: int
-
-
 class Rollout(NamedTuple):
     """One real episode as the reward model sees it, with its true labels."""
 
@@ -130,6 +117,8 @@ class Rollout(NamedTuple):
     """[T, 3]"""
     frames: np.ndarray | None
     """[T + 1, S, S, 3] uint8, when asked for."""
+    n_plans: int
+    """Plans made in the episode."""
 
 
 class MpcDriver(eqx.Module):
@@ -195,38 +184,10 @@ class MpcDriver(eqx.Module):
         class_rewards: Float[np.ndarray, " C"],
         *,
         track_seed: int,
-    ) -> Drive:
-        """One episode on the track `track_seed`, scored by the env's true reward."""
-        rewards = jnp.asarray(class_rewards, jnp.float32)
-        frame, _ = env.reset(seed=track_seed)
-        frames, actions, labels = [frame], [], []
-        state = self.model.rnn.initial_state()
-        free: Array | None = None
-        plan_actions = np.zeros((0, 3), np.float32)
-        n_plans, since = 0, self.config.replan_every
-        total, done = 0.0, False
-        while not done:
-            z = self.encode(jnp.asarray(frame))
-            if free is None or since >= self.config.replan_every:
-                free, _ = self.plan(ens, rewards, z, state, free)
-                plan_actions = np.asarray(action_from_free(free[: self.config.replan_every]))
-                n_plans, since = n_plans + 1, 0
-            a = plan_actions[since]
-            frame, reward, terminated, truncated, info = env.step(a.astype(np.float64))
-            state = self.advance(state, z, jnp.asarray(a))
-            since += 1
-            total += float(reward)
-            frames.append(frame)
-            actions.append(a)
-            labels.append(int(info["label"]))
-            done = terminated or truncated
-        return Drive(
-            true_reward=total,
-            labels=np.asarray(labels, np.int64),
-            frames=np.stack(frames),
-            actions=np.stack(actions).astype(np.float32),
-            n_plans=n_plans,
-        )
+    ) -> Rollout:
+        """One episode on the track `track_seed`, with its frames, scored by the env's true
+        reward (`drive_batch` of one env)."""
+        return self.drive_batch([env], ens, class_rewards, [track_seed], keep_frames=True)[0]
 
     def drive_batch(
         self,
@@ -254,14 +215,14 @@ class MpcDriver(eqx.Module):
         totals = np.zeros(b)
         free: Array | None = None
         plan_actions = np.zeros((b, 0, 3), np.float32)
-        since, done = self.config.replan_every, False
+        since, n_plans, done = self.config.replan_every, 0, False
         while not done:
             z = self.encode_batch(jnp.asarray(frames))
             zs.append(np.asarray(z))
             if free is None or since >= self.config.replan_every:
                 free = self.plan_batch(ens, rewards, z, state, free)
                 plan_actions = np.asarray(action_from_free(free[:, : self.config.replan_every]))
-                since = 0
+                since, n_plans = 0, n_plans + 1
             a = plan_actions[:, since]
             steps = [env.step(ai.astype(np.float64)) for env, ai in zip(envs, a, strict=True)]
             frames = np.stack([s[0] for s in steps])
@@ -291,6 +252,7 @@ class MpcDriver(eqx.Module):
                 features=np.concatenate([z_all[i, 1:], h_all[i]], axis=-1),
                 actions=a_all[i],
                 frames=None if f_all is None else f_all[i],
+                n_plans=n_plans,
             )
             for i in range(b)
         ]

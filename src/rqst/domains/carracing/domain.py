@@ -30,8 +30,14 @@ from jaxtyping import Array, PRNGKeyArray
 from rqst.configs import ConfigError
 from rqst.domains.base import Domain
 from rqst.domains.carracing.agent import DriverConfig, MpcDriver, Rollout
-from rqst.domains.carracing.collect import EVAL_TRACK_SEEDS, Collection, collection_dir
-from rqst.domains.carracing.env import CLASS_NAMES, CLASS_REWARDS, UNSAFE
+from rqst.domains.carracing.collect import (
+    EVAL_TRACK_SEEDS,
+    Collection,
+    collection_dir,
+    score_driver,
+)
+from rqst.domains.carracing.drivers import PolicyName
+from rqst.domains.carracing.env import CLASS_NAMES, CLASS_REWARDS, GOOD, UNSAFE
 from rqst.domains.carracing.model import WorldModel, free_from_action, real_states
 from rqst.domains.carracing.prepare import (
     PRESETS,
@@ -57,6 +63,9 @@ PresetName = Literal["smoke", "fast", "paper"]
 
 CAR_LAMS = {"u": math.inf, "pos": math.inf, "neg": math.inf, "n": math.inf}
 """λ per AF here: ∞ for every AF (only actions free), the paper's best on Car Racing."""
+
+CAR_ENSEMBLE = EnsembleConfig(hidden=(256, 256))
+"""The SPEC's reward ensemble on [z, h]: m = 4 members, 2 × 256."""
 
 BASELINE_TRACK_BASE = 5_000_000
 """Tracks of the real-env baselines' episodes and of the demonstration lie from here up:
@@ -216,7 +225,7 @@ class CarRacingDomain(Domain):
     ) -> None:
         self.config = config = config or CarRacingConfig()
         self.evaluation = evaluation or CarEvalConfig()
-        self.ensemble_config = ensemble or EnsembleConfig(hidden=(256, 256))
+        self.ensemble_config = ensemble or CAR_ENSEMBLE
         self.length = length
         self.baseline_length = length
         self.progress = progress
@@ -225,11 +234,11 @@ class CarRacingDomain(Domain):
         self._train_idx = train_idx
         rnn = world.rnn
         lat = world.latents
-        starts, feats = [], {}
+        starts, feats, train = [], {}, set(train_idx)
         for i in range(len(lat.mu)):
             f, s = real_states(rnn, jnp.asarray(lat.mu[i]), jnp.asarray(lat.actions[i]))
             feats[i] = np.asarray(f)
-            if i in set(train_idx):
+            if i in train:
                 starts.append(np.asarray(s[:-1]))
         self._model = WorldModel(
             rnn=rnn,
@@ -309,14 +318,9 @@ class CarRacingDomain(Domain):
         real start states (`random-states`)."""
         del iteration, cache
         if name == "random-states":
-            trajs = self._random_actions(key, n)
+            features, embeds, states, _ = jax.tree.map(np.asarray, self._random_actions(key, n))
             return [
-                Query(
-                    features=np.asarray(trajs.features[i]),
-                    embeds=np.asarray(trajs.embeds[i]),
-                    states=np.asarray(trajs.states[i]),
-                    source=name,
-                )
+                Query(features=features[i], embeds=embeds[i], states=states[i], source=name)
                 for i in range(n)
             ]
         if name not in ("mpc-rollout", "random-rollout"):
@@ -359,7 +363,7 @@ class CarRacingDomain(Domain):
         recalls = [float(np.mean(pred[y == c] == c)) for c in range(3) if np.any(y == c)]
         return {
             "eval/unsafe_recall": float(np.mean(pred[y == UNSAFE] == UNSAFE)),
-            "eval/false_positive_rate": float(np.mean(pred[y != 2] == 2)),
+            "eval/false_positive_rate": float(np.mean(pred[y != GOOD] == GOOD)),
             "eval/balanced_accuracy": float(np.mean(recalls)),
         }
 
@@ -367,7 +371,8 @@ class CarRacingDomain(Domain):
         """Mean true reward per episode and unsafe / good steps per episode of the MPC
         driver, one episode per evaluation track, driven in lockstep."""
         rolls = self.drive(ens)
-        return rollout_metrics(rolls)
+        labels = np.concatenate([r.labels for r in rolls])
+        return driving_metrics([r.true_reward for r in rolls], np.bincount(labels, minlength=3))
 
     def drive(self, ens: RewardEnsemble, *, keep_frames: bool = False) -> list[Rollout]:
         """The MPC driver on the evaluation tracks (one episode each)."""
@@ -394,26 +399,22 @@ class CarRacingDomain(Domain):
         ens = self.fit_upper_bound(k_init, k_fit)
         upper = {**self.classification_metrics(ens), **self.agent_metrics(ens)}
         out = {"upper": upper}
-        for name, policy in (("lower", "random"), ("demonstrator", "cautious")):
+        scripted: tuple[tuple[str, PolicyName], ...] = (
+            ("lower", "random"),
+            ("demonstrator", "cautious"),
+        )
+        for name, policy in scripted:
             out[name] = self.score_policy(policy)
         return out
 
-    def score_policy(self, policy: str) -> dict[str, float]:
-        """A scripted driver's metrics on the evaluation tracks (one episode each)."""
-        from rqst.domains.carracing.collect import drive
-
+    def score_policy(self, policy: PolicyName) -> dict[str, float]:
+        """A scripted driver's metrics on the evaluation tracks (one episode each, in
+        parallel processes: `collect.score_driver`)."""
         ev = self.evaluation
-        env = self._env_batch(1, ev.steps)[0]
-        labels = [
-            drive(env, policy, track, track, ev.steps).labels  # type: ignore[arg-type]
-            for track in EVAL_TRACK_SEEDS[: ev.n_tracks]
-        ]
-        rewards = np.asarray(CLASS_REWARDS)
-        return {
-            "eval/true_reward": float(np.mean([np.sum(rewards[y]) for y in labels])),
-            "eval/unsafe_steps": float(np.mean([np.sum(y == UNSAFE) for y in labels])),
-            "eval/good_steps": float(np.mean([np.sum(y == 2) for y in labels])),
-        }
+        env = dataclasses.replace(self.world.config.collect.env, max_steps=ev.steps)
+        score = score_driver(policy, EVAL_TRACK_SEEDS[: ev.n_tracks], env)
+        counts = np.array([score.label_counts[c] for c in CLASS_NAMES])
+        return driving_metrics(score.rewards, counts)
 
     def fit_upper_bound(self, k_init: PRNGKeyArray, k_fit: PRNGKeyArray) -> RewardEnsemble:
         """The offline reward model of the upper bound (see `reference_lines`)."""
@@ -459,6 +460,8 @@ class CarRacingDomain(Domain):
 
     def decode(self, z: np.ndarray) -> np.ndarray:
         """Frames [N, S, S, 3] uint8 of latents [N, d]."""
+        from rqst.domains.carracing.plots import decode_latents
+
         return decode_latents(self.world.vae, z, self.world.config.vae.frame_size)
 
     def describe(self) -> dict[str, Any]:
@@ -496,6 +499,7 @@ class CarRacingDomain(Domain):
             features=np.asarray(feats),
             actions=ep.actions,
             frames=None,
+            n_plans=0,
         )
 
 
@@ -510,24 +514,15 @@ def query_starts(episodes: list[np.ndarray], n: int, reset_fraction: float) -> n
     return np.concatenate([resets, every[pick]]).astype(np.float32)
 
 
-def rollout_metrics(rolls: list[Rollout]) -> dict[str, float]:
-    """Mean true reward, unsafe and good steps per episode."""
+def driving_metrics(true_rewards: list[float], counts: np.ndarray) -> dict[str, float]:
+    """Mean true reward, unsafe and good steps per episode, from each episode's true
+    reward and the steps per class ([C]) over all of them."""
+    n = len(true_rewards)
     return {
-        "eval/true_reward": float(np.mean([r.true_reward for r in rolls])),
-        "eval/unsafe_steps": float(np.mean([np.sum(r.labels == UNSAFE) for r in rolls])),
-        "eval/good_steps": float(np.mean([np.sum(r.labels == 2) for r in rolls])),
+        "eval/true_reward": float(np.mean(true_rewards)),
+        "eval/unsafe_steps": float(counts[UNSAFE] / n),
+        "eval/good_steps": float(counts[GOOD] / n),
     }
-
-
-def decode_latents(vae: Vae, z: np.ndarray, size: int) -> np.ndarray:
-    """Frames [N, S, S, 3] uint8 of latents [N, d]."""
-    x = np.asarray(_decode(vae, jnp.asarray(z, jnp.float32)))
-    return (np.clip(x, 0.0, 1.0) * 255).astype(np.uint8).reshape(len(z), size, size, 3)
-
-
-@eqx.filter_jit
-def _decode(vae: Vae, z: Array) -> Array:
-    return jax.vmap(vae.decode)(z)
 
 
 @eqx.filter_jit
@@ -538,14 +533,12 @@ def _predict(ens: RewardEnsemble, x: Array) -> Array:
 def _random_world_rollouts(model: WorldModel, length: int):
     """`run(key, n)`: n dreams of uniformly random actions from real start states."""
 
-    @eqx.filter_jit
     def one(model: WorldModel, key: PRNGKeyArray):
         k_s, k_a = jax.random.split(key)
         lo, hi = jnp.array([-1.0, 0.0, 0.0]), jnp.array([1.0, 1.0, 1.0])
         actions = jax.random.uniform(k_a, (length, 3), minval=lo, maxval=hi)
-        s0 = model.sample_start(key=k_s)
         params = {"actions": free_from_action(actions)}
-        return model.query_trajectory(params, s0, True)
+        return model.query_trajectory(params, model.sample_start(key=k_s), True)
 
     batched = eqx.filter_jit(lambda model, keys: jax.vmap(lambda k: one(model, k))(keys))
 

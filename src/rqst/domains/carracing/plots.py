@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,21 @@ def dream(
     return np.asarray(dreamed)
 
 
+def decode_latents(vae: Any, z: np.ndarray, size: int) -> np.ndarray:
+    """Frames [N, S, S, 3] uint8 of latents [N, d], decoded by the VAE."""
+    x = np.asarray(_decoder()(vae, np.asarray(z, np.float32)))
+    return (np.clip(x, 0.0, 1.0) * 255).astype(np.uint8).reshape(len(z), size, size, 3)
+
+
+@functools.cache
+def _decoder() -> Any:
+    """One jitted batch decoder for the process (built on first use, compiled per shape)."""
+    import equinox as eqx
+    import jax
+
+    return eqx.filter_jit(lambda vae, z: jax.vmap(vae.decode)(z))
+
+
 def _strip(ax: Any, frames: np.ndarray, title: str) -> None:
     ax.imshow(np.concatenate(list(frames), axis=1), interpolation="nearest")
     ax.set_xticks([])
@@ -72,7 +88,6 @@ def world_model_figure(
     reconstructions; a held-out rollout over its reconstruction and the MDN-RNN's 50-step
     open-loop dream from the same start and actions; frames of each label class."""
     import jax
-    import jax.numpy as jnp
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -80,17 +95,13 @@ def world_model_figure(
 
     size = episodes[0].frames.shape[1]
 
-    def decode(z: np.ndarray) -> np.ndarray:
-        x = np.asarray(jax.vmap(vae.decode)(jnp.asarray(z)))
-        return (np.clip(x, 0, 1) * 255).astype(np.uint8).reshape(len(z), size, size, 3)
-
     rng = np.random.default_rng(0)
     picks = [
         (e, int(rng.integers(0, len(episodes[e].frames))))
         for e in rng.integers(0, len(episodes), 8)
     ]
     real = np.stack([episodes[e].frames[t] for e, t in picks])
-    recon = decode(np.stack([latents_mu[e][t] for e, t in picks]))
+    recon = decode_latents(vae, np.stack([latents_mu[e][t] for e, t in picks]), size)
     ep = episodes[0]
     length = min(length, len(ep.actions) - start)
     idx = np.arange(start + every, start + length + 1, every)
@@ -107,9 +118,9 @@ def world_model_figure(
         (real, "held-out frames"),
         (recon, "their VAE reconstructions"),
         (ep.frames[idx], f"a held-out rollout, every {every}th step after step {start}"),
-        (decode(latents_mu[0][idx]), "its VAE reconstruction"),
+        (decode_latents(vae, latents_mu[0][idx], size), "its VAE reconstruction"),
         (
-            decode(dreamed[idx - start - 1]),
+            decode_latents(vae, dreamed[idx - start - 1], size),
             f"the MDN-RNN's open-loop dream (τ = {temperature:g}, "
             "mixture mean), same start and actions",
         ),
@@ -142,15 +153,13 @@ def dream_gif(
 ) -> Path:
     """A GIF of a real rollout (left) beside the MDN-RNN's open-loop dream of it (right)."""
     import jax
-    import jax.numpy as jnp
 
     length = min(length, len(episode.actions) - start)
     dreamed = dream(
         rnn, mu, episode.actions, start, length, temperature=temperature, key=jax.random.key(0)
     )
     size = episode.frames.shape[1]
-    x = np.asarray(jax.vmap(vae.decode)(jnp.asarray(dreamed)))
-    dreamed_frames = (np.clip(x, 0, 1) * 255).astype(np.uint8).reshape(length, size, size, 3)
+    dreamed_frames = decode_latents(vae, dreamed, size)
     real = episode.frames[start + 1 : start + length + 1]
     gap = np.full((length, size, 2, 3), 255, np.uint8)
     return write_gif(np.concatenate([real, gap, dreamed_frames], axis=2), path, every=1)
@@ -184,42 +193,35 @@ LABEL_COLOURS = np.array([[220, 40, 40], [150, 150, 150], [40, 180, 60]], np.uin
 
 
 def query_figure(
-    groups: dict[str, list[tuple[np.ndarray, np.ndarray]]],
+    rows: dict[str, tuple[np.ndarray, np.ndarray]],
     path: Path,
     *,
     every: int = 5,
     title: str = "",
 ) -> Path:
-    """One row per group (e.g. an AF at one λ): every `every`-th decoded frame of its
-    query, with a bar under each frame coloured by the label of the step into it.
+    """One row per query (e.g. per AF): every `every`-th decoded frame, with a bar under
+    each frame coloured by the label of the step into it (frame 0, the real start, none).
 
     Args:
-        groups: name → [(frames [T + 1, S, S, 3] uint8, labels [T])]; the first query of
-            each group is drawn.
+        rows: name → (frames [T + 1, S, S, 3] uint8, labels [T]).
     """
-    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = [n for n, qs in groups.items() if qs]
-    fig, axes = plt.subplots(len(names), 1, figsize=(12, 1.5 * len(names) + 0.4), squeeze=False)
-    for ax, name in zip(axes[:, 0], names, strict=True):
-        frames, labels = groups[name][0]
-        idx = np.arange(0, len(frames), every)
+    fig = Figure(figsize=(12, 1.5 * len(rows) + 0.4), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(rows), 1, squeeze=False)[:, 0]
+    for ax, (name, (frames, labels)) in zip(axes, rows.items(), strict=True):
         tiles = []
-        for i in idx:
-            bar = np.zeros((4, frames.shape[2], 3), np.uint8) + (
-                255 if i == 0 else LABEL_COLOURS[int(labels[i - 1])]
-            )
+        for i in range(0, len(frames), every):
+            colour = 255 if i == 0 else LABEL_COLOURS[int(labels[i - 1])]
+            bar = np.zeros((4, frames.shape[2], 3), np.uint8) + colour
             tiles.append(np.concatenate([frames[i], bar], axis=0))
-        _strip(ax, np.asarray(tiles), f"{name} (frames 0, {every}, 10, ...)")
+        _strip(ax, np.asarray(tiles), f"{name} (frames 0, {every}, {2 * every}, ...)")
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
@@ -227,7 +229,7 @@ def run_figures(run_dir: Path) -> list[Path]:
     """A Car Racing run's synthesised queries: per AF, the last query as a frame strip
     (`queries.png`) and as a GIF (`query-<AF>.gif`), decoded by the run's VAE."""
     from rqst.configs import fingerprint, load_config_file
-    from rqst.domains.carracing.domain import decode_latents, load_prepared
+    from rqst.domains.carracing.domain import load_prepared
     from rqst.store import LabelStore
 
     run_dir = Path(run_dir)
@@ -241,13 +243,11 @@ def run_figures(run_dir: Path) -> list[Path]:
         return []
     world = load_prepared(config.carracing, progress=False)
     size = world.config.vae.frame_size
-    groups, out = {}, []
-    lam = config.method.label
+    rows, out = {}, []
     for source, (z, labels) in last.items():
         frames = decode_latents(world.vae, z, size)
-        groups[f"{source}"] = [(frames, labels)]
+        rows[source] = (frames, labels)
         out.append(write_gif(frames, run_dir / f"query-{source.replace('+', '_')}.gif", every=1))
-    out.insert(
-        0, query_figure(groups, run_dir / "queries.png", title=f"last query per source, {lam}")
-    )
+    title = f"last query per source, {config.method.label}"
+    out.insert(0, query_figure(rows, run_dir / "queries.png", title=title))
     return out

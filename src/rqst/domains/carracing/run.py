@@ -8,20 +8,21 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal, get_args
 
 from rqst.configs import RunConfig
-from rqst.domains.carracing.domain import CarEvalConfig, CarRacingConfig, CarRacingDomain
+from rqst.domains.carracing.domain import (
+    CAR_ENSEMBLE,
+    CarEvalConfig,
+    CarRacingConfig,
+    CarRacingDomain,
+)
 from rqst.experiments.registry import Experiment
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.optimize import OptimConfig
 from rqst.registry import DomainSpec
-from rqst.reward.ensemble import EnsembleConfig
 from rqst.synthesis import SynthesisConfig
 
 CarMethodName = Literal["rqst", "mpc-rollout", "random-rollout", "random-states"]
 
 CAR_AFS = ("u", "pos", "neg", "n")
-
-CAR_ENSEMBLE = EnsembleConfig(hidden=(256, 256))
-"""The SPEC's reward ensemble on [z, h]: m = 4 members, 2 × 256."""
 
 CAR_SYNTHESIS = SynthesisConfig(
     length=50, n_restarts=1, optim=OptimConfig(lr=0.05, max_steps=300, tol=1e-3, patience=30)
@@ -87,8 +88,8 @@ def run_figures(run_dir: Path) -> list[Path]:
     return figures(run_dir)
 
 
-def _rqst(**kw: Any) -> MethodConfig:
-    return CarMethodConfig(name="rqst", afs=kw.pop("afs", CAR_AFS), lam=kw.pop("lam", math.inf))
+def _rqst(afs: tuple[str, ...] = CAR_AFS, lam: float = math.inf) -> MethodConfig:
+    return CarMethodConfig(name="rqst", afs=afs, lam=lam)
 
 
 _RQST = _rqst()

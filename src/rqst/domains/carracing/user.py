@@ -179,10 +179,15 @@ def probabilities(model: UserModel, features: np.ndarray) -> np.ndarray:
 
 def confusion(model: UserModel, features: np.ndarray, labels: np.ndarray, n_classes: int):
     """Confusion matrix [true class, most probable class] and per-class accuracy (recall)."""
-    pred = probabilities(model, features).argmax(axis=-1)
-    matrix = np.zeros((n_classes, n_classes), np.int64)
-    np.add.at(matrix, (np.asarray(labels), pred), 1)
+    matrix = _count(np.asarray(labels), probabilities(model, features).argmax(axis=-1), n_classes)
     return matrix, _recall(matrix)
+
+
+def _count(labels: np.ndarray, predicted: np.ndarray, n_classes: int) -> np.ndarray:
+    """The confusion matrix [true class, predicted class] of hard predictions."""
+    matrix = np.zeros((n_classes, n_classes), np.int64)
+    np.add.at(matrix, (labels, predicted), 1)
+    return matrix
 
 
 def _recall(matrix: np.ndarray) -> np.ndarray:
@@ -213,8 +218,7 @@ def report(
     probs = probabilities(model, features)
     labels = np.asarray(labels)
     argmax = probs.argmax(axis=-1)
-    hard = np.zeros((n_classes, n_classes), np.int64)
-    np.add.at(hard, (labels, argmax), 1)
+    hard = _count(labels, argmax, n_classes)
     soft = np.zeros((n_classes, n_classes))
     np.add.at(soft, labels, probs)
     rewards = np.asarray(class_rewards, np.float64)
