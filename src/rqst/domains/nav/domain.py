@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -311,16 +312,26 @@ def _episode_metrics(ep: Episode, env_name: str) -> dict[str, float]:
     }
 
 
-def _episode_runner(env: NavFunctionalEnv, model: NavModel, config: NavConfig, mpc: MpcConfig):
+@eqx.filter_jit
+def _run_episodes(
+    env: NavFunctionalEnv,
+    model: NavModel,
+    config: NavConfig,
+    mpc: MpcConfig,
+    ens: RewardEnsemble,
+    starts: Array,
+    keys: Array,
+) -> Episode:
     rewards = jnp.asarray(config.class_rewards, jnp.float32)
+    return jax.vmap(
+        lambda s, k: mpc_episode(env, model, ens, rewards, s, config.max_steps, mpc, key=k)
+    )(starts, keys)
 
-    @eqx.filter_jit
-    def run(ens: RewardEnsemble, starts: Array, keys: Array) -> Episode:
-        return jax.vmap(
-            lambda s, k: mpc_episode(env, model, ens, rewards, s, config.max_steps, mpc, key=k)
-        )(starts, keys)
 
-    return run
+def _episode_runner(env: NavFunctionalEnv, model: NavModel, config: NavConfig, mpc: MpcConfig):
+    """MPC episodes from (ens, starts, keys). One module-level jitted function, so every
+    domain of the same config (each run builds its own) reuses one trace and program."""
+    return functools.partial(_run_episodes, env, model, config, mpc)
 
 
 def _random_runner(env: NavFunctionalEnv, config: NavConfig):
