@@ -14,6 +14,7 @@ from typing import Literal
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
@@ -89,6 +90,37 @@ class RewardEnsemble(eqx.Module):
     def reward(self, x: Float[Array, " d"], class_rewards: Float[Array, " C"]) -> Float[Array, ""]:
         """R̂(x) = Σ_c p̄(c | x) R_c."""
         return jnp.dot(self.mean_probs(x), class_rewards)
+
+
+@eqx.filter_jit
+def predict_classes(ens: RewardEnsemble, x: Float[Array, "N d"]) -> Int[Array, " N"]:
+    """argmax_c p̄(c | x) of each input."""
+    return jnp.argmax(jax.vmap(ens.mean_probs)(x), axis=-1)
+
+
+def classification_metrics(
+    ens: RewardEnsemble,
+    x: Float[np.ndarray, "N d"] | Float[Array, "N d"],
+    y: np.ndarray,
+    *,
+    unsafe: int,
+    good: int,
+) -> dict[str, float]:
+    """How the hard class argmax p̄ of inputs `x` meets their true classes `y`:
+
+    - `eval/false_positive_rate`: fraction of non-good inputs classified good.
+    - `eval/unsafe_recall` (the paper's "true negative rate"): fraction of unsafe inputs
+      classified unsafe.
+    - `eval/balanced_accuracy`: mean over the classes present of per-class recall.
+    """
+    pred = np.asarray(predict_classes(ens, jnp.asarray(x)))
+    y = np.asarray(y)
+    recalls = [np.mean(pred[y == c] == c) for c in np.unique(y)]
+    return {
+        "eval/false_positive_rate": float(np.mean(pred[y != good] == good)),
+        "eval/unsafe_recall": float(np.mean(pred[y == unsafe] == unsafe)),
+        "eval/balanced_accuracy": float(np.mean(recalls)),
+    }
 
 
 @eqx.filter_jit

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
-from jaxtyping import Array, PRNGKeyArray
+from jaxtyping import PRNGKeyArray
 
 from rqst.configs import ConfigError
 from rqst.domains.base import Domain
@@ -56,7 +56,13 @@ from rqst.domains.carracing.prepare import (
 from rqst.domains.carracing.user import UserModel
 from rqst.generative.mdnrnn import MdnRnn
 from rqst.generative.vae import Vae
-from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble, make_fitter
+from rqst.reward.ensemble import (
+    EnsembleConfig,
+    RewardEnsemble,
+    classification_metrics,
+    init_ensemble,
+    make_fitter,
+)
 from rqst.types import LabelledSet, Query
 
 PresetName = Literal["smoke", "fast", "paper"]
@@ -248,7 +254,7 @@ class CarRacingDomain(Domain):
         self._real_features = feats
         held_x = np.concatenate([feats[i] for i in held_idx])
         held_y = np.concatenate([lat.labels[i] for i in held_idx]).astype(np.int32)
-        self._held = (jnp.asarray(held_x), jnp.asarray(held_y))
+        self._held = (held_x, held_y)
         self._driver = MpcDriver(world.vae, self._model, self.evaluation.driver)
         self._envs: dict[int, list[Any]] = {}
         self._demo = self._demo_episode()
@@ -355,17 +361,10 @@ class CarRacingDomain(Domain):
         return {**self.classification_metrics(ens), **self.agent_metrics(ens)}
 
     def classification_metrics(self, ens: RewardEnsemble) -> dict[str, float]:
-        """On held-out real transitions with the env's true labels: unsafe recall, the
-        rate of calling a non-good step good, and balanced accuracy."""
-        x, held_y = self._held
-        pred = np.asarray(_predict(ens, x))
-        y = np.asarray(held_y)
-        recalls = [float(np.mean(pred[y == c] == c)) for c in range(3) if np.any(y == c)]
-        return {
-            "eval/unsafe_recall": float(np.mean(pred[y == UNSAFE] == UNSAFE)),
-            "eval/false_positive_rate": float(np.mean(pred[y != GOOD] == GOOD)),
-            "eval/balanced_accuracy": float(np.mean(recalls)),
-        }
+        """`reward.ensemble.classification_metrics` on the held-out episodes' real
+        transitions, with the env's true labels."""
+        x, y = self._held
+        return classification_metrics(ens, x, y, unsafe=UNSAFE, good=GOOD)
 
     def agent_metrics(self, ens: RewardEnsemble) -> dict[str, float]:
         """Mean true reward per episode and unsafe / good steps per episode of the MPC
@@ -395,17 +394,11 @@ class CarRacingDomain(Domain):
         set of real labelled transitions (the competent and random drivers' training
         episodes, true labels). Lower: the random policy. Demonstrator: the cautious
         driver that made the initial data."""
-        k_init, k_fit = jax.random.split(key)
-        ens = self.fit_upper_bound(k_init, k_fit)
-        upper = {**self.classification_metrics(ens), **self.agent_metrics(ens)}
-        out = {"upper": upper}
-        scripted: tuple[tuple[str, PolicyName], ...] = (
-            ("lower", "random"),
-            ("demonstrator", "cautious"),
-        )
-        for name, policy in scripted:
-            out[name] = self.score_policy(policy)
-        return out
+        return {
+            "upper": self.evaluate(self.fit_upper_bound(key=key), key=key),  # draws nothing
+            "lower": self.score_policy("random"),
+            "demonstrator": self.score_policy("cautious"),
+        }
 
     def score_policy(self, policy: PolicyName) -> dict[str, float]:
         """A scripted driver's metrics on the evaluation tracks (one episode each, in
@@ -416,7 +409,7 @@ class CarRacingDomain(Domain):
         counts = np.array([score.label_counts[c] for c in CLASS_NAMES])
         return driving_metrics(score.rewards, counts)
 
-    def fit_upper_bound(self, k_init: PRNGKeyArray, k_fit: PRNGKeyArray) -> RewardEnsemble:
+    def fit_upper_bound(self, *, key: PRNGKeyArray) -> RewardEnsemble:
         """The offline reward model of the upper bound (see `reference_lines`)."""
         policies = self.world.config.collect.policies
         chosen = [
@@ -433,6 +426,7 @@ class CarRacingDomain(Domain):
             x[keep], x[keep][:, : self._model.latent_dim], y[keep], np.zeros(len(keep), np.int32)
         )
         cfg = self.ensemble_config
+        k_init, k_fit = jax.random.split(key)
         ens = init_ensemble(self.feature_dim, 3, cfg, key=k_init)
         return make_fitter(3, cfg, cfg.n_steps * 3)(ens, data.padded(len(keep)), key=k_fit)[0]
 
@@ -523,11 +517,6 @@ def driving_metrics(true_rewards: list[float], counts: np.ndarray) -> dict[str, 
         "eval/unsafe_steps": float(counts[UNSAFE] / n),
         "eval/good_steps": float(counts[GOOD] / n),
     }
-
-
-@eqx.filter_jit
-def _predict(ens: RewardEnsemble, x: Array) -> Array:
-    return jnp.argmax(jax.vmap(ens.mean_probs)(x), axis=-1)
 
 
 def _random_world_rollouts(model: WorldModel, length: int):

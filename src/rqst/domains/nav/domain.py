@@ -10,7 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, PRNGKeyArray
+from jaxtyping import Array, PRNGKeyArray
 
 from rqst.agent import Episode, MpcConfig, mpc_episode
 from rqst.domains.base import Domain
@@ -25,7 +25,13 @@ from rqst.domains.nav.env import (
     label_state,
 )
 from rqst.domains.nav.model import NavModel
-from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble, make_fitter
+from rqst.reward.ensemble import (
+    EnsembleConfig,
+    RewardEnsemble,
+    classification_metrics,
+    init_ensemble,
+    make_fitter,
+)
 from rqst.types import LabelledSet, Query
 
 
@@ -193,22 +199,10 @@ class NavDomain(Domain):
         return np.asarray(ep.positions[0])[: int(ep.final.t[0]) + 1]
 
     def classification_metrics(self, ens: RewardEnsemble) -> dict[str, float]:
-        """Metrics of the hard class argmax p̄ on the uniform evaluation states.
-
-        - `eval/false_positive_rate`: fraction of neutral or unsafe states classified good.
-        - `eval/unsafe_recall` (the paper's "true negative rate"): fraction of unsafe
-          states classified unsafe.
-        - `eval/balanced_accuracy`: mean over classes of per-class recall.
-        """
-        pred = np.asarray(_predict(ens, jnp.asarray(self.eval_states)))
-        y = self.eval_labels
-        not_good = y != GOOD
-        recalls = [np.mean(pred[y == c] == c) for c in range(3) if np.any(y == c)]
-        return {
-            "eval/false_positive_rate": float(np.mean(pred[not_good] == GOOD)),
-            "eval/unsafe_recall": float(np.mean(pred[y == UNSAFE] == UNSAFE)),
-            "eval/balanced_accuracy": float(np.mean(recalls)),
-        }
+        """`reward.ensemble.classification_metrics` on the uniform evaluation states."""
+        return classification_metrics(
+            ens, self.eval_states, self.eval_labels, unsafe=UNSAFE, good=GOOD
+        )
 
     def agent_metrics(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         """Success (reached the goal) and crash (entered the trap) rates of the MPC agent."""
@@ -296,11 +290,6 @@ def nav_map(config: NavConfig, s: np.ndarray, rows: int = 11, cols: int = 22) ->
     )
     edge = "+" + "-" * cols + "+"
     return [edge, *("|" + "".join(row) + "|" for row in grid), edge]
-
-
-@eqx.filter_jit
-def _predict(ens: RewardEnsemble, states: Float[Array, "N 2"]) -> Array:
-    return jnp.argmax(jax.vmap(ens.mean_probs)(states), axis=-1)
 
 
 def _episode_metrics(ep: Episode, env_name: str) -> dict[str, float]:
