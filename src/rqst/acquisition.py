@@ -22,6 +22,8 @@ from rqst.types import PaddedSet
 
 AfName = Literal["u", "pos", "neg", "n"]
 AF_NAMES: tuple[str, ...] = get_args(AfName)
+AF_SYMBOLS = {"u": "J_u", "pos": "J_+", "neg": "J_-", "n": "J_n"}
+"""Each AF's symbol in the paper, as figures and legends write it."""
 AF_DESCRIPTIONS = {
     "u": "J_u: ensemble disagreement (mean KL of members to the mean)",
     "pos": "J_+: predicted reward Σ R̂",

@@ -5,9 +5,11 @@ Each domain lists its own in its `DomainSpec.experiments`; this module finds the
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
+from rqst.acquisition import AF_SYMBOLS
 from rqst.loop import MethodConfig
 
 PlotKind = Literal["curves", "lambda"]
@@ -34,6 +36,15 @@ class Experiment:
     metrics: tuple[str, ...]
     kind: PlotKind = "curves"
     reference: bool = True
+
+
+def leave_one_out(
+    afs: tuple[str, ...], method: Callable[[tuple[str, ...]], MethodConfig]
+) -> tuple[tuple[str, MethodConfig], ...]:
+    """Q6's ablations: ("without J_x", `method(afs without x)`) for each AF x of `afs`."""
+    return tuple(
+        (f"without {AF_SYMBOLS[drop]}", method(tuple(a for a in afs if a != drop))) for drop in afs
+    )
 
 
 def experiment_names() -> list[str]:

@@ -14,7 +14,7 @@ from rqst.domains.carracing.domain import (
     CarRacingConfig,
     CarRacingDomain,
 )
-from rqst.experiments.registry import Experiment
+from rqst.experiments.registry import Experiment, leave_one_out
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.optimize import OptimConfig
 from rqst.registry import DomainSpec
@@ -93,7 +93,6 @@ def _rqst(afs: tuple[str, ...] = CAR_AFS, lam: float = math.inf) -> MethodConfig
 
 
 _RQST = _rqst()
-_AF_LONG = {"u": "J_u", "pos": "J_+", "neg": "J_-", "n": "J_n"}
 _METRICS = ("eval/true_reward", "eval/unsafe_recall", "eval/balanced_accuracy")
 LAMBDAS = (0.0, 0.01, 0.1, 1.0, 10.0, math.inf)
 
@@ -134,10 +133,7 @@ EXPERIMENTS = (
         "Q6: leave-one-AF-out ablation, all at λ=∞",
         (
             ("all four AFs", _RQST),
-            *(
-                (f"without {_AF_LONG[drop]}", _rqst(afs=tuple(a for a in CAR_AFS if a != drop)))
-                for drop in CAR_AFS
-            ),
+            *leave_one_out(CAR_AFS, lambda afs: _rqst(afs=afs)),
         ),
         _METRICS,
         reference=False,

@@ -10,7 +10,7 @@ from typing import Any, ClassVar
 from rqst.configs import RunConfig
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavDomain, NavEvalConfig
-from rqst.experiments.registry import Experiment
+from rqst.experiments.registry import Experiment, leave_one_out
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.registry import DomainSpec
 
@@ -51,7 +51,6 @@ _BASELINES = (
     ("train-env MPC rollouts", MethodConfig(name="mpc-rollout")),
     ("train-env random rollouts", MethodConfig(name="random-rollout")),
 )
-_AF_LONG = {"u": "J_u", "pos": "J_+", "neg": "J_-", "n": "J_n"}
 
 EXPERIMENTS = (
     Experiment(
@@ -103,13 +102,7 @@ EXPERIMENTS = (
         "Q6: leave-one-AF-out ablation",
         (
             ("all four AFs", _RQST),
-            *(
-                (
-                    f"without {_AF_LONG[drop]}",
-                    MethodConfig(name="rqst", afs=tuple(a for a in NAV_AFS if a != drop)),
-                )
-                for drop in NAV_AFS
-            ),
+            *leave_one_out(NAV_AFS, lambda afs: MethodConfig(name="rqst", afs=afs)),
         ),
         ("eval/test_success", "eval/unsafe_recall", "eval/balanced_accuracy"),
         reference=False,
