@@ -161,9 +161,9 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
     ens = init_ensemble(domain.feature_dim, 3, config.loop.ensemble, key=jax.random.key(1))
     source = make_source(domain, config.method, config.loop)
     out: list[Row] = []
+    rewards = jnp.asarray(domain.class_rewards)
     for i, af in enumerate(config.method.afs):
         synth = source.synths[i]  # type: ignore[attr-defined]
-        rewards = jnp.asarray(domain.class_rewards)
         keys = iter(range(10_000))
 
         def one(synth=synth, rewards=rewards, keys=keys) -> None:
@@ -179,10 +179,11 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
     for n in (1, 5):
         envs = domain._env_batch(n, 100)
         tracks = [100 + i for i in range(n)]
-        domain._driver.drive_batch(envs, ens, domain.class_rewards, tracks)  # compile
-        t0 = time.perf_counter()
-        domain._driver.drive_batch(envs, ens, domain.class_rewards, tracks)
-        rate = n * 100 / (time.perf_counter() - t0)
+
+        def episode(envs=envs, tracks=tracks) -> None:
+            domain._driver.drive_batch(envs, ens, domain.class_rewards, tracks)
+
+        rate = n * 100 / _median(episode, repeats)
         out.append(
             (
                 f"carracing: MPC control, env steps/s ({n} track(s) in lockstep)",
@@ -196,7 +197,7 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
         domain.agent_metrics(ens)
         out.append(
             (
-                f"carracing: one evaluation ({tracks} tracks × {steps} steps)",
+                f"carracing: one evaluation ({tracks} tracks × {steps} steps), one run",
                 time.perf_counter() - t0,
                 "",
             )
@@ -214,7 +215,8 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
         execute(dataclasses.replace(run, run_dir=Path(tmp) / "run"), domain=domain)
     out.append(
         (
-            "carracing: one ReQueST run (1,000 labels, evaluated at 0 and 1,000 on 5 × 500)",
+            "carracing: one ReQueST run (1,000 labels, evaluated at 0 and 1,000 on 5 × 500), "
+            "one run",
             time.perf_counter() - t0,
             "",
         )

@@ -122,26 +122,23 @@ class Rollout(NamedTuple):
 
 
 class MpcDriver(eqx.Module):
-    """Jitted pieces of the driver: encode a frame, advance the LSTM, plan."""
+    """Jitted pieces of the driver, each over a batch of episodes: encode frames, advance
+    the LSTM, plan."""
 
     vae: Any
     model: WorldModel
     config: DriverConfig = eqx.field(static=True)
 
     @eqx.filter_jit
-    def encode(self, frame: Array) -> Array:
-        """The VAE posterior mean of a uint8 frame."""
-        return self.vae.encode_dist(frame.reshape(-1).astype(jnp.float32) / 255.0)[0]
-
-    @eqx.filter_jit
     def encode_batch(self, frames: Array) -> Array:
         """VAE posterior means of a batch of uint8 frames [B, S, S, 3]."""
-        return jax.vmap(self.encode)(frames)
+        x = frames.reshape(frames.shape[0], -1).astype(jnp.float32) / 255.0
+        return jax.vmap(lambda xi: self.vae.encode_dist(xi)[0])(x)
 
     @eqx.filter_jit
     def advance_batch(self, state: tuple[Array, Array], z: Array, a: Array) -> tuple[Array, Array]:
-        """`advance` for a batch of episodes."""
-        return jax.vmap(self.advance)(state, z, a)
+        """Each episode's LSTM state after consuming its (z, a)."""
+        return jax.vmap(lambda si, zi, ai: self.model.rnn.step(si, zi, ai)[0])(state, z, a)
 
     @eqx.filter_jit
     def plan_batch(
@@ -152,30 +149,16 @@ class MpcDriver(eqx.Module):
         state: tuple[Array, Array],
         previous: Array | None,
     ) -> Array:
-        """`plan` for a batch of episodes, vmapped: the free actions of each plan."""
-        return jax.vmap(lambda zi, si, pi: self.plan(ens, class_rewards, zi, si, pi)[0])(
-            z, state, previous
-        )
+        """Each episode's plan (its free actions) from its latent and LSTM state, vmapped;
+        warm-started from its previous plan shifted by the steps executed since (None: the
+        episodes' first plans)."""
 
-    @eqx.filter_jit
-    def advance(self, state: tuple[Array, Array], z: Array, a: Array) -> tuple[Array, Array]:
-        """The LSTM state after consuming (z, a)."""
-        return self.model.rnn.step(state, z, a)[0]
+        def one(zi: Array, si: tuple[Array, Array], pi: Array | None) -> Array:
+            s0 = jnp.concatenate([zi, si[0], si[1]])
+            warm = None if pi is None else shift(pi, self.config.replan_every)
+            return plan(self.model, ens, class_rewards, s0, warm, self.config)[0]
 
-    @eqx.filter_jit
-    def plan(
-        self,
-        ens: RewardEnsemble,
-        class_rewards: Array,
-        z: Array,
-        state: tuple[Array, Array],
-        previous: Array | None,
-    ) -> tuple[Array, Array]:
-        """A plan from the current latent and LSTM state, warm-started from the previous
-        plan shifted by the steps executed since (None: the episode's first plan)."""
-        s0 = jnp.concatenate([z, state[0], state[1]])
-        warm = None if previous is None else shift(previous, self.config.replan_every)
-        return plan(self.model, ens, class_rewards, s0, warm, self.config)
+        return jax.vmap(one)(z, state, previous)
 
     def drive(
         self,
@@ -215,11 +198,11 @@ class MpcDriver(eqx.Module):
         totals = np.zeros(b)
         free: Array | None = None
         plan_actions = np.zeros((b, 0, 3), np.float32)
-        since, n_plans, done = self.config.replan_every, 0, False
+        since, n_plans, done = self.config.replan_every, 0, False  # plan at the first step
         while not done:
             z = self.encode_batch(jnp.asarray(frames))
             zs.append(np.asarray(z))
-            if free is None or since >= self.config.replan_every:
+            if since >= self.config.replan_every:
                 free = self.plan_batch(ens, rewards, z, state, free)
                 plan_actions = np.asarray(action_from_free(free[:, : self.config.replan_every]))
                 since, n_plans = 0, n_plans + 1

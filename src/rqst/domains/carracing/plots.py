@@ -228,6 +228,8 @@ def query_figure(
 def run_figures(run_dir: Path) -> list[Path]:
     """A Car Racing run's synthesised queries: per AF, the last query as a frame strip
     (`queries.png`) and as a GIF (`query-<AF>.gif`), decoded by the run's VAE."""
+    from dataclasses import replace
+
     from rqst.configs import fingerprint, load_config_file
     from rqst.domains.carracing.domain import load_prepared
     from rqst.store import LabelStore
@@ -241,7 +243,8 @@ def run_figures(run_dir: Path) -> list[Path]:
             last[query.source] = (np.asarray(query.states), np.asarray(labels))
     if not last:
         return []
-    world = load_prepared(config.carracing, progress=False)
+    # Drawing never prepares: a run's world model is there, or this names the fix.
+    world = load_prepared(replace(config.carracing, prepare_missing=False), progress=False)
     size = world.config.vae.frame_size
     rows, out = {}, []
     for source, (z, labels) in last.items():

@@ -96,11 +96,14 @@ def still_windows(
         return features[:0], labels[:0]
     rng = np.random.default_rng(seed)
     idx = rng.choice(len(labels), n, replace=n > len(labels))
-    d = features.shape[1] // context
-    last = features[idx, -d:]
-    still = np.tile(last, (1, context))
     y = np.where(labels[idx] == unsafe, unsafe, neutral).astype(labels.dtype)
-    return still, y
+    return held_still(features[idx], context), y
+
+
+def held_still(features: Float[np.ndarray, "N f"], context: int) -> np.ndarray:
+    """Each window with its last frame's latent repeated over all `context` frames."""
+    d = features.shape[1] // context
+    return np.tile(np.asarray(features)[:, -d:], (1, context))
 
 
 class UserModel(eqx.Module):
@@ -251,7 +254,7 @@ def report(
     d, rest = divmod(features.shape[1], model.context)
     still_good = None
     if d and not rest:  # features are `context` frames' latents
-        still = probabilities(model, np.tile(np.asarray(features)[:, -d:], (1, model.context)))
+        still = probabilities(model, held_still(features, model.context))
         still_good = float(still[:, -1].mean())
     return {
         "still_good_probability": still_good,
