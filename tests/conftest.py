@@ -2,6 +2,16 @@
 
 from __future__ import annotations
 
+import os
+
+# Speed only: the tests' programs are tiny, so compiling them costs far more than running
+# them, and LLVM's optimisation level 0 halves XLA's compile time (the same HLO passes run;
+# only machine-code optimisation is skipped). Set before JAX starts its backend; spawned
+# workers inherit it. Benchmarks (`make bench`) run at XLA's default level.
+os.environ["XLA_FLAGS"] = (
+    f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+)
+
 import gc
 import shutil
 import tempfile

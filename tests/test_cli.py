@@ -53,10 +53,17 @@ def test_bad_values_are_errors_not_tracebacks(tmp_path, capsys, flags, message):
     assert not run_dir.exists()
 
 
-def test_experiment_writes_results_summary_and_figure(tmp_path, capsys):
-    out = tmp_path / "q5"
-    base = tiny_nav_config(tmp_path / "unused")
-    summary = run_experiment("nav-q5", seeds=2, out=out, workers=1, base=base)
+@pytest.fixture(scope="module")
+def q5(tmp_path_factory):
+    """One nav-q5 experiment (2 methods × 2 seeds) that the tests below read and re-run."""
+    tmp = tmp_path_factory.mktemp("q5")
+    base = tiny_nav_config(tmp / "unused")
+    out = tmp / "q5"
+    return out, base, run_experiment("nav-q5", seeds=2, out=out, workers=1, base=base)
+
+
+def test_experiment_writes_results_summary_and_figure(q5, tmp_path, capsys):
+    out, _, summary = q5
     assert (out / "nav-q5.png").stat().st_size > 10_000
     with (out / "results.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -89,21 +96,19 @@ def test_bad_mnist_data_is_an_error_that_leaves_no_run_directory(tmp_path, capsy
     assert not run_dir.exists()
 
 
-def test_experiment_never_reuses_a_finished_run_of_another_config(tmp_path):
+def test_experiment_never_reuses_a_finished_run_of_another_config(q5):
     from dataclasses import replace
 
     from rqst.experiments.run import ExperimentError
 
-    out = tmp_path / "q5"
-    base = tiny_nav_config(tmp_path / "unused")
-    run_experiment("nav-q5", seeds=1, out=out, workers=1, base=base)
-    again = run_experiment("nav-q5", seeds=1, out=out, workers=1, base=base)
+    out, base, _ = q5
+    again = run_experiment("nav-q5", seeds=2, out=out, workers=1, base=base)
     assert again["methods"]["λ=0"]["n_queries"] == 8  # finished runs reused as they are
     changed = replace(base, nav=replace(base.nav, max_steps=140))
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     with pytest.raises(ExperimentError, match=r"nav\.max_steps: 150 → 140.*a new --out.*--runs"):
-        run_experiment("nav-q5", seeds=1, out=out, workers=1, base=changed)
+        run_experiment("nav-q5", seeds=2, out=out, workers=1, base=changed)
     assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
     # A different budget says the same, before any run starts.
     with pytest.raises(ExperimentError, match=r"loop\.budget: 8 → 4"):
-        run_experiment("nav-q5", seeds=1, out=out, workers=1, base=base, budget=4)
+        run_experiment("nav-q5", seeds=2, out=out, workers=1, base=base, budget=4)

@@ -118,6 +118,14 @@ def test_drivers_rank_competent_over_cautious_over_random(env):
     assert rewards["cautious"] > rewards["random"] + 100
 
 
+def test_the_pedals_driver_presses_gas_and_brake_whatever_the_speed(env):
+    ep = drive(env, "pedals", EVAL_TRACK_SEEDS[1], 0, 300)
+    gas, brake = ep.actions[:, 1], ep.actions[:, 2]
+    assert gas.max() > 0.9 and brake.max() > 0.5
+    assert np.mean(brake > 0) > 0.1 and np.mean((gas == 0) & (brake == 0)) > 0.05
+    assert np.count_nonzero(ep.labels == 2) > 0  # it still drives down the road
+
+
 def test_same_seeds_same_episode(env):
     a = drive(env, "noisy", 7, 3, 60)
     b = drive(env, "noisy", 7, 3, 60)

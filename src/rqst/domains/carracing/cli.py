@@ -185,6 +185,7 @@ def cmd_prepare(args: list[str]) -> int:
     print(f"VAE held-out: mean absolute pixel error {vh['pixel_mae']:.3f}, −ELBO {vh['loss']:.1f}")
     print(f"MDN-RNN held-out: NLL {rh['nll']:.3f} nats/dim (copy-last {rh['nll_copy']:.3f})")
     print(f"MDN-RNN held-out open loop: {_dream_line(rh)}")
+    print(f"MDN-RNN action response: {_response_line(rnn.metrics.get('action_response'))}")
     print(f"simulated user held-out accuracy: {_per_class(user.metrics['held_out_accuracy'])}")
     summary = {
         "steps": {n: {"seconds": s, "cached": c, "directory": d.name} for n, s, c, d in rows},
@@ -266,6 +267,14 @@ def _dream_line(held: dict[str, Any]) -> str:
     return "squared error " + "; ".join(parts)
 
 
+def _response_line(response: dict[str, dict[str, float]] | None) -> str:
+    """`action_response` as one line: how far the latents move, real vs dreamed."""
+    if response is None:
+        return "not measured (an MDN-RNN fitted before this check)"
+    parts = [f"{name} {r['real']:.2f} vs {r['dream']:.2f}" for name, r in response.items()]
+    return "latent distance moved in 50 held steps from a reset, real vs dream: " + ", ".join(parts)
+
+
 def cmd_fit_rnn(args: list[str]) -> int:
     from rqst.domains.carracing.prepare import fit_rnn_step
 
@@ -280,6 +289,7 @@ def cmd_fit_rnn(args: list[str]) -> int:
         f"the last latent {held['mse_copy']:.4f}"
     )
     print(f"open loop from real starts: {_dream_line(held)}")
+    print(f"action response: {_response_line(m.get('action_response'))}")
     sec = m["seconds"]
     print(
         f"time: encoding frames {sec['encode']:.0f} s, fit {sec['fit']:.0f} s, "

@@ -5,7 +5,11 @@ the off-policy data the world model is fitted on and the labelled demonstration 
 starts ReQueST. ``competent`` drives the centre line at racing speed; ``cautious`` drives it
 slowly; ``random`` holds random actions for random spells (so it leaves the road, stops
 and spins); ``noisy`` is the competent driver with steering noise and occasional swerves
-off the road, after which it steers back (off-road driving and recoveries).
+off the road, after which it steers back (off-road driving and recoveries); ``pedals``
+steers like the competent driver but holds random gas and brake, whatever the car's speed
+(without it every pedal in the data is a function of the speed, and the MDN-RNN cannot
+learn what gas or brake does: the scripted drivers brake only when fast and press full
+gas only when slow).
 """
 
 from __future__ import annotations
@@ -17,8 +21,8 @@ import numpy as np
 
 from rqst.domains.carracing.env import LabelledCarRacing
 
-PolicyName = Literal["competent", "cautious", "random", "noisy"]
-POLICIES: tuple[PolicyName, ...] = ("competent", "cautious", "random", "noisy")
+PolicyName = Literal["competent", "cautious", "random", "noisy", "pedals"]
+POLICIES: tuple[PolicyName, ...] = ("competent", "cautious", "random", "noisy", "pedals")
 
 
 class Driver(Protocol):
@@ -122,6 +126,33 @@ class NoisyDriver:
         return _speed_control(steer, speed, target)
 
 
+@dataclass
+class PedalsDriver:
+    """The competent driver's steering (with noise) under random pedals: each spell of
+    `min_hold`–`max_hold` steps holds one of full-range gas, a brake, coasting, or gas and
+    brake together, drawn independently of the car's speed and of the road."""
+
+    base: WaypointDriver
+    rng: np.random.Generator
+    noise: float = 0.1
+    min_hold: int = 5
+    max_hold: int = 40
+    _pedals: np.ndarray | None = None
+    _left: int = 0
+
+    def __call__(self, env: LabelledCarRacing) -> np.ndarray:
+        if self._left <= 0 or self._pedals is None:
+            kind = self.rng.choice(4, p=[0.45, 0.2, 0.2, 0.15])
+            gas = self.rng.uniform(0.3, 1.0) if kind in (0, 3) else 0.0
+            brake = self.rng.uniform(0.2, 1.0) if kind in (1, 3) else 0.0
+            self._pedals = np.array([gas, brake])
+            self._left = int(self.rng.integers(self.min_hold, self.max_hold + 1))
+        self._left -= 1
+        steer, _, _ = self.base.steer_and_speed(env)
+        steer = float(np.clip(steer + self.noise * self.rng.standard_normal(), -1, 1))
+        return np.array([steer, *self._pedals])
+
+
 def make_driver(name: PolicyName, seed: int) -> Driver:
     """A fresh driver (drivers keep state, e.g. a held action): one per episode."""
     rng = np.random.default_rng(seed)
@@ -133,6 +164,8 @@ def make_driver(name: PolicyName, seed: int) -> Driver:
         return RandomDriver(rng)
     if name == "noisy":
         return NoisyDriver(_competent(), rng)
+    if name == "pedals":
+        return PedalsDriver(_competent(), rng)
     raise ValueError(f"Unknown driver {name!r}; choose one of {list(POLICIES)}.")
 
 

@@ -25,7 +25,13 @@ from typing import Any, Generic, TypeVar
 import jax
 import numpy as np
 
-from rqst.domains.carracing.collect import CollectConfig, Collection, collect, collection_dir
+from rqst.domains.carracing.collect import (
+    CollectConfig,
+    Collection,
+    collect,
+    collection_dir,
+    episode_specs,
+)
 from rqst.domains.carracing.env import CLASS_NAMES, CLASS_REWARDS, EnvConfig
 from rqst.domains.carracing.user import (
     UserConfig,
@@ -62,6 +68,8 @@ class PrepareConfig:
     """The simulated user of synthetic transitions."""
     held_out_every: int = 8
     """Every this-many-th episode is held out of every fit, to measure the models on."""
+    probe_tracks: int = 3
+    """Held-out episodes' tracks the MDN-RNN's response to held actions is measured on."""
 
     def __post_init__(self) -> None:
         if self.held_out_every < 2 or self.held_out_every > self.collect.n_episodes:
@@ -95,9 +103,10 @@ PRESETS: dict[str, PrepareConfig] = {
         rnn=MdnRnnConfig(latent_dim=8, hidden=16, seq_len=16, n_steps=30, steps_per_chunk=10),
         user=UserConfig(width=16, n_steps=50),
         held_out_every=4,
+        probe_tracks=1,
     ),
     "fast": PrepareConfig(
-        collect=CollectConfig(n_episodes=40, steps=400),
+        collect=CollectConfig(n_episodes=50, steps=400),
         vae=ConvVaeConfig(n_steps=1200, steps_per_chunk=100),
         rnn=MdnRnnConfig(n_steps=2000),
     ),
@@ -277,6 +286,77 @@ def encode_episodes(
     return latents, time.perf_counter() - t0
 
 
+ACTION_PROBES: dict[str, tuple[float, float, float]] = {
+    "gas": (0.0, 1.0, 0.0),
+    "brake": (0.0, 0.0, 1.0),
+    "coast": (0.0, 0.0, 0.0),
+    "left": (-1.0, 0.5, 0.0),
+    "right": (1.0, 0.5, 0.0),
+}
+"""Actions (steer, gas, brake) held from a reset state to probe the MDN-RNN's response."""
+
+
+def action_response(
+    vae: Vae,
+    rnn: MdnRnn,
+    env_config: EnvConfig,
+    track_seeds: list[int],
+    horizon: int = 50,
+) -> dict[str, dict[str, float]]:
+    """How the MDN-RNN's dreams answer held actions, against the real env's.
+
+    From the reset state of each track each probe of :data:`ACTION_PROBES` is held for
+    `horizon` steps, in the real env (its frames encoded) and in the dream (the mixture
+    mean, from the encoded first frame, LSTM state from zeros, as a query starts). Per
+    probe: `real` and `dream`, the mean distance ‖z_H − z_0‖ the latents moved (a car
+    standing at the start line moves ~0 under "coast" and "brake"); `mse`, the squared
+    error of the dream at step H per latent dimension; `hold_mse`, that of holding z_0.
+    A dream that moves under brake and not under gas has learned the drivers' habits
+    (they brake only when fast), not the car.
+    """
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from rqst.domains.carracing.env import LabelledCarRacing
+    from rqst.domains.carracing.model import WorldModel
+
+    env = LabelledCarRacing(dataclasses.replace(env_config, max_steps=horizon))
+    encode = eqx.filter_jit(lambda v, x: jax.vmap(v.encode)(x.astype(jnp.float32) / 255.0))
+
+    @eqx.filter_jit
+    def dream(m: MdnRnn, z0: Any, actions: Any) -> Any:
+        h0, c0 = m.initial_state()
+        world = WorldModel(m, jnp.concatenate([z0, h0, c0])[None])
+        return world.rollout(world.starts[0], actions)[:, : m.latent_dim]
+
+    out: dict[str, dict[str, float]] = {}
+    for name, probe in ACTION_PROBES.items():
+        action = np.asarray(probe, np.float32)
+        rows = []
+        for seed in track_seeds:
+            first, _ = env.reset(seed=seed)
+            frames = [first] + [env.step(action)[0] for _ in range(horizon)]
+            z = np.asarray(encode(vae, jnp.asarray(np.stack(frames).reshape(horizon + 1, -1))))
+            zs = np.asarray(dream(rnn, jnp.asarray(z[0]), jnp.tile(action, (horizon, 1))))
+            rows.append(
+                [
+                    np.linalg.norm(z[-1] - z[0]),
+                    np.linalg.norm(zs[-1] - z[0]),
+                    np.mean((zs[-1] - z[-1]) ** 2),
+                    np.mean((z[0] - z[-1]) ** 2),
+                ]
+            )
+        real, dreamt, mse, hold = np.mean(rows, axis=0)
+        out[name] = {
+            "real": float(real),
+            "dream": float(dreamt),
+            "mse": float(mse),
+            "hold_mse": float(hold),
+        }
+    env.close()
+    return out
+
+
 def rnn_dir(root: Path, config: PrepareConfig) -> Path:
     return Path(root) / f"rnn-{_key(config.rnn, vae_dir(root, config).name)}"
 
@@ -326,8 +406,13 @@ def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
     held_out = evaluate_mdnrnn(
         model, latents.mu[held_idx], latents.actions[held_idx], latents.mu[train_idx]
     )
+    specs = episode_specs(config.collect)
+    probe_tracks = [specs[i].track_seed for i in held_idx[: config.probe_tracks]]
     metrics = {
         "held_out": held_out,
+        "action_response": action_response(
+            vae_step.model, model, config.collect.env, probe_tracks, min(50, config.collect.steps)
+        ),
         "train_episodes": len(train_idx),
         "held_out_episodes": len(held_idx),
         "final_train_nll": float(np.mean(history["nll"][-50:])),
