@@ -119,8 +119,7 @@ class NoisyDriver:
         if self._left > 0 and self._swerve is not None:
             self._left -= 1
             return self._swerve
-        steer, speed, nearest = self.base.steer_and_speed(env)
-        steer = float(np.clip(steer + self.noise * self.rng.standard_normal(), -1, 1))
+        steer, speed, nearest = _noisy_steer(self.base, env, self.noise, self.rng)
         on_road = any(w.tiles for w in env.car_env.car.wheels)
         target = self.base.target_at(env, nearest) if on_road else self.recover_speed
         return _speed_control(steer, speed, target)
@@ -148,8 +147,7 @@ class PedalsDriver:
             self._pedals = np.array([gas, brake])
             self._left = int(self.rng.integers(self.min_hold, self.max_hold + 1))
         self._left -= 1
-        steer, _, _ = self.base.steer_and_speed(env)
-        steer = float(np.clip(steer + self.noise * self.rng.standard_normal(), -1, 1))
+        steer, _, _ = _noisy_steer(self.base, env, self.noise, self.rng)
         return np.array([steer, *self._pedals])
 
 
@@ -176,6 +174,14 @@ CAUTIOUS_SPEED = 15.0
 
 def _competent() -> WaypointDriver:
     return WaypointDriver(target_speed=COMPETENT_SPEED, corner_speed=CORNER_SPEED)
+
+
+def _noisy_steer(
+    base: WaypointDriver, env: LabelledCarRacing, noise: float, rng: np.random.Generator
+) -> tuple[float, float, int]:
+    """`base.steer_and_speed` with Gaussian noise of scale `noise` on the steering."""
+    steer, speed, nearest = base.steer_and_speed(env)
+    return float(np.clip(steer + noise * rng.standard_normal(), -1, 1)), speed, nearest
 
 
 def _speed_control(steer: float, speed: float, target: float) -> np.ndarray:
