@@ -239,8 +239,8 @@ def main() -> None:
     for name, seconds, target in rows:
         if target == "count":
             shown, target = f"{seconds:.0f}", ""
-        elif target == "rate":
-            shown, target = f"{seconds:.1f} /s", ""
+        elif target == "rate" or target.endswith("/s"):  # a rate, with or without a target
+            shown, target = f"{seconds:.1f} /s", "" if target == "rate" else target
         else:
             shown = f"{seconds * 1000:.1f} ms" if seconds < 1 else f"{seconds:.1f} s"
         print(f"{name:<{width}}  {shown:>10}  {target}")
