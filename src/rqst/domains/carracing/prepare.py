@@ -77,6 +77,12 @@ class PrepareConfig:
                 f"PrepareConfig.held_out_every must lie in [2, collect.n_episodes = "
                 f"{self.collect.n_episodes}], got {self.held_out_every}."
             )
+        n_held = len(range(self.held_out_every - 1, self.collect.n_episodes, self.held_out_every))
+        if not 1 <= self.probe_tracks <= n_held:
+            raise ValueError(
+                f"PrepareConfig.probe_tracks must lie in [1, {n_held}] (the held-out "
+                f"episodes), got {self.probe_tracks}."
+            )
         if self.rnn.latent_dim != self.vae.latent_dim:
             raise ValueError(
                 f"rnn.latent_dim ({self.rnn.latent_dim}) must equal vae.latent_dim "
