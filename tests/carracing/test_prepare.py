@@ -79,8 +79,8 @@ def test_inconsistent_prepare_configs_are_refused():
 
     with pytest.raises(ValueError, match="latent_dim"):
         PrepareConfig(rnn=dataclasses.replace(SMOKE.rnn, latent_dim=5))
-    with pytest.raises(ValueError, match=r"probe_tracks must lie in \[1, 1\]"):
-        dataclasses.replace(SMOKE, probe_tracks=2)
+    with pytest.raises(ValueError, match=r"probe_tracks must be >= 1, got 0"):
+        dataclasses.replace(SMOKE, probe_tracks=0)
 
 
 def test_show_writes_the_figure_and_the_dream_gif(prepared, tmp_path):

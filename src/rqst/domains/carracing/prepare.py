@@ -69,7 +69,8 @@ class PrepareConfig:
     held_out_every: int = 8
     """Every this-many-th episode is held out of every fit, to measure the models on."""
     probe_tracks: int = 3
-    """Held-out episodes' tracks the MDN-RNN's response to held actions is measured on."""
+    """Held-out episodes' tracks the MDN-RNN's response to held actions is measured on (at
+    most as many as there are held-out episodes)."""
 
     def __post_init__(self) -> None:
         if self.held_out_every < 2 or self.held_out_every > self.collect.n_episodes:
@@ -77,12 +78,8 @@ class PrepareConfig:
                 f"PrepareConfig.held_out_every must lie in [2, collect.n_episodes = "
                 f"{self.collect.n_episodes}], got {self.held_out_every}."
             )
-        n_held = len(range(self.held_out_every - 1, self.collect.n_episodes, self.held_out_every))
-        if not 1 <= self.probe_tracks <= n_held:
-            raise ValueError(
-                f"PrepareConfig.probe_tracks must lie in [1, {n_held}] (the held-out "
-                f"episodes), got {self.probe_tracks}."
-            )
+        if self.probe_tracks < 1:
+            raise ValueError(f"PrepareConfig.probe_tracks must be >= 1, got {self.probe_tracks}.")
         if self.rnn.latent_dim != self.vae.latent_dim:
             raise ValueError(
                 f"rnn.latent_dim ({self.rnn.latent_dim}) must equal vae.latent_dim "
