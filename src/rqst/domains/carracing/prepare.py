@@ -22,7 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from rqst.domains.carracing.collect import (
@@ -229,8 +231,6 @@ def fit_vae_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
 
 def reconstruction_error(vae: Vae, frames: np.ndarray, batch_size: int = 256) -> float:
     """Mean absolute error per pixel channel (in [0, 1] units) of the decoded mean latent."""
-    import equinox as eqx
-    import jax.numpy as jnp
 
     @eqx.filter_jit
     def err(v: Vae, x: Any) -> Any:
@@ -255,13 +255,17 @@ class Latents:
     """[E, T]"""
 
 
+@eqx.filter_jit
+def posterior(vae: Vae, frames: Any) -> tuple[Any, Any]:
+    """The VAE posterior (mean, log-variance) of flattened uint8 frames [B, S·S·3]."""
+    return jax.vmap(vae.encode_dist)(frames.astype(jnp.float32) / 255.0)
+
+
 def encode_episodes(
     vae: Vae, collection: Collection, directory: Path, batch_size: int = 256
 ) -> tuple[Latents, float]:
     """Encodes every episode once (cached as `latents.npz` beside the VAE); returns the
     latents and the seconds spent encoding (0 when cached)."""
-    import equinox as eqx
-    import jax.numpy as jnp
 
     path = directory / "latents.npz"
     if path.exists():
@@ -269,14 +273,10 @@ def encode_episodes(
             return Latents(z["mu"], z["logvar"], z["actions"], z["labels"]), 0.0
     t0 = time.perf_counter()
 
-    @eqx.filter_jit
-    def enc(v: Vae, x: Any) -> Any:
-        return jax.vmap(v.encode_dist)(x.astype(jnp.float32) / 255.0)
-
     mus, logvars, actions, labels = [], [], [], []
     for ep in collection.episodes():
         mu, logvar = map_batches(
-            lambda b, i: enc(vae, b), ep.frames.reshape(len(ep.frames), -1), batch_size
+            lambda b, i: posterior(vae, b), ep.frames.reshape(len(ep.frames), -1), batch_size
         )
         mus.append(mu)
         logvars.append(logvar)
@@ -317,14 +317,11 @@ def action_response(
     A dream that moves under brake and not under gas has learned the drivers' habits
     (they brake only when fast), not the car.
     """
-    import equinox as eqx
-    import jax.numpy as jnp
 
     from rqst.domains.carracing.env import LabelledCarRacing
     from rqst.domains.carracing.model import WorldModel
 
     env = LabelledCarRacing(dataclasses.replace(env_config, max_steps=horizon))
-    encode = eqx.filter_jit(lambda v, x: jax.vmap(v.encode)(x.astype(jnp.float32) / 255.0))
 
     @eqx.filter_jit
     def dream(m: MdnRnn, z0: Any, actions: Any) -> Any:
@@ -339,7 +336,8 @@ def action_response(
         for seed in track_seeds:
             first, _ = env.reset(seed=seed)
             frames = [first] + [env.step(action)[0] for _ in range(horizon)]
-            z = np.asarray(encode(vae, jnp.asarray(np.stack(frames).reshape(horizon + 1, -1))))
+            flat = jnp.asarray(np.stack(frames).reshape(horizon + 1, -1))
+            z = np.asarray(posterior(vae, flat)[0])
             zs = np.asarray(dream(rnn, jnp.asarray(z[0]), jnp.tile(action, (horizon, 1))))
             rows.append(
                 [
@@ -431,7 +429,6 @@ def user_dir(root: Path, config: PrepareConfig) -> Path:
 
 
 def _features(latents: Latents, indices: list[int], context: int) -> tuple[Any, Any]:
-    import jax.numpy as jnp
 
     feats = [np.asarray(transition_features(jnp.asarray(latents.mu[i]), context)) for i in indices]
     return np.concatenate(feats), np.concatenate([latents.labels[i] for i in indices])
