@@ -96,3 +96,18 @@ def tiny_nav_config(run_dir: Path, **loop_overrides) -> NavRunConfig:
 @pytest.fixture
 def tiny_config(tmp_path: Path) -> NavRunConfig:
     return tiny_nav_config(tmp_path / "run")
+
+
+@pytest.fixture(scope="session")
+def nav_q5(tmp_path_factory):
+    """One nav-q5 experiment on one worker (2 methods × 2 seeds), run once per session and
+    shared by the tests that read it, re-run it, or compare other workers' results with it:
+    `(out, base config, summary, results rows as first written)`."""
+    from rqst.experiments.run import run_experiment
+    from rqst.results import read_results
+
+    tmp = tmp_path_factory.mktemp("q5")
+    base = tiny_nav_config(tmp / "unused")
+    out = tmp / "q5"
+    summary = run_experiment("nav-q5", seeds=2, out=out, workers=1, base=base)
+    return out, base, summary, read_results(out / "results.csv")

@@ -9,7 +9,6 @@ import pytest
 
 from rqst.cli import main
 from rqst.experiments.run import run_experiment
-from tests.conftest import tiny_nav_config
 
 
 def test_help_lists_commands_domains_and_experiments(capsys):
@@ -54,12 +53,9 @@ def test_bad_values_are_errors_not_tracebacks(tmp_path, capsys, flags, message):
 
 
 @pytest.fixture(scope="module")
-def q5(tmp_path_factory):
-    """One nav-q5 experiment (2 methods × 2 seeds) that the tests below read and re-run."""
-    tmp = tmp_path_factory.mktemp("q5")
-    base = tiny_nav_config(tmp / "unused")
-    out = tmp / "q5"
-    return out, base, run_experiment("nav-q5", seeds=2, out=out, workers=1, base=base)
+def q5(nav_q5):
+    out, base, summary, _ = nav_q5
+    return out, base, summary
 
 
 def test_experiment_writes_results_summary_and_figure(q5, tmp_path, capsys):

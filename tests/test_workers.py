@@ -15,7 +15,6 @@ from rqst.experiments.run import (
     worker_report,
 )
 from rqst.results import read_results
-from tests.conftest import tiny_nav_config
 
 
 def test_core_sets_are_disjoint_shares():
@@ -41,15 +40,14 @@ def test_workers_run_pinned_with_valid_xla_flags():
     assert sorted(os.sched_getaffinity(0)) == cores  # the parent is left as it was
 
 
-def test_two_workers_give_the_results_of_one_and_share_compiled_programs(tmp_path):
-    base = tiny_nav_config(tmp_path / "unused")
-    kept = {}
-    for workers in (1, 2):
-        out = tmp_path / f"w{workers}"
-        run_experiment("nav-q5", seeds=1, out=out, workers=workers, base=base)
-        kept[workers] = [
-            r for r in read_results(out / "results.csv") if not r["metric"].startswith("time/")
-        ]
-    assert kept[1] == kept[2] and len(kept[1]) > 0
+def test_two_workers_give_the_results_of_one_and_share_compiled_programs(nav_q5, tmp_path):
+    _, base, _, one_worker = nav_q5
+    out = tmp_path / "w2"
+    run_experiment("nav-q5", seeds=1, out=out, workers=2, base=base)  # seed 0 of each
+    kept = [
+        [r for r in rows if not r["metric"].startswith("time/") and r["seed"] == 0]
+        for rows in (one_worker, read_results(out / "results.csv"))
+    ]
+    assert kept[0] == kept[1] and len(kept[0]) > 0
     # The workers shared a compilation cache: the second run of a program loads it.
-    assert any((tmp_path / "w2" / "runs" / ".xla-cache").iterdir())
+    assert any((out / "runs" / ".xla-cache").iterdir())
