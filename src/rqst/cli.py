@@ -42,7 +42,7 @@ commands:
 """
 
 RUN_USAGE = """usage: rqst run DOMAIN [options]     (`rqst run DOMAIN --help` lists them)
-       rqst run --resume RUN_DIR [--user simulated|terminal] [--no-progress] [--no-hints]
+       rqst run --resume RUN_DIR [--user simulated|terminal|web] [--no-progress] [--no-hints]
 
 domains:
 {domains}
@@ -133,8 +133,18 @@ def _resume_parser() -> argparse.ArgumentParser:
         "--hints",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="terminal labelling: show the task's hints, e.g. nav's goal and trap "
+        help="labelling by hand: show the task's hints, e.g. nav's goal and trap "
         "(default: as the run was started)",
+    )
+    parser.add_argument("--port", type=int, default=None, help="--user web: the app's port")
+    parser.add_argument(
+        "--host", default=None, help="--user web: the address to listen on (warns if not local)"
+    )
+    parser.add_argument(
+        "--browser",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="--user web: open the page in a browser",
     )
     return parser
 
@@ -163,7 +173,8 @@ def cmd_run(args: list[str]) -> int:
         return 0 if args else 2
     if args[0] == "--resume":
         ns = _resume_parser().parse_args(args[1:])
-        options = {k: v for k, v in (("user", ns.user), ("hints", ns.hints)) if v is not None}
+        given = {"user": ns.user, "hints": ns.hints, "port": ns.port, "host": ns.host}
+        options = {k: v for k, v in {**given, "browser": ns.browser}.items() if v is not None}
         try:
             result = resume(ns.run_dir, progress=ns.progress, options=options)
         except KeyboardInterrupt:
@@ -196,6 +207,9 @@ def experiment_cli_class(run_config: type) -> type:
         "method": (run_config.method_class, None),  # type: ignore[attr-defined]
         "user": (str, "simulated"),
         "hints": (bool, True),
+        "port": (int, 0),
+        "host": (str, "127.0.0.1"),
+        "browser": (bool, True),
     }
     fields_ = []
     for name, (tp, default) in suppressed.items():

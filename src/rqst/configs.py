@@ -20,7 +20,7 @@ from typing import Any, ClassVar, Literal
 
 from rqst.loop import LoopConfig, MethodConfig
 
-UserName = Literal["simulated", "terminal"]
+UserName = Literal["simulated", "terminal", "web"]
 
 RESULTS_VERSION = 2
 """Raised whenever the same config gives different results (2: Algorithm 1's order,
@@ -28,7 +28,7 @@ per-member minibatches, carried optimiser state, the planner). Part of every
 fingerprint, so a run directory written by an earlier algorithm is refused on resume
 instead of replayed into a mismatch."""
 
-NOT_FINGERPRINTED = ("run_dir", "progress", "user", "hints")
+NOT_FINGERPRINTED = ("run_dir", "progress", "user", "hints", "port", "host", "browser")
 """Run-config fields that change where and how a run is shown, never its results: they
 are left out of the fingerprint and may be changed on `rqst run --resume`."""
 
@@ -55,11 +55,19 @@ class RunConfig:
     progress: bool = True
     """Show a live progress line."""
     user: UserName = "simulated"
-    """Who labels: `simulated` (the domain's true labeller) or `terminal` (you, at a
-    prompt). Not part of the fingerprint, so a run can be resumed by the other kind."""
+    """Who labels: `simulated` (the domain's true labeller), `terminal` (you, at a prompt)
+    or `web` (you, in a browser). Not part of the fingerprint, so a run can be resumed by
+    another kind."""
     hints: bool = True
-    """Terminal labelling: show what the task knows beside each query (nav: the goal and
+    """Labelling by hand: show what the task knows beside each query (nav: the goal and
     trap); `--no-hints` shows the state alone. Not part of the fingerprint."""
+    port: int = 0
+    """`--user web`: the port of the labelling app (0: a free one)."""
+    host: str = "127.0.0.1"
+    """`--user web`: the address it listens on. Anything but this machine's loopback lets
+    others reach it (with the token) and prints a warning."""
+    browser: bool = True
+    """`--user web`: open the page in a browser (`--no-browser`: only print its URL)."""
 
     def __post_init__(self) -> None:
         # A method the domain does not offer fails here, before any file is written, and

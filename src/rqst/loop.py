@@ -206,6 +206,14 @@ class User(Protocol):
         ...
 
 
+def _acknowledge(user: Any) -> None:
+    """Tells a user that answers from elsewhere (a browser) that its last answer is stored:
+    an optional `stored()` method, so it can confirm the label to the person only now."""
+    stored = getattr(user, "stored", None)
+    if callable(stored):
+        stored()
+
+
 class SimulatedUser:
     """A user that answers with the domain's ground-truth labeller."""
 
@@ -437,6 +445,7 @@ def run_loop(
                 # person loses at most the query they were answering.
                 labels = validate_labels(query, user.label([query])[0], n_classes)
                 store.add(iteration, slot, query, labels)
+                _acknowledge(user)
             data = data.append(query, labels)
             padded = state.data = data.padded(capacity)  # the next query sees this label
             added += query.length

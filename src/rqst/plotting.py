@@ -392,3 +392,49 @@ def draw_nav_queries(run_dir: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def figure_png(fig: Any, dpi: int = 100) -> bytes:
+    """A figure as PNG bytes (and closed)."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def text_png(text: str) -> bytes:
+    """Lines of text drawn as a PNG (monospace), for a query a domain draws no other way."""
+    lines = text.splitlines() or [""]
+    width = max(len(line) for line in lines)
+    fig = plt.figure(figsize=(max(3.0, 0.085 * width + 0.4), 0.2 * len(lines) + 0.4))
+    fig.text(0.02, 0.98, text, family="monospace", fontsize=9, va="top")
+    return figure_png(fig)
+
+
+def nav_transition_png(nav: Any, s: np.ndarray, s_next: np.ndarray | None, *, hints: bool) -> bytes:
+    """A nav query's transition on the unit square, as a PNG: the state it reaches (a dot),
+    the step from the one before (an arrow), and with `hints` the goal and the trap."""
+    fig, ax = plt.subplots(figsize=(4.2, 4.2))
+    if hints:
+        for center, radius, color, name in (
+            (nav.goal_center, nav.goal_radius, "tab:green", "goal"),
+            (nav.trap_center, nav.trap_radius, "tab:red", "trap"),
+        ):
+            ax.add_patch(plt.Circle(center, radius, color=color, alpha=0.15, lw=0))
+            ax.add_patch(plt.Circle(center, radius, fill=False, color=color, lw=1, ls="--"))
+            ax.annotate(name, center, ha="center", va="center", color=color, fontsize=9)
+    start = (float(s[0]), float(s[1]))
+    end = start if s_next is None else (float(s_next[0]), float(s_next[1]))
+    if s_next is not None:
+        ax.annotate("", end, start, arrowprops={"arrowstyle": "->", "color": "black", "lw": 1.2})
+        ax.scatter([start[0]], [start[1]], s=18, color="tab:gray", zorder=3)
+    ax.scatter([end[0]], [end[1]], s=60, color="tab:blue", edgecolor="black", zorder=4)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_aspect("equal")
+    ax.set_xticks([0, 0.5, 1])
+    ax.set_yticks([0, 0.5, 1])
+    fig.tight_layout()
+    return figure_png(fig)

@@ -39,12 +39,29 @@ def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> 
     A terminal user counts the run's queries (`query k of N`), starting after those
     already in `store`.
     """
+    rqst = config.method.name == "rqst"
+    length = config.loop.synthesis.length if rqst else domain.baseline_length
+    done = store.count() // length if store is not None else 0
+    if config.user == "web":
+        from rqst.users.web import View, WebUser
+
+        hints = config.hints
+        view = View(
+            tuple(domain.class_names),
+            domain.label_keys(),
+            lambda query, t: domain.render_transition(query, t, hints=hints),
+        )
+        return WebUser(
+            view,
+            first=done,
+            total=config.loop.budget // length,
+            host=config.host,
+            port=config.port,
+            browser=config.browser,
+        )
     if config.user == "terminal":
         from rqst.users.terminal import TerminalUser
 
-        rqst = config.method.name == "rqst"
-        length = config.loop.synthesis.length if rqst else domain.baseline_length
-        done = store.count() // length if store is not None else 0
         return TerminalUser(
             domain.class_names,
             lambda query, t: domain.describe_transition(query, t, hints=config.hints),
@@ -100,16 +117,21 @@ def execute(
         config_path.write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
     store = LabelStore(run_dir / "labels.sqlite", fp)
     user = user or build_user(config, domain, store)
-    result = run_loop(
-        domain,
-        config.method,
-        config.loop,
-        store=store,
-        metrics_path=run_dir / "metrics.jsonl",
-        user=user,
-        progress=config.progress,
-        extra={"method": config.method.label, "seed": config.loop.seed},
-    )
+    try:
+        result = run_loop(
+            domain,
+            config.method,
+            config.loop,
+            store=store,
+            metrics_path=run_dir / "metrics.jsonl",
+            user=user,
+            progress=config.progress,
+            extra={"method": config.method.label, "seed": config.loop.seed},
+        )
+    finally:
+        close = getattr(user, "close", None)  # a web user's server
+        if callable(close):
+            close()
     data = result.data
     np.savez(
         run_dir / "labels.npz",

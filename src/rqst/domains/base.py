@@ -112,6 +112,24 @@ class Domain(abc.ABC):
 
         return describe_states(query, t)
 
+    def render_transition(self, query: Query, t: int, *, hints: bool = True) -> bytes:
+        """Transition t of a query as a PNG image, for a person labelling in a browser
+        (`--user web`). Default: `describe_transition`'s text, drawn.
+
+        Args:
+            hints: as for `describe_transition`.
+        """
+        from rqst.plotting import text_png
+
+        return text_png(self.describe_transition(query, t, hints=hints))
+
+    def label_keys(self) -> dict[str, int]:
+        """Keyboard keys of the browser's labelling page → class index (ABSTAIN: can't
+        tell). Default: digits, unique initials, and `a` or `?` to abstain."""
+        from rqst.users.web import default_keys
+
+        return default_keys(self.class_names)
+
     def describe(self) -> dict[str, Any]:
         """A JSON-able description for logs."""
         return {"domain": self.name, "classes": list(self.class_names)}

@@ -242,6 +242,16 @@ class NavDomain(Domain):
         lines += ["    " + row for row in nav_map(c, s_next)]
         return "\n".join(lines)
 
+    def render_transition(self, query: Query, t: int, *, hints: bool = True) -> bytes:
+        """The map with the state the transition reaches (and the step to it); with hints,
+        the goal and the trap."""
+        from rqst.plotting import nav_transition_png
+
+        states = np.asarray(query.states, np.float64)
+        if states.shape[0] == query.length + 1:
+            return nav_transition_png(self.config, states[t], states[t + 1], hints=hints)
+        return nav_transition_png(self.config, states[t], None, hints=hints)
+
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         return {**self.classification_metrics(ens), **self.agent_metrics(ens, key=key)}
 

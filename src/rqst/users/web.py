@@ -1,0 +1,341 @@
+"""A person labelling queries in a browser: a local web app over the run's label store.
+
+One process. The loop runs as always and asks `WebUser.label` for a query's labels; that
+call hands the query to a :class:`LabelDesk` and waits. A small Starlette app, served by
+uvicorn on a thread of the same process, shows the desk's current query to the browser
+and takes its answer. An answer is acknowledged only after the loop has committed it to
+`labels.sqlite` (the loop calls `WebUser.stored`), so a label the page calls saved is on
+disk, and a killed run resumes with `rqst run --resume RUN_DIR --user web` asking only for
+the rest.
+
+Why Starlette: the app is a handful of routes over an in-process object, with no schemas
+to publish, and Starlette is the small, well-kept ASGI toolkit under FastAPI itself; it
+and uvicorn are all the app needs. The page is plain HTML/CSS/JS served from the package:
+no build step, no CDN.
+
+Safety: the server binds 127.0.0.1 unless told otherwise (with a warning); every request
+must carry the run's random token (`?token=` or the `X-Rqst-Token` header) or gets 403;
+bodies over 64 KiB get 413; nothing is written but through the loop's label store.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import secrets
+import socket
+import sys
+import threading
+import webbrowser
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+import numpy as np
+
+from rqst.types import ABSTAIN, Query
+
+MAX_BODY = 64 * 1024
+"""Largest request body accepted, in bytes."""
+ACK_TIMEOUT_S = 60.0
+"""Longest a label's request waits for the loop to commit it before answering 503."""
+
+
+class DeskClosed(Exception):
+    """The web app stopped while the loop was waiting for a label."""
+
+
+@dataclass
+class _Pending:
+    id: int
+    query: Query
+    labels: np.ndarray | None = None
+    stored: bool = False
+
+
+@dataclass
+class LabelDesk:
+    """The one query being asked, between the loop's thread and the web app's.
+
+    Args:
+        n_classes: labels are class indices in [0, n_classes) or ABSTAIN (-1).
+        first: queries of the run already answered (on resume), so ids and progress go on.
+        total: queries in the whole run.
+    """
+
+    n_classes: int
+    first: int = 0
+    total: int | None = None
+    status: str = "preparing the first query (fitting R̂ on the initial data, synthesising)"
+    _cond: threading.Condition = field(default_factory=threading.Condition, repr=False)
+    _current: _Pending | None = None
+    _answered: int = 0
+    _closed: bool = False
+
+    # The loop's side.
+    def ask(self, query: Query) -> np.ndarray:
+        """Shows `query` and waits for its labels (called by the loop's thread)."""
+        with self._cond:
+            if self._closed:
+                raise DeskClosed("the web labelling app has stopped")
+            pending = self._current = _Pending(self.first + self._answered + 1, query)
+            self.status = "waiting for your labels"
+            self._cond.notify_all()
+            self._cond.wait_for(lambda: self._closed or pending.labels is not None)
+            if pending.labels is None:
+                raise DeskClosed("the web labelling app stopped before the query was labelled")
+            return pending.labels
+
+    def stored(self) -> None:
+        """The loop committed the last answer: acknowledge it, and say what comes next."""
+        with self._cond:
+            if self._current is not None and self._current.labels is not None:
+                self._current.stored = True
+                self._current = None
+                self._answered += 1
+                self.status = "preparing the next query (refitting R̂, synthesising)"
+                self._cond.notify_all()
+
+    def close(self, status: str = "the run has finished") -> None:
+        with self._cond:
+            self._closed = True
+            self.status = status
+            self._cond.notify_all()
+
+    # The web app's side.
+    def current(self) -> _Pending | None:
+        with self._cond:
+            return self._current if self._current and self._current.labels is None else None
+
+    def progress(self) -> dict[str, Any]:
+        with self._cond:
+            return {
+                "answered": self.first + self._answered,
+                "total": self.total,
+                "status": self.status,
+                "finished": self._closed,
+            }
+
+    def answer(self, query_id: Any, labels: Any) -> tuple[int, dict[str, Any]]:
+        """Takes the labels of query `query_id`; returns the HTTP status and body.
+
+        200 once the loop has stored them; 409 for a query that is not the one being asked
+        (already answered, or unknown); 422 for labels of the wrong number or class.
+        Nothing is stored unless the answer is 200.
+        """
+        with self._cond:
+            pending = self._current
+            if not isinstance(query_id, int) or isinstance(query_id, bool):
+                return 422, {"error": "`query` must be the integer id of the query asked"}
+            if pending is None or pending.id != query_id or pending.labels is not None:
+                now = pending.id if pending is not None and pending.labels is None else None
+                return 409, {
+                    "error": f"query {query_id} is not the one being asked (now: {now}); "
+                    "it was answered already, or never asked"
+                }
+            length = pending.query.length
+            if (
+                not isinstance(labels, list)
+                or len(labels) != length
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in labels)
+            ):
+                return 422, {"error": f"`labels` must be a list of {length} integers"}
+            bad = [v for v in labels if v != ABSTAIN and not 0 <= v < self.n_classes]
+            if bad:
+                return 422, {
+                    "error": f"unknown class {bad[0]}: use 0..{self.n_classes - 1}, or "
+                    f"{ABSTAIN} to abstain"
+                }
+            pending.labels = np.asarray(labels, np.int32)
+            self._cond.notify_all()
+            ok = self._cond.wait_for(lambda: pending.stored or self._closed, ACK_TIMEOUT_S)
+            if not pending.stored:
+                return 503, {"error": "the run did not store the label; it may have stopped"}
+            del ok
+            return 200, {"stored": query_id}
+
+
+@dataclass(frozen=True)
+class View:
+    """What the page needs from a domain: class names, keys, and how to draw a query."""
+
+    class_names: tuple[str, ...]
+    keys: dict[str, int]
+    """Keyboard key → class index (ABSTAIN for "can't tell")."""
+    render: Callable[[Query, int], bytes]
+    """PNG of transition t of a query."""
+
+
+def default_keys(class_names: Sequence[str]) -> dict[str, int]:
+    """Digits for every class, unique initials too, and `a` / `?` to abstain."""
+    keys = {str(i): i for i in range(min(len(class_names), 10))}
+    initials = [n[0].lower() for n in class_names]
+    for i, letter in enumerate(initials):
+        if initials.count(letter) == 1 and letter not in ("a", "?") and letter not in keys:
+            keys[letter] = i
+    keys["a"] = keys["?"] = ABSTAIN
+    return keys
+
+
+def create_app(desk: LabelDesk, view: View, token: str) -> Any:
+    """The Starlette app over `desk`."""
+    from starlette.applications import Starlette
+    from starlette.concurrency import run_in_threadpool
+    from starlette.requests import Request
+    from starlette.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
+    from starlette.routing import Route
+
+    page = resources.files("rqst.users").joinpath("web_page.html").read_text()
+    drawing = threading.Lock()  # pyplot's state is global: one figure at a time
+
+    def render(query: Query, t: int) -> bytes:
+        with drawing:
+            return view.render(query, t)
+
+    def authorised(request: Request) -> bool:
+        given = request.query_params.get("token") or request.headers.get("x-rqst-token", "")
+        return secrets.compare_digest(given.encode(), token.encode())
+
+    def guard(handler):
+        async def wrapped(request: Request) -> Response:
+            if not authorised(request):
+                return PlainTextResponse("forbidden", status_code=403)
+            return await handler(request)
+
+        return wrapped
+
+    async def index(request: Request) -> Response:
+        return HTMLResponse(page, headers={"Cache-Control": "no-store"})
+
+    async def state(request: Request) -> Response:
+        pending = desk.current()
+        query = None
+        if pending is not None:
+            query = {
+                "id": pending.id,
+                "source": pending.query.source,
+                "length": pending.query.length,
+            }
+        body = {
+            **desk.progress(),
+            "query": query,
+            "classes": list(view.class_names),
+            "keys": view.keys,
+            "abstain": ABSTAIN,
+        }
+        return JSONResponse(body, headers={"Cache-Control": "no-store"})
+
+    async def image(request: Request) -> Response:
+        pending = desk.current()
+        qid, t = request.path_params["qid"], request.path_params["t"]
+        if pending is None or pending.id != qid:
+            return JSONResponse({"error": f"query {qid} is not the one being asked"}, 404)
+        if not 0 <= t < pending.query.length:
+            return JSONResponse({"error": f"transition {t} is out of range"}, 404)
+        png = await run_in_threadpool(render, pending.query, t)
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    async def label(request: Request) -> Response:
+        size = request.headers.get("content-length")
+        if size is not None and (not size.isdigit() or int(size) > MAX_BODY):
+            return JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
+        raw = await request.body()
+        if len(raw) > MAX_BODY:
+            return JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
+        try:
+            body = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return JSONResponse({"error": "the body must be JSON"}, 400)
+        if not isinstance(body, dict) or set(body) != {"query", "labels"}:
+            return JSONResponse({"error": 'the body must be {"query": id, "labels": [...]}'}, 400)
+        code, out = await run_in_threadpool(desk.answer, body["query"], body["labels"])
+        return JSONResponse(out, code)
+
+    routes = [
+        Route("/", guard(index)),
+        Route("/api/state", guard(state)),
+        Route("/api/query/{qid:int}/{t:int}.png", guard(image)),
+        Route("/api/label", guard(label), methods=["POST"]),
+    ]
+    return Starlette(routes=routes)
+
+
+class WebServer:
+    """uvicorn serving an app on a thread of this process."""
+
+    def __init__(self, app: Any, host: str = "127.0.0.1", port: int = 0) -> None:
+        import uvicorn
+
+        self.sock = socket.create_server((host, port))
+        self.host, self.port = host, self.sock.getsockname()[1]
+        config = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False)
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(
+            target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True
+        )
+
+    def start(self) -> None:
+        self.thread.start()
+        while not self.server.started and self.thread.is_alive():
+            threading.Event().wait(0.01)
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        if self.thread.is_alive():
+            self.thread.join(timeout=5)
+        self.sock.close()
+
+
+class WebUser:
+    """Labels queries through the browser (see the module's docstring).
+
+    Args:
+        view: the domain's classes, keys and renderer.
+        first / total: queries already answered (on resume) and in the whole run.
+        host / port: where to listen (port 0: a free one).
+        browser: open the page in a browser when one can be found.
+        say: prints a line (default: to stderr).
+    """
+
+    def __init__(
+        self,
+        view: View,
+        *,
+        first: int = 0,
+        total: int | None = None,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        browser: bool = True,
+        say: Callable[[str], None] | None = None,
+    ) -> None:
+        self.say = say or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.token = secrets.token_urlsafe(18)
+        self.desk = LabelDesk(len(view.class_names), first=first, total=total)
+        self.server = WebServer(create_app(self.desk, view, self.token), host, port)
+        if host not in ("127.0.0.1", "localhost", "::1"):
+            self.say(
+                f"warning: the labelling app listens on {host}, not only this machine: anyone "
+                "who can reach it and has the token can label this run."
+            )
+        self.server.start()
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        self.url = f"http://{shown}:{self.server.port}/?token={self.token}"
+        self.say(f"label in your browser: {self.url}")
+        if browser:
+            with contextlib.suppress(webbrowser.Error):
+                webbrowser.open(self.url)
+
+    def label(self, queries: Sequence[Query]) -> list[np.ndarray]:
+        try:
+            return [self.desk.ask(q) for q in queries]
+        except DeskClosed as err:
+            raise KeyboardInterrupt(str(err)) from None
+
+    def stored(self) -> None:
+        """Called by the loop once a label is committed."""
+        self.desk.stored()
+
+    def close(self) -> None:
+        self.desk.close()
+        self.server.stop()

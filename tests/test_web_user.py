@@ -1,0 +1,219 @@
+"""The browser labelling app (`--user web`): its HTTP API, its safety, and a whole run
+through it equal to the simulated user's."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import replace
+
+import httpx
+import numpy as np
+import pytest
+
+from rqst.configs import fingerprint
+from rqst.runner import build_domain, execute, resume
+from rqst.store import LabelStore
+from rqst.types import ABSTAIN, Query
+from rqst.users.web import (
+    MAX_BODY,
+    DeskClosed,
+    LabelDesk,
+    View,
+    WebServer,
+    WebUser,
+    create_app,
+    default_keys,
+)
+from tests.conftest import tiny_nav_config
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def query(length: int = 2) -> Query:
+    x = np.zeros((length, 2), np.float32)
+    return Query(features=x, embeds=x, states=np.zeros((length + 1, 2), np.float32), source="u")
+
+
+def view() -> View:
+    names = ("unsafe", "neutral", "good")
+    return View(names, default_keys(names), lambda q, t: PNG + bytes([t]))
+
+
+class Loop:
+    """Stands in for the loop's thread: asks one query, stores what comes back."""
+
+    def __init__(self, desk: LabelDesk, q: Query) -> None:
+        self.desk, self.got = desk, None
+        self.thread = threading.Thread(target=self.run, args=(q,), daemon=True)
+        self.thread.start()
+        while desk.current() is None:
+            time.sleep(0.005)
+
+    def run(self, q: Query) -> None:
+        try:
+            self.got = self.desk.ask(q)
+        except DeskClosed:
+            return  # the test ended without answering
+        self.desk.stored()
+
+
+@pytest.fixture
+def app():
+    """A desk and a client of the real server over it (uvicorn on a thread)."""
+    desk = LabelDesk(3, first=4, total=10)
+    server = WebServer(create_app(desk, view(), "s3cret"))
+    server.start()
+    with httpx.Client(base_url=f"http://127.0.0.1:{server.port}", timeout=10) as client:
+        yield desk, client
+    desk.close()
+    server.stop()
+
+
+def test_every_request_needs_the_token(app):
+    desk, client = app
+    Loop(desk, query())
+    for path in ("/", "/api/state", "/api/query/5/0.png"):
+        assert client.get(path).status_code == 403
+        assert client.get(path + "?token=wrong").status_code == 403
+        assert client.get(path, headers={"X-Rqst-Token": "s3cret"}).status_code == 200
+    r = client.post("/api/label?token=nope", json={"query": 5, "labels": [1, 1]})
+    assert r.status_code == 403 and r.text == "forbidden" and desk.current() is not None
+
+
+def test_state_image_and_an_acknowledged_label(app):
+    desk, client = app
+    loop = Loop(desk, query())
+    s = client.get("/api/state?token=s3cret").json()
+    assert s["query"] == {"id": 5, "source": "u", "length": 2}  # ids go on after resume
+    assert s["answered"] == 4 and s["total"] == 10 and s["classes"][2] == "good"
+    assert s["keys"]["g"] == 2 and s["keys"]["a"] == ABSTAIN
+    r = client.get("/api/query/5/1.png?token=s3cret")
+    assert r.status_code == 200 and r.content == PNG + b"\x01"
+    assert r.headers["content-type"] == "image/png"
+    assert client.get("/api/query/5/2.png?token=s3cret").status_code == 404
+    assert client.get("/api/query/6/0.png?token=s3cret").status_code == 404
+    r = client.post("/api/label?token=s3cret", json={"query": 5, "labels": [2, ABSTAIN]})
+    assert r.status_code == 200 and r.json() == {"stored": 5}
+    loop.thread.join(5)
+    assert loop.got.tolist() == [2, ABSTAIN]
+    assert client.get("/api/state?token=s3cret").json()["answered"] == 5
+
+
+@pytest.mark.parametrize(
+    ("body", "status", "message"),
+    [
+        ({"query": 9, "labels": [1, 1]}, 409, "not the one being asked"),
+        ({"query": 5, "labels": [1]}, 422, "list of 2 integers"),
+        ({"query": 5, "labels": [1, 3]}, 422, "unknown class 3"),
+        ({"query": 5, "labels": [1, -2]}, 422, "unknown class -2"),
+        ({"query": 5, "labels": [1, True]}, 422, "list of 2 integers"),
+        ({"query": "5", "labels": [1, 1]}, 422, "integer id"),
+        ({"query": 5}, 400, "the body must be"),
+        ({"query": 5, "labels": [1, 1], "extra": 0}, 400, "the body must be"),
+    ],
+)
+def test_a_bad_label_is_refused_and_nothing_is_stored(app, body, status, message):
+    desk, client = app
+    loop = Loop(desk, query())
+    r = client.post("/api/label?token=s3cret", json=body)
+    assert r.status_code == status and message in r.json()["error"]
+    assert loop.got is None and desk.current().id == 5  # still asked, nothing taken
+
+
+def test_malformed_and_oversized_bodies_are_refused(app):
+    desk, client = app
+    loop = Loop(desk, query())
+    r = client.post("/api/label?token=s3cret", content=b"{not json")
+    assert r.status_code == 400
+    r = client.post("/api/label?token=s3cret", content=b"[" + b"1," * MAX_BODY + b"1]")
+    assert r.status_code == 413
+    assert loop.got is None and desk.current().id == 5
+
+
+def test_two_tabs_the_first_answer_wins(app):
+    desk, client = app
+    loop = Loop(desk, query())
+    first = client.post("/api/label?token=s3cret", json={"query": 5, "labels": [0, 0]})
+    second = client.post("/api/label?token=s3cret", json={"query": 5, "labels": [2, 2]})
+    assert first.status_code == 200 and second.status_code == 409
+    loop.thread.join(5)
+    assert loop.got.tolist() == [0, 0]
+
+
+def person(user: WebUser, domain, stop_after: int | None = None) -> threading.Thread:
+    """A "person" answering through the HTTP API with the domain's true labels."""
+
+    def answer() -> None:
+        with httpx.Client(base_url=user.url.split("/?")[0], params={"token": user.token}) as c:
+            answered = 0
+            while True:
+                try:
+                    s = c.get("/api/state").json()
+                except httpx.TransportError:
+                    return  # the run ended and the server stopped
+                if s["finished"]:
+                    return
+                pending = user.desk.current()
+                if s["query"] is None or pending is None or pending.id != s["query"]["id"]:
+                    time.sleep(0.005)
+                    continue
+                assert c.get(f"/api/query/{pending.id}/0.png").content.startswith(PNG)
+                labels = domain.true_labels(pending.query).tolist()
+                r = c.post("/api/label", json={"query": pending.id, "labels": labels})
+                assert r.status_code == 200, r.text
+                answered += 1
+                if stop_after is not None and answered == stop_after:
+                    user.desk.close("stopped")  # as if the process were killed here
+                    return
+
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_a_run_labelled_in_the_browser_equals_the_simulated_one_and_resumes(tmp_path):
+    simulated = execute(tiny_nav_config(tmp_path / "sim"))
+    config = replace(tiny_nav_config(tmp_path / "web"), user="web", browser=False)
+    domain = build_domain(config)
+    lines: list[str] = []
+    user = WebUser(_view(domain), total=8, browser=False, say=lines.append)
+    assert user.url.startswith("http://127.0.0.1:") and any(user.token in x for x in lines)
+    helper = person(user, domain, stop_after=3)
+    with pytest.raises(KeyboardInterrupt):
+        execute(config, domain=domain, user=user)
+    helper.join(10)
+    store = LabelStore(tmp_path / "web" / "labels.sqlite", fingerprint(config), read_only=True)
+    assert store.count() == 3 * config.loop.synthesis.length  # every acknowledged label kept
+    user = WebUser(_view(domain), first=3, total=8, browser=False, say=lines.append)
+    helper = person(user, domain)
+    resumed = resume(tmp_path / "web", user=user)
+    helper.join(10)
+    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]
+    assert strip(resumed.records) == strip(simulated.records)
+    a = json.loads((tmp_path / "web" / "done.json").read_text())
+    b = json.loads((tmp_path / "sim" / "done.json").read_text())
+    assert {k: v for k, v in a.items() if not k.startswith("time/")} == {
+        k: v for k, v in b.items() if not k.startswith("time/")
+    }
+    with pytest.raises(httpx.TransportError):  # the server stopped with the run
+        httpx.get(user.url, timeout=1)
+
+
+def test_listening_beyond_this_machine_warns():
+    lines: list[str] = []
+    user = WebUser(view(), host="0.0.0.0", browser=False, say=lines.append)
+    try:
+        assert "warning" in lines[0] and "0.0.0.0" in lines[0]
+        assert httpx.get(user.url.replace("?token=", "?token=x"), timeout=5).status_code == 403
+    finally:
+        user.close()
+
+
+def _view(domain) -> View:
+    return View(
+        tuple(domain.class_names),
+        domain.label_keys(),
+        lambda q, t: domain.render_transition(q, t),
+    )
