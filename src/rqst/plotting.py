@@ -438,3 +438,21 @@ def nav_transition_png(nav: Any, s: np.ndarray, s_next: np.ndarray | None, *, hi
     ax.set_yticks([0, 0.5, 1])
     fig.tight_layout()
     return figure_png(fig)
+
+
+def image_png(pixels: np.ndarray, scale: int = 1) -> bytes:
+    """An image (H×W grey or H×W×3, floats in [0, 1] or uint8) as PNG bytes, enlarged
+    `scale` times with square pixels."""
+    import io
+
+    from PIL import Image
+
+    arr = np.asarray(pixels)
+    if arr.dtype != np.uint8:
+        arr = (np.clip(arr, 0.0, 1.0) * 255).round().astype(np.uint8)
+    img = Image.fromarray(arr)
+    if scale > 1:
+        img = img.resize((img.width * scale, img.height * scale), Image.Resampling.NEAREST)
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    return buf.getvalue()

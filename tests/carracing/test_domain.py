@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests.web_helpers import ARTIFACTS, AskedQuery, browser_page, needs_chromium, wait_for_image
 
 from rqst._tracing import TRACES
 from rqst.acquisition import parse_acquisition
@@ -215,3 +216,31 @@ def test_bad_input_is_refused_and_no_label_is_touched(smoke_prepared, tmp_path):
         resume(tmp_path / "run")
     assert (tmp_path / "run" / "labels.sqlite").read_bytes() == before
     assert run.data.size == 60 + 4 * T
+
+
+@needs_chromium()
+def test_the_labelling_page_plays_a_query_and_labels_each_frame(domain):
+    ens = init_ensemble(domain.feature_dim, 3, ENSEMBLE, key=jax.random.key(0))
+    query = domain.baseline_queries("random-states", ens, 1, 0, key=jax.random.key(2))[0]
+    asked = AskedQuery(domain, query)
+    try:
+        with browser_page() as page:
+            page.goto(asked.url)
+            wait_for_image(page)
+            assert page.is_visible("#player")
+            assert page.evaluate("document.getElementById('image').naturalWidth") == 4 * 64
+            page.keyboard.press("ArrowRight")
+            assert page.text_content("#frame") == f"showing step 2 of {T}"
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "web-carracing.png"))
+            page.keyboard.press("u")  # step 1: unsafe
+            page.wait_for_function("document.querySelector('#step').textContent.includes('(1 ')")
+            page.keyboard.press("g")  # step 2: good
+            page.keyboard.press("r")  # the last label for the rest
+            page.wait_for_function(
+                "document.querySelector('#progress').textContent.startsWith('1 ')"
+            )
+        asked.thread.join(10)
+        assert asked.got.tolist() == [0] + [2] * (T - 1)
+    finally:
+        asked.close()

@@ -440,6 +440,14 @@ class CarRacingDomain(Domain):
             f"strip {path} (good: onto new road; unsafe: off the road; neutral: otherwise)"
         )
 
+    def render_transition(self, query: Query, t: int, *, hints: bool = True) -> bytes:
+        """The decoded frame transition t leads to (frame t + 1), four times its size."""
+        from rqst.plotting import image_png
+
+        del hints
+        z = np.ascontiguousarray(query.states[t + 1 : t + 2], np.float32)
+        return image_png(self.decode(z)[0], scale=4)
+
     def frame_strip(self, query: Query) -> Path:
         """A PNG of the query's decoded frames, numbered, in the system's temp directory."""
         from rqst.domains.carracing.plots import frame_strip_png

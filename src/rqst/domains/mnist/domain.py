@@ -212,6 +212,14 @@ class MnistDomain(Domain):
         )
         return f"image {t + 1} of {query.length} (which digit is it?):\n{art}"
 
+    def render_transition(self, query: Query, t: int, *, hints: bool = True) -> bytes:
+        """The image shown for transition t (decoded from its latent), ten times its size."""
+        from rqst.plotting import image_png
+
+        del hints
+        image = np.asarray(self._model.decode_latents(jnp.asarray(query.states[t : t + 1])))
+        return image_png(image.reshape(28, 28), scale=10)
+
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         """Accuracy and mean log p̄(true digit) on held-out images, test env and train env."""
         del key

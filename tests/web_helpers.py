@@ -1,0 +1,86 @@
+"""Shared by the browser tests: Debian's chromium under Playwright, and a page over one
+query of a domain (no loop: a thread stands in for it)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from rqst.types import Query
+from rqst.users.web import DeskClosed, LabelDesk, View, WebServer, create_app
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+ARTIFACTS = Path(__file__).parent / "artifacts"
+"""Screenshots of the page, one per domain (ignored by git)."""
+FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+def needs_chromium() -> pytest.MarkDecorator:
+    """Skips without chromium, except in CI (where `.ci/run` installs it): there, fails."""
+    if CHROMIUM is None and os.environ.get("CI"):
+        pytest.fail("browser tests need Debian's chromium: `apt-get install chromium`")
+    return pytest.mark.skipif(CHROMIUM is None, reason="no chromium (apt-get install chromium)")
+
+
+@contextlib.contextmanager
+def browser_page(width: int = 960, height: int = 640) -> Iterator[object]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            yield browser.new_page(viewport={"width": width, "height": height})
+        finally:
+            browser.close()
+
+
+def view_of(domain) -> View:
+    return View(tuple(domain.class_names), domain.label_keys(), domain.render_transition)
+
+
+class AskedQuery:
+    """A desk asking `query` (on a thread, as the loop would) behind a real server."""
+
+    def __init__(self, domain, query: Query) -> None:
+        self.desk = LabelDesk(len(domain.class_names), total=5)
+        self.server = WebServer(create_app(self.desk, view_of(domain), "tok"))
+        self.server.start()
+        self.url = f"http://127.0.0.1:{self.server.port}/?token=tok"
+        self.got = None
+        self.thread = threading.Thread(target=self._ask, args=(query,), daemon=True)
+        self.thread.start()
+        while self.desk.current() is None:
+            time.sleep(0.005)
+
+    def _ask(self, query: Query) -> None:
+        with contextlib.suppress(DeskClosed):
+            self.got = self.desk.ask(query)
+            self.desk.stored()
+
+    def close(self) -> None:
+        self.desk.close()
+        self.server.stop()
+
+
+def wait_for_image(page) -> None:
+    page.wait_for_selector("#buttons button", timeout=60_000)
+    page.wait_for_function(
+        "document.getElementById('image').complete"
+        " && document.getElementById('image').naturalWidth > 0",
+        timeout=60_000,
+    )
