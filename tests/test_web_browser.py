@@ -4,6 +4,7 @@ and labels on; saves a screenshot of the page under `tests/artifacts/`."""
 
 from __future__ import annotations
 
+import json
 import threading
 from dataclasses import replace
 
@@ -78,3 +79,12 @@ def test_label_by_keyboard_abstain_stop_resume_in_a_browser(tmp_path):
         run.thread.join(30)
     got = [labels.tolist() for it, _, _, labels in store.records() if it >= 0]
     assert got == [[2], [ABSTAIN], [0], [1]]
+    from rqst.cli import main
+
+    out = tmp_path / "labels.jsonl"
+    assert (
+        main(["labels", "export", str(config.run_dir), "--format", "jsonl", "--out", str(out)]) == 0
+    )
+    asked = [json.loads(x) for x in out.read_text().splitlines() if '"iteration": -1' not in x]
+    assert [x["classes"] for x in asked] == [["good"], ["abstain"], ["unsafe"], ["neutral"]]
+    assert {x["answered_by"] for x in asked} == {"web"}

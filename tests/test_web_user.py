@@ -3,6 +3,7 @@ through it equal to the simulated user's."""
 
 from __future__ import annotations
 
+import csv
 import json
 import threading
 import time
@@ -199,6 +200,28 @@ def test_a_run_labelled_in_the_browser_equals_the_simulated_one_and_resumes(tmp_
     }
     with pytest.raises(httpx.TransportError):  # the server stopped with the run
         httpx.get(user.url, timeout=1)
+
+    # `rqst labels export`: every query and label, and who answered it.
+    from rqst.cli import main
+
+    out = tmp_path / "labels.csv"
+    assert main(["labels", "export", str(tmp_path / "web"), "--out", str(out)]) == 0
+    with out.open() as f:
+        rows = list(csv.DictReader(f))
+    assert {r["answered_by"] for r in rows if r["iteration"] == "-1"} == {"simulated"}
+    asked = [r for r in rows if r["iteration"] != "-1"]
+    assert len(asked) == 8 * config.loop.synthesis.length
+    assert {r["answered_by"] for r in asked} == {"web"}
+    assert {r["class"] for r in rows} <= {"unsafe", "neutral", "good"}
+    out = tmp_path / "labels.jsonl"
+    assert (
+        main(["labels", "export", str(tmp_path / "web"), "--format", "jsonl", "--out", str(out)])
+        == 0
+    )
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert len(lines) == len({(r["iteration"], r["slot"]) for r in rows})
+    assert all(len(x["labels"]) == len(x["classes"]) for x in lines)
+    assert main(["labels", "export", str(tmp_path)]) == 1  # not a run directory
 
 
 def test_listening_beyond_this_machine_warns():

@@ -37,6 +37,7 @@ commands:
                            reconstructions and prior samples
   carracing STEP [opts]    Car Racing: collect labelled episodes, score the scripted
                            drivers (`rqst carracing --help`)
+  labels export RUN_DIR    every query and label of a run (--format csv|jsonl, --out FILE)
 
 `rqst COMMAND --help` lists every option; `rqst --version` prints the version.
 """
@@ -429,8 +430,34 @@ def cmd_carracing(args: list[str]) -> int:
     return carracing_main(args)
 
 
+def cmd_labels(args: list[str]) -> int:
+    from rqst.export import export_labels
+
+    parser = argparse.ArgumentParser(
+        prog="rqst labels export",
+        description="Write every query and label of a run (abstentions and who answered "
+        "included) as CSV (a row per label) or JSON lines (an object per query, with its "
+        "states). Reads the run; changes nothing.",
+    )
+    parser.add_argument("action", choices=["export"])
+    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    parser.add_argument("--format", choices=["csv", "jsonl"], default="csv")
+    parser.add_argument("--out", type=Path, default=None, help="a file (default: stdout)")
+    ns = parser.parse_args(args)
+    if ns.out is None:
+        n = export_labels(ns.run_dir, ns.format, sys.stdout)
+    else:
+        tmp = ns.out.with_name(ns.out.name + ".tmp")
+        with tmp.open("w", newline="") as f:
+            n = export_labels(ns.run_dir, ns.format, f)
+        tmp.replace(ns.out)
+    print(f"exported {n} queries of {ns.run_dir}", file=sys.stderr)
+    return 0
+
+
 COMMANDS = {
     "carracing": cmd_carracing,
+    "labels": cmd_labels,
     "run": cmd_run,
     "experiment": cmd_experiment,
     "plot": cmd_plot,

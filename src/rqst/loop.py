@@ -206,6 +206,12 @@ class User(Protocol):
         ...
 
 
+def answerer(user: Any) -> str:
+    """Who a user is, as the label store records it: its `name` (`simulated`, `terminal`,
+    `web`), else its class's name."""
+    return str(getattr(user, "name", None) or type(user).__name__)
+
+
 def _acknowledge(user: Any) -> None:
     """Tells a user that answers from elsewhere (a browser) that its last answer is stored:
     an optional `stored()` method, so it can confirm the label to the person only now."""
@@ -216,6 +222,8 @@ def _acknowledge(user: Any) -> None:
 
 class SimulatedUser:
     """A user that answers with the domain's ground-truth labeller."""
+
+    name = "simulated"
 
     def __init__(self, domain: Domain) -> None:
         self.domain = domain
@@ -444,7 +452,7 @@ def run_loop(
                 # One query at a time, stored before the next is asked: an interrupted
                 # person loses at most the query they were answering.
                 labels = validate_labels(query, user.label([query])[0], n_classes)
-                store.add(iteration, slot, query, labels)
+                store.add(iteration, slot, query, labels, answered_by=answerer(user))
                 _acknowledge(user)
             data = data.append(query, labels)
             padded = state.data = data.padded(capacity)  # the next query sees this label
@@ -495,7 +503,7 @@ def _initial_data(domain: Domain, store: LabelStore, *, key: PRNGKeyArray) -> La
         stored = store.get(-1, slot)
         if stored is None:
             labels = validate_labels(query, labels, domain.n_classes)
-            store.add(-1, slot, query, labels)
+            store.add(-1, slot, query, labels, answered_by="simulated")
         else:
             _check_replay(stored[0], query, -1, slot, store)
             query, labels = stored

@@ -51,6 +51,8 @@ class DomainSpec:
         experiments: its named experiments (`rqst experiment NAME`).
         run_figures: `run_figures(run_dir) -> [png paths]`, the domain's own figures of
             one run (e.g. where its queries went), drawn by `rqst plot RUN_DIR`.
+        class_names: its label classes in index order (`rqst labels export` names them;
+            empty: exported as indices only).
     """
 
     name: str
@@ -59,6 +61,7 @@ class DomainSpec:
     summary: str = ""
     experiments: tuple[Experiment, ...] = ()
     run_figures: Callable[[Path], list[Path]] | None = None
+    class_names: tuple[str, ...] = ()
 
 
 class DomainRegistryError(ConfigError):

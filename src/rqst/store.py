@@ -33,6 +33,7 @@ CREATE TABLE IF NOT EXISTS queries (
     states BLOB NOT NULL,
     info TEXT NOT NULL,
     segments BLOB,
+    answered_by TEXT,
     UNIQUE (iteration, slot)
 );
 CREATE TABLE IF NOT EXISTS labels (
@@ -167,6 +168,9 @@ class LabelStore:
             # Stores written before per-transition segments existed: add the (nullable)
             # column; every stored row keeps its data and meaning.
             db.execute("ALTER TABLE queries ADD COLUMN segments BLOB")
+        if "answered_by" not in columns:
+            # Stores written before the answerer was recorded: theirs stays unknown (NULL).
+            db.execute("ALTER TABLE queries ADD COLUMN answered_by TEXT")
 
     @staticmethod
     def _check_tables(db: sqlite3.Connection) -> None:
@@ -248,8 +252,19 @@ class LabelStore:
             counts = {it: len(slots[it]) for it in loop_its}
             raise self._bad("iterations", f"hold unequal numbers of queries ({counts})")
 
-    def add(self, iteration: int, slot: int, query: Query, labels: np.ndarray) -> None:
+    def add(
+        self,
+        iteration: int,
+        slot: int,
+        query: Query,
+        labels: np.ndarray,
+        *,
+        answered_by: str | None = None,
+    ) -> None:
         """Commits a query and its labels in one transaction.
+
+        Args:
+            answered_by: who gave the labels (`simulated`, `terminal`, `web`, ...).
 
         Raises:
             StoreError: if (iteration, slot) is already stored (nothing is counted twice).
@@ -260,7 +275,7 @@ class LabelStore:
             with self._connect() as db:
                 cur = db.execute(
                     "INSERT INTO queries (iteration, slot, source, features, embeds, states,"
-                    " info, segments) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    " info, segments, answered_by) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                     (
                         iteration,
                         slot,
@@ -270,6 +285,7 @@ class LabelStore:
                         _pack(query.states),
                         json.dumps(query.info, default=float),
                         None if query.segments is None else _pack(query.segments),
+                        answered_by,
                     ),
                 )
                 db.executemany(
@@ -335,6 +351,16 @@ class LabelStore:
             )
             for qid, it, slot, src, f, e, s, info, seg in rows
         ]
+
+    @_reading
+    def answerers(self) -> dict[tuple[int, int], str | None]:
+        """Who answered each stored (iteration, slot); None where it was not recorded."""
+        with self._connect() as db:
+            columns = {r[1] for r in db.execute("PRAGMA table_info(queries)")}
+            if "answered_by" not in columns:  # an older store, opened read-only
+                return {}
+            rows = db.execute("SELECT iteration, slot, answered_by FROM queries").fetchall()
+        return {(it, slot): who for it, slot, who in rows}
 
     def labelled_set(self, max_iteration: int | None = None) -> LabelledSet:
         """All stored transitions (up to `max_iteration` inclusive) as one LabelledSet."""

@@ -29,6 +29,8 @@ class TerminalUser:
         total: queries in the whole run (None: not shown).
     """
 
+    name = "terminal"
+
     def __init__(
         self,
         class_names: Sequence[str],

@@ -298,6 +298,8 @@ class WebUser:
         say: prints a line (default: to stderr).
     """
 
+    name = "web"
+
     def __init__(
         self,
         view: View,

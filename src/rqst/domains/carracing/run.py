@@ -147,4 +147,5 @@ SPEC = DomainSpec(
     summary="Car Racing from pixels, through a learned world model (prepare it first)",
     experiments=EXPERIMENTS,
     run_figures=run_figures,
+    class_names=tuple(CarRacingDomain.class_names),
 )

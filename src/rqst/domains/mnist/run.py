@@ -119,4 +119,5 @@ SPEC = DomainSpec(
     summary="MNIST under a train/test digit shift, through a learned VAE",
     experiments=EXPERIMENTS,
     run_figures=run_figures,
+    class_names=tuple(MnistDomain.class_names),
 )

@@ -124,4 +124,5 @@ SPEC = DomainSpec(
     summary="2D navigation: reach the goal, avoid the trap, from a shifted start",
     experiments=EXPERIMENTS,
     run_figures=run_figures,
+    class_names=tuple(NavDomain.class_names),
 )
