@@ -5,7 +5,9 @@
 Prints one table: on nav, median time to synthesise one query per AF, one MPC replan
 (H = 500) and one full test episode, one ReQueST run (500 queries, evaluating every 20)
 and the wall time of `rqst experiment nav-q1 --seeds 3`; on MNIST, the VAE fit, one
-query per AF, one run (1,000 queries) and `rqst experiment mnist-q1 --seeds 3`.
+query per AF, one run (1,000 queries) and `rqst experiment mnist-q1 --seeds 3`; the
+labelling app's wait from a label to the next query (50-label sessions, nav and MNIST);
+Car Racing's figures (`carracing_bench.py`).
 """
 
 from __future__ import annotations
@@ -200,6 +202,9 @@ def main() -> None:
     parser.add_argument("--skip-mnist", action="store_true", help="skip the MNIST figures")
     parser.add_argument("--skip-carracing", action="store_true", help="skip the Car Racing figures")
     parser.add_argument(
+        "--skip-web", action="store_true", help="skip the labelling app's 50-label sessions"
+    )
+    parser.add_argument(
         "--carracing-prepared",
         type=Path,
         default=Path("runs/carracing"),
@@ -225,6 +230,10 @@ def main() -> None:
         rows.extend(mnist(args.repeats, run=not args.skip_run))
         if not args.skip_experiment:
             rows.append(experiment("mnist-q1", "≤ 600 s"))
+    if not args.skip_web:
+        from web_bench import rows as web_rows
+
+        rows.extend(web_rows())
     if not args.skip_carracing:
         from carracing_bench import EXPERIMENT_FLAGS
         from carracing_bench import rows as carracing_rows

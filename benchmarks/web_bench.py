@@ -1,0 +1,85 @@
+"""The browser labelling app's waits: a 50-label session through its HTTP API, with the
+domain's simulated labeller as the person, timing each label from its POST until the
+page's next query is ready (`/api/state` shows it). Median and worst, per domain."""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import httpx
+
+
+def session(config, n_labels: int = 50) -> tuple[list[float], float]:
+    """Runs `config` with a WebUser answered over HTTP; returns the waits and the time to
+    the first query."""
+    from rqst.runner import build_domain, execute
+    from rqst.users.web import View, WebUser
+
+    domain = build_domain(config)
+    view = View(tuple(domain.class_names), domain.label_keys(), domain.render_transition)
+    user = WebUser(view, browser=False, say=lambda line: None)
+    t_start = time.perf_counter()
+    runner = threading.Thread(
+        target=execute, args=(config,), kwargs={"domain": domain, "user": user}
+    )
+    runner.start()
+    waits: list[float] = []
+    first = float("nan")
+    base = user.url.split("/?")[0]
+    with httpx.Client(base_url=base, params={"token": user.token}, timeout=120) as c:
+        posted_at = None
+        while True:
+            try:
+                s = c.get("/api/state").json()
+            except httpx.TransportError:
+                break
+            pending = user.desk.current()
+            if s["finished"]:
+                break
+            if s["query"] is None or pending is None or pending.id != s["query"]["id"]:
+                time.sleep(0.002)
+                continue
+            c.get(f"/api/query/{pending.id}/0.png")  # the page draws it
+            now = time.perf_counter()
+            if posted_at is None:
+                first = now - t_start
+            else:
+                waits.append(now - posted_at)
+            labels = domain.true_labels(pending.query).tolist()
+            posted_at = time.perf_counter()
+            r = c.post("/api/label", json={"query": pending.id, "labels": labels})
+            assert r.status_code == 200, r.text
+    runner.join()
+    return waits[: n_labels - 1], first
+
+
+def rows() -> list[tuple[str, float, str]]:
+    from rqst.domains.mnist.run import MnistRunConfig
+    from rqst.domains.nav.run import NavRunConfig
+
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, cls in (("nav", NavRunConfig), ("mnist", MnistRunConfig)):
+            config = cls(run_dir=Path(tmp) / name, progress=False)
+            config = replace(config, loop=replace(config.loop, budget=50, eval_every=50))
+            waits, first = session(config)
+            out += [
+                (f"{name} web: first query ready after start", first, ""),
+                (
+                    f"{name} web: label → next query, median of {len(waits)}",
+                    statistics.median(waits),
+                    "≤ 0.3 s",
+                ),
+                (f"{name} web: label → next query, worst", max(waits), "≤ 1 s"),
+            ]
+    return out
+
+
+if __name__ == "__main__":
+    for row in rows():
+        print(row)
