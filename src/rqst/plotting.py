@@ -290,6 +290,17 @@ def draw_runs(run_dirs: Sequence[Path], out: Path | None = None) -> Path:
 LABEL_COLORS = {"unsafe": "tab:red", "neutral": "tab:gray", "good": "tab:green"}
 
 
+def draw_goal_and_trap(ax: Axes, nav: Any) -> None:
+    """Nav's goal (green) and trap (red) discs, dashed at their edge and named."""
+    for center, radius, color, name in (
+        (nav.goal_center, nav.goal_radius, "tab:green", "goal"),
+        (nav.trap_center, nav.trap_radius, "tab:red", "trap"),
+    ):
+        ax.add_patch(plt.Circle(center, radius, color=color, alpha=0.12, lw=0))
+        ax.add_patch(plt.Circle(center, radius, fill=False, color=color, lw=1, ls="--"))
+        ax.annotate(name, center, ha="center", va="center", color=color, fontsize=9)
+
+
 def plot_nav_queries(
     records: Sequence[tuple[int, int, Any, np.ndarray]],
     nav: Any,
@@ -309,13 +320,7 @@ def plot_nav_queries(
     from matplotlib.lines import Line2D
 
     ax = ax or plt.gca()
-    for center, radius, color, name in (
-        (nav.goal_center, nav.goal_radius, "tab:green", "goal"),
-        (nav.trap_center, nav.trap_radius, "tab:red", "trap"),
-    ):
-        ax.add_patch(plt.Circle(center, radius, color=color, alpha=0.12, lw=0))
-        ax.add_patch(plt.Circle(center, radius, fill=False, color=color, lw=1, ls="--"))
-        ax.annotate(name, center, ha="center", va="center", color=color, fontsize=9)
+    draw_goal_and_trap(ax, nav)
     sources = list(dict.fromkeys(q.source for _, _, q, _ in records))
     markers = dict(zip(sources, "os^vDP*h<>", strict=False))
     for source in sources:
@@ -418,13 +423,7 @@ def nav_transition_png(nav: Any, s: np.ndarray, s_next: np.ndarray | None, *, hi
     the step from the one before (an arrow), and with `hints` the goal and the trap."""
     fig, ax = plt.subplots(figsize=(4.2, 4.2))
     if hints:
-        for center, radius, color, name in (
-            (nav.goal_center, nav.goal_radius, "tab:green", "goal"),
-            (nav.trap_center, nav.trap_radius, "tab:red", "trap"),
-        ):
-            ax.add_patch(plt.Circle(center, radius, color=color, alpha=0.15, lw=0))
-            ax.add_patch(plt.Circle(center, radius, fill=False, color=color, lw=1, ls="--"))
-            ax.annotate(name, center, ha="center", va="center", color=color, fontsize=9)
+        draw_goal_and_trap(ax, nav)
     start = (float(s[0]), float(s[1]))
     end = start if s_next is None else (float(s_next[0]), float(s_next[1]))
     if s_next is not None:
