@@ -62,7 +62,7 @@ def export_labels(run_dir: Path, fmt: ExportFormat, out: TextIO) -> int:
     """
     n = 0
     if fmt == "csv":
-        writer = csv.DictWriter(out, fieldnames=CSV_FIELDS)
+        writer = csv.DictWriter(out, fieldnames=CSV_FIELDS, lineterminator="\n")
         writer.writeheader()
         for row in _rows(run_dir):
             for t, (label, name) in enumerate(zip(row["labels"], row["classes"], strict=True)):
