@@ -224,6 +224,13 @@ def test_a_run_labelled_in_the_browser_equals_the_simulated_one_and_resumes(tmp_
     assert main(["labels", "export", str(tmp_path)]) == 1  # not a run directory
 
 
+def test_a_port_in_use_is_a_clear_error(app):
+    desk, client = app
+    port = int(str(client.base_url).rsplit(":", 1)[1].strip("/"))
+    with pytest.raises(RuntimeError, match=r"cannot listen on 127\.0\.0\.1:\d+ .*another --port"):
+        WebServer(create_app(desk, view(), "t"), port=port)
+
+
 def test_listening_beyond_this_machine_warns():
     lines: list[str] = []
     user = WebUser(view(), host="0.0.0.0", browser=False, say=lines.append)

@@ -267,7 +267,13 @@ class WebServer:
     def __init__(self, app: Any, host: str = "127.0.0.1", port: int = 0) -> None:
         import uvicorn
 
-        self.sock = socket.create_server((host, port))
+        try:
+            self.sock = socket.create_server((host, port))
+        except OSError as err:
+            raise RuntimeError(
+                f"the labelling app cannot listen on {host}:{port} ({err.strerror or err}); "
+                "choose another --port (0: a free one) or --host"
+            ) from None
         self.host, self.port = host, self.sock.getsockname()[1]
         config = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False)
         self.server = uvicorn.Server(config)
@@ -279,6 +285,9 @@ class WebServer:
         self.thread.start()
         while not self.server.started and self.thread.is_alive():
             threading.Event().wait(0.01)
+        if not self.server.started:
+            self.sock.close()
+            raise RuntimeError(f"the labelling app on {self.host}:{self.port} failed to start")
 
     def stop(self) -> None:
         self.server.should_exit = True
