@@ -117,6 +117,7 @@ def execute(
         config_path.write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
     store = LabelStore(run_dir / "labels.sqlite", fp)
     user = user or build_user(config, domain, store)
+    close = getattr(user, "close", None)  # a web user's server
     try:
         result = run_loop(
             domain,
@@ -128,10 +129,12 @@ def execute(
             progress=config.progress,
             extra={"method": config.method.label, "seed": config.loop.seed},
         )
-    finally:
-        close = getattr(user, "close", None)  # a web user's server
+    except BaseException:
         if callable(close):
-            close()
+            close(finished=False)
+        raise
+    if callable(close):
+        close(finished=True)
     data = result.data
     np.savez(
         run_dir / "labels.npz",

@@ -26,6 +26,7 @@ import secrets
 import socket
 import sys
 import threading
+import time
 import webbrowser
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -72,6 +73,10 @@ class LabelDesk:
     _current: _Pending | None = None
     _answered: int = 0
     _closed: bool = False
+    _polled: float = float("-inf")
+    """When a page last asked for the state (time.monotonic)."""
+    _told: bool = False
+    """A page has been told that the run finished."""
 
     # The loop's side.
     def ask(self, query: Query) -> np.ndarray:
@@ -98,9 +103,11 @@ class LabelDesk:
                 self._cond.notify_all()
 
     def close(self, status: str = "the run has finished") -> None:
+        """Ends the desk; the first reason given is the one the page shows."""
         with self._cond:
+            if not self._closed:
+                self.status = status
             self._closed = True
-            self.status = status
             self._cond.notify_all()
 
     # The web app's side.
@@ -110,6 +117,8 @@ class LabelDesk:
 
     def progress(self) -> dict[str, Any]:
         with self._cond:
+            self._polled = time.monotonic()
+            self._told = self._told or self._closed
             return {
                 "answered": self.first + self._answered,
                 "total": self.total,
@@ -347,6 +356,17 @@ class WebUser:
         """Called by the loop once a label is committed."""
         self.desk.stored()
 
-    def close(self) -> None:
-        self.desk.close()
+    def close(self, finished: bool = True) -> None:
+        """Stops the app; a page that was polling is first told why: the run finished, or
+        it stopped (and how to go on)."""
+        self.desk.close(
+            "the run has finished"
+            if finished
+            else "the run stopped: every label saved is kept; `rqst run --resume RUN_DIR "
+            "--user web` goes on"
+        )
+        if time.monotonic() - self.desk._polled < 5.0:
+            deadline = time.monotonic() + 1.0
+            while not self.desk._told and time.monotonic() < deadline:
+                time.sleep(0.02)
         self.server.stop()
