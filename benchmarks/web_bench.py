@@ -1,6 +1,7 @@
 """The browser labelling app's waits: a 50-label session through its HTTP API, with the
-domain's simulated labeller as the person, timing each label from its POST until the
-page's next query is ready (`/api/state` shows it). Median and worst, per domain."""
+domain's simulated labeller as the person (answering 1 s after each query is shown),
+timing each label from its POST until the page's next query is ready (`/api/state` shows
+it and its image is drawn). Median and worst, per domain."""
 
 from __future__ import annotations
 
@@ -14,9 +15,10 @@ from pathlib import Path
 import httpx
 
 
-def session(config, n_labels: int = 50) -> tuple[list[float], float]:
-    """Runs `config` with a WebUser answered over HTTP; returns the waits and the time to
-    the first query."""
+def session(config, n_labels: int = 50, think_s: float = 1.0) -> tuple[list[float], float]:
+    """Runs `config` with a WebUser answered over HTTP, `think_s` seconds after each query
+    is shown (a person looks before answering); returns the waits and the time to the first
+    query."""
     from rqst.runner import build_domain, execute
     from rqst.users.web import View, WebUser
 
@@ -51,6 +53,7 @@ def session(config, n_labels: int = 50) -> tuple[list[float], float]:
             else:
                 waits.append(now - posted_at)
             labels = domain.true_labels(pending.query).tolist()
+            time.sleep(think_s)
             posted_at = time.perf_counter()
             r = c.post("/api/label", json={"query": pending.id, "labels": labels})
             assert r.status_code == 200, r.text

@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -235,8 +236,17 @@ class SimulatedUser:
 class SynthesisSource:
     """ReQueST: one synthesised query per acquisition function."""
 
-    def __init__(self, domain: Domain, method: MethodConfig, config: SynthesisConfig) -> None:
+    def __init__(
+        self,
+        domain: Domain,
+        method: MethodConfig,
+        config: SynthesisConfig,
+        *,
+        compile_ahead: bool = False,
+    ) -> None:
         self.names = method.afs
+        self.compile_ahead = compile_ahead
+        self._ahead: threading.Thread | None = None
         self.class_rewards = jnp.asarray(domain.class_rewards)
         if not np.any(domain.class_rewards):
             useless = [a.name for a in method.acquisitions if a.uses_reward]
@@ -251,7 +261,23 @@ class SynthesisSource:
             for acq, lam in zip(method.acquisitions, method.lambdas, strict=True)
         ]
 
+    def _compile_the_others(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """Runs every AF's synthesiser but the first once on a thread, results discarded
+        (they are pure functions), so their programs are compiled while a person answers
+        the first query instead of after it."""
+
+        def run() -> None:
+            for synth in self.synths[1:]:
+                jax.block_until_ready(
+                    synth(state.ensemble, state.data, self.class_rewards, key=key)
+                )
+
+        self._ahead = threading.Thread(target=run, name="compile-ahead", daemon=True)
+        self._ahead.start()
+
     def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
+        if self.compile_ahead and self._ahead is None and len(self.synths) > 1:
+            self._compile_the_others(state, key)
         for i, (name, synth) in enumerate(zip(self.names, self.synths, strict=True)):
             traj, value, steps, nonfinite = synth(
                 state.ensemble, state.data, self.class_rewards, key=jax.random.fold_in(key, i)
@@ -283,10 +309,12 @@ class BaselineSource:
         )
 
 
-def make_source(domain: Domain, method: MethodConfig, loop: LoopConfig) -> QuerySource:
-    """The QuerySource a MethodConfig names."""
+def make_source(
+    domain: Domain, method: MethodConfig, loop: LoopConfig, *, compile_ahead: bool = False
+) -> QuerySource:
+    """The QuerySource a MethodConfig names (`compile_ahead`: see SynthesisSource)."""
     if method.name == "rqst":
-        return SynthesisSource(domain, method, loop.synthesis)
+        return SynthesisSource(domain, method, loop.synthesis, compile_ahead=compile_ahead)
     return BaselineSource(domain, method.name, method.queries_per_iter or 4)
 
 
@@ -376,7 +404,9 @@ def run_loop(
     store.verify(n_classes)
 
     # Built first: a method the domain cannot serve fails before anything is stored.
-    source = make_source(domain, method, loop)
+    # A person at a browser waits for each query: compile ahead while they answer.
+    ahead = bool(getattr(user, "compile_ahead", False))
+    source = make_source(domain, method, loop, compile_ahead=ahead)
     data = _initial_data(domain, store, key=k_data)
     n_initial = data.size
     if n_initial > capacity - loop.budget:

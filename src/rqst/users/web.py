@@ -317,6 +317,8 @@ class WebUser:
     """
 
     name = "web"
+    compile_ahead = True
+    """Asks the loop to compile every AF's synthesiser while the first query is answered."""
 
     def __init__(
         self,
