@@ -23,8 +23,7 @@ def session(config, n_labels: int = 50, think_s: float = 1.0) -> tuple[list[floa
     from rqst.users.web import View, WebUser
 
     domain = build_domain(config)
-    view = View(tuple(domain.class_names), domain.label_keys(), domain.render_transition)
-    user = WebUser(view, browser=False, say=lambda line: None)
+    user = WebUser(View.of(domain), browser=False, say=lambda line: None)
     t_start = time.perf_counter()
     runner = threading.Thread(
         target=execute, args=(config,), kwargs={"domain": domain, "user": user}

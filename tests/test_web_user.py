@@ -242,8 +242,4 @@ def test_listening_beyond_this_machine_warns():
 
 
 def _view(domain) -> View:
-    return View(
-        tuple(domain.class_names),
-        domain.label_keys(),
-        lambda q, t: domain.render_transition(q, t),
-    )
+    return View.of(domain)

@@ -50,7 +50,7 @@ def browser_page(width: int = 960, height: int = 640) -> Iterator[object]:
 
 
 def view_of(domain) -> View:
-    return View(tuple(domain.class_names), domain.label_keys(), domain.render_transition)
+    return View.of(domain)
 
 
 class AskedQuery:

@@ -45,14 +45,8 @@ def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> 
     if config.user == "web":
         from rqst.users.web import View, WebUser
 
-        hints = config.hints
-        view = View(
-            tuple(domain.class_names),
-            domain.label_keys(),
-            lambda query, t: domain.render_transition(query, t, hints=hints),
-        )
         return WebUser(
-            view,
+            View.of(domain, hints=config.hints),
             first=done,
             total=config.loop.budget // length,
             host=config.host,

@@ -110,6 +110,13 @@ class LabelDesk:
             self._closed = True
             self._cond.notify_all()
 
+    def wait_until_told(self, timeout_s: float) -> None:
+        """After `close`: waits (at most `timeout_s`) until a page that polled in the last
+        5 s has been told the run ended."""
+        with self._cond:
+            if time.monotonic() - self._polled < 5.0:
+                self._cond.wait_for(lambda: self._told, timeout_s)
+
     # The web app's side.
     def current(self) -> _Pending | None:
         with self._cond:
@@ -118,7 +125,9 @@ class LabelDesk:
     def progress(self) -> dict[str, Any]:
         with self._cond:
             self._polled = time.monotonic()
-            self._told = self._told or self._closed
+            if self._closed and not self._told:
+                self._told = True
+                self._cond.notify_all()
             return {
                 "answered": self.first + self._answered,
                 "total": self.total,
@@ -158,10 +167,9 @@ class LabelDesk:
                 }
             pending.labels = np.asarray(labels, np.int32)
             self._cond.notify_all()
-            ok = self._cond.wait_for(lambda: pending.stored or self._closed, ACK_TIMEOUT_S)
+            self._cond.wait_for(lambda: pending.stored or self._closed, ACK_TIMEOUT_S)
             if not pending.stored:
                 return 503, {"error": "the run did not store the label; it may have stopped"}
-            del ok
             return 200, {"stored": query_id}
 
 
@@ -174,6 +182,15 @@ class View:
     """Keyboard key → class index (ABSTAIN for "can't tell")."""
     render: Callable[[Query, int], bytes]
     """PNG of transition t of a query."""
+
+    @classmethod
+    def of(cls, domain: Any, *, hints: bool = True) -> View:
+        """A domain's view: its classes, `label_keys()` and `render_transition`."""
+        return cls(
+            tuple(domain.class_names),
+            domain.label_keys(),
+            lambda query, t: domain.render_transition(query, t, hints=hints),
+        )
 
 
 def default_keys(class_names: Sequence[str]) -> dict[str, int]:
@@ -367,8 +384,5 @@ class WebUser:
             else "the run stopped: every label saved is kept; `rqst run --resume RUN_DIR "
             "--user web` goes on"
         )
-        if time.monotonic() - self.desk._polled < 5.0:
-            deadline = time.monotonic() + 1.0
-            while not self.desk._told and time.monotonic() < deadline:
-                time.sleep(0.02)
+        self.desk.wait_until_told(1.0)
         self.server.stop()
