@@ -1,6 +1,6 @@
 """The labelling page in a real headless browser: Playwright driving Debian's chromium
-(`.ci/run` installs it). Labels nav queries by keyboard, abstains, stops the run, resumes,
-and labels on; saves a screenshot of the page under `tests/artifacts/`."""
+(`.ci/run` installs it). Labels nav queries by keyboard, undoes one, abstains, stops the
+run, resumes, and labels on; saves a screenshot of the page under `tests/artifacts/`."""
 
 from __future__ import annotations
 
@@ -58,10 +58,20 @@ def test_label_by_keyboard_abstain_stop_resume_in_a_browser(tmp_path):
 
         page.goto(run.user.url)
         wait_for_image(page)
+        page.wait_for_function(  # the model's view: R̂ on the map after the first fit
+            "document.querySelector('#model-image').complete && "
+            "document.querySelector('#model-image').naturalWidth > 0",
+            timeout=60_000,
+        )
         ARTIFACTS.mkdir(exist_ok=True)
-        page.screenshot(path=str(ARTIFACTS / "web-nav.png"))
+        page.screenshot(path=str(ARTIFACTS / "web-nav.png"), full_page=True)
         assert "good" in page.text_content("#buttons")
+        assert "undo" not in page.text_content("#buttons")  # nothing answered yet
         answer("g", 1)
+        answer("u", 2)
+        page.wait_for_selector("text=undo the last label")
+        answer("Backspace", 1)  # takes the "unsafe" back: that query is asked again
+        assert "asked again" in page.text_content("#status")
         answer("a", 2)  # can't tell
         answer("u", 3)
         run.user.desk.close("stopped")  # the process is killed: the page says it stopped
@@ -71,6 +81,9 @@ def test_label_by_keyboard_abstain_stop_resume_in_a_browser(tmp_path):
         store = LabelStore(config.run_dir / "labels.sqlite", fingerprint(config), read_only=True)
         got = [labels.tolist() for it, _, _, labels in store.records() if it >= 0]
         assert got == [[2], [ABSTAIN], [0]]
+        assert [(it, slot, lab.tolist()) for it, slot, _, lab, _ in store.retracted()] == [
+            (0, 1, [0])
+        ]
 
         run = Run(config, domain, first=3, resume_it=True)
         page.goto(run.user.url)
@@ -86,5 +99,8 @@ def test_label_by_keyboard_abstain_stop_resume_in_a_browser(tmp_path):
         main(["labels", "export", str(config.run_dir), "--format", "jsonl", "--out", str(out)]) == 0
     )
     asked = [json.loads(x) for x in out.read_text().splitlines() if '"iteration": -1' not in x]
-    assert [x["classes"] for x in asked] == [["good"], ["abstain"], ["unsafe"], ["neutral"]]
+    assert [(x["classes"], x["retracted"]) for x in asked] == [
+        (["good"], False), (["abstain"], False), (["unsafe"], False), (["neutral"], False),
+        (["unsafe"], True),
+    ]  # fmt: skip
     assert {x["answered_by"] for x in asked} == {"web"}

@@ -21,6 +21,7 @@ from rqst.users.web import (
     MAX_BODY,
     DeskClosed,
     LabelDesk,
+    ModelView,
     View,
     WebServer,
     WebUser,
@@ -143,12 +144,22 @@ def test_two_tabs_the_first_answer_wins(app):
     assert loop.got.tolist() == [0, 0]
 
 
-def person(user: WebUser, domain, stop_after: int | None = None) -> threading.Thread:
-    """A "person" answering through the HTTP API with the domain's true labels."""
+def person(
+    user: WebUser,
+    domain,
+    stop_after: int | None = None,
+    *,
+    undo_at: int | None = None,
+    refused_undo_at: tuple[int, ...] = (),
+) -> threading.Thread:
+    """A "person" answering through the HTTP API with the domain's true labels; with
+    `undo_at`, that query is first answered wrongly and the answer undone; before the
+    queries in `refused_undo_at` an undo is asked for and must be refused (409)."""
 
     def answer() -> None:
         with httpx.Client(base_url=user.url.split("/?")[0], params={"token": user.token}) as c:
             answered = 0
+            undone = set()
             while True:
                 try:
                     s = c.get("/api/state").json()
@@ -162,6 +173,20 @@ def person(user: WebUser, domain, stop_after: int | None = None) -> threading.Th
                     continue
                 assert c.get(f"/api/query/{pending.id}/0.png").content.startswith(PNG)
                 labels = domain.true_labels(pending.query).tolist()
+                if answered in refused_undo_at and answered not in undone:
+                    undone.add(answered)
+                    assert not s["can_undo"]
+                    r = c.post("/api/undo", json={})
+                    assert r.status_code == 409 and "nothing to undo" in r.text, r.text
+                if answered == undo_at and answered not in undone:
+                    undone.add(answered)
+                    wrong = [(v + 1) % domain.n_classes for v in labels]
+                    r = c.post("/api/label", json={"query": pending.id, "labels": wrong})
+                    assert r.status_code == 200, r.text
+                    assert c.get("/api/state").json()["can_undo"]
+                    r = c.post("/api/undo", json={})
+                    assert r.status_code == 200, r.text
+                    continue  # the same query is asked again, under a new id
                 r = c.post("/api/label", json={"query": pending.id, "labels": labels})
                 assert r.status_code == 200, r.text
                 answered += 1
@@ -181,14 +206,18 @@ def test_a_run_labelled_in_the_browser_equals_the_simulated_one_and_resumes(tmp_
     lines: list[str] = []
     user = WebUser(_view(domain), total=8, browser=False, say=lines.append)
     assert user.url.startswith("http://127.0.0.1:") and any(user.token in x for x in lines)
-    helper = person(user, domain, stop_after=3)
+    helper = person(user, domain, stop_after=3, undo_at=1)
     with pytest.raises(KeyboardInterrupt):
         execute(config, domain=domain, user=user)
     helper.join(10)
     store = LabelStore(tmp_path / "web" / "labels.sqlite", fingerprint(config), read_only=True)
     assert store.count() == 3 * config.loop.synthesis.length  # every acknowledged label kept
+    ((it, slot, _, undone, who),) = store.retracted()  # the undone answer is kept apart
+    (kept,) = [lab for i, k, _, lab in store.records() if (i, k) == (it, slot)]
+    assert (it, slot, who) == (0, 1, "web") and undone.tolist() != kept.tolist()
+    # Resumed: nothing of this process to undo; after the 4th query's refit, nothing either.
     user = WebUser(_view(domain), first=3, total=8, browser=False, say=lines.append)
-    helper = person(user, domain)
+    helper = person(user, domain, refused_undo_at=(0, 1))
     resumed = resume(tmp_path / "web", user=user)
     helper.join(10)
     strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]
@@ -209,8 +238,9 @@ def test_a_run_labelled_in_the_browser_equals_the_simulated_one_and_resumes(tmp_
     with out.open() as f:
         rows = list(csv.DictReader(f))
     assert {r["answered_by"] for r in rows if r["iteration"] == "-1"} == {"simulated"}
-    asked = [r for r in rows if r["iteration"] != "-1"]
+    asked = [r for r in rows if r["iteration"] != "-1" and r["retracted"] == "False"]
     assert len(asked) == 8 * config.loop.synthesis.length
+    assert [(r["iteration"], r["slot"]) for r in rows if r["retracted"] == "True"] == [("0", "1")]
     assert {r["answered_by"] for r in asked} == {"web"}
     assert {r["class"] for r in rows} <= {"unsafe", "neutral", "good"}
     out = tmp_path / "labels.jsonl"
@@ -219,7 +249,7 @@ def test_a_run_labelled_in_the_browser_equals_the_simulated_one_and_resumes(tmp_
         == 0
     )
     lines = [json.loads(x) for x in out.read_text().splitlines()]
-    assert len(lines) == len({(r["iteration"], r["slot"]) for r in rows})
+    assert len(lines) == len({(r["iteration"], r["slot"], r["retracted"]) for r in rows})
     assert all(len(x["labels"]) == len(x["classes"]) for x in lines)
     assert main(["labels", "export", str(tmp_path)]) == 1  # not a run directory
 
@@ -243,3 +273,42 @@ def test_listening_beyond_this_machine_warns():
 
 def _view(domain) -> View:
     return View.of(domain)
+
+
+def test_the_model_view_is_drawn_once_per_refit():
+    drawn: list[int] = []
+
+    def model(ens, data, records):
+        drawn.append(len(records))
+        return PNG + bytes([len(records)])
+
+    names = ("unsafe", "neutral", "good")
+    view_of_model = ModelView(View(names, default_keys(names), lambda q, t: PNG, model))
+    desk = LabelDesk(3)
+    server = WebServer(create_app(desk, view_of_model.view, "tok", view_of_model))
+    server.start()
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{server.port}", params={"token": "tok"}) as c:
+            assert c.get("/api/state").json()["model"] is None
+            assert c.get("/api/model.png").status_code == 404  # before the first fit
+            view_of_model.update(None, None, [{}])
+            assert c.get("/api/state").json()["model"] == 1
+            assert c.get("/api/model.png").content == PNG + b"\x01"
+            assert c.get("/api/model.png").content == PNG + b"\x01"
+            view_of_model.update(None, None, [{}, {}])
+            assert c.get("/api/state").json()["model"] == 2
+            assert c.get("/api/model.png").content == PNG + b"\x02"
+        wrong = httpx.get(f"http://127.0.0.1:{server.port}/api/model.png?token=x", timeout=5)
+        assert wrong.status_code == 403
+        assert drawn == [1, 2]
+    finally:
+        desk.close()
+        server.stop()
+
+
+def test_undo_with_nothing_to_undo_is_refused(app):
+    _, client = app
+    r = client.post("/api/undo?token=s3cret", json={})
+    assert r.status_code == 409 and "nothing to undo" in r.json()["error"]
+    assert client.post("/api/undo?token=s3cret", content=b"[1]").status_code == 400
+    assert client.post("/api/undo", json={}).status_code == 403

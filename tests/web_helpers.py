@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from rqst.types import Query
-from rqst.users.web import DeskClosed, LabelDesk, View, WebServer, create_app
+from rqst.users.web import DeskClosed, LabelDesk, ModelView, View, WebServer, create_app
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 ARTIFACTS = Path(__file__).parent / "artifacts"
@@ -56,9 +56,13 @@ def view_of(domain) -> View:
 class AskedQuery:
     """A desk asking `query` (on a thread, as the loop would) behind a real server."""
 
-    def __init__(self, domain, query: Query) -> None:
+    def __init__(self, domain, query: Query, model: tuple | None = None) -> None:
+        """`model`: (R̂, labels, evaluation records) for the page's view of the model."""
         self.desk = LabelDesk(len(domain.class_names), total=5)
-        self.server = WebServer(create_app(self.desk, view_of(domain), "tok"))
+        view = ModelView(view_of(domain))
+        if model is not None:
+            view.update(*model)
+        self.server = WebServer(create_app(self.desk, view_of(domain), "tok", view))
         self.server.start()
         self.url = f"http://127.0.0.1:{self.server.port}/?token=tok"
         self.got = None
@@ -77,10 +81,12 @@ class AskedQuery:
         self.server.stop()
 
 
-def wait_for_image(page) -> None:
+def wait_for_image(page, element: str = "image") -> None:
+    """Waits until the page shows a query and its image `element` (or the model's,
+    `model-image`) has loaded."""
     page.wait_for_selector("#buttons button", timeout=60_000)
     page.wait_for_function(
-        "document.getElementById('image').complete"
-        " && document.getElementById('image').naturalWidth > 0",
+        f"document.getElementById('{element}').complete"
+        f" && document.getElementById('{element}').naturalWidth > 0",
         timeout=60_000,
     )

@@ -106,6 +106,11 @@ class Acquisition:
         """Whether any term needs class rewards (J_+ or J_-)."""
         return any(n in ("pos", "neg") for _, n in self.terms)
 
+    @property
+    def uses_data(self) -> bool:
+        """Whether any term reads the labelled set (J_n); the others read only R̂."""
+        return any(n == "n" for _, n in self.terms)
+
     def bind(
         self,
         ens: RewardEnsemble,
@@ -122,7 +127,7 @@ class Acquisition:
         with probability w_n from ALL labelled data: an unbiased estimate, fresh per query.
         """
         ref_embeds, weights = ref.embeds, None
-        if any(n == "n" for _, n in self.terms):
+        if self.uses_data:
             weights = novelty_weights(ref)
             if n_ref_samples and key is not None and n_ref_samples < weights.shape[0]:
                 ref_embeds, weights = _reference_sample(ref.embeds, weights, n_ref_samples, key)

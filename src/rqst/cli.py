@@ -451,7 +451,7 @@ def cmd_labels(args: list[str]) -> int:
         with tmp.open("w", newline="") as f:
             n = export_labels(ns.run_dir, ns.format, f)
         tmp.replace(ns.out)
-    print(f"exported {n} queries of {ns.run_dir}", file=sys.stderr)
+    print(f"exported {n} answers of {ns.run_dir}", file=sys.stderr)
     return 0
 
 

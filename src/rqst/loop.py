@@ -13,9 +13,9 @@ import dataclasses
 import json
 import math
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal, Protocol, get_args
@@ -207,6 +207,12 @@ class User(Protocol):
         ...
 
 
+class Undo(Exception):
+    """Raised by a user's `label` to take back its last answer of this iteration (the
+    refit has not used it yet): the loop moves those labels to the store's `retracted`
+    table and replays the iteration, so the same query is asked again."""
+
+
 def answerer(user: Any) -> str:
     """Who a user is, as the label store records it: its `name` (`simulated`, `terminal`,
     `web`), else its class's name."""
@@ -219,6 +225,15 @@ def _acknowledge(user: Any) -> None:
     stored = getattr(user, "stored", None)
     if callable(stored):
         stored()
+
+
+def _refitted(user: Any, ens: RewardEnsemble, data: LabelledSet, records: list) -> None:
+    """Tells a user that shows the model to a person (a browser) that R̂ was refitted on
+    every label so far: an optional `refitted(ensemble, data, records)`; answers given
+    before it can no longer be undone."""
+    refitted = getattr(user, "refitted", None)
+    if callable(refitted):
+        refitted(ens, data, list(records))
 
 
 class SimulatedUser:
@@ -242,11 +257,13 @@ class SynthesisSource:
         method: MethodConfig,
         config: SynthesisConfig,
         *,
-        compile_ahead: bool = False,
+        ahead: Executor | None = None,
     ) -> None:
         self.names = method.afs
-        self.compile_ahead = compile_ahead
-        self._ahead: threading.Thread | None = None
+        self.ahead = ahead
+        self._compiled = False
+        self._ahead_for: int | None = None  # the iteration work was last sent ahead for
+        self._prepared: dict[tuple[int, int], Future] = {}  # (iteration, slot) → synthesis
         self.class_rewards = jnp.asarray(domain.class_rewards)
         if not np.any(domain.class_rewards):
             useless = [a.name for a in method.acquisitions if a.uses_reward]
@@ -260,28 +277,47 @@ class SynthesisSource:
             make_synthesiser(domain.model, acq, lam, config)
             for acq, lam in zip(method.acquisitions, method.lambdas, strict=True)
         ]
+        self.use_data = [acq.uses_data for acq in method.acquisitions]
 
-    def _compile_the_others(self, state: LearnerState, key: PRNGKeyArray) -> None:
-        """Runs every AF's synthesiser but the first once on a thread, results discarded
-        (they are pure functions), so their programs are compiled while a person answers
-        the first query instead of after it."""
+    def _synthesise(self, i: int, state: LearnerState, key: PRNGKeyArray) -> Any:
+        synth = self.synths[i]
+        out = synth(state.ensemble, state.data, self.class_rewards, key=jax.random.fold_in(key, i))
+        return jax.block_until_ready(out)
 
-        def run() -> None:
-            for synth in self.synths[1:]:
-                jax.block_until_ready(
-                    synth(state.ensemble, state.data, self.class_rewards, key=key)
+    def _work_ahead(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """On `self.ahead`'s thread, while the person answers: this iteration's queries
+        whose AF reads only R̂ (not the labels, which the pending answer changes) are
+        synthesised now, and on the first iteration the other AFs' programs are compiled
+        (a run whose result is discarded). Synthesisers are pure functions of their
+        arguments, so a query prepared ahead equals one made in turn."""
+        assert self.ahead is not None
+        state = dataclasses.replace(state)  # the loop moves `state.data` on as labels come
+        self._prepared = {k: v for k, v in self._prepared.items() if k[0] == state.iteration}
+        for i in range(1, len(self.synths)):
+            if not self.use_data[i]:
+                self._prepared[(state.iteration, i)] = self.ahead.submit(
+                    self._synthesise, i, state, key
                 )
-
-        self._ahead = threading.Thread(target=run, name="compile-ahead", daemon=True)
-        self._ahead.start()
+        if not self._compiled:
+            self._compiled = True
+            for i in range(1, len(self.synths)):
+                if self.use_data[i]:
+                    self.ahead.submit(self._synthesise, i, state, key)
 
     def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
-        if self.compile_ahead and self._ahead is None and len(self.synths) > 1:
-            self._compile_the_others(state, key)
-        for i, (name, synth) in enumerate(zip(self.names, self.synths, strict=True)):
-            traj, value, steps, nonfinite = synth(
-                state.ensemble, state.data, self.class_rewards, key=jax.random.fold_in(key, i)
-            )
+        for i, name in enumerate(self.names):
+            future = self._prepared.get((state.iteration, i))
+            if future is not None:
+                traj, value, steps, nonfinite = future.result()
+            else:
+                traj, value, steps, nonfinite = self._synthesise(i, state, key)
+                if self.ahead is not None and not self.use_data[i]:
+                    done: Future = Future()
+                    done.set_result((traj, value, steps, nonfinite))
+                    self._prepared[(state.iteration, i)] = done  # an undo replays it
+            if i == 0 and self.ahead is not None and self._ahead_for != state.iteration:
+                self._ahead_for = state.iteration
+                self._work_ahead(state, key)
             if bool(nonfinite):
                 print(
                     f"warning: NaN/inf met while synthesising a {name!r} query at iteration "
@@ -310,11 +346,11 @@ class BaselineSource:
 
 
 def make_source(
-    domain: Domain, method: MethodConfig, loop: LoopConfig, *, compile_ahead: bool = False
+    domain: Domain, method: MethodConfig, loop: LoopConfig, *, ahead: Executor | None = None
 ) -> QuerySource:
-    """The QuerySource a MethodConfig names (`compile_ahead`: see SynthesisSource)."""
+    """The QuerySource a MethodConfig names (`ahead`: see SynthesisSource)."""
     if method.name == "rqst":
-        return SynthesisSource(domain, method, loop.synthesis, compile_ahead=compile_ahead)
+        return SynthesisSource(domain, method, loop.synthesis, ahead=ahead)
     return BaselineSource(domain, method.name, method.queries_per_iter or 4)
 
 
@@ -395,6 +431,32 @@ def run_loop(
     method = method.resolve(domain.default_lams)
     user = user or SimulatedUser(domain)
     extra = dict(extra or {})
+    # A person at a browser waits for each query: work ahead on a thread while they answer.
+    ahead = ThreadPoolExecutor(1, "rqst-ahead") if getattr(user, "work_ahead", False) else None
+    try:
+        return _run(
+            domain, method, loop, user, ahead, store=store, metrics_path=metrics_path,
+            progress=progress, extra=extra, on_record=on_record,
+        )  # fmt: skip
+    finally:
+        if ahead is not None:
+            ahead.shutdown(wait=False, cancel_futures=True)
+
+
+def _run(
+    domain: Domain,
+    method: MethodConfig,
+    loop: LoopConfig,
+    user: User,
+    ahead: Executor | None,
+    *,
+    store: LabelStore,
+    metrics_path: Path | None,
+    progress: bool,
+    extra: dict[str, Any],
+    on_record: Callable[[dict[str, Any]], None] | None,
+) -> RunResult:
+    """run_loop's body, with `ahead` the thread working ahead for a person (or None)."""
     done_evals = _read_records(metrics_path)
     records = list(done_evals.values())
     root = jax.random.key(loop.seed)
@@ -404,9 +466,7 @@ def run_loop(
     store.verify(n_classes)
 
     # Built first: a method the domain cannot serve fails before anything is stored.
-    # A person at a browser waits for each query: compile ahead while they answer.
-    ahead = bool(getattr(user, "compile_ahead", False))
-    source = make_source(domain, method, loop, compile_ahead=ahead)
+    source = make_source(domain, method, loop, ahead=ahead)
     data = _initial_data(domain, store, key=k_data)
     n_initial = data.size
     if n_initial > capacity - loop.budget:
@@ -452,41 +512,69 @@ def run_loop(
             on_record(record)
         bar(n, record)
 
+    def refit_ahead(ens: RewardEnsemble, opt_state: Any, padded: PaddedSet) -> None:
+        """Compiles the warm refit while the person answers the first query (result
+        discarded; a fresh refit is the first fit's program, compiled already)."""
+        jax.block_until_ready(fit_warm(ens, opt_state, padded, key=k_fit0))
+
     n = 0
     iteration = 0
+    asked = False  # whether this process has asked the user anything yet
     evaluate(0, -1, jax.random.fold_in(k_loop, 2**31))
+    _refitted(user, ens, data, records)
     while n < loop.budget:
         k_prop, k_fit, k_eval = jax.random.split(jax.random.fold_in(k_loop, iteration), 3)
-        state = LearnerState(ens, padded, iteration)
-        added = 0
-        for slot, query in enumerate(source.propose(state, key=k_prop)):
-            if n + added + query.length > loop.budget:
-                if not added:
-                    raise ValueError(
-                        f"The next query has {query.length} transitions but only "
-                        f"{loop.budget - n} remain in the budget; make the budget a multiple "
-                        "of the query length."
-                    )
-                break  # a query is never cut: one past the budget is dropped
-            stored = store.get(iteration, slot)
-            if stored is not None:
-                _check_replay(stored[0], query, iteration, slot, store)
-                query, labels = stored
-            else:
-                if not np.all(np.isfinite(query.features)):
-                    raise FloatingPointError(
-                        f"A query from {query.source!r} at iteration {iteration} has "
-                        "non-finite features; nothing was stored for it. Lower the "
-                        "synthesis learning rate (--loop.synthesis.optim.lr)."
-                    )
-                # One query at a time, stored before the next is asked: an interrupted
-                # person loses at most the query they were answering.
-                labels = validate_labels(query, user.label([query])[0], n_classes)
-                store.add(iteration, slot, query, labels, answered_by=answerer(user))
-                _acknowledge(user)
-            data = data.append(query, labels)
-            padded = state.data = data.padded(capacity)  # the next query sees this label
-            added += query.length
+        start = data  # D before this iteration: an undo replays the iteration from here
+        while True:
+            data = start
+            state = LearnerState(ens, data.padded(capacity), iteration)
+            try:
+                added = 0
+                last: int | None = None  # the slot of this iteration stored last
+                for slot, query in enumerate(source.propose(state, key=k_prop)):
+                    if n + added + query.length > loop.budget:
+                        if not added:
+                            raise ValueError(
+                                f"The next query has {query.length} transitions but only "
+                                f"{loop.budget - n} remain in the budget; make the budget a "
+                                "multiple of the query length."
+                            )
+                        break  # a query is never cut: one past the budget is dropped
+                    stored = store.get(iteration, slot)
+                    if stored is not None:
+                        _check_replay(stored[0], query, iteration, slot, store)
+                        query, labels = stored
+                    else:
+                        if not np.all(np.isfinite(query.features)):
+                            raise FloatingPointError(
+                                f"A query from {query.source!r} at iteration {iteration} has "
+                                "non-finite features; nothing was stored for it. Lower the "
+                                "synthesis learning rate (--loop.synthesis.optim.lr)."
+                            )
+                        if ahead is not None and loop.ensemble.warm_start and not asked:
+                            ahead.submit(refit_ahead, ens, opt_state, state.data)
+                        asked = True
+                        # One query at a time, stored before the next is asked: an
+                        # interrupted person loses at most the query they were answering.
+                        answer = None
+                        while answer is None:
+                            try:
+                                answer = user.label([query])[0]
+                            except Undo:
+                                if last is not None:  # else the refit used it: ask again
+                                    store.retract(iteration, last)
+                                    raise
+                        labels = validate_labels(query, answer, n_classes)
+                        store.add(iteration, slot, query, labels, answered_by=answerer(user))
+                        _acknowledge(user)
+                    last = slot
+                    data = data.append(query, labels)
+                    state.data = data.padded(capacity)  # the next query sees this label
+                    added += query.length
+                break
+            except Undo:
+                continue  # the undone query is asked again, everything before it replayed
+        padded = state.data
         previous, n = n, n + added
         if loop.ensemble.warm_start:
             ens, opt_state, loss = fit_warm(ens, opt_state, padded, key=k_fit)
@@ -501,6 +589,7 @@ def run_loop(
             evaluate(n, iteration, k_eval)
         else:
             bar(n)
+        _refitted(user, ens, data, records)
         iteration += 1
     bar.close()
     return RunResult(records=sorted(records, key=lambda r: r["n_queries"]), ensemble=ens, data=data)

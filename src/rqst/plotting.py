@@ -455,3 +455,62 @@ def image_png(pixels: np.ndarray, scale: int = 1) -> bytes:
     buf = io.BytesIO()
     img.save(buf, format="PNG")
     return buf.getvalue()
+
+
+def metric_curve_png(
+    records: Sequence[dict[str, Any]], metrics: Sequence[str], *, title: str = ""
+) -> bytes:
+    """Evaluation metrics against labelled queries so far (the run's records), as a small
+    PNG: what a person labelling sees of how the model is doing."""
+    fig, ax = plt.subplots(figsize=(4.2, 2.8))
+    rows = sorted(records, key=lambda r: r["n_queries"])
+    for i, metric in enumerate(metrics):
+        pts = [(r["n_queries"], r[metric]) for r in rows if metric in r]
+        if pts:
+            x, y = zip(*pts, strict=True)
+            ax.plot(x, y, ms=4, label=pretty(metric), **_style(i))
+    ax.set_xlabel("labelled queries")
+    ax.set_title(title or "the model so far", fontsize=10)
+    ax.grid(alpha=0.3)
+    if ax.lines:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return figure_png(fig)
+
+
+def nav_reward_png(
+    nav: Any,
+    reward: np.ndarray,
+    points: np.ndarray,
+    labels: np.ndarray,
+    class_names: Sequence[str],
+    *,
+    limits: tuple[float, float],
+    hints: bool,
+) -> bytes:
+    """R̂ over nav's unit square (`reward` [n, n] on a regular grid, rows = y; colours span
+    `limits`, the class rewards' range) with the labelled states on it, as a PNG; with
+    `hints`, the goal and the trap."""
+    fig, ax = plt.subplots(figsize=(4.6, 3.9))
+    image = ax.imshow(
+        reward, origin="lower", extent=(0, 1, 0, 1), cmap="RdYlGn", aspect="equal", alpha=0.85,
+        vmin=limits[0], vmax=limits[1],
+    )  # fmt: skip
+    fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04, label="R̂")
+    if hints:
+        draw_goal_and_trap(ax, nav)
+    for c, name in enumerate(class_names):
+        mine = labels == c
+        if np.any(mine):
+            ax.scatter(
+                points[mine, 0], points[mine, 1], s=10, color=LABEL_COLORS.get(name, "tab:blue"),
+                edgecolor="black", linewidth=0.4, zorder=3,
+            )  # fmt: skip
+    abstained = labels < 0
+    if np.any(abstained):
+        ax.scatter(points[abstained, 0], points[abstained, 1], s=14, marker="x", color="black")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_title(f"R̂ now, and the {len(labels)} labelled states", fontsize=10)
+    fig.tight_layout()
+    return figure_png(fig)

@@ -1,7 +1,9 @@
-"""A durable, append-only store of queries and labels (SQLite).
+"""A durable store of queries and labels (SQLite).
 
 Every label is committed before the loop uses it; a query and all its labels are
 written in one transaction, so a killed run leaves either the whole query or none of it.
+It only grows, but for a person's undo: `retract` moves the newest query's labels to the
+`retracted` table (kept, and exported, never deleted) so that the query is asked again.
 """
 
 from __future__ import annotations
@@ -41,6 +43,14 @@ CREATE TABLE IF NOT EXISTS labels (
     t INTEGER NOT NULL,
     label INTEGER NOT NULL,
     PRIMARY KEY (query_id, t)
+);
+CREATE TABLE IF NOT EXISTS retracted (
+    id INTEGER PRIMARY KEY,
+    iteration INTEGER NOT NULL,
+    slot INTEGER NOT NULL,
+    source TEXT NOT NULL,
+    labels TEXT NOT NULL,
+    answered_by TEXT
 );
 """
 
@@ -171,6 +181,7 @@ class LabelStore:
         if "answered_by" not in columns:
             # Stores written before the answerer was recorded: theirs stays unknown (NULL).
             db.execute("ALTER TABLE queries ADD COLUMN answered_by TEXT")
+        db.executescript(_SCHEMA)  # tables added since (IF NOT EXISTS): `retracted`
 
     @staticmethod
     def _check_tables(db: sqlite3.Connection) -> None:
@@ -296,6 +307,60 @@ class LabelStore:
             raise StoreError(
                 f"Query (iteration {iteration}, slot {slot}) is already in {self.path}."
             ) from err
+
+    def retract(self, iteration: int, slot: int) -> np.ndarray:
+        """Undoes the newest query's labels, so the loop asks it again: in one transaction
+        the query and its labels leave `queries` / `labels` and its labels (with who gave
+        them) go to `retracted`, where they stay.
+
+        Returns:
+            The retracted labels.
+
+        Raises:
+            StoreError: if (iteration, slot) is not the newest query stored.
+        """
+        if self.read_only:
+            raise StoreError(f"{self.path} was opened read-only; nothing was written.")
+        with self._connect() as db:
+            row = db.execute(
+                "SELECT id, iteration, slot, source, answered_by FROM queries"
+                " ORDER BY id DESC LIMIT 1"
+            ).fetchone()
+            if row is None or (row[1], row[2]) != (iteration, slot) or iteration < 0:
+                newest = None if row is None else (row[1], row[2])
+                raise StoreError(
+                    f"Only the newest query's labels can be undone; (iteration {iteration}, "
+                    f"slot {slot}) is not it (newest: {newest}). Nothing was changed."
+                )
+            labels = [
+                r[0]
+                for r in db.execute(
+                    "SELECT label FROM labels WHERE query_id = ? ORDER BY t", (row[0],)
+                )
+            ]
+            db.execute(
+                "INSERT INTO retracted (iteration, slot, source, labels, answered_by)"
+                " VALUES (?, ?, ?, ?, ?)",
+                (iteration, slot, row[3], json.dumps(labels), row[4]),
+            )
+            db.execute("DELETE FROM labels WHERE query_id = ?", (row[0],))
+            db.execute("DELETE FROM queries WHERE id = ?", (row[0],))
+        return np.asarray(labels, np.int32)
+
+    @_reading
+    def retracted(self) -> list[tuple[int, int, str, np.ndarray, str | None]]:
+        """Every undone answer, oldest first: (iteration, slot, source, labels, answered_by)."""
+        with self._connect() as db:
+            names = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+            if "retracted" not in names:  # an older store, opened read-only
+                return []
+            rows = db.execute(
+                "SELECT iteration, slot, source, labels, answered_by FROM retracted ORDER BY id"
+            ).fetchall()
+        return [
+            (it, slot, src, np.asarray(json.loads(labels), np.int32), who)
+            for it, slot, src, labels, who in rows
+        ]
 
     @_reading
     def get(self, iteration: int, slot: int) -> tuple[Query, np.ndarray] | None:

@@ -522,3 +522,59 @@ def test_a_diverging_fit_is_a_clear_error_and_keeps_the_labels(domain, tmp_path)
     with pytest.raises(FloatingPointError, match=r"loss became nan.*lower --loop\.ensemble\.lr"):
         run_loop(domain, MethodConfig(), loop, store=store, progress=False)
     assert store.count(min_iteration=-1) > 0
+
+
+def test_retract_moves_only_the_newest_answer_aside(tmp_path):
+    store = LabelStore(tmp_path / "labels.db", FP)
+    store.add(0, 0, query(), np.array([2]), answered_by="web")
+    store.add(0, 1, query(), np.array([0]), answered_by="web")
+    with pytest.raises(StoreError, match="Only the newest query's labels can be undone"):
+        store.retract(0, 0)
+    assert store.count() == 2 and store.retracted() == []
+    assert store.retract(0, 1).tolist() == [0]
+    assert store.get(0, 1) is None and store.count() == 1
+    ((it, slot, source, labels, who),) = store.retracted()
+    assert (it, slot, source, labels.tolist(), who) == (0, 1, "u", [0], "web")
+    store.verify(3)  # what is left is a whole store
+    store.add(0, 1, query(), np.array([1]), answered_by="web")  # asked again
+    assert store.get(0, 1)[1].tolist() == [1] and len(store.retracted()) == 1
+
+
+class UndoingUser(SimulatedUser):
+    """Answers the first query (J_u's) wrongly and takes that back while asked the second
+    (J_n's, made with the wrong label); asks for an undo right after the first refit too,
+    when there is nothing to undo. Works ahead as a person's browser does."""
+
+    name = "scripted"
+    work_ahead = True
+
+    def __init__(self, domain) -> None:
+        super().__init__(domain)
+        self.calls: list[str] = []
+
+    def label(self, queries):
+        from rqst.loop import Undo
+
+        self.calls.append(queries[0].source)
+        truth = super().label(queries)
+        if len(self.calls) == 1:
+            return [(t + 1) % 3 for t in truth]
+        if len(self.calls) in (2, 5):
+            raise Undo
+        return truth
+
+
+def test_an_undone_answer_is_asked_again_and_the_run_equals_a_plain_one(
+    domain, reference, tmp_path
+):
+    user = UndoingUser(domain)
+    store = LabelStore(tmp_path / "labels.db", FP)
+    result = run_loop(domain, METHOD, LOOP, store=store, user=user, progress=False)
+    # u answered wrongly; undone while n was asked; u and n asked again; after the refit
+    # the undo finds nothing of this iteration and u is asked once more.
+    assert user.calls[:7] == ["u", "n", "u", "n", "u", "u", "n"]
+    assert strip_time(result.records) == strip_time(reference["result"].records)
+    np.testing.assert_array_equal(result.data.labels, reference["result"].data.labels)
+    ((it, slot, source, labels, who),) = store.retracted()
+    assert (it, slot, source, who) == (0, 0, "u", "scripted")
+    assert labels.tolist() != store.get(0, 0)[1].tolist()

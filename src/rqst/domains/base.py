@@ -11,7 +11,7 @@ from jaxtyping import PRNGKeyArray
 
 from rqst.generative.base import GenerativeModel
 from rqst.reward.ensemble import RewardEnsemble
-from rqst.types import Query
+from rqst.types import LabelledSet, Query
 
 
 class Domain(abc.ABC):
@@ -122,6 +122,27 @@ class Domain(abc.ABC):
         from rqst.plotting import text_png
 
         return text_png(self.describe_transition(query, t, hints=hints))
+
+    def render_model(
+        self,
+        ens: RewardEnsemble,
+        data: LabelledSet,
+        records: Sequence[dict[str, Any]],
+        *,
+        hints: bool = True,
+    ) -> bytes | None:
+        """The model's current view as a PNG, shown beside the query in the browser
+        (`--user web`), or None for none. Default: the headline metric against labelled
+        queries so far, from the run's evaluation records.
+
+        Args:
+            ens: R̂ as just refitted; data: every label so far; records: the evaluations.
+            hints: as for `render_transition` (False: show nothing of the objective).
+        """
+        from rqst.plotting import metric_curve_png
+
+        del ens, data, hints
+        return metric_curve_png(records, [self.headline_metric])
 
     def label_keys(self) -> dict[str, int]:
         """Keyboard keys of the browser's labelling page → class index (ABSTAIN: can't

@@ -35,7 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from rqst.types import ABSTAIN, Query
+from rqst.loop import Undo
+from rqst.types import ABSTAIN, LabelledSet, Query
 
 MAX_BODY = 64 * 1024
 """Largest request body accepted, in bytes."""
@@ -71,7 +72,13 @@ class LabelDesk:
     status: str = "preparing the first query (fitting R̂ on the initial data, synthesising)"
     _cond: threading.Condition = field(default_factory=threading.Condition, repr=False)
     _current: _Pending | None = None
+    _asked: int = 0
     _answered: int = 0
+    _since_refit: int = 0
+    """Answers stored since R̂ was last refitted: the ones an undo may still take back."""
+    _undo: str | None = None
+    """An undo's course: "wanted" (asked by a page), "raised" (the loop is replaying),
+    "done" (the query is asked again), "late" (a refit used the label first)."""
     _closed: bool = False
     _polled: float = float("-inf")
     """When a page last asked for the state (time.monotonic)."""
@@ -84,10 +91,26 @@ class LabelDesk:
         with self._cond:
             if self._closed:
                 raise DeskClosed("the web labelling app has stopped")
-            pending = self._current = _Pending(self.first + self._answered + 1, query)
+            if self._undo == "raised":  # the loop took the last answer back: ask it again
+                self._undo = "done"
+                self._answered -= 1
+                self._since_refit -= 1
+            if self._undo == "wanted":  # asked while the loop was between queries
+                self._undo = "raised"
+                raise Undo
+            self._asked += 1
+            pending = self._current = _Pending(self.first + self._asked, query)
             self.status = "waiting for your labels"
             self._cond.notify_all()
-            self._cond.wait_for(lambda: self._closed or pending.labels is not None)
+            self._cond.wait_for(
+                lambda: self._closed or pending.labels is not None or self._undo == "wanted"
+            )
+            if pending.labels is None and self._undo == "wanted":
+                self._undo = "raised"
+                self._current = None
+                self.status = "undoing your last label (replaying this round's queries)"
+                self._cond.notify_all()
+                raise Undo
             if pending.labels is None:
                 raise DeskClosed("the web labelling app stopped before the query was labelled")
             return pending.labels
@@ -99,8 +122,17 @@ class LabelDesk:
                 self._current.stored = True
                 self._current = None
                 self._answered += 1
-                self.status = "preparing the next query (refitting R̂, synthesising)"
+                self._since_refit += 1
+                self.status = "preparing the next query (synthesising; refitting R̂ after a round)"
                 self._cond.notify_all()
+
+    def refitted(self) -> None:
+        """The loop refitted R̂ on every answer so far: none can be undone any more."""
+        with self._cond:
+            self._since_refit = 0
+            if self._undo == "wanted":
+                self._undo = "late"
+            self._cond.notify_all()
 
     def close(self, status: str = "the run has finished") -> None:
         """Ends the desk; the first reason given is the one the page shows."""
@@ -133,7 +165,28 @@ class LabelDesk:
                 "total": self.total,
                 "status": self.status,
                 "finished": self._closed,
+                "can_undo": self._since_refit > 0 and not self._closed,
             }
+
+    def undo(self) -> tuple[int, dict[str, Any]]:
+        """Takes back the last stored answer, so its query is asked again; returns the
+        HTTP status and body: 200 once the store has retracted it (the labels stay in its
+        `retracted` table) and the query is being asked again; 409 if there is none to
+        undo (R̂ was refitted on it, or nothing was answered here yet)."""
+        nothing = {"error": "nothing to undo: R̂ has already been refitted on every label given"}
+        with self._cond:
+            if self._since_refit <= 0 or self._closed or self._undo in ("wanted", "raised"):
+                return 409, nothing
+            self._undo = "wanted"
+            self._cond.notify_all()
+            settled = ("done", "late")
+            self._cond.wait_for(lambda: self._undo in settled or self._closed, ACK_TIMEOUT_S)
+            outcome, self._undo = self._undo, None
+            if outcome == "done":
+                return 200, {"undone": True, "query": self._current.id if self._current else None}
+            if outcome == "late":
+                return 409, nothing
+            return 503, {"error": "the run did not undo the label; it may have stopped"}
 
     def answer(self, query_id: Any, labels: Any) -> tuple[int, dict[str, Any]]:
         """Takes the labels of query `query_id`; returns the HTTP status and body.
@@ -182,14 +235,20 @@ class View:
     """Keyboard key → class index (ABSTAIN for "can't tell")."""
     render: Callable[[Query, int], bytes]
     """PNG of transition t of a query."""
+    model: Callable[[Any, LabelledSet, list[dict[str, Any]]], bytes | None] = (
+        lambda ens, data, records: None
+    )
+    """PNG of the model's current view from (R̂, every label, the evaluations), or None."""
 
     @classmethod
     def of(cls, domain: Any, *, hints: bool = True) -> View:
-        """A domain's view: its classes, `label_keys()` and `render_transition`."""
+        """A domain's view: its classes, `label_keys()`, `render_transition` and
+        `render_model`."""
         return cls(
             tuple(domain.class_names),
             domain.label_keys(),
             lambda query, t: domain.render_transition(query, t, hints=hints),
+            lambda ens, data, records: domain.render_model(ens, data, records, hints=hints),
         )
 
 
@@ -204,8 +263,35 @@ def default_keys(class_names: Sequence[str]) -> dict[str, int]:
     return keys
 
 
-def create_app(desk: LabelDesk, view: View, token: str) -> Any:
-    """The Starlette app over `desk`."""
+class ModelView:
+    """The latest refitted R̂ (with the labels and evaluations it came with), drawn by the
+    domain's view when a page asks, once per refit."""
+
+    def __init__(self, view: View) -> None:
+        self.view = view
+        self.version = 0
+        self._latest: tuple[Any, LabelledSet, list[dict[str, Any]]] | None = None
+        self._drawn: tuple[int, bytes | None] = (0, None)
+        self._lock = threading.Lock()
+
+    def update(self, ens: Any, data: LabelledSet, records: list[dict[str, Any]]) -> None:
+        with self._lock:
+            self._latest = (ens, data, records)
+            self.version += 1
+
+    def png(self) -> bytes | None:
+        """The current view (drawn at most once per refit), or None before the first fit."""
+        with self._lock:
+            version, latest = self.version, self._latest
+            if latest is None:
+                return None
+            if self._drawn[0] != version:
+                self._drawn = (version, self.view.model(*latest))
+            return self._drawn[1]
+
+
+def create_app(desk: LabelDesk, view: View, token: str, model: ModelView | None = None) -> Any:
+    """The Starlette app over `desk` (and the model's current view, when given)."""
     from starlette.applications import Starlette
     from starlette.concurrency import run_in_threadpool
     from starlette.requests import Request
@@ -245,6 +331,7 @@ def create_app(desk: LabelDesk, view: View, token: str) -> Any:
             }
         body = {
             **desk.progress(),
+            "model": model.version if model is not None and model.version else None,
             "query": query,
             "classes": list(view.class_names),
             "keys": view.keys,
@@ -262,20 +349,44 @@ def create_app(desk: LabelDesk, view: View, token: str) -> Any:
         png = await run_in_threadpool(render, pending.query, t)
         return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
-    async def label(request: Request) -> Response:
+    async def model_png(request: Request) -> Response:
+        png = None if model is None else await run_in_threadpool(drawn, model)
+        if png is None:
+            return JSONResponse({"error": "no view of the model yet"}, 404)
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    def drawn(view_of_model: ModelView) -> bytes | None:
+        with drawing:
+            return view_of_model.png()
+
+    async def read_json(request: Request) -> tuple[Any, Response | None]:
         size = request.headers.get("content-length")
         if size is not None and (not size.isdigit() or int(size) > MAX_BODY):
-            return JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
+            return None, JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
         raw = await request.body()
         if len(raw) > MAX_BODY:
-            return JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
+            return None, JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
         try:
-            body = json.loads(raw)
+            return json.loads(raw), None
         except (json.JSONDecodeError, UnicodeDecodeError):
-            return JSONResponse({"error": "the body must be JSON"}, 400)
+            return None, JSONResponse({"error": "the body must be JSON"}, 400)
+
+    async def label(request: Request) -> Response:
+        body, error = await read_json(request)
+        if error is not None:
+            return error
         if not isinstance(body, dict) or set(body) != {"query", "labels"}:
             return JSONResponse({"error": 'the body must be {"query": id, "labels": [...]}'}, 400)
         code, out = await run_in_threadpool(desk.answer, body["query"], body["labels"])
+        return JSONResponse(out, code)
+
+    async def undo(request: Request) -> Response:
+        body, error = await read_json(request)
+        if error is not None:
+            return error
+        if body != {}:
+            return JSONResponse({"error": "the body must be {}"}, 400)
+        code, out = await run_in_threadpool(desk.undo)
         return JSONResponse(out, code)
 
     routes = [
@@ -283,6 +394,8 @@ def create_app(desk: LabelDesk, view: View, token: str) -> Any:
         Route("/api/state", guard(state)),
         Route("/api/query/{qid:int}/{t:int}.png", guard(image)),
         Route("/api/label", guard(label), methods=["POST"]),
+        Route("/api/undo", guard(undo), methods=["POST"]),
+        Route("/api/model.png", guard(model_png)),
     ]
     return Starlette(routes=routes)
 
@@ -334,8 +447,9 @@ class WebUser:
     """
 
     name = "web"
-    compile_ahead = True
-    """Asks the loop to compile every AF's synthesiser while the first query is answered."""
+    work_ahead = True
+    """Asks the loop to compile and synthesise what it can on a thread while the person
+    answers."""
 
     def __init__(
         self,
@@ -351,7 +465,8 @@ class WebUser:
         self.say = say or (lambda line: print(line, file=sys.stderr, flush=True))
         self.token = secrets.token_urlsafe(18)
         self.desk = LabelDesk(len(view.class_names), first=first, total=total)
-        self.server = WebServer(create_app(self.desk, view, self.token), host, port)
+        self.model = ModelView(view)
+        self.server = WebServer(create_app(self.desk, view, self.token, self.model), host, port)
         if host not in ("127.0.0.1", "localhost", "::1"):
             self.say(
                 f"warning: the labelling app listens on {host}, not only this machine: anyone "
@@ -374,6 +489,12 @@ class WebUser:
     def stored(self) -> None:
         """Called by the loop once a label is committed."""
         self.desk.stored()
+
+    def refitted(self, ens: Any, data: LabelledSet, records: list[dict[str, Any]]) -> None:
+        """Called by the loop after each refit: the page's view of the model moves on, and
+        the answers before it can no longer be undone."""
+        self.model.update(ens, data, records)
+        self.desk.refitted()
 
     def close(self, finished: bool = True) -> None:
         """Stops the app; a page that was polling is first told why: the run finished, or

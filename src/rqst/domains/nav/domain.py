@@ -252,6 +252,25 @@ class NavDomain(Domain):
             return nav_transition_png(self.config, states[t], states[t + 1], hints=hints)
         return nav_transition_png(self.config, states[t], None, hints=hints)
 
+    def render_model(
+        self,
+        ens: RewardEnsemble,
+        data: LabelledSet,
+        records: Any,
+        *,
+        hints: bool = True,
+    ) -> bytes:
+        """R̂ over the map as a heat map, with every labelled state coloured by its label."""
+        from rqst.plotting import nav_reward_png
+
+        del records
+        reward = np.asarray(_reward_grid(ens, jnp.asarray(self.class_rewards)))
+        limits = (float(np.min(self.class_rewards)), float(np.max(self.class_rewards)))
+        return nav_reward_png(
+            self.config, reward, data.features, data.labels, self.class_names,
+            limits=limits, hints=hints,
+        )  # fmt: skip
+
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         return {**self.classification_metrics(ens), **self.agent_metrics(ens, key=key)}
 
@@ -348,3 +367,17 @@ def _random_runner(env: NavFunctionalEnv, config: NavConfig):
         return positions, final.t
 
     return run
+
+
+REWARD_GRID = 48
+"""Cells per side of the heat map of R̂ that the browser shows."""
+
+
+@eqx.filter_jit
+def _reward_grid(ens: RewardEnsemble, class_rewards: Array) -> Array:
+    """R̂ at the centres of a REWARD_GRID² grid over the unit square ([y, x])."""
+    axis = (jnp.arange(REWARD_GRID) + 0.5) / REWARD_GRID
+    xs, ys = jnp.meshgrid(axis, axis)
+    points = jnp.stack([xs.ravel(), ys.ravel()], axis=-1)
+    reward = jax.vmap(lambda x: ens.reward(x, class_rewards))(points)
+    return reward.reshape(REWARD_GRID, REWARD_GRID)
