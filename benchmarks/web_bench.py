@@ -1,7 +1,8 @@
 """The browser labelling app's waits: a 50-label session through its HTTP API, with the
 domain's simulated labeller as the person (answering 1 s after each query is shown),
 timing each label from its POST until the page's next query is ready (`/api/state` shows
-it and its image is drawn). Median and worst, per domain."""
+it and its image is drawn). As the page does, the model's view is fetched beside it after
+each refit. Default configs (evaluations included). Median and worst, per domain."""
 
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ def session(config, n_labels: int = 50, think_s: float = 1.0) -> tuple[list[floa
     base = user.url.split("/?")[0]
     with httpx.Client(base_url=base, params={"token": user.token}, timeout=120) as c:
         posted_at = None
+        model_shown = None
         while True:
             try:
                 s = c.get("/api/state").json()
@@ -45,6 +47,11 @@ def session(config, n_labels: int = 50, think_s: float = 1.0) -> tuple[list[floa
             if s["query"] is None or pending is None or pending.id != s["query"]["id"]:
                 time.sleep(0.002)
                 continue
+            drawing = None
+            if s["model"] is not None and s["model"] != model_shown:
+                model_shown = s["model"]  # the page fetches the model's view alongside
+                drawing = threading.Thread(target=c.get, args=("/api/model.png",))
+                drawing.start()
             c.get(f"/api/query/{pending.id}/0.png")  # the page draws it
             now = time.perf_counter()
             if posted_at is None:
@@ -53,6 +60,8 @@ def session(config, n_labels: int = 50, think_s: float = 1.0) -> tuple[list[floa
                 waits.append(now - posted_at)
             labels = domain.true_labels(pending.query).tolist()
             time.sleep(think_s)
+            if drawing is not None:
+                drawing.join()
             posted_at = time.perf_counter()
             r = c.post("/api/label", json={"query": pending.id, "labels": labels})
             assert r.status_code == 200, r.text
@@ -68,7 +77,7 @@ def rows() -> list[tuple[str, float, str]]:
     with tempfile.TemporaryDirectory() as tmp:
         for name, cls in (("nav", NavRunConfig), ("mnist", MnistRunConfig)):
             config = cls(run_dir=Path(tmp) / name, progress=False)
-            config = replace(config, loop=replace(config.loop, budget=50, eval_every=50))
+            config = replace(config, loop=replace(config.loop, budget=50))
             waits, first = session(config)
             out += [
                 (f"{name} web: first query ready after start", first, ""),

@@ -261,9 +261,9 @@ class SynthesisSource:
     ) -> None:
         self.names = method.afs
         self.ahead = ahead
-        self._compiled = False
         self._ahead_for: int | None = None  # the iteration work was last sent ahead for
         self._prepared: dict[tuple[int, int], Future] = {}  # (iteration, slot) → synthesis
+        self._compiling: dict[int, Future] = {}  # slot → a compile-only synthesis
         self.class_rewards = jnp.asarray(domain.class_rewards)
         if not np.any(domain.class_rewards):
             useless = [a.name for a in method.acquisitions if a.uses_reward]
@@ -284,12 +284,18 @@ class SynthesisSource:
         out = synth(state.ensemble, state.data, self.class_rewards, key=jax.random.fold_in(key, i))
         return jax.block_until_ready(out)
 
+    def warm_up(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """Compiles every AF's synthesiser on `self.ahead`'s thread (one run each, results
+        discarded), from the start of a run, while the loop fits R̂ on D."""
+        assert self.ahead is not None
+        for i in range(len(self.synths)):
+            self._compiling[i] = self.ahead.submit(self._synthesise, i, state, key)
+
     def _work_ahead(self, state: LearnerState, key: PRNGKeyArray) -> None:
         """On `self.ahead`'s thread, while the person answers: this iteration's queries
         whose AF reads only R̂ (not the labels, which the pending answer changes) are
-        synthesised now, and on the first iteration the other AFs' programs are compiled
-        (a run whose result is discarded). Synthesisers are pure functions of their
-        arguments, so a query prepared ahead equals one made in turn."""
+        synthesised now. Synthesisers are pure functions of their arguments, so a query
+        prepared ahead equals one made in turn."""
         assert self.ahead is not None
         state = dataclasses.replace(state)  # the loop moves `state.data` on as labels come
         self._prepared = {k: v for k, v in self._prepared.items() if k[0] == state.iteration}
@@ -298,17 +304,14 @@ class SynthesisSource:
                 self._prepared[(state.iteration, i)] = self.ahead.submit(
                     self._synthesise, i, state, key
                 )
-        if not self._compiled:
-            self._compiled = True
-            for i in range(1, len(self.synths)):
-                if self.use_data[i]:
-                    self.ahead.submit(self._synthesise, i, state, key)
 
     def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
         for i, name in enumerate(self.names):
+            settle(self._compiling.pop(i, None))
             future = self._prepared.get((state.iteration, i))
             if future is not None:
-                traj, value, steps, nonfinite = future.result()
+                out = take(future, self._synthesise, i, state, key)
+                traj, value, steps, nonfinite = out
             else:
                 traj, value, steps, nonfinite = self._synthesise(i, state, key)
                 if self.ahead is not None and not self.use_data[i]:
@@ -325,6 +328,19 @@ class SynthesisSource:
                     file=sys.stderr,
                 )
             yield to_query(traj, name, value=float(value), steps=int(steps))
+
+
+def take(future: Future, fn: Callable[..., Any], *args: Any) -> Any:
+    """A job sent ahead: its result, or `fn(*args)` done here and now if the thread has
+    not started it (it then never will), so the loop never waits behind a queue."""
+    return fn(*args) if future.cancel() else future.result()
+
+
+def settle(future: Future | None) -> None:
+    """A compile sent ahead: dropped if not started (the caller compiles), else waited for
+    (its program is then cached; compiling it twice at once would be slower)."""
+    if future is not None and not future.cancel():
+        future.result()
 
 
 class BaselineSource:
@@ -480,6 +496,20 @@ def _run(
     fit_warm = _traced(make_trainer(n_classes, loop.ensemble, loop.ensemble.refit_steps), "refit")
     ens0 = init_ensemble(domain.feature_dim, n_classes, loop.ensemble, key=k_init)
     padded = data.padded(capacity)  # D at the static capacity, re-padded only when D grows
+
+    def refit_ahead(ens: RewardEnsemble, opt_state: Any, padded: PaddedSet) -> None:
+        """Compiles the warm refit (result discarded; a fresh refit is the first fit's
+        program)."""
+        jax.block_until_ready(fit_warm(ens, opt_state, padded, key=k_fit0))
+
+    compiling_refit: Future | None = None
+    if ahead is not None:  # compile what the person will wait for while R̂ fits on D
+        warm_up = getattr(source, "warm_up", None)
+        if callable(warm_up):
+            warm_up(LearnerState(ens0, padded, 0), k_loop)  # results are discarded
+        if loop.ensemble.warm_start:
+            opt0 = init_optimizer(ens0, loop.ensemble)
+            compiling_refit = ahead.submit(refit_ahead, ens0, opt0, padded)
     ens, opt_state, loss = fit_first(ens0, init_optimizer(ens0, loop.ensemble), padded, key=k_fit0)
     _check_loss(loss, "the fit on the initial data", store)
     bar = Progress(
@@ -512,14 +542,8 @@ def _run(
             on_record(record)
         bar(n, record)
 
-    def refit_ahead(ens: RewardEnsemble, opt_state: Any, padded: PaddedSet) -> None:
-        """Compiles the warm refit while the person answers the first query (result
-        discarded; a fresh refit is the first fit's program, compiled already)."""
-        jax.block_until_ready(fit_warm(ens, opt_state, padded, key=k_fit0))
-
     n = 0
     iteration = 0
-    asked = False  # whether this process has asked the user anything yet
     evaluate(0, -1, jax.random.fold_in(k_loop, 2**31))
     _refitted(user, ens, data, records)
     while n < loop.budget:
@@ -551,9 +575,7 @@ def _run(
                                 "non-finite features; nothing was stored for it. Lower the "
                                 "synthesis learning rate (--loop.synthesis.optim.lr)."
                             )
-                        if ahead is not None and loop.ensemble.warm_start and not asked:
-                            ahead.submit(refit_ahead, ens, opt_state, state.data)
-                        asked = True
+
                         # One query at a time, stored before the next is asked: an
                         # interrupted person loses at most the query they were answering.
                         answer = None
@@ -577,6 +599,8 @@ def _run(
         padded = state.data
         previous, n = n, n + added
         if loop.ensemble.warm_start:
+            settle(compiling_refit)
+            compiling_refit = None
             ens, opt_state, loss = fit_warm(ens, opt_state, padded, key=k_fit)
         else:
             fresh = init_ensemble(

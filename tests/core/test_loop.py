@@ -578,3 +578,23 @@ def test_an_undone_answer_is_asked_again_and_the_run_equals_a_plain_one(
     ((it, slot, source, labels, who),) = store.retracted()
     assert (it, slot, source, who) == (0, 0, "u", "scripted")
     assert labels.tolist() != store.get(0, 0)[1].tolist()
+
+
+def test_work_sent_ahead_is_done_in_turn_unless_it_has_started():
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from rqst.loop import settle, take
+
+    gate, ran = threading.Event(), []
+    with ThreadPoolExecutor(1) as pool:
+        busy = pool.submit(gate.wait)  # the thread is busy: what follows has not started
+        queued = pool.submit(ran.append, "ahead")
+        assert take(queued, lambda: "here") == "here" and queued.cancelled()
+        settle(pool.submit(ran.append, "compile"))  # not started: dropped, not waited for
+        gate.set()
+        busy.result()
+        started = pool.submit(lambda: "ahead")
+        started.result()
+        assert take(started, lambda: "here") == "ahead"
+    assert ran == []
