@@ -542,61 +542,69 @@ def _run(
             on_record(record)
         bar(n, record)
 
+    def ask(query: Query, iteration: int, slot: int, last: int | None) -> np.ndarray:
+        """The user's labels of a new query, stored before they are used: an interrupted
+        person loses at most the query they were answering. An `Undo` takes back this
+        iteration's last stored answer (slot `last`) and propagates; with none (the refit
+        has used every earlier one) the query is simply asked again."""
+        if not np.all(np.isfinite(query.features)):
+            raise FloatingPointError(
+                f"A query from {query.source!r} at iteration {iteration} has non-finite "
+                "features; nothing was stored for it. Lower the synthesis learning rate "
+                "(--loop.synthesis.optim.lr)."
+            )
+        while True:
+            try:
+                answer = user.label([query])[0]
+                break
+            except Undo:
+                if last is not None:
+                    store.retract(iteration, last)
+                    raise
+        labels = validate_labels(query, answer, n_classes)
+        store.add(iteration, slot, query, labels, answered_by=answerer(user))
+        _acknowledge(user)
+        return labels
+
+    def one_round(start: LabelledSet, iteration: int, key: PRNGKeyArray):
+        """One iteration's queries, each labelled (or replayed from the store) and added
+        to D before the next is proposed; returns D, D padded, and transitions added."""
+        data = start
+        state = LearnerState(ens, data.padded(capacity), iteration)
+        added, last = 0, None
+        for slot, query in enumerate(source.propose(state, key=key)):
+            if n + added + query.length > loop.budget:
+                if not added:
+                    raise ValueError(
+                        f"The next query has {query.length} transitions but only "
+                        f"{loop.budget - n} remain in the budget; make the budget a multiple "
+                        "of the query length."
+                    )
+                break  # a query is never cut: one past the budget is dropped
+            stored = store.get(iteration, slot)
+            if stored is not None:
+                _check_replay(stored[0], query, iteration, slot, store)
+                query, labels = stored
+            else:
+                labels = ask(query, iteration, slot, last)
+            last = slot
+            data = data.append(query, labels)
+            state.data = data.padded(capacity)  # the next query sees this label
+            added += query.length
+        return data, state.data, added
+
     n = 0
     iteration = 0
     evaluate(0, -1, jax.random.fold_in(k_loop, 2**31))
     _refitted(user, ens, data, records)
     while n < loop.budget:
         k_prop, k_fit, k_eval = jax.random.split(jax.random.fold_in(k_loop, iteration), 3)
-        start = data  # D before this iteration: an undo replays the iteration from here
         while True:
-            data = start
-            state = LearnerState(ens, data.padded(capacity), iteration)
             try:
-                added = 0
-                last: int | None = None  # the slot of this iteration stored last
-                for slot, query in enumerate(source.propose(state, key=k_prop)):
-                    if n + added + query.length > loop.budget:
-                        if not added:
-                            raise ValueError(
-                                f"The next query has {query.length} transitions but only "
-                                f"{loop.budget - n} remain in the budget; make the budget a "
-                                "multiple of the query length."
-                            )
-                        break  # a query is never cut: one past the budget is dropped
-                    stored = store.get(iteration, slot)
-                    if stored is not None:
-                        _check_replay(stored[0], query, iteration, slot, store)
-                        query, labels = stored
-                    else:
-                        if not np.all(np.isfinite(query.features)):
-                            raise FloatingPointError(
-                                f"A query from {query.source!r} at iteration {iteration} has "
-                                "non-finite features; nothing was stored for it. Lower the "
-                                "synthesis learning rate (--loop.synthesis.optim.lr)."
-                            )
-
-                        # One query at a time, stored before the next is asked: an
-                        # interrupted person loses at most the query they were answering.
-                        answer = None
-                        while answer is None:
-                            try:
-                                answer = user.label([query])[0]
-                            except Undo:
-                                if last is not None:  # else the refit used it: ask again
-                                    store.retract(iteration, last)
-                                    raise
-                        labels = validate_labels(query, answer, n_classes)
-                        store.add(iteration, slot, query, labels, answered_by=answerer(user))
-                        _acknowledge(user)
-                    last = slot
-                    data = data.append(query, labels)
-                    state.data = data.padded(capacity)  # the next query sees this label
-                    added += query.length
+                data, padded, added = one_round(data, iteration, k_prop)
                 break
             except Undo:
-                continue  # the undone query is asked again, everything before it replayed
-        padded = state.data
+                continue  # replayed from D before the round; the undone query is asked again
         previous, n = n, n + added
         if loop.ensemble.warm_start:
             settle(compiling_refit)
