@@ -491,10 +491,15 @@ def nav_reward_png(
     """R̂ over nav's unit square (`reward` [n, n] on a regular grid, rows = y; colours span
     `limits`, the class rewards' range) with the labelled states on it, as a PNG; with
     `hints`, the goal and the trap."""
+    from matplotlib.colors import Normalize, TwoSlopeNorm
+
+    low, high = limits
+    # Red below zero (unsafe), yellow at zero (neutral), green above (good).
+    norm = TwoSlopeNorm(0.0, low, high) if low < 0 < high else Normalize(low, high)
     fig, ax = plt.subplots(figsize=(4.6, 3.9))
     image = ax.imshow(
         reward, origin="lower", extent=(0, 1, 0, 1), cmap="RdYlGn", aspect="equal", alpha=0.85,
-        vmin=limits[0], vmax=limits[1],
+        norm=norm,
     )  # fmt: skip
     fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04, label="R̂")
     if hints:
