@@ -31,6 +31,7 @@ commands:
   run DOMAIN [options]     one run of the loop (ReQueST or a baseline); DOMAIN: {domains}
   run --resume RUN_DIR     continue a killed run from its label store
   experiment NAME [opts]   a paper question: {experiments}
+  sweep DOMAIN --grid ...  one run per point of a grid of options (--out DIR)
   plot DIR [DIR ...]       redraw figures from an experiment's results or runs' metrics
   demo                     ReQueST vs the train-env baselines on 2D navigation, in minutes
   vae fit|show [options]   fit (once, cached) or inspect MNIST's VAE: a PNG of
@@ -229,6 +230,49 @@ def experiment_cli_class(run_config: type) -> type:
         bases=(ExperimentOptions,),
         frozen=True,
     )
+
+
+SWEEP_USAGE = """usage: rqst sweep DOMAIN --grid KEY=V1,V2 [KEY=A..B ...] --out DIR [--workers N]
+                  [any `rqst run DOMAIN` option: the base of every run]
+
+Every point of the grid is one run (a finished one is reused, an unfinished one resumed),
+in OUT/runs/<point>/; OUT/results.csv has a row per point, evaluation and metric, and
+OUT/sweep.log a line per run. KEY is a dotted `rqst run` option (method.lam, loop.seed,
+loop.budget, ...); a tuple option's items are joined by / (method.afs=u/n,u/pos/neg/n).
+
+example: rqst sweep nav --grid method.lam=0,1,inf loop.seed=0..2 --out runs/lam-sweep
+"""
+
+
+def cmd_sweep(args: list[str]) -> int:
+    from rqst.sweep import run_sweep
+
+    if not args or args[0] in ("-h", "--help") or args[0].startswith("-"):
+        print(SWEEP_USAGE + "\ndomains:\n" + _domain_lines())
+        return 0 if args and args[0] in ("-h", "--help") else 2
+    domain, rest = args[0], args[1:]
+    if domain not in _domains():
+        print(
+            f"rqst sweep: unknown domain {domain!r}; choose one of {_domains()}.", file=sys.stderr
+        )
+        return 2
+    parser = argparse.ArgumentParser(prog=f"rqst sweep {domain}", add_help=False)
+    parser.add_argument("--grid", nargs="+", default=[])
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--workers", type=int, default=1)
+    ns, base_args = parser.parse_known_args(rest)
+    if ns.workers < 1:
+        print("rqst sweep: --workers must be at least 1.", file=sys.stderr)
+        return 2
+    try:
+        rows = run_sweep(domain, ns.grid, ns.out, base_args=base_args, workers=ns.workers)
+    except KeyboardInterrupt:
+        raise _Interrupted(
+            "interrupted: every finished run and every stored label is kept; run the same "
+            "`rqst sweep` command again to reuse finished runs and resume the others."
+        ) from None
+    print(f"{len({r['run'] for r in rows})} runs → {ns.out / 'results.csv'}")
+    return 0
 
 
 def cmd_experiment(args: list[str]) -> int:
@@ -460,6 +504,7 @@ COMMANDS = {
     "labels": cmd_labels,
     "run": cmd_run,
     "experiment": cmd_experiment,
+    "sweep": cmd_sweep,
     "plot": cmd_plot,
     "demo": cmd_demo,
     "vae": cmd_vae,

@@ -1,0 +1,328 @@
+"""`rqst sweep DOMAIN --grid KEY=V1,V2 ... --out DIR`: one run per point of a grid.
+
+A grid is a list of axes, each a dotted run-config option and its values:
+`method.lam=0,0.1,1,inf` (a list) or `loop.seed=0..4` (an inclusive integer range). Every
+point of their product is one run, its config the base (`rqst run DOMAIN` options) with
+the point's values set exactly as `rqst run` would parse them, so a value means the same
+in a sweep as on the command line. Runs go to `OUT/runs/<point>/`; a finished run is
+reused and an unfinished one resumed (a re-run of the same command skips what is done).
+Results: `OUT/results.csv`, one row per point × evaluation × metric, with a column per
+grid key; `OUT/sweep.log`, a line per run as it ends.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import csv
+import dataclasses
+import io
+import itertools
+import re
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from rqst.configs import config_to_dict
+
+_RANGE = re.compile(r"^(-?\d+)\.\.(-?\d+)$")
+
+
+class SweepError(ValueError):
+    """A grid that cannot be run as given; names the problem and the fix."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Axis:
+    """One grid axis: a dotted option (`method.lam`) and the values it takes, as text."""
+
+    key: str
+    values: tuple[str, ...]
+
+
+def parse_grid(specs: Sequence[str]) -> list[Axis]:
+    """`KEY=V1,V2,...` or `KEY=A..B` (integers, inclusive) per axis.
+
+    Raises:
+        SweepError: an empty grid, an axis without `=`, values or a key, a repeated key,
+            or a range whose ends are not integers or run backwards.
+    """
+    if not specs:
+        raise SweepError(
+            "The grid is empty: give at least one axis, e.g. --grid method.lam=0,1 loop.seed=0..2."
+        )
+    axes: list[Axis] = []
+    for spec in specs:
+        key, eq, text = spec.partition("=")
+        key, text = key.strip(), text.strip()
+        if not eq or not key or not text:
+            raise SweepError(f"Grid axis {spec!r} is not KEY=V1,V2,... or KEY=A..B.")
+        if ".." in text:
+            match = _RANGE.match(text)
+            if match is None:
+                raise SweepError(
+                    f"Grid axis {spec!r}: a range is two integers, A..B (e.g. loop.seed=0..4)."
+                )
+            first, last = int(match[1]), int(match[2])
+            if last < first:
+                raise SweepError(f"Grid axis {spec!r}: the range {first}..{last} is empty.")
+            values = tuple(str(v) for v in range(first, last + 1))
+        else:
+            values = tuple(v.strip() for v in text.split(","))
+            if any(not v for v in values):
+                raise SweepError(f"Grid axis {spec!r} has an empty value.")
+        if key in {a.key for a in axes}:
+            raise SweepError(f"Grid key {key!r} is given twice.")
+        axes.append(Axis(key, values))
+    return axes
+
+
+def check_keys(cls: type, axes: Sequence[Axis]) -> None:
+    """Every grid key must name a field of the run config (dotted into nested ones).
+
+    Raises:
+        SweepError: naming the unknown part and the fields there are at that level.
+    """
+    for axis in axes:
+        node: Any = cls()
+        parts = axis.key.split(".")
+        for depth, part in enumerate(parts):
+            name = part.replace("-", "_")
+            names = [f.name for f in dataclasses.fields(node)] if _is_config(node) else []
+            if name not in names:
+                where = ".".join(parts[:depth]) or "the run config"
+                raise SweepError(
+                    f"Unknown grid key {axis.key!r}: {where} has no field {part!r}"
+                    + (f"; it has {', '.join(names)}." if names else ".")
+                )
+            node = getattr(node, name)
+        if _is_config(node):
+            raise SweepError(
+                f"Grid key {axis.key!r} names a group of options; name one of its fields "
+                f"({', '.join(f.name for f in dataclasses.fields(node))})."
+            )
+        if axis.key in ("run_dir", "user"):
+            raise SweepError(f"Grid key {axis.key!r} cannot vary: every run sets its own.")
+
+
+def _is_config(value: Any) -> bool:
+    return dataclasses.is_dataclass(value) and not isinstance(value, type)
+
+
+def point_name(point: dict[str, str]) -> str:
+    """A run directory's name for a grid point: `lam0.1-seed2`, `rqst-seed0`."""
+    from rqst.experiments.run import slug
+
+    parts = [
+        value if key.endswith(".name") else f"{key.split('.')[-1]}{value}"
+        for key, value in point.items()
+    ]
+    return slug("-".join(parts)) or "point"
+
+
+def points(axes: Sequence[Axis]) -> list[dict[str, str]]:
+    """Every point of the grid, the first axis varying slowest."""
+    return [
+        dict(zip((a.key for a in axes), combo, strict=True))
+        for combo in itertools.product(*(a.values for a in axes))
+    ]
+
+
+def point_config(cls: type, base_args: Sequence[str], point: dict[str, str], run_dir: Path):
+    """The run config of one point: `rqst run DOMAIN BASE_ARGS --KEY VALUE ...`, parsed
+    exactly as `rqst run` parses it.
+
+    Raises:
+        SweepError: a value the option does not take, with the parser's reason.
+    """
+    import tyro
+
+    argv = [*base_args]
+    for key, value in point.items():
+        argv += [f"--{key.replace('_', '-')}", *_values(value)]
+    argv += ["--run-dir", str(run_dir)]
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(cls, args=argv)
+    except SystemExit:
+        # tyro's message is a box: a title, the reason, then the option's help text.
+        lines = [line.strip(" │╭╰╮╯─") for line in err.getvalue().splitlines()[1:]]
+        reason = []
+        for line in lines:
+            if line.startswith(("Argument helptext", "For full", "Arguments similar")):
+                break
+            if line and not line.startswith("usage"):
+                reason.append(line)
+        raise SweepError(
+            f"The grid point {point} is not a valid run: {' '.join(reason)[:300]} "
+            f"(`rqst run {domain_of(cls)} --help` lists the options and their values)."
+        ) from None
+    except (ValueError, TypeError) as error:
+        raise SweepError(f"The grid point {point} is not a valid run: {error}") from None
+
+
+def domain_of(cls: type) -> str:
+    """The domain name a run-config class is for."""
+    return str(getattr(cls(), "domain_name", "DOMAIN"))
+
+
+def _values(value: str) -> list[str]:
+    """A tuple option's items are separated by `/` in a grid (`method.afs=u/n,u/pos`)."""
+    return value.split("/") if "/" in value else [value]
+
+
+def run_sweep(
+    domain: str,
+    grid: Sequence[str],
+    out: Path,
+    *,
+    base_args: Sequence[str] = (),
+    workers: int = 1,
+) -> list[dict[str, Any]]:
+    """Runs every point of `grid` on `domain` and writes `out/results.csv`.
+
+    Returns:
+        The results rows.
+
+    Raises:
+        SweepError: a bad grid or value (before anything is written), or runs that
+            failed (after every other run has finished; their errors are in sweep.log).
+    """
+    from rqst.configs import run_config_class
+    from rqst.experiments.run import _run_one, check_existing_runs, worker_pool
+    from rqst.registry import get_domain
+
+    cls = run_config_class(domain)
+    axes = parse_grid(grid)
+    check_keys(cls, axes)
+    grid_points = points(axes)
+    configs = [
+        (p, point_config(cls, base_args, p, out / "runs" / point_name(p))) for p in grid_points
+    ]
+    names = [point_name(p) for p in grid_points]
+    if len(set(names)) != len(names):
+        raise SweepError("Two grid points give the same run directory name; rename a value.")
+    check_existing_runs([(point_name(p), c) for p, c in configs], out, None)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = get_domain(domain)
+    metric = spec.experiments[0].metrics[0] if spec.experiments else None
+    records: dict[int, list[dict[str, Any]]] = {}
+    failed: dict[int, str] = {}
+    with (out / "sweep.log").open("a") as log:
+        status = SweepProgress(len(configs), workers, metric, log)
+        try:
+            if workers <= 1:
+                for i, (point, config) in enumerate(configs):
+                    try:
+                        records[i] = _run_one(config_to_dict(config))
+                    except (ValueError, RuntimeError, ArithmeticError, OSError) as err:
+                        failed[i] = f"{type(err).__name__}: {err}"
+                        status.failed(point, failed[i])
+                    else:
+                        status.finished(point, records[i])
+            else:
+                with worker_pool(workers, cache=out / "runs" / ".xla-cache") as pool:
+                    futures = {
+                        pool.submit(_run_one, config_to_dict(config)): i
+                        for i, (_, config) in enumerate(configs)
+                    }
+                    for done in cf.as_completed(futures):
+                        i = futures[done]
+                        try:
+                            records[i] = done.result()
+                        except Exception as err:  # a run's failure: reported, kept apart
+                            failed[i] = f"{type(err).__name__}: {err}"
+                            status.failed(configs[i][0], failed[i])
+                        else:
+                            status.finished(configs[i][0], records[i])
+        finally:
+            status.close()
+    rows = sweep_rows(axes, configs, records)
+    write_sweep_results(out / "results.csv", [a.key for a in axes], rows)
+    if failed:
+        first = next(iter(failed))
+        raise SweepError(
+            f"{len(failed)} of {len(configs)} runs failed (e.g. {configs[first][0]}: "
+            f"{failed[first]}); see {out / 'sweep.log'}. The others' results are in "
+            f"{out / 'results.csv'}; run the same command again to retry the failed ones."
+        )
+    return rows
+
+
+class SweepProgress:
+    """The whole sweep on one line (runs done / running / failed, and the latest run's
+    headline metric), and a line per run in the log as it ends."""
+
+    def __init__(self, total: int, workers: int, metric: str | None, log: Any) -> None:
+        self.total, self.workers, self.metric, self.log = total, max(1, workers), metric, log
+        self.done = self.failures = 0
+        self.latest = ""
+        self.t0 = time.perf_counter()
+        self._show()
+
+    def finished(self, point: dict[str, str], records: list[dict[str, Any]]) -> None:
+        self.done += 1
+        value = records[-1].get(self.metric) if records and self.metric else None
+        shown = f" {self.metric}={value:.4g}" if isinstance(value, int | float) else ""
+        self.latest = _point_text(point) + shown
+        self._log(f"done {self.latest}")
+
+    def failed(self, point: dict[str, str], why: str) -> None:
+        self.failures += 1
+        self._log(f"FAILED {_point_text(point)}: {why}")
+
+    def _log(self, text: str) -> None:
+        self.log.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {text}\n")
+        self.log.flush()
+        self._show()
+
+    def _show(self) -> None:
+        left = self.total - self.done - self.failures
+        line = (
+            f"sweep: {self.done}/{self.total} done, {min(left, self.workers)} running, "
+            f"{self.failures} failed, {time.perf_counter() - self.t0:.0f}s"
+            + (f" | latest: {self.latest}" if self.latest else "")
+        )
+        if sys.stderr.isatty():
+            print("\r" + line.ljust(110), end="", file=sys.stderr, flush=True)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if sys.stderr.isatty():
+            print(file=sys.stderr)
+
+
+def _point_text(point: dict[str, str]) -> str:
+    return " ".join(f"{k}={v}" for k, v in point.items())
+
+
+def sweep_rows(
+    axes: Sequence[Axis], configs: Sequence[tuple[dict[str, str], Any]], records: dict
+) -> list[dict[str, Any]]:
+    """One row per point × evaluation × metric (eval/ and time/ metrics), in grid order."""
+    rows = []
+    for i, (point, config) in enumerate(configs):
+        for rec in records.get(i, []):
+            for key, value in rec.items():
+                if key.startswith(("eval/", "time/")) and isinstance(value, int | float):
+                    rows.append(
+                        {
+                            **point,
+                            "run": Path(config.run_dir).name,
+                            "n_queries": rec["n_queries"],
+                            "metric": key,
+                            "value": float(value),
+                        }
+                    )
+    return rows
+
+
+def write_sweep_results(path: Path, keys: Sequence[str], rows: list[dict[str, Any]]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=[*keys, "run", "n_queries", "metric", "value"])
+        writer.writeheader()
+        writer.writerows(rows)
