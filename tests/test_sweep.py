@@ -2,19 +2,29 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import io
+import os
+import signal
+import socket
+import sqlite3
+import threading
+import time
+from pathlib import Path
 
 import pytest
 
 from rqst.cli import main
-from rqst.configs import load_config_file
+from rqst.configs import fingerprint, load_config_file
 from rqst.domains.nav.run import NavRunConfig
 from rqst.runner import execute
-from rqst.sweep import Axis, SweepError, check_keys, parse_grid, point_name, points
+from rqst.store import LabelStore
+from rqst.sweep import Axis, SweepError, check_keys, parse_grid, point_name, points, run_sweep
 
 TINY = [
-    *("--loop.budget", "4", "--loop.eval-every", "4", "--nav.max-steps", "120"),
+    *("--loop.budget", "8", "--loop.eval-every", "8", "--nav.max-steps", "120"),
     *("--evaluation.n-episodes", "1", "--evaluation.no-train-env"),
     *("--evaluation.mpc.horizon", "60", "--evaluation.mpc.first.max-steps", "20"),
     *("--evaluation.mpc.replan.max-steps", "5", "--no-progress"),
@@ -79,28 +89,124 @@ def test_a_bad_value_is_a_clear_error_and_nothing_is_written(tmp_path, capsys, g
     assert not out.exists()
 
 
-def test_a_sweep_runs_every_point_and_a_rerun_reuses_them(tmp_path, capsys):
-    out = tmp_path / "sweep"
-    argv = ["sweep", "nav", "--grid", "loop.seed=0..1", "--out", str(out), *TINY]
-    assert main(argv) == 0
-    err = capsys.readouterr().err
-    assert "sweep: 2/2 done, 0 running, 0 failed" in err and "latest: loop.seed=1" in err
+GRID = ["method.name=random-rollout,random-states", "loop.seed=0..1"]
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    """2 methods × 2 seeds on the local backend, one process: `(out, argv, stderr)`."""
+    out = tmp_path_factory.mktemp("local") / "sweep"
+    argv = ["sweep", "nav", "--grid", *GRID, "--out", str(out), *TINY]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        assert main(argv) == 0
+    return out, argv, err.getvalue()
+
+
+def test_a_sweep_runs_every_point_and_a_rerun_reuses_them(local_sweep, tmp_path):
+    out, argv, err = local_sweep
+    assert "sweep: 4/4 done, 0 running, 0 failed" in err and "latest: method.name=" in err
     table = (out / "results.csv").read_text()
     rows = list(csv.DictReader(table.splitlines()))
-    assert {(r["loop.seed"], r["run"]) for r in rows} == {("0", "seed0"), ("1", "seed1")}
-    assert {r["n_queries"] for r in rows} == {"0", "4"}
-    assert (out / "sweep.log").read_text().count(" done loop.seed=") == 2
-    # The same command again reuses both finished runs.
+    runs = {(r["method.name"], r["loop.seed"], r["run"]) for r in rows}
+    assert runs == {
+        (m, s, f"{m}-seed{s}") for m in ("random-rollout", "random-states") for s in "01"
+    }
+    assert {r["n_queries"] for r in rows} == {"0", "8"}
+    assert (out / "sweep.log").read_text().count(" done method.name=") == 4
+    # The same command again reuses every finished run.
     assert main(argv) == 0
     assert (out / "results.csv").read_text() == table
-    assert (out / "sweep.log").read_text().count(" done loop.seed=") == 4
+    assert (out / "sweep.log").read_text().count(" done method.name=") == 8
     # A point's run is the plain run of its config.
-    config = load_config_file(out / "runs" / "seed1" / "config.json")
-    assert config.loop.seed == 1 and config.loop.budget == 4
+    config = load_config_file(out / "runs" / "random-states-seed1" / "config.json")
+    assert config.loop.seed == 1 and config.method.name == "random-states"
     alone = execute(dataclasses.replace(config, run_dir=tmp_path / "alone"))
     final = {
         r["metric"]: float(r["value"])
         for r in rows
-        if r["run"] == "seed1" and r["n_queries"] == "4" and r["metric"].startswith("eval/")
+        if r["run"] == "random-states-seed1" and r["n_queries"] == "8"
     }
     assert final and final == {k: alone.records[-1][k] for k in final}
+
+
+def _ray_workers() -> list[int]:
+    """Pids of the Ray worker processes running a sweep's run (Ray titles them so)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                title = (proc / "cmdline").read_bytes().split(b"\0")[0]
+            except OSError:
+                continue
+            if title.startswith(b"ray::rqst-run"):
+                pids.append(int(proc.name))
+    return pids
+
+
+# Starting Ray spawns its processes from this one, where JAX runs: JAX warns at the fork
+# (they exec at once, so it is harmless), and Ray leaves files to its own clean-up.
+RAY_NOISE = [
+    pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning"),
+    pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
+    pytest.mark.filterwarnings("ignore::ResourceWarning"),
+]
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds Ray's workers through /proc")
+@RAY_NOISE[0]
+@RAY_NOISE[1]
+@RAY_NOISE[2]
+def test_ray_gives_the_local_results_though_its_workers_are_killed(local_sweep, tmp_path):
+    ray = pytest.importorskip("ray")
+    local_out, _, _ = local_sweep
+    out = tmp_path / "sweep"
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    killed: list[int] = []
+
+    def kill_mid_run() -> None:
+        """Once a run has stored some of its labels, SIGKILLs the workers running."""
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and not killed:
+            for store in out.glob("runs/*/labels.sqlite"):
+                if (store.parent / "done.json").exists():
+                    continue
+                with contextlib.suppress(sqlite3.Error):
+                    with contextlib.closing(sqlite3.connect(store)) as db:
+                        (n,) = db.execute(
+                            "SELECT COUNT(*) FROM queries WHERE iteration >= 0"
+                        ).fetchone()
+                    if n >= 1:
+                        for pid in _ray_workers():
+                            with contextlib.suppress(ProcessLookupError):
+                                os.kill(pid, signal.SIGKILL)
+                                killed.append(pid)
+                        break
+            time.sleep(0.02)
+
+    killer = threading.Thread(target=kill_mid_run, daemon=True)
+    killer.start()
+    try:
+        run_sweep("nav", GRID, out, base_args=TINY, backend="ray", workers=2)
+    finally:
+        killer.join(5)
+        ray.shutdown()
+    assert killed  # some run was cut short
+    assert (out / "results.csv").read_text() == (local_out / "results.csv").read_text()
+    for run in (out / "runs").glob("*-seed*"):
+        store = LabelStore(
+            run / "labels.sqlite", fingerprint(load_config_file(run / "config.json"))
+        )
+        assert store.count() == 8  # exactly the budget: nothing asked twice
+
+
+def test_an_unreachable_ray_address_is_a_clear_error_within_seconds(tmp_path):
+    pytest.importorskip("ray")
+    with socket.socket() as closed:  # a port nothing listens on
+        closed.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{closed.getsockname()[1]}"
+        t0 = time.monotonic()
+        with pytest.raises(SweepError, match="No Ray cluster answers at"):
+            run_sweep("nav", ["loop.seed=0"], tmp_path / "s", base_args=TINY, backend="ray",
+                      ray_address=address)  # fmt: skip
+    assert time.monotonic() - t0 < 10 and not (tmp_path / "s").exists()

@@ -233,12 +233,16 @@ def experiment_cli_class(run_config: type) -> type:
 
 
 SWEEP_USAGE = """usage: rqst sweep DOMAIN --grid KEY=V1,V2 [KEY=A..B ...] --out DIR [--workers N]
+                  [--backend local|ray] [--ray-address auto|HOST:PORT|ray://HOST:PORT]
                   [any `rqst run DOMAIN` option: the base of every run]
 
 Every point of the grid is one run (a finished one is reused, an unfinished one resumed),
 in OUT/runs/<point>/; OUT/results.csv has a row per point, evaluation and metric, and
 OUT/sweep.log a line per run. KEY is a dotted `rqst run` option (method.lam, loop.seed,
 loop.budget, ...); a tuple option's items are joined by / (method.afs=u/n,u/pos/neg/n).
+--backend ray runs each run as a Ray task (pip install 'rqst[ray]'): on a local Ray of
+--workers CPUs, or on the cluster at --ray-address, whose workers must see --out (a shared
+filesystem). A run whose worker dies is retried and resumes from its label store.
 
 example: rqst sweep nav --grid method.lam=0,1,inf loop.seed=0..2 --out runs/lam-sweep
 """
@@ -260,12 +264,20 @@ def cmd_sweep(args: list[str]) -> int:
     parser.add_argument("--grid", nargs="+", default=[])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--backend", choices=("local", "ray"), default="local")
+    parser.add_argument("--ray-address", default=None)
     ns, base_args = parser.parse_known_args(rest)
+    if ns.ray_address is not None and ns.backend != "ray":
+        print("rqst sweep: --ray-address needs --backend ray.", file=sys.stderr)
+        return 2
     if ns.workers < 1:
         print("rqst sweep: --workers must be at least 1.", file=sys.stderr)
         return 2
     try:
-        rows = run_sweep(domain, ns.grid, ns.out, base_args=base_args, workers=ns.workers)
+        rows = run_sweep(
+            domain, ns.grid, ns.out, base_args=base_args, workers=ns.workers,
+            backend=ns.backend, ray_address=ns.ray_address,
+        )  # fmt: skip
     except KeyboardInterrupt:
         raise _Interrupted(
             "interrupted: every finished run and every stored label is kept; run the same "

@@ -19,11 +19,12 @@ import dataclasses
 import io
 import itertools
 import re
+import socket
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from rqst.configs import config_to_dict
 
@@ -181,8 +182,17 @@ def run_sweep(
     *,
     base_args: Sequence[str] = (),
     workers: int = 1,
+    backend: Backend = "local",
+    ray_address: str | None = None,
 ) -> list[dict[str, Any]]:
     """Runs every point of `grid` on `domain` and writes `out/results.csv`.
+
+    Args:
+        workers: local processes, or the CPUs of the local Ray started when
+            `ray_address` is None.
+        backend: `local` (this machine's processes) or `ray` (one Ray task per run;
+            `ray_address` joins a running cluster: `auto`, `HOST:PORT` or `ray://...`).
+            A cluster's workers must see `out` (a shared filesystem).
 
     Returns:
         The results rows.
@@ -206,6 +216,12 @@ def run_sweep(
     if len(set(names)) != len(names):
         raise SweepError("Two grid points give the same run directory name; rename a value.")
     check_existing_runs([(point_name(p), c) for p, c in configs], out, None)
+    if backend not in ("local", "ray"):
+        raise SweepError(f"Unknown backend {backend!r}; choose local or ray.")
+    ray: Any = None
+    started = False
+    if backend == "ray":
+        ray, started = connect_ray(ray_address, workers)
     out.mkdir(parents=True, exist_ok=True)
     spec = get_domain(domain)
     metric = spec.experiments[0].metrics[0] if spec.experiments else None
@@ -214,7 +230,9 @@ def run_sweep(
     with (out / "sweep.log").open("a") as log:
         status = SweepProgress(len(configs), workers, metric, log)
         try:
-            if workers <= 1:
+            if ray is not None:
+                _run_on_ray(ray, configs, out, status, records, failed)
+            elif workers <= 1:
                 for i, (point, config) in enumerate(configs):
                     try:
                         records[i] = _run_one(config_to_dict(config))
@@ -240,6 +258,8 @@ def run_sweep(
                             status.finished(configs[i][0], records[i])
         finally:
             status.close()
+            if started and ray is not None:
+                ray.shutdown()  # the local Ray this sweep started
     rows = sweep_rows(axes, configs, records)
     write_sweep_results(out / "results.csv", [a.key for a in axes], rows)
     if failed:
@@ -250,6 +270,93 @@ def run_sweep(
             f"{out / 'results.csv'}; run the same command again to retry the failed ones."
         )
     return rows
+
+
+Backend = Literal["local", "ray"]
+
+RAY_RETRIES = 3
+"""Times a run whose Ray worker died is started again (it resumes from its label store)."""
+
+
+def connect_ray(address: str | None, workers: int) -> tuple[Any, bool]:
+    """The `ray` module, connected: to the cluster at `address`, or to a new local Ray
+    with `workers` CPUs (as it is, if this process is connected already); and whether
+    this call started that local Ray.
+
+    Raises:
+        SweepError: Ray is not installed (and how to install it), or the address cannot
+            be reached within a few seconds.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise SweepError(
+            "--backend ray needs Ray, which is an optional extra: pip install 'rqst[ray]' "
+            "(or pip install ray)."
+        ) from None
+    if ray.is_initialized():
+        return ray, False
+    if address not in (None, "auto"):
+        _check_reachable(address)
+    try:
+        if address is None:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        raise SweepError(
+            f"Cannot join a Ray cluster at {address!r}: {err}. Start one (`ray start "
+            "--head`), give its address, or leave --ray-address out to start a local Ray."
+        ) from None
+    return ray, address is None
+
+
+def _check_reachable(address: str, timeout_s: float = 3.0) -> None:
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise SweepError(f"--ray-address {address!r} is not HOST:PORT, ray://HOST:PORT or auto.")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as err:
+        raise SweepError(
+            f"No Ray cluster answers at {address!r} ({err.strerror or err}, within "
+            f"{timeout_s:g} s); nothing was run or written. Check the address, or leave "
+            "--ray-address out to start a local Ray."
+        ) from None
+
+
+def _ray_run_point(config_dict: dict[str, Any], cache: str) -> list[dict[str, Any]]:
+    """One run in a Ray worker: resumed from its run directory if it was started before
+    (a retry after its worker died replays the stored labels and asks for the rest)."""
+    from rqst.experiments.run import _run_one, enable_compile_cache
+
+    enable_compile_cache(Path(cache))
+    return _run_one(config_dict)
+
+
+def _run_on_ray(ray: Any, configs, out: Path, status, records: dict, failed: dict) -> None:
+    from rqst.experiments.run import WORKER_XLA_FLAGS
+
+    task = ray.remote(_ray_run_point).options(
+        name="rqst-run",
+        num_cpus=1,
+        max_retries=RAY_RETRIES,
+        runtime_env={"env_vars": {"XLA_FLAGS": WORKER_XLA_FLAGS}},
+    )
+    cache = str((out / "runs" / ".xla-cache").resolve())
+    refs = {task.remote(config_to_dict(c), cache): i for i, (_, c) in enumerate(configs)}
+    pending = list(refs)
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        for ref in done:
+            i = refs[ref]
+            try:
+                records[i] = ray.get(ref)
+            except Exception as err:  # a run's failure (after its retries): reported
+                failed[i] = f"{type(err).__name__}: {str(err).splitlines()[-1][:300]}"
+                status.failed(configs[i][0], failed[i])
+            else:
+                status.finished(configs[i][0], records[i])
 
 
 class SweepProgress:
@@ -303,12 +410,13 @@ def _point_text(point: dict[str, str]) -> str:
 def sweep_rows(
     axes: Sequence[Axis], configs: Sequence[tuple[dict[str, str], Any]], records: dict
 ) -> list[dict[str, Any]]:
-    """One row per point × evaluation × metric (eval/ and time/ metrics), in grid order."""
+    """One row per point × evaluation × metric, in grid order: the eval/ metrics, which
+    the same runs give on any backend (timings stay in each run's metrics.jsonl)."""
     rows = []
     for i, (point, config) in enumerate(configs):
         for rec in records.get(i, []):
             for key, value in rec.items():
-                if key.startswith(("eval/", "time/")) and isinstance(value, int | float):
+                if key.startswith("eval/") and isinstance(value, int | float):
                     rows.append(
                         {
                             **point,
