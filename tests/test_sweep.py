@@ -161,6 +161,7 @@ def test_ray_gives_the_local_results_though_its_workers_are_killed(local_sweep, 
     ray = pytest.importorskip("ray")
     local_out, _, _ = local_sweep
     out = tmp_path / "sweep"
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     killed: list[int] = []
 

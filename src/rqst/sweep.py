@@ -18,6 +18,7 @@ import csv
 import dataclasses
 import io
 import itertools
+import os
 import re
 import socket
 import sys
@@ -296,6 +297,8 @@ def connect_ray(address: str | None, workers: int) -> tuple[Any, bool]:
         ) from None
     if ray.is_initialized():
         return ray, False
+    # rqst sends nothing anywhere: Ray's usage statistics stay off unless asked for.
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if address not in (None, "auto"):
         _check_reachable(address)
     try:
