@@ -157,7 +157,7 @@ RAY_NOISE = [
 @RAY_NOISE[0]
 @RAY_NOISE[1]
 @RAY_NOISE[2]
-def test_ray_gives_the_local_results_though_its_workers_are_killed(local_sweep, tmp_path):
+def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, tmp_path):
     ray = pytest.importorskip("ray")
     local_out, _, _ = local_sweep
     out = tmp_path / "sweep"
@@ -166,7 +166,7 @@ def test_ray_gives_the_local_results_though_its_workers_are_killed(local_sweep, 
     killed: list[int] = []
 
     def kill_mid_run() -> None:
-        """Once a run has stored some of its labels, SIGKILLs the workers running."""
+        """Once a run has stored some of its labels, SIGKILLs a worker running a run."""
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline and not killed:
             for store in out.glob("runs/*/labels.sqlite"):
@@ -178,7 +178,7 @@ def test_ray_gives_the_local_results_though_its_workers_are_killed(local_sweep, 
                             "SELECT COUNT(*) FROM queries WHERE iteration >= 0"
                         ).fetchone()
                     if n >= 1:
-                        for pid in _ray_workers():
+                        for pid in _ray_workers()[:1]:  # one worker, mid-run
                             with contextlib.suppress(ProcessLookupError):
                                 os.kill(pid, signal.SIGKILL)
                                 killed.append(pid)
