@@ -16,6 +16,7 @@ import concurrent.futures as cf
 import contextlib
 import csv
 import dataclasses
+import functools
 import io
 import itertools
 import os
@@ -23,7 +24,7 @@ import re
 import socket
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -206,19 +207,20 @@ def run_sweep(
     from rqst.experiments.run import _run_one, check_existing_runs, worker_pool
     from rqst.registry import get_domain
 
+    if backend not in ("local", "ray"):
+        raise SweepError(f"Unknown backend {backend!r}; choose local or ray.")
     cls = run_config_class(domain)
     axes = parse_grid(grid)
     check_keys(cls, axes)
     grid_points = points(axes)
-    configs = [
-        (p, point_config(cls, base_args, p, out / "runs" / point_name(p))) for p in grid_points
-    ]
     names = [point_name(p) for p in grid_points]
     if len(set(names)) != len(names):
         raise SweepError("Two grid points give the same run directory name; rename a value.")
-    check_existing_runs([(point_name(p), c) for p, c in configs], out, None)
-    if backend not in ("local", "ray"):
-        raise SweepError(f"Unknown backend {backend!r}; choose local or ray.")
+    configs = [
+        (p, point_config(cls, base_args, p, out / "runs" / name))
+        for p, name in zip(grid_points, names, strict=True)
+    ]
+    check_existing_runs(list(zip(names, (c for _, c in configs), strict=True)), out, None)
     ray: Any = None
     started = False
     if backend == "ray":
@@ -228,35 +230,29 @@ def run_sweep(
     metric = spec.experiments[0].metrics[0] if spec.experiments else None
     records: dict[int, list[dict[str, Any]]] = {}
     failed: dict[int, str] = {}
+    dicts = [config_to_dict(c) for _, c in configs]
     with (out / "sweep.log").open("a") as log:
         status = SweepProgress(len(configs), workers, metric, log)
         try:
-            if ray is not None:
-                _run_on_ray(ray, configs, out, status, records, failed)
-            elif workers <= 1:
-                for i, (point, config) in enumerate(configs):
+            with contextlib.ExitStack() as stack:
+                if ray is not None:
+                    outcomes = _ray_outcomes(ray, dicts, out)
+                elif workers <= 1:
+                    outcomes = ((i, functools.partial(_run_one, d)) for i, d in enumerate(dicts))
+                else:
+                    pool = stack.enter_context(worker_pool(workers, out / "runs" / ".xla-cache"))
+                    futures = {pool.submit(_run_one, d): i for i, d in enumerate(dicts)}
+                    outcomes = ((futures[f], f.result) for f in cf.as_completed(futures))
+                for i, result in outcomes:  # as each run ends, on whichever backend
                     try:
-                        records[i] = _run_one(config_to_dict(config))
-                    except (ValueError, RuntimeError, ArithmeticError, OSError) as err:
-                        failed[i] = f"{type(err).__name__}: {err}"
-                        status.failed(point, failed[i])
+                        records[i] = result()
+                    except Exception as err:  # a run's failure: reported, kept apart
+                        # (a Ray error's text is its traceback: the last line says why)
+                        why = (str(err).strip().splitlines() or [""])[-1]
+                        failed[i] = f"{type(err).__name__}: {why}"
+                        status.failed(configs[i][0], failed[i])
                     else:
-                        status.finished(point, records[i])
-            else:
-                with worker_pool(workers, cache=out / "runs" / ".xla-cache") as pool:
-                    futures = {
-                        pool.submit(_run_one, config_to_dict(config)): i
-                        for i, (_, config) in enumerate(configs)
-                    }
-                    for done in cf.as_completed(futures):
-                        i = futures[done]
-                        try:
-                            records[i] = done.result()
-                        except Exception as err:  # a run's failure: reported, kept apart
-                            failed[i] = f"{type(err).__name__}: {err}"
-                            status.failed(configs[i][0], failed[i])
-                        else:
-                            status.finished(configs[i][0], records[i])
+                        status.finished(configs[i][0], records[i])
         finally:
             status.close()
             if started and ray is not None:
@@ -337,7 +333,8 @@ def _ray_run_point(config_dict: dict[str, Any], cache: str) -> list[dict[str, An
     return _run_one(config_dict)
 
 
-def _run_on_ray(ray: Any, configs, out: Path, status, records: dict, failed: dict) -> None:
+def _ray_outcomes(ray: Any, dicts: Sequence[dict[str, Any]], out: Path) -> Iterator[tuple]:
+    """Submits one Ray task per run; yields (index, result getter) as each ends."""
     from rqst.experiments.run import WORKER_XLA_FLAGS
 
     task = ray.remote(_ray_run_point).options(
@@ -347,19 +344,12 @@ def _run_on_ray(ray: Any, configs, out: Path, status, records: dict, failed: dic
         runtime_env={"env_vars": {"XLA_FLAGS": WORKER_XLA_FLAGS}},
     )
     cache = str((out / "runs" / ".xla-cache").resolve())
-    refs = {task.remote(config_to_dict(c), cache): i for i, (_, c) in enumerate(configs)}
+    refs = {task.remote(d, cache): i for i, d in enumerate(dicts)}
     pending = list(refs)
     while pending:
         done, pending = ray.wait(pending, num_returns=1)
         for ref in done:
-            i = refs[ref]
-            try:
-                records[i] = ray.get(ref)
-            except Exception as err:  # a run's failure (after its retries): reported
-                failed[i] = f"{type(err).__name__}: {str(err).splitlines()[-1][:300]}"
-                status.failed(configs[i][0], failed[i])
-            else:
-                status.finished(configs[i][0], records[i])
+            yield refs[ref], functools.partial(ray.get, ref)
 
 
 class SweepProgress:
