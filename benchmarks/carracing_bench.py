@@ -27,10 +27,10 @@ def _median(fn, repeats: int) -> float:
 
 def env_rows(steps: int = 300) -> list[Row]:
     """Steps per second with rendering: one process, and every core collecting."""
+    from rqst.backends import available_cores
     from rqst.domains.carracing.collect import CollectConfig, collect
     from rqst.domains.carracing.drivers import make_driver
     from rqst.domains.carracing.env import LabelledCarRacing
-    from rqst.experiments.run import available_cores
 
     env = LabelledCarRacing()
     env.reset(seed=0)

@@ -22,10 +22,10 @@ import jax
 import pytest
 
 from rqst.agent import MpcConfig
+from rqst.backends import enable_compile_cache
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavEvalConfig
 from rqst.domains.nav.run import NavRunConfig
-from rqst.experiments.run import enable_compile_cache
 from rqst.loop import LoopConfig, SimulatedUser
 from rqst.optimize import OptimConfig
 

@@ -7,6 +7,7 @@ import csv
 import dataclasses
 import io
 import os
+import shutil
 import signal
 import socket
 import sqlite3
@@ -16,9 +17,12 @@ from pathlib import Path
 
 import pytest
 
+from rqst.backends import BackendError
 from rqst.cli import main
 from rqst.configs import fingerprint, load_config_file
 from rqst.domains.nav.run import NavRunConfig
+from rqst.experiments.registry import get_experiment
+from rqst.experiments.run import ExperimentError, run_configs, run_experiment
 from rqst.runner import execute
 from rqst.store import LabelStore
 from rqst.sweep import Axis, SweepError, check_keys, parse_grid, point_name, points, run_sweep
@@ -130,6 +134,47 @@ def test_a_sweep_runs_every_point_and_a_rerun_reuses_them(local_sweep, tmp_path)
     assert final and final == {k: alone.records[-1][k] for k in final}
 
 
+def test_a_failed_run_is_reported_after_the_others_and_retried_by_the_same_command(
+    local_sweep, tmp_path, capsys
+):
+    done, argv, _ = local_sweep
+    out = tmp_path / "sweep"
+    shutil.copytree(done, out)
+    broken = out / "runs" / "random-rollout-seed1"
+    shutil.rmtree(broken)
+    broken.write_text("not a directory")  # so that run cannot write its run directory
+    argv = [*argv[: argv.index("--out")], "--out", str(out), *TINY]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "1 of 4 runs failed (e.g. method.name=random-rollout loop.seed=1:" in err
+    assert "run the same `rqst sweep` command again" in err.lower()
+    log = (out / "sweep.log").read_text()
+    assert "FAILED method.name=random-rollout loop.seed=1" in log
+    assert "sweep: 3/4 done, 0 running, 1 failed" in err
+    rows = list(csv.DictReader((out / "results.csv").read_text().splitlines()))
+    assert {r["run"] for r in rows} == {"random-rollout-seed0", "random-states-seed0",
+                                        "random-states-seed1"}  # fmt: skip
+    broken.unlink()  # the cause mended, the same command runs only the failed run
+    assert main(argv) == 0
+    assert (out / "results.csv").read_text() == (done / "results.csv").read_text()
+
+
+def test_an_experiment_with_a_failed_run_writes_no_results(nav_q5, tmp_path):
+    done, base, _, _ = nav_q5
+    out = tmp_path / "q5"
+    shutil.copytree(done, out)
+    table = (out / "results.csv").read_text()
+    runs = run_configs(get_experiment("nav-q5"), 2, out, base)
+    (broken,) = [Path(c.run_dir) for label, c in runs if label == "λ=∞" and c.loop.seed == 1]
+    shutil.rmtree(broken)
+    broken.write_text("not a directory")
+    with pytest.raises(ExperimentError) as failed:
+        run_experiment("nav-q5", seeds=2, out=out, workers=1, base=base)
+    assert "1 of 4 runs failed (e.g. method=λ=∞ seed=1: " in str(failed.value)
+    assert "No results or figures were written" in str(failed.value)
+    assert (out / "results.csv").read_text() == table  # the earlier results, untouched
+
+
 def _ray_workers() -> list[int]:
     """Pids of the Ray worker processes running a sweep's run (Ray titles them so)."""
     pids = []
@@ -208,7 +253,7 @@ def test_an_unreachable_ray_address_is_a_clear_error_within_seconds(tmp_path):
         closed.bind(("127.0.0.1", 0))
         address = f"127.0.0.1:{closed.getsockname()[1]}"
         t0 = time.monotonic()
-        with pytest.raises(SweepError, match="No Ray cluster answers at"):
+        with pytest.raises(BackendError, match="No Ray cluster answers at"):
             run_sweep("nav", ["loop.seed=0"], tmp_path / "s", base_args=TINY, backend="ray",
                       ray_address=address)  # fmt: skip
     assert time.monotonic() - t0 < 10 and not (tmp_path / "s").exists()

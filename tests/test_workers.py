@@ -7,13 +7,8 @@ import os
 
 import pytest
 
-from rqst.experiments.run import (
-    WORKER_XLA_FLAGS,
-    run_experiment,
-    worker_core_sets,
-    worker_pool,
-    worker_report,
-)
+from rqst.backends import WORKER_XLA_FLAGS, worker_core_sets, worker_pool, worker_report
+from rqst.experiments.run import run_experiment
 from rqst.results import read_results
 
 

@@ -22,6 +22,7 @@ from typing import Annotated, Any, Literal, get_args
 import tyro
 
 from rqst import __version__
+from rqst.backends import Backend
 from rqst.configs import UserName
 from rqst.domains.mnist.config import MnistConfig
 
@@ -61,10 +62,16 @@ class ExperimentOptions:
     out: Path | None = None
     """Output directory (default runs/experiments/NAME)."""
     workers: int = 0
-    """Parallel processes (0: one per core, at most 4)."""
+    """Parallel processes, or the CPUs of a local Ray (0: one per core, at most 4)."""
     runs: Path | None = None
     """Run directories (default OUT/runs); share one between experiments with the same
     methods (nav-q1, q2, q3) and finished runs are reused, not repeated."""
+    backend: Backend = "local"
+    """Where the runs run: this machine's processes, or one Ray task each (pip install
+    'rqst[ray]'); a run whose Ray worker dies is retried and resumes from its labels."""
+    ray_address: str | None = None
+    """The Ray cluster to join with --backend ray (auto, HOST:PORT or ray://HOST:PORT;
+    none starts a local Ray). Its workers must see --out and --runs (a shared filesystem)."""
 
 
 @dataclass(frozen=True)
@@ -316,6 +323,8 @@ def cmd_experiment(args: list[str]) -> int:
             workers=opts.workers or None,
             base=base,
             runs=opts.runs,
+            backend=opts.backend,
+            ray_address=opts.ray_address,
         )
     except KeyboardInterrupt:
         raise _Interrupted(

@@ -8,26 +8,27 @@ in a sweep as on the command line. Runs go to `OUT/runs/<point>/`; a finished ru
 reused and an unfinished one resumed (a re-run of the same command skips what is done).
 Results: `OUT/results.csv`, one row per point × evaluation × metric, with a column per
 grid key; `OUT/sweep.log`, a line per run as it ends.
+
+`run_points` is the one way runs run, on any backend (`rqst.backends`): the paper's
+experiments (`rqst experiment`) are named sweeps through it, their grid the experiment's
+methods × seeds, plus their figures.
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import contextlib
 import csv
 import dataclasses
-import functools
 import io
 import itertools
-import os
 import re
-import socket
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
+from rqst.backends import BACKENDS, Backend, Workers
 from rqst.configs import config_to_dict
 
 _RANGE = re.compile(r"^(-?\d+)\.\.(-?\d+)$")
@@ -116,8 +117,6 @@ def _is_config(value: Any) -> bool:
 
 def point_name(point: dict[str, str]) -> str:
     """A run directory's name for a grid point: `lam0.1-seed2`, `rqst-seed0`."""
-    from rqst.experiments.run import slug
-
     parts = [
         value if key.endswith(".name") else f"{key.split('.')[-1]}{value}"
         for key, value in point.items()
@@ -202,13 +201,12 @@ def run_sweep(
     Raises:
         SweepError: a bad grid or value (before anything is written), or runs that
             failed (after every other run has finished; their errors are in sweep.log).
+        BackendError: a backend that cannot be used (before anything is written).
     """
     from rqst.configs import run_config_class
-    from rqst.experiments.run import _run_one, check_existing_runs, worker_pool
-    from rqst.registry import get_domain
 
-    if backend not in ("local", "ray"):
-        raise SweepError(f"Unknown backend {backend!r}; choose local or ray.")
+    if backend not in BACKENDS:
+        raise SweepError(f"Unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}.")
     cls = run_config_class(domain)
     axes = parse_grid(grid)
     check_keys(cls, axes)
@@ -217,139 +215,126 @@ def run_sweep(
     if len(set(names)) != len(names):
         raise SweepError("Two grid points give the same run directory name; rename a value.")
     configs = [
-        (p, point_config(cls, base_args, p, out / "runs" / name))
+        point_config(cls, base_args, p, out / "runs" / name)
         for p, name in zip(grid_points, names, strict=True)
     ]
-    check_existing_runs(list(zip(names, (c for _, c in configs), strict=True)), out, None)
-    ray: Any = None
-    started = False
-    if backend == "ray":
-        ray, started = connect_ray(ray_address, workers)
-    out.mkdir(parents=True, exist_ok=True)
+    check_existing_runs(configs, out / "runs", "pass a new --out for this sweep")
+    with Workers(backend, workers, ray_address, cache=out / "runs" / ".xla-cache") as pool:
+        out.mkdir(parents=True, exist_ok=True)
+        records, failed = run_points(grid_points, configs, pool, out / "sweep.log", domain)
+    rows = sweep_rows(axes, list(zip(grid_points, configs, strict=True)), records)
+    write_sweep_results(out / "results.csv", [a.key for a in axes], rows)
+    if failed:
+        kept = f"The others' results are in {out / 'results.csv'}."
+        raise failure(grid_points, failed, out, kept, "rqst sweep")
+    return rows
+
+
+def run_points(
+    labels: Sequence[dict[str, str]],
+    configs: Sequence[Any],
+    pool: Workers,
+    log_path: Path,
+    domain: str,
+) -> tuple[dict[int, list[dict[str, Any]]], dict[int, str]]:
+    """Runs (or reuses, or resumes) every config on `pool`, with the sweep's progress line
+    and a line per run in `log_path` as each ends; `labels[i]` names run i in both.
+
+    Returns:
+        `(records, failed)`: each finished run's metrics records and each failed run's
+        error, by index. A failure does not stop the other runs.
+    """
+    from rqst.registry import get_domain
+
     spec = get_domain(domain)
     metric = spec.experiments[0].metrics[0] if spec.experiments else None
     records: dict[int, list[dict[str, Any]]] = {}
     failed: dict[int, str] = {}
-    dicts = [config_to_dict(c) for _, c in configs]
-    with (out / "sweep.log").open("a") as log:
-        status = SweepProgress(len(configs), workers, metric, log)
+    dicts = [config_to_dict(c) for c in configs]
+    with log_path.open("a") as log:
+        status = SweepProgress(len(configs), pool.workers, metric, log)
         try:
-            with contextlib.ExitStack() as stack:
-                if ray is not None:
-                    outcomes = _ray_outcomes(ray, dicts, out)
-                elif workers <= 1:
-                    outcomes = ((i, functools.partial(_run_one, d)) for i, d in enumerate(dicts))
+            for i, result in pool.each(run_or_resume, dicts, name="rqst-run"):
+                try:
+                    records[i] = result()
+                except Exception as err:  # a run's failure: reported, kept apart
+                    # (a Ray error's text is its traceback: the last line says why)
+                    why = (str(err).strip().splitlines() or [""])[-1]
+                    failed[i] = f"{type(err).__name__}: {why}"
+                    status.failed(labels[i], failed[i])
                 else:
-                    pool = stack.enter_context(worker_pool(workers, out / "runs" / ".xla-cache"))
-                    futures = {pool.submit(_run_one, d): i for i, d in enumerate(dicts)}
-                    outcomes = ((futures[f], f.result) for f in cf.as_completed(futures))
-                for i, result in outcomes:  # as each run ends, on whichever backend
-                    try:
-                        records[i] = result()
-                    except Exception as err:  # a run's failure: reported, kept apart
-                        # (a Ray error's text is its traceback: the last line says why)
-                        why = (str(err).strip().splitlines() or [""])[-1]
-                        failed[i] = f"{type(err).__name__}: {why}"
-                        status.failed(configs[i][0], failed[i])
-                    else:
-                        status.finished(configs[i][0], records[i])
+                    status.finished(labels[i], records[i])
         finally:
             status.close()
-            if started and ray is not None:
-                ray.shutdown()  # the local Ray this sweep started
-    rows = sweep_rows(axes, configs, records)
-    write_sweep_results(out / "results.csv", [a.key for a in axes], rows)
-    if failed:
-        first = next(iter(failed))
-        raise SweepError(
-            f"{len(failed)} of {len(configs)} runs failed (e.g. {configs[first][0]}: "
-            f"{failed[first]}); see {out / 'sweep.log'}. The others' results are in "
-            f"{out / 'results.csv'}; run the same command again to retry the failed ones."
-        )
-    return rows
+    return records, failed
 
 
-Backend = Literal["local", "ray"]
+def failure(
+    labels: Sequence[dict[str, str]], failed: dict[int, str], out: Path, kept: str, command: str
+) -> SweepError:
+    """The error of a sweep some of whose runs failed: how many, the first's reason, where
+    the rest went, and how to retry."""
+    first = min(failed)
+    return SweepError(
+        f"{len(failed)} of {len(labels)} runs failed (e.g. {_point_text(labels[first])}: "
+        f"{failed[first]}); see {out / 'sweep.log'}. {kept} Run the same `{command}` command "
+        "again to retry the failed runs (finished ones are reused)."
+    )
 
-RAY_RETRIES = 3
-"""Times a run whose Ray worker died is started again (it resumes from its label store)."""
+
+def run_or_resume(config_dict: dict[str, Any]) -> list[dict[str, Any]]:
+    """One run of a sweep, wherever it runs: a finished run of this config is reused, an
+    unfinished one resumed from its label store (a retried job never asks a label twice),
+    a new one started. Returns its metrics records."""
+    from rqst.configs import config_from_dict, fingerprint, load_config_file
+    from rqst.results import read_metrics
+    from rqst.runner import execute, is_complete
+
+    config = config_from_dict(config_dict)
+    run_dir = Path(config.run_dir)
+    existing = run_dir / "config.json"
+    # A finished run is reused only if it is this config's; otherwise execute() refuses the
+    # directory with a clear error instead of silently returning another config's results.
+    if existing.exists() and fingerprint(load_config_file(existing)) == fingerprint(config):
+        if is_complete(run_dir):
+            return read_metrics(run_dir)
+        return execute(config, resume=True).records
+    return execute(config).records
 
 
-def connect_ray(address: str | None, workers: int) -> tuple[Any, bool]:
-    """The `ray` module, connected: to the cluster at `address`, or to a new local Ray
-    with `workers` CPUs (as it is, if this process is connected already); and whether
-    this call started that local Ray.
+def check_existing_runs(configs: Sequence[Any], where: Path, fix: str) -> None:
+    """Refuses, before anything runs, run directories that hold another config's run.
 
     Raises:
-        SweepError: Ray is not installed (and how to install it), or the address cannot
-            be reached within a few seconds.
+        SweepError: naming what differs and `fix`, what to do instead.
     """
-    try:
-        import ray
-    except ImportError:
+    from rqst.configs import ConfigError, fingerprint, load_config_file
+    from rqst.runner import config_diff
+
+    clashes = []
+    for config in configs:
+        path = Path(config.run_dir) / "config.json"
+        if not path.exists():
+            continue
+        try:
+            existing = load_config_file(path)
+        except ConfigError as err:
+            raise SweepError(f"{err} (a run directory of this sweep).") from err
+        if fingerprint(existing) != fingerprint(config):
+            clashes.append((config.run_dir, config_diff(existing, config)))
+    if clashes:
+        run_dir, diff = clashes[0]
         raise SweepError(
-            "--backend ray needs Ray, which is an optional extra: pip install 'rqst[ray]' "
-            "(or pip install ray)."
-        ) from None
-    if ray.is_initialized():
-        return ray, False
-    # rqst sends nothing anywhere: Ray's usage statistics stay off unless asked for.
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    if address not in (None, "auto"):
-        _check_reachable(address)
-    try:
-        if address is None:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(address=address, log_to_driver=False)
-    except (ConnectionError, RuntimeError, ValueError) as err:
-        raise SweepError(
-            f"Cannot join a Ray cluster at {address!r}: {err}. Start one (`ray start "
-            "--head`), give its address, or leave --ray-address out to start a local Ray."
-        ) from None
-    return ray, address is None
+            f"{where} already holds {len(clashes)} run(s) with a different config (e.g. "
+            f"{run_dir}: {', '.join(diff[:4]) or 'another domain'}). Results of different "
+            f"configs are never mixed: {fix}. Nothing was changed."
+        )
 
 
-def _check_reachable(address: str, timeout_s: float = 3.0) -> None:
-    host, _, port = address.removeprefix("ray://").rpartition(":")
-    if not host or not port.isdigit():
-        raise SweepError(f"--ray-address {address!r} is not HOST:PORT, ray://HOST:PORT or auto.")
-    try:
-        socket.create_connection((host, int(port)), timeout=timeout_s).close()
-    except OSError as err:
-        raise SweepError(
-            f"No Ray cluster answers at {address!r} ({err.strerror or err}, within "
-            f"{timeout_s:g} s); nothing was run or written. Check the address, or leave "
-            "--ray-address out to start a local Ray."
-        ) from None
-
-
-def _ray_run_point(config_dict: dict[str, Any], cache: str) -> list[dict[str, Any]]:
-    """One run in a Ray worker: resumed from its run directory if it was started before
-    (a retry after its worker died replays the stored labels and asks for the rest)."""
-    from rqst.experiments.run import _run_one, enable_compile_cache
-
-    enable_compile_cache(Path(cache))
-    return _run_one(config_dict)
-
-
-def _ray_outcomes(ray: Any, dicts: Sequence[dict[str, Any]], out: Path) -> Iterator[tuple]:
-    """Submits one Ray task per run; yields (index, result getter) as each ends."""
-    from rqst.experiments.run import WORKER_XLA_FLAGS
-
-    task = ray.remote(_ray_run_point).options(
-        name="rqst-run",
-        num_cpus=1,
-        max_retries=RAY_RETRIES,
-        runtime_env={"env_vars": {"XLA_FLAGS": WORKER_XLA_FLAGS}},
-    )
-    cache = str((out / "runs" / ".xla-cache").resolve())
-    refs = {task.remote(d, cache): i for i, d in enumerate(dicts)}
-    pending = list(refs)
-    while pending:
-        done, pending = ray.wait(pending, num_returns=1)
-        for ref in done:
-            yield refs[ref], functools.partial(ray.get, ref)
+def slug(text: str) -> str:
+    """A file-system-safe name for a legend label or a grid point."""
+    text = text.replace("λ", "lam").replace("∞", "inf").replace("=", "")
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-").lower()
 
 
 class SweepProgress:

@@ -20,6 +20,7 @@ from typing import Any, Literal
 import numpy as np
 import tyro
 
+from rqst.backends import Backend
 from rqst.domains.carracing.collect import EVAL_TRACK_SEEDS, CollectConfig
 from rqst.domains.carracing.drivers import PolicyName
 from rqst.domains.carracing.env import EnvConfig
@@ -47,7 +48,19 @@ steps:
 
 
 @dataclass(frozen=True)
-class CollectArgs:
+class Where:
+    """Where episodes are driven."""
+
+    backend: Backend = "local"
+    """This machine's processes, or one Ray task per episode (pip install 'rqst[ray]')."""
+    ray_address: str | None = None
+    """The Ray cluster to join with --backend ray (auto, HOST:PORT or ray://HOST:PORT;
+    none starts a local Ray of --workers CPUs). Its workers must see --out (a shared
+    filesystem)."""
+
+
+@dataclass(frozen=True)
+class CollectArgs(Where):
     """Collect labelled episodes under OUT (cached by their config: a finished collection
     is reused, a killed one is finished, never repeated)."""
 
@@ -56,13 +69,13 @@ class CollectArgs:
     collect: CollectConfig = field(default_factory=lambda: PRESETS["fast"].collect)
     """Which episodes (the preset's, unless set here)."""
     workers: int = 0
-    """Processes, one env each (0: one per core)."""
+    """Processes, one env each (0: one per core), or the CPUs of a local Ray."""
     progress: bool = True
     """Show the progress bar."""
 
 
 @dataclass(frozen=True)
-class PrepareArgs:
+class PrepareArgs(Where):
     """One step of preparing the world model under OUT (each step is cached by its config
     and its inputs, and resumes after a kill)."""
 
@@ -126,7 +139,10 @@ def cmd_collect(args: list[str]) -> int:
         description=(CollectArgs.__doc__ or "")
         + f" --preset {'|'.join(PRESETS)} picks the defaults (now: {preset}).",
     )
-    result = collect(opts.collect, opts.out, workers=opts.workers, progress=opts.progress)
+    result = collect(
+        opts.collect, opts.out, workers=opts.workers, progress=opts.progress,
+        backend=opts.backend, ray_address=opts.ray_address,
+    )  # fmt: skip
     summary = result.summary()
     print(
         f"episodes: {result.directory} ({summary['n_episodes']} episodes, "
@@ -162,7 +178,10 @@ def cmd_prepare(args: list[str]) -> int:
     opts = _prepare_args("prepare", args)
     config, root = opts.prepare, opts.out
     t0 = time.perf_counter()
-    collection = collect(config.collect, root, workers=opts.workers, progress=opts.progress)
+    collection = collect(
+        config.collect, root, workers=opts.workers, progress=opts.progress,
+        backend=opts.backend, ray_address=opts.ray_address,
+    )  # fmt: skip
     t1 = time.perf_counter()
     vae = fit_vae_step(config, root, progress=opts.progress)
     t2 = time.perf_counter()

@@ -234,7 +234,13 @@ def _worker_episode(args: tuple[EpisodeSpec, CollectConfig, str]) -> dict[str, A
 
 
 def collect(
-    config: CollectConfig, root: Path, *, workers: int = 0, progress: bool = True
+    config: CollectConfig,
+    root: Path,
+    *,
+    workers: int = 0,
+    progress: bool = True,
+    backend: str = "local",
+    ray_address: str | None = None,
 ) -> Collection:
     """Collects (or finishes collecting) `config`'s episodes under `root`.
 
@@ -244,12 +250,17 @@ def collect(
     Args:
         config: which episodes.
         root: the preparation directory; the episodes go to `collection_dir(root, config)`.
-        workers: processes (0: one per core); each runs its own env.
+        workers: processes (0: one per core), or the CPUs of a local Ray; each runs its
+            own env.
         progress: show the progress bar.
+        backend, ray_address: where the episodes are driven (`rqst.backends.Workers`:
+            one Ray task per episode, which a cluster's workers write to `root`, so they
+            must see it). A retried episode is driven again from its seeds: the same
+            episode, written whole.
     """
     import time
 
-    from rqst.experiments.run import available_cores, worker_pool
+    from rqst.backends import Workers, available_cores
     from rqst.progress import Bar
 
     directory = collection_dir(root, config)
@@ -271,8 +282,9 @@ def collect(
     if todo:
         n_workers = max(1, min(workers or len(available_cores()), len(todo)))
         done_frames = 0
-        with worker_pool(n_workers) as pool:
-            for out in pool.map(_worker_episode, todo):
+        with Workers(backend, n_workers, ray_address) as pool:
+            for _, result in pool.each(_worker_episode, todo, name="rqst-episode"):
+                out = result()
                 counts[out["index"]] = out["labels"]
                 done_frames += config.steps
                 rate = done_frames / max(time.perf_counter() - t0, 1e-9)
@@ -333,7 +345,7 @@ def score_driver(
 ) -> DriverScore:
     """Drives `policy` once on each track (in parallel processes) and scores it by the
     true reward."""
-    from rqst.experiments.run import available_cores, worker_pool
+    from rqst.backends import available_cores, worker_pool
 
     tracks = list(track_seeds)
     jobs = [(policy, t, seed * 1_000_003 + t, env_config) for t in tracks]
