@@ -47,6 +47,32 @@ def pytest_unconfigure(config: pytest.Config) -> None:
         shutil.rmtree(path, ignore_errors=True)
 
 
+# Test processes (pytest-xdist, `--dist loadgroup`) build session and module fixtures
+# each for itself: tests sharing an expensive one go to one process, as a group.
+_SHARED_BY_DIRECTORY = ("carracing", "mnist")  # their conftest's session fixtures
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    del config
+    for item in items:
+        group = _fixture_group(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
+
+
+def _fixture_group(item: pytest.Item) -> str | None:
+    path = Path(str(item.path))
+    for directory in _SHARED_BY_DIRECTORY:
+        if directory in path.parts[-2:-1]:
+            return directory
+    info = getattr(item, "_fixtureinfo", None)
+    defs = info.name2fixturedefs if info is not None else {}
+    if "nav_q5" in defs:
+        return "nav_q5"
+    shared = [n for n, d in defs.items() if d[-1].scope == "module" and not n.startswith("_")]
+    return f"{path.parent.name}/{path.stem}" if shared else None
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Frees each module's compiled programs when it ends. Every loaded XLA executable

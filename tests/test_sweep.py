@@ -198,7 +198,6 @@ RAY_NOISE = [
 ]
 
 
-@pytest.mark.slow  # ~60 s of fresh Ray workers: beyond the default run's 15 minutes for now
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds Ray's workers through /proc")
 @RAY_NOISE[0]
 @RAY_NOISE[1]
