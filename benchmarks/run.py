@@ -1,13 +1,15 @@
 """`make bench`: the speed figures the issues name, as medians of several runs.
 
     python benchmarks/run.py [--repeats 5] [--skip-run] [--skip-experiment] [--skip-mnist]
+        [--skip-ray] [--skip-web] [--skip-carracing]
 
 Prints one table: on nav, median time to synthesise one query per AF, one MPC replan
 (H = 500) and one full test episode, one ReQueST run (500 queries, evaluating every 20)
 and the wall time of `rqst experiment nav-q1 --seeds 3`; on MNIST, the VAE fit, one
 query per AF, one run (1,000 queries) and `rqst experiment mnist-q1 --seeds 3`; the
 labelling app's wait from a label to the next query (50-label sessions, nav and MNIST);
-Car Racing's figures (`carracing_bench.py`).
+Ray's overheads per job (`ray_bench.py`) and nav-q1's wall time on Ray; Car Racing's
+figures (`carracing_bench.py`).
 """
 
 from __future__ import annotations
@@ -141,8 +143,9 @@ def nav_run() -> tuple[str, float, str]:
         )
 
 
-def experiment(name: str, target: str, *options: str) -> tuple[str, float, str]:
-    """Wall time of `rqst experiment NAME --seeds 3 [options]` in a fresh directory."""
+def experiment(name: str, target: str, *options: str, shown: str = "") -> tuple[str, float, str]:
+    """Wall time of `rqst experiment NAME --seeds 3 [options]` in a fresh directory
+    (`shown`: the options the row names)."""
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         subprocess.run(
@@ -162,7 +165,8 @@ def experiment(name: str, target: str, *options: str) -> tuple[str, float, str]:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
-        return (f"`rqst experiment {name} --seeds 3` wall time", time.perf_counter() - t0, target)
+        command = f"rqst experiment {name} --seeds 3{' ' + shown if shown else ''}"
+        return (f"`{command}` wall time", time.perf_counter() - t0, target)
 
 
 def mnist(repeats: int, run: bool) -> list[tuple[str, float, str]]:
@@ -200,6 +204,9 @@ def main() -> None:
     parser.add_argument("--skip-run", action="store_true", help="skip the 500-query run")
     parser.add_argument("--skip-experiment", action="store_true", help="skip nav-q1 and mnist-q1")
     parser.add_argument("--skip-mnist", action="store_true", help="skip the MNIST figures")
+    parser.add_argument(
+        "--skip-ray", action="store_true", help="skip Ray's overheads and nav-q1 on Ray"
+    )
     parser.add_argument("--skip-carracing", action="store_true", help="skip the Car Racing figures")
     parser.add_argument(
         "--skip-web", action="store_true", help="skip the labelling app's 50-label sessions"
@@ -226,6 +233,13 @@ def main() -> None:
         rows.append(nav_run())
     if not args.skip_experiment:
         rows.append(experiment("nav-q1", "≤ 600 s"))
+    if not args.skip_ray:
+        from ray_bench import ray_rows
+
+        rows.extend(ray_rows())
+        if not args.skip_experiment:
+            ray = ("--backend", "ray")
+            rows.append(experiment("nav-q1", "", *ray, shown=" ".join(ray)))
     if not args.skip_mnist:
         rows.extend(mnist(args.repeats, run=not args.skip_run))
         if not args.skip_experiment:

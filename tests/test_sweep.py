@@ -190,24 +190,30 @@ def _ray_workers() -> list[int]:
 
 
 # Starting Ray spawns its processes from this one, where JAX runs: JAX warns at the fork
-# (they exec at once, so it is harmless), and Ray leaves files to its own clean-up.
-RAY_NOISE = [
+# (they exec at once, so it is harmless), and Ray leaves files to its own clean-up, which
+# can come in any later test of this file.
+pytestmark = [
     pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning"),
     pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
     pytest.mark.filterwarnings("ignore::ResourceWarning"),
 ]
 
 
-@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds Ray's workers through /proc")
-@RAY_NOISE[0]
-@RAY_NOISE[1]
-@RAY_NOISE[2]
-def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, tmp_path):
+@pytest.fixture(scope="module")
+def local_ray(tmp_path_factory):
+    """A local Ray of 2 CPUs for this file's Ray tests, and a runs directory whose
+    compilation cache they share (Ray reuses its worker processes between them)."""
     ray = pytest.importorskip("ray")
-    local_out, _, _ = local_sweep
-    out = tmp_path / "sweep"
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray, tmp_path_factory.mktemp("on-ray")
+    ray.shutdown()
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds Ray's workers through /proc")
+def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, local_ray):
+    local_out, _, _ = local_sweep
+    _, out = local_ray
     killed: list[int] = []
 
     def kill_mid_run() -> None:
@@ -236,7 +242,6 @@ def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, tmp_
         run_sweep("nav", GRID, out, base_args=TINY, backend="ray", workers=2)
     finally:
         killer.join(5)
-        ray.shutdown()
     assert killed  # some run was cut short
     assert (out / "results.csv").read_text() == (local_out / "results.csv").read_text()
     for run in (out / "runs").glob("*-seed*"):
@@ -244,6 +249,31 @@ def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, tmp_
             run / "labels.sqlite", fingerprint(load_config_file(run / "config.json"))
         )
         assert store.count() == 8  # exactly the budget: nothing asked twice
+
+
+def test_an_experiment_on_ray_runs_as_a_sweep_of_its_methods_and_seeds(
+    local_sweep, local_ray, tmp_path, capsys
+):
+    local_out, _, _ = local_sweep
+    _, shared = local_ray
+    out = tmp_path / "q4"
+    argv = ["experiment", "nav-q4", "--seeds", "1", "--out", str(out), "--backend", "ray"]
+    assert main([*argv, "--runs", str(shared / "runs"), *TINY]) == 0
+    err = capsys.readouterr().err
+    assert "nav-q4: 2 runs on Ray (2 CPUs)" in err and "sweep: 2/2 done" in err
+    assert (out / "sweep.log").read_text().count(" done method=") == 2
+    # Its random-states seed-0 run is the sweep's point of the same config.
+    final = {
+        (r["metric"], float(r["value"]))
+        for r in csv.DictReader((out / "results.csv").read_text().splitlines())
+        if r["method"].startswith("random states") and r["metric"].startswith("eval/")
+    }
+    swept = {
+        (r["metric"], float(r["value"]))
+        for r in csv.DictReader((local_out / "results.csv").read_text().splitlines())
+        if r["run"] == "random-states-seed0"
+    }
+    assert final and final == swept
 
 
 def test_an_unreachable_ray_address_is_a_clear_error_within_seconds(tmp_path):
@@ -256,3 +286,32 @@ def test_an_unreachable_ray_address_is_a_clear_error_within_seconds(tmp_path):
             run_sweep("nav", ["loop.seed=0"], tmp_path / "s", base_args=TINY, backend="ray",
                       ray_address=address)  # fmt: skip
     assert time.monotonic() - t0 < 10 and not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--ray-address", "auto"], "--ray-address needs --backend ray"),
+        (["--backend", "ray", "--ray-address", "nowhere"], "is not HOST:PORT"),
+        (["--backend", "spark"], "invalid choice 'spark'"),
+    ],
+)
+def test_an_experiment_refuses_a_backend_it_cannot_use(tmp_path, capsys, options, message):
+    out = tmp_path / "q5"
+    try:
+        code = main(["experiment", "nav-q5", "--out", str(out), *options, *TINY])
+    except SystemExit as usage:  # the option parser's own refusal
+        code = usage.code
+    assert code in (1, 2) and message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_each_ray_worker_holds_a_core_of_its_own(local_ray):
+    from rqst.backends import Workers, available_cores, worker_report
+
+    with Workers("ray", 2) as pool:
+        reports = [result() for _, result in pool.each(worker_report, range(6))]
+    cores = {r["pid"]: tuple(r["cores"]) for r in reports}
+    assert all(len(c) == 1 for c in cores.values()), cores  # one core each, as Ray asked
+    if len(cores) <= len(available_cores()):
+        assert len(set(cores.values())) == len(cores), cores  # and no core shared

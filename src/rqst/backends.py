@@ -130,12 +130,12 @@ def connect_ray(address: str | None, workers: int) -> tuple[Any, bool]:
             "--backend ray needs Ray, which is an optional extra: pip install 'rqst[ray]' "
             "(or pip install ray)."
         ) from None
+    if address not in (None, "auto"):
+        _check_reachable(address)
     if ray.is_initialized():
         return ray, False
     # rqst sends nothing anywhere: Ray's usage statistics stay off unless asked for.
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    if address not in (None, "auto"):
-        _check_reachable(address)
     try:
         if address is None:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
@@ -164,10 +164,48 @@ def _check_reachable(address: str, timeout_s: float = 3.0) -> None:
 
 
 def _ray_job(fn: Callable[[Any], Any], item: Any, cache: str | None) -> Any:
-    """One job in a Ray worker, sharing the compilation cache."""
+    """One job in a Ray worker (on the core it holds), sharing the compilation cache."""
+    hold_one_core()
     if cache is not None:
         enable_compile_cache(Path(cache))
     return fn(item)
+
+
+_HELD_CORE: list[Any] = []  # (core, the open lock file) of this worker process, once held
+
+
+def hold_one_core() -> int | None:
+    """Pins this process, every thread of it, to one core no other rqst worker on this
+    machine holds, and keeps it for the process's life; returns that core (None where
+    every core is held, or pinning is not possible here).
+
+    A Ray task asks for one CPU, but Ray does not pin its workers, so XLA in each would
+    size its thread pools by every core of the machine: N workers on N cores would run
+    N × N threads. The local pool pins its workers at their start; a Ray worker pins
+    itself at its first job, claiming its core by a lock file that the system releases
+    when the process ends (a killed worker frees its core). Results do not change."""
+    if _HELD_CORE:
+        return int(_HELD_CORE[0][0])
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    import fcntl
+    import tempfile
+
+    locks = Path(tempfile.gettempdir()) / f"rqst-cores-{os.getuid()}"
+    locks.mkdir(exist_ok=True)
+    for core in available_cores():
+        handle = (locks / f"core{core}.lock").open("a")
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        for thread in Path("/proc/self/task").iterdir():
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(int(thread.name), {core})
+        _HELD_CORE.append((core, handle))
+        return core
+    return None
 
 
 def _ray_each(

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rqst.cli import main
 from rqst.domains.carracing.collect import (
     EVAL_TRACK_SEEDS,
     TRACK_SEED_BASE,
@@ -68,6 +69,21 @@ def test_same_config_same_episodes_on_any_number_of_workers(reference, tmp_path)
     assert not np.array_equal(
         _arrays(other.paths()[0])["actions"], _arrays(reference.paths()[0])["actions"]
     )
+
+
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # Ray's processes exec at once
+@pytest.mark.filterwarnings("ignore::ResourceWarning")
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_ray_drives_the_same_episodes(reference, tmp_path, capsys):
+    pytest.importorskip("ray")
+    argv = ["carracing", "collect", "--out", str(tmp_path), "--backend", "ray", "--workers", "2"]
+    argv += ["--no-progress", "--collect.n-episodes", "4", "--collect.steps", "15"]
+    assert main([*argv, "--collect.env.zoom-steps", "5"]) == 0
+    assert "4 collected now" in capsys.readouterr().out
+    again = collection_dir(tmp_path, TINY)
+    for a in reference.paths():
+        for name, arr in _arrays(a).items():
+            np.testing.assert_array_equal(arr, _arrays(again / a.name)[name], err_msg=name)
 
 
 def test_a_killed_collection_keeps_its_episodes_and_resumes_without_repeats(reference, tmp_path):
