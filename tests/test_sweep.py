@@ -11,6 +11,8 @@ import shutil
 import signal
 import socket
 import sqlite3
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -175,6 +177,40 @@ def test_an_experiment_with_a_failed_run_writes_no_results(nav_q5, tmp_path):
     assert (out / "results.csv").read_text() == table  # the earlier results, untouched
 
 
+def _labels_stored(store: Path) -> int:
+    with contextlib.suppress(sqlite3.Error), contextlib.closing(sqlite3.connect(store)) as db:
+        return db.execute("SELECT COUNT(*) FROM queries WHERE iteration >= 0").fetchone()[0]
+    return 0
+
+
+def test_a_killed_sweep_rerun_reuses_finished_runs_and_resumes_the_cut_one(local_sweep, tmp_path):
+    done, argv, _ = local_sweep
+    out = tmp_path / "sweep"
+    argv = ["sweep", *argv[1 : argv.index("--out")], "--out", str(out), *TINY]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rqst.cli", *argv], start_new_session=True,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    first, second = (out / "runs" / n for n in ("random-rollout-seed0", "random-rollout-seed1"))
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (first / "done.json").exists() and _labels_stored(second / "labels.sqlite") >= 1:
+            break
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)  # the driver, mid-way through its second run
+    proc.wait()
+    assert (first / "done.json").exists() and not (second / "done.json").exists()
+    finished = (first / "done.json").stat().st_mtime_ns
+    assert main(argv) == 0  # the same command again
+    assert (first / "done.json").stat().st_mtime_ns == finished  # reused, not run again
+    assert (out / "results.csv").read_text() == (done / "results.csv").read_text()
+    for run in (out / "runs").glob("*-seed*"):
+        store = LabelStore(
+            run / "labels.sqlite", fingerprint(load_config_file(run / "config.json"))
+        )
+        assert store.count() == 8  # the cut run resumed: no label asked twice
+
+
 def _ray_workers() -> list[int]:
     """Pids of the Ray worker processes running a sweep's run (Ray titles them so)."""
     pids = []
@@ -221,19 +257,12 @@ def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, loca
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline and not killed:
             for store in out.glob("runs/*/labels.sqlite"):
-                if (store.parent / "done.json").exists():
-                    continue
-                with contextlib.suppress(sqlite3.Error):
-                    with contextlib.closing(sqlite3.connect(store)) as db:
-                        (n,) = db.execute(
-                            "SELECT COUNT(*) FROM queries WHERE iteration >= 0"
-                        ).fetchone()
-                    if n >= 1:
-                        for pid in _ray_workers()[:1]:  # one worker, mid-run
-                            with contextlib.suppress(ProcessLookupError):
-                                os.kill(pid, signal.SIGKILL)
-                                killed.append(pid)
-                        break
+                if not (store.parent / "done.json").exists() and _labels_stored(store) >= 1:
+                    for pid in _ray_workers()[:1]:  # one worker, mid-run
+                        with contextlib.suppress(ProcessLookupError):
+                            os.kill(pid, signal.SIGKILL)
+                            killed.append(pid)
+                    break
             time.sleep(0.02)
 
     killer = threading.Thread(target=kill_mid_run, daemon=True)
