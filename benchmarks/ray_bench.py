@@ -2,10 +2,10 @@
 
     python benchmarks/ray_bench.py [--repeats 3]
 
-Each repeat starts a fresh local Ray of two CPUs (and, to compare, a fresh local pool of
-two processes) and times: the start, the first job on each (a worker process started,
-JAX imported, one JAX computation), and one more job on a warm worker, the round trip.
-Prints medians over the repeats.
+Each repeat starts a fresh local Ray of two CPUs and, to compare, a fresh local pool of
+two processes, and times on each: the start, the first two jobs (a worker process
+started, JAX imported, one JAX computation each), two more jobs on the warm workers (the
+round trip), and the stop. Prints medians over the repeats.
 """
 
 from __future__ import annotations
@@ -20,57 +20,45 @@ Row = tuple[str, float, str]
 
 
 def _first_and_warm(pool: Workers) -> tuple[float, float]:
-    t0 = time.perf_counter()
-    for _, result in pool.each(worker_report, [0, 1]):  # one per worker
-        result()
-    first = time.perf_counter() - t0
-    warm = []
-    for i in range(10):
+    """The time of the first two jobs (one per fresh worker) and the median round trip of
+    two more on the warm workers (two, as one job alone runs in this process locally)."""
+
+    def two(i: int) -> float:
         t0 = time.perf_counter()
-        for _, result in pool.each(worker_report, [i]):
+        for _, result in pool.each(worker_report, [i, i + 1]):
             result()
-        warm.append(time.perf_counter() - t0)
-    return first, statistics.median(warm)
+        return time.perf_counter() - t0
+
+    return two(0), statistics.median(two(i) for i in range(10))
 
 
 def ray_rows(repeats: int = 3) -> list[Row]:
-    """Medians over `repeats` fresh local Rays and local pools."""
+    """Medians over `repeats` fresh local Rays and local pools of 2 workers."""
     try:
         import ray  # noqa: F401
     except ImportError:
         return []
     times: dict[str, list[float]] = {}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        with Workers("ray", 2) as pool:
-            times.setdefault("start", []).append(time.perf_counter() - t0)
-            first, warm = _first_and_warm(pool)
-            times.setdefault("first", []).append(first)
-            times.setdefault("warm", []).append(warm)
+        for backend in ("ray", "local"):
             t0 = time.perf_counter()
-        times.setdefault("stop", []).append(time.perf_counter() - t0)
-        with Workers("local", 2) as local:
-            # A pool's workers start with its first job; a warm job there needs 2 items
-            # (a single job runs in this process).
-            t0 = time.perf_counter()
-            for _, result in local.each(worker_report, [0, 1]):
-                result()
-            times.setdefault("local_first", []).append(time.perf_counter() - t0)
-            warm_local = []
-            for i in range(10):
+            with Workers(backend, 2) as pool:
+                times.setdefault(f"{backend} start", []).append(time.perf_counter() - t0)
+                first, warm = _first_and_warm(pool)
+                times.setdefault(f"{backend} first", []).append(first)
+                times.setdefault(f"{backend} warm", []).append(warm)
                 t0 = time.perf_counter()
-                for _, result in local.each(worker_report, [i, i + 1]):
-                    result()
-                warm_local.append(time.perf_counter() - t0)
-            times.setdefault("local_warm", []).append(statistics.median(warm_local))
+            times.setdefault(f"{backend} stop", []).append(time.perf_counter() - t0)
     med = {k: statistics.median(v) for k, v in times.items()}
     return [
-        ("ray: start a local Ray (2 CPUs)", med["start"], ""),
-        ("ray: first jobs on its 2 fresh workers (start, import JAX)", med["first"], ""),
-        ("ray: one job on a warm worker, round trip", med["warm"], ""),
-        ("ray: shut the local Ray down", med["stop"], ""),
-        ("local pool: first jobs on its 2 fresh workers", med["local_first"], ""),
-        ("local pool: two jobs on warm workers, round trip", med["local_warm"], ""),
+        (f"{where}: {what}", med[f"{backend} {key}"], "")
+        for backend, where in (("ray", "ray (local, 2 CPUs)"), ("local", "local pool (2)"))
+        for key, what in (
+            ("start", "start"),
+            ("first", "first 2 jobs, on fresh workers (process start, import JAX)"),
+            ("warm", "2 jobs on warm workers, round trip"),
+            ("stop", "stop"),
+        )
     ]
 
 

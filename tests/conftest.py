@@ -62,9 +62,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 def _fixture_group(item: pytest.Item) -> str | None:
     path = Path(str(item.path))
-    for directory in _SHARED_BY_DIRECTORY:
-        if directory in path.parts[-2:-1]:
-            return directory
+    if path.parent.name in _SHARED_BY_DIRECTORY:
+        return path.parent.name
     info = getattr(item, "_fixtureinfo", None)
     defs = info.name2fixturedefs if info is not None else {}
     if "nav_q5" in defs:

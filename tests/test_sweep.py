@@ -317,18 +317,21 @@ def test_an_unreachable_ray_address_is_a_clear_error_within_seconds(tmp_path):
     assert time.monotonic() - t0 < 10 and not (tmp_path / "s").exists()
 
 
+@pytest.mark.parametrize("command", ["experiment", "sweep"])
 @pytest.mark.parametrize(
     ("options", "message"),
     [
         (["--ray-address", "auto"], "--ray-address needs --backend ray"),
         (["--backend", "ray", "--ray-address", "nowhere"], "is not HOST:PORT"),
-        (["--backend", "spark"], "invalid choice 'spark'"),
+        (["--backend", "spark"], "invalid choice"),
+        (["--workers", "-1"], "--workers must be at least 1"),
     ],
 )
-def test_an_experiment_refuses_a_backend_it_cannot_use(tmp_path, capsys, options, message):
-    out = tmp_path / "q5"
+def test_a_backend_that_cannot_be_used_is_refused(tmp_path, capsys, command, options, message):
+    out = tmp_path / "out"
+    named = ["nav-q5"] if command == "experiment" else ["nav", "--grid", "loop.seed=0"]
     try:
-        code = main(["experiment", "nav-q5", "--out", str(out), *options, *TINY])
+        code = main([command, *named, "--out", str(out), *options, *TINY])
     except SystemExit as usage:  # the option parser's own refusal
         code = usage.code
     assert code in (1, 2) and message in capsys.readouterr().err

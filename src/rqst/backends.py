@@ -23,6 +23,7 @@ import multiprocessing as mp
 import os
 import socket
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -38,6 +39,19 @@ WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false"
 
 class BackendError(ValueError):
     """A backend that cannot be used as asked; names the problem and the fix."""
+
+
+@dataclass(frozen=True)
+class BackendOptions:
+    """Where the jobs of a command run: its `--backend` and `--ray-address` options."""
+
+    backend: Backend = "local"
+    """This machine's processes, or one Ray task per run or episode (pip install
+    'rqst[ray]'); a task whose Ray worker dies is retried and resumes."""
+    ray_address: str | None = None
+    """The Ray cluster to join with --backend ray (auto, HOST:PORT or ray://HOST:PORT;
+    none starts a local Ray of --workers CPUs). Its workers must see the output
+    directories (a shared filesystem)."""
 
 
 class Workers:

@@ -22,7 +22,7 @@ from typing import Annotated, Any, Literal, get_args
 import tyro
 
 from rqst import __version__
-from rqst.backends import Backend
+from rqst.backends import BACKENDS, BackendOptions
 from rqst.configs import UserName
 from rqst.domains.mnist.config import MnistConfig
 
@@ -53,7 +53,7 @@ domains:
 
 
 @dataclass(frozen=True)
-class ExperimentOptions:
+class ExperimentOptions(BackendOptions):
     """How an experiment runs; every `rqst run DOMAIN` option below sets the base of all
     its runs (the experiment sets the method and seed of each)."""
 
@@ -66,12 +66,6 @@ class ExperimentOptions:
     runs: Path | None = None
     """Run directories (default OUT/runs); share one between experiments with the same
     methods (nav-q1, q2, q3) and finished runs are reused, not repeated."""
-    backend: Backend = "local"
-    """Where the runs run: this machine's processes, or one Ray task each (pip install
-    'rqst[ray]'); a run whose Ray worker dies is retried and resumes from its labels."""
-    ray_address: str | None = None
-    """The Ray cluster to join with --backend ray (auto, HOST:PORT or ray://HOST:PORT;
-    none starts a local Ray). Its workers must see --out and --runs (a shared filesystem)."""
 
 
 @dataclass(frozen=True)
@@ -271,15 +265,9 @@ def cmd_sweep(args: list[str]) -> int:
     parser.add_argument("--grid", nargs="+", default=[])
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--backend", choices=("local", "ray"), default="local")
+    parser.add_argument("--backend", choices=BACKENDS, default="local")
     parser.add_argument("--ray-address", default=None)
     ns, base_args = parser.parse_known_args(rest)
-    if ns.ray_address is not None and ns.backend != "ray":
-        print("rqst sweep: --ray-address needs --backend ray.", file=sys.stderr)
-        return 2
-    if ns.workers < 1:
-        print("rqst sweep: --workers must be at least 1.", file=sys.stderr)
-        return 2
     try:
         rows = run_sweep(
             domain, ns.grid, ns.out, base_args=base_args, workers=ns.workers,

@@ -28,7 +28,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from rqst.backends import BACKENDS, Backend, Workers
+from rqst.backends import Backend, Workers
 from rqst.configs import config_to_dict
 
 _RANGE = re.compile(r"^(-?\d+)\.\.(-?\d+)$")
@@ -205,8 +205,6 @@ def run_sweep(
     """
     from rqst.configs import run_config_class
 
-    if backend not in BACKENDS:
-        raise SweepError(f"Unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}.")
     cls = run_config_class(domain)
     axes = parse_grid(grid)
     check_keys(cls, axes)

@@ -20,7 +20,7 @@ from typing import Any, Literal
 import numpy as np
 import tyro
 
-from rqst.backends import Backend
+from rqst.backends import BackendOptions
 from rqst.domains.carracing.collect import EVAL_TRACK_SEEDS, CollectConfig
 from rqst.domains.carracing.drivers import PolicyName
 from rqst.domains.carracing.env import EnvConfig
@@ -48,19 +48,7 @@ steps:
 
 
 @dataclass(frozen=True)
-class Where:
-    """Where episodes are driven."""
-
-    backend: Backend = "local"
-    """This machine's processes, or one Ray task per episode (pip install 'rqst[ray]')."""
-    ray_address: str | None = None
-    """The Ray cluster to join with --backend ray (auto, HOST:PORT or ray://HOST:PORT;
-    none starts a local Ray of --workers CPUs). Its workers must see --out (a shared
-    filesystem)."""
-
-
-@dataclass(frozen=True)
-class CollectArgs(Where):
+class CollectArgs(BackendOptions):
     """Collect labelled episodes under OUT (cached by their config: a finished collection
     is reused, a killed one is finished, never repeated)."""
 
@@ -75,7 +63,7 @@ class CollectArgs(Where):
 
 
 @dataclass(frozen=True)
-class PrepareArgs(Where):
+class PrepareArgs(BackendOptions):
     """One step of preparing the world model under OUT (each step is cached by its config
     and its inputs, and resumes after a kill)."""
 

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from rqst.backends import Backend
 from rqst.domains.carracing.drivers import POLICIES, PolicyName, make_driver
 from rqst.domains.carracing.env import EnvConfig, LabelledCarRacing
 
@@ -239,7 +240,7 @@ def collect(
     *,
     workers: int = 0,
     progress: bool = True,
-    backend: str = "local",
+    backend: Backend = "local",
     ray_address: str | None = None,
 ) -> Collection:
     """Collects (or finishes collecting) `config`'s episodes under `root`.
