@@ -251,11 +251,12 @@ def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, loca
     local_out, _, _ = local_sweep
     _, out = local_ray
     killed: list[int] = []
+    finished = threading.Event()
 
     def kill_mid_run() -> None:
-        """Once a run has stored some of its labels, SIGKILLs a worker running a run."""
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and not killed:
+        """Once a run has stored some of its labels, SIGKILLs a worker running a run
+        (however long the runs take to get there: a busy machine compiles slowly)."""
+        while not finished.is_set() and not killed:
             for store in out.glob("runs/*/labels.sqlite"):
                 if not (store.parent / "done.json").exists() and _labels_stored(store) >= 1:
                     for pid in _ray_workers()[:1]:  # one worker, mid-run
@@ -270,6 +271,7 @@ def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, loca
     try:
         run_sweep("nav", GRID, out, base_args=TINY, backend="ray", workers=2)
     finally:
+        finished.set()
         killer.join(5)
     assert killed  # some run was cut short
     assert (out / "results.csv").read_text() == (local_out / "results.csv").read_text()
