@@ -1,5 +1,6 @@
 """The reward ensemble: class weights, fitting, masking and R̂ against numpy."""
 
+import dataclasses
 import functools
 
 import equinox as eqx
@@ -211,3 +212,40 @@ def test_masked_rows_do_not_affect_fit(batch_size):
 def test_ensemble_config_rejects(kwargs, match):
     with pytest.raises(ValueError, match=match):
         EnsembleConfig(**kwargs)
+
+
+def test_a_balanced_fit_recovers_the_true_posterior_for_its_reward():
+    """A skewed toy (class 0 at 10 %, x ~ N(−1, 1); class 2 at 90 %, x ~ N(1, 1)): the
+    class-balanced fit's own probabilities are the equal-prior posterior, and R̂ is
+    computed from the true one, p(c | x) ∝ p_bal(c | x) π_c."""
+    rng = np.random.default_rng(0)
+    n = 4000
+    y = np.where(rng.random(n) < 0.1, 0, 2).astype(np.int32)
+    x = (np.where(y == 0, -1.0, 1.0) + rng.standard_normal(n)).astype(np.float32)[:, None]
+    data = LabelledSet(x, x, y, np.zeros(n, np.int32)).padded(n)
+    cfg = EnsembleConfig(hidden=(16,), n_steps=2000, lr=3e-3, batch_size=512)
+    grid = jnp.linspace(-2.0, 2.0, 21)[:, None]
+
+    def fitted(config):
+        ens = init_ensemble(1, 3, config, key=jax.random.key(0))
+        return make_fitter(3, config, config.n_steps)(ens, data, key=jax.random.key(1))[0]
+
+    def truth(prior0):  # p(class 0 | x) for a prior of prior0 on class 0
+        l0, l2 = np.exp(-0.5 * (grid[:, 0] + 1) ** 2), np.exp(-0.5 * (grid[:, 0] - 1) ** 2)
+        return prior0 * l0 / (prior0 * l0 + (1 - prior0) * l2)
+
+    pi0 = float(np.mean(y == 0))
+    ens = fitted(cfg)
+    balanced = np.asarray(jax.vmap(ens.mean_probs)(grid))[:, 0]
+    corrected = np.asarray(jax.vmap(ens.reward_probs)(grid))[:, 0]
+    np.testing.assert_allclose(balanced, truth(0.5), atol=0.08)
+    np.testing.assert_allclose(corrected, truth(pi0), atol=0.06)
+    assert np.max(np.abs(corrected - balanced)) > 0.3  # the correction matters here
+    r = jnp.asarray(REWARDS)
+    rewards = np.asarray(jax.vmap(lambda v: ens.reward(v, r))(grid))
+    np.testing.assert_allclose(rewards, -10.0 * corrected + 1.0 * (1 - corrected), atol=1e-4)
+    # Switched off, R̂ reads the balanced posterior.
+    off = fitted(dataclasses.replace(cfg, prior_correction=False))
+    np.testing.assert_allclose(
+        np.asarray(jax.vmap(off.reward_probs)(grid)), np.asarray(jax.vmap(off.mean_probs)(grid))
+    )

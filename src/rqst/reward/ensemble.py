@@ -3,6 +3,14 @@
 Each member is trained on all labels with its own initialisation and, where minibatches
 are used, its own minibatch draws (no bootstrap), as in the paper's Algorithm 1, line 12
 and Lakshminarayanan et al. (2017).
+
+A class-balanced fit learns p_bal(c | x) ∝ p(x | c), the posterior under equal class
+priors. The classes' probabilities (`probs`, what J_u's disagreement and the classification
+metrics read) stay balanced, but the reward R̂ an agent plans on is computed from the
+posterior under the labelled data's class frequencies π: p(c | x) ∝ p_bal(c | x) π_c, i.e.
+softmax(logits + log π) (`log_prior`, set by the fit). Without it R̂ carries a balanced
+prior: a class that is rare in the data (Car Racing's "good", about 0.15) gets about 1/3
+wherever the model cannot tell, and an agent is paid for standing still.
 """
 
 from __future__ import annotations
@@ -51,6 +59,9 @@ class EnsembleConfig:
     """L2 penalty on the weights (AdamW-style)."""
     class_balanced: bool = True
     """Weight each class by inverse frequency in the labelled set."""
+    prior_correction: bool = True
+    """With `class_balanced`, compute the reward R̂ from the posterior under the labelled
+    set's class frequencies (see the module's notes); False: from the balanced one."""
     warm_start: bool = True
     """Refit from the previous ensemble and optimiser state for `refit_steps`; False: the
     paper's refit, a fresh initialisation fitted for `n_steps` every iteration."""
@@ -74,6 +85,8 @@ class RewardEnsemble(eqx.Module):
     """m classifiers p_i(c | x); every array leaf has a leading member axis."""
 
     members: eqx.nn.MLP
+    log_prior: Float[Array, "m C"]
+    """log π_c added to each member's logits for R̂ (zeros: no correction)."""
 
     def logits(self, x: Float[Array, " d"]) -> Float[Array, "m C"]:
         """Per-member class logits for one input."""
@@ -87,9 +100,25 @@ class RewardEnsemble(eqx.Module):
         """p̄(c | x), the ensemble mean."""
         return jnp.mean(self.probs(x), axis=0)
 
+    def reward_probs(self, x: Float[Array, " d"]) -> Float[Array, " C"]:
+        """The ensemble mean of softmax(logits_i + log π): the posterior under the labelled
+        data's class frequencies, which R̂ is computed from."""
+        return jnp.mean(jax.nn.softmax(self.logits(x) + self.log_prior, axis=-1), axis=0)
+
     def reward(self, x: Float[Array, " d"], class_rewards: Float[Array, " C"]) -> Float[Array, ""]:
-        """R̂(x) = Σ_c p̄(c | x) R_c."""
-        return jnp.dot(self.mean_probs(x), class_rewards)
+        """R̂(x) = Σ_c p(c | x) R_c, p under the data's class frequencies (`reward_probs`)."""
+        return jnp.dot(self.reward_probs(x), class_rewards)
+
+    def with_prior(self, freqs: Float[Array, " C"] | np.ndarray | None) -> RewardEnsemble:
+        """This ensemble with R̂ corrected to class frequencies `freqs` (None: no
+        correction). Absent classes get a log-prior of −30."""
+        if freqs is None:
+            prior = jnp.zeros_like(self.log_prior)
+        else:
+            f = jnp.asarray(freqs, jnp.float32)
+            log = jnp.where(f > 0, jnp.log(jnp.maximum(f / jnp.sum(f), 1e-30)), -30.0)
+            prior = jnp.broadcast_to(log, self.log_prior.shape)
+        return eqx.tree_at(lambda e: e.log_prior, self, prior)
 
 
 @eqx.filter_jit
@@ -134,7 +163,8 @@ def init_ensemble(
     def make(k: PRNGKeyArray) -> eqx.nn.MLP:
         return _mlp(in_dim, n_classes, config.hidden, act, key=k)
 
-    return RewardEnsemble(members=make(jax.random.split(key, config.n_members)))
+    members = make(jax.random.split(key, config.n_members))
+    return RewardEnsemble(members=members, log_prior=jnp.zeros((config.n_members, n_classes)))
 
 
 def _mlp(
@@ -151,9 +181,14 @@ def _mlp(
     return eqx.nn.MLP(in_dim, out_dim, width_size=width, depth=len(hidden), activation=act, key=key)
 
 
+def class_counts(data: PaddedSet, n_classes: int) -> Float[Array, " C"]:
+    """Valid labels per class."""
+    return jnp.sum(jax.nn.one_hot(data.labels, n_classes) * data.mask[:, None], axis=0)
+
+
 def class_weights(data: PaddedSet, n_classes: int, balanced: bool) -> Float[Array, " C"]:
     """Inverse-frequency class weights over the valid labels (0 for absent classes)."""
-    counts = jnp.sum(jax.nn.one_hot(data.labels, n_classes) * data.mask[:, None], axis=0)
+    counts = class_counts(data, n_classes)
     if not balanced:
         return jnp.ones(n_classes)
     present = jnp.maximum(jnp.sum(counts > 0), 1)
@@ -251,7 +286,10 @@ def make_trainer(n_classes: int, config: EnsembleConfig, n_steps: int) -> Traine
         (params, opt_state), losses = jax.lax.scan(
             step, (params, opt_state), jax.random.split(key, n_steps)
         )
-        return eqx.combine(params, static), opt_state, losses[-1]
+        fitted = eqx.combine(params, static)
+        correct = config.class_balanced and config.prior_correction
+        fitted = fitted.with_prior(class_counts(data, n_classes) if correct else None)
+        return fitted, opt_state, losses[-1]
 
     return train
 
