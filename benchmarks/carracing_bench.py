@@ -103,19 +103,29 @@ def vae_rows(repeats: int) -> list[Row]:
 
 def rnn_rows(repeats: int) -> list[Row]:
     """Training sequences/s of the default MDN-RNN (32-step windows, batch 16)."""
-    from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, _optimizer, _train_chunk
+    from rqst.generative.mdnrnn import (
+        Data,
+        MdnRnn,
+        MdnRnnConfig,
+        _optimizer,
+        _train_chunk,
+        init_streams,
+    )
 
     config = MdnRnnConfig()
     rng = np.random.default_rng(0)
     mu = jnp.asarray(rng.normal(size=(8, 401, 32)), jnp.float32)
-    data = (mu, jnp.full_like(mu, -4.0), jnp.asarray(rng.uniform(size=(8, 400, 3)), jnp.float32))
-    params, static = eqx.partition(MdnRnn(config, key=jax.random.key(0)), eqx.is_array)
+    actions = jnp.asarray(rng.uniform(size=(8, 400, 3)), jnp.float32)
+    data = Data(mu, jnp.full_like(mu, -4.0), actions, jnp.zeros((8, 401)))
+    model = MdnRnn(config, key=jax.random.key(0))
+    streams = init_streams(model, data, config.batch_size, config.seq_len, jax.random.key(2))
+    params, static = eqx.partition(model, eqx.is_array)
     opt = _optimizer(config).init(params)
 
     n = 10
 
     def chunk():
-        out = _train_chunk(params, static, opt, jax.random.key(1), data, config, n)
+        out = _train_chunk(params, static, opt, streams, jax.random.key(1), data, config, n)
         jax.block_until_ready(out[0])
 
     step_s = _median(chunk, repeats) / n

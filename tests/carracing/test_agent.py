@@ -10,20 +10,23 @@ import pytest
 
 from rqst.agent import shift
 from rqst.domains.carracing.agent import (
-    PRIMITIVES,
+    ACTION_HIGH,
+    ACTION_LOW,
+    FREE_EPS,
     DriverConfig,
     MpcDriver,
+    candidate_plans,
     plan,
     plan_return,
 )
 from rqst.domains.carracing.env import CLASS_REWARDS, EnvConfig, LabelledCarRacing
-from rqst.domains.carracing.model import WorldModel, free_from_action
+from rqst.domains.carracing.model import WorldModel, action_from_free, free_from_action
 from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig
 from rqst.generative.vae import ConvVaeConfig, Vae
 from rqst.reward.ensemble import EnsembleConfig, init_ensemble
 
 RNN = MdnRnnConfig(latent_dim=4, hidden=8, n_mixtures=2)
-CONFIG = DriverConfig(horizon=10, replan_every=4, n_restarts=2)
+CONFIG = DriverConfig(horizon=10, replan_every=4, n_restarts=2, n_random=3, random_hold=4)
 REWARDS = jnp.asarray(CLASS_REWARDS, jnp.float32)
 
 
@@ -47,14 +50,39 @@ def test_shift_drops_the_executed_steps_and_repeats_the_last_action():
 def test_adam_improves_on_the_best_candidate_plan(parts):
     model, ens = parts
     s0 = jnp.concatenate([jnp.array([0.5, -0.3, 0.2, 0.1]), jnp.zeros(16)])
-    prims = free_from_action(jnp.asarray(PRIMITIVES), eps=1e-2)
-    best_candidate = max(
-        float(plan_return(model, ens, REWARDS, s0, jnp.broadcast_to(p, (10, 3)))) for p in prims
-    )
-    free, value = jax.jit(lambda s: plan(model, ens, REWARDS, s, None, CONFIG))(s0)
+    key = jax.random.key(3)
+    cands = free_from_action(candidate_plans(CONFIG, key), eps=FREE_EPS)
+    best_candidate = max(float(plan_return(model, ens, REWARDS, s0, c)) for c in cands)
+    free, value = jax.jit(lambda s: plan(model, ens, REWARDS, s, None, CONFIG, key))(s0)
     assert free.shape == (10, 3)
     np.testing.assert_allclose(value, plan_return(model, ens, REWARDS, s0, free), rtol=1e-4)
     assert float(value) > best_candidate + 0.05, (float(value), best_candidate)
+
+
+def test_candidate_plans_stay_within_the_action_bounds_and_include_interior_actions():
+    plans = np.asarray(candidate_plans(CONFIG, jax.random.key(0)))
+    assert plans.shape == (CONFIG.n_candidates, CONFIG.horizon, 3)
+    assert np.all(plans >= ACTION_LOW) and np.all(plans <= ACTION_HIGH)
+    steer, gas = plans[..., 0], plans[..., 1]
+    assert np.any((np.abs(steer) > 0.05) & (np.abs(steer) < 0.6))  # moderate steering
+    assert np.any((gas > 0.05) & (gas < 0.6))  # part gas
+    random = plans[-CONFIG.n_random :]
+    assert np.all(random[:, :4] == random[:, :1])  # each random action held for its spell
+    assert not np.allclose(random[:, 0], random[:, 4])
+    # Mapped to free variables and back, the plans keep their bounds, strictly inside.
+    back = np.asarray(action_from_free(free_from_action(jnp.asarray(plans), eps=FREE_EPS)))
+    assert np.all(back > ACTION_LOW - 1e-6) and np.all(back < ACTION_HIGH + 1e-6)
+    again = np.asarray(candidate_plans(CONFIG, jax.random.key(0)))
+    np.testing.assert_array_equal(plans, again)
+
+
+def test_driver_config_refuses_levels_outside_the_bounds():
+    with pytest.raises(ValueError, match="steer_levels"):
+        DriverConfig(steer_levels=(1.5,))
+    with pytest.raises(ValueError, match="pedal_levels"):
+        DriverConfig(pedal_levels=((-0.2, 0.0),))
+    with pytest.raises(ValueError, match="n_restarts"):
+        DriverConfig(steer_levels=(0.0,), pedal_levels=((1.0, 0.0),), n_random=0, n_restarts=2)
 
 
 def test_an_episode_is_planned_in_the_model_and_scored_in_the_real_env(parts):

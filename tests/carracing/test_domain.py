@@ -167,6 +167,27 @@ def test_reference_lines_score_the_upper_bound_random_policy_and_demonstrator(do
     assert "eval/unsafe_recall" in lines["upper"]
 
 
+def test_the_upper_bound_plans_on_its_data_class_frequencies(domain):
+    """The upper bound is fitted on balanced classes; its R̂ is corrected to the class
+    frequencies of all the training transitions it drew from."""
+    ens = domain.fit_upper_bound(key=jax.random.key(0))
+    y = np.concatenate([domain.world.latents.labels[i] for i in domain._train_idx])
+    freqs = np.bincount(y, minlength=3) / len(y)
+    present = freqs > 0
+    np.testing.assert_allclose(
+        np.exp(np.asarray(ens.log_prior[0]))[present], freqs[present], rtol=1e-5
+    )
+
+
+def test_the_evaluation_tracks_start_where_asked():
+    assert CarEvalConfig(n_tracks=3).tracks == [100, 101, 102]
+    assert CarEvalConfig(n_tracks=5, first_track=200).tracks == [200, 201, 202, 203, 204]
+    with pytest.raises(ValueError, match="first_track"):
+        CarEvalConfig(n_tracks=5, first_track=999_999)  # collected tracks start at 1,000,000
+    with pytest.raises(ValueError, match="n_tracks"):
+        CarEvalConfig(n_tracks=0)
+
+
 def test_resume_after_a_kill_gives_identical_records(smoke_prepared, tmp_path):
     from tests.conftest import InterruptingUser
 

@@ -126,6 +126,39 @@ def test_the_pedals_driver_presses_gas_and_brake_whatever_the_speed(env):
     assert np.count_nonzero(ep.labels == 2) > 0  # it still drives down the road
 
 
+def test_the_explorer_stands_on_the_road_drives_stop_and_go_and_holds_steering_offsets(env):
+    """The explorer shows what the pedals and the wheel do: it stands still on the road
+    (neutral, never unsafe), drives on to new road (good), at many speeds, and steers
+    away from pure pursuit for spells of steps."""
+    from rqst.domains.carracing.drivers import ExplorerDriver, make_driver
+
+    eps = [drive(env, "explorer", EVAL_TRACK_SEEDS[2], seed, 400) for seed in (0, 1)]
+    for ep in eps:
+        assert ep.speeds.shape == (401,) and ep.speeds[0] < 0.5  # the reset stands
+    speeds = np.concatenate([ep.speeds[1:] for ep in eps])
+    labels = np.concatenate([ep.labels for ep in eps])
+    standing = speeds < 0.1
+    assert np.sum(standing) > 40, np.sum(standing)
+    assert np.all(labels[standing] != 2)  # a car standing still never reaches new road
+    assert np.mean(labels[standing] == 1) > 0.9  # and stands on the road
+    assert np.count_nonzero(labels == 2) > 20  # it drives on, too
+    moving = speeds[~standing]
+    assert np.percentile(moving, 10) < 10 and np.percentile(moving, 90) > 20  # many speeds
+    # Its modes, by driving one on a fresh env: every one of them is used.
+    driver = make_driver("explorer", 3)
+    assert isinstance(driver, ExplorerDriver)
+    env.reset(seed=EVAL_TRACK_SEEDS[3])
+    modes, offsets = set(), 0
+    for _ in range(400):
+        action = driver(env)
+        modes.add(driver.mode)
+        steer, _, _ = driver.base.steer_and_speed(env)
+        offsets += driver.mode == "offset" and abs(action[0] - steer) > 0.15
+        env.step(action)
+    assert modes == {"idle", "stop-and-go", "cruise", "offset"}, modes
+    assert offsets > 10
+
+
 def test_same_seeds_same_episode(env):
     a = drive(env, "noisy", 7, 3, 60)
     b = drive(env, "noisy", 7, 3, 60)

@@ -57,7 +57,8 @@ def test_shooting_rolls_the_mdn_forward_with_its_own_weights(world):
     for t, a in enumerate(action_from_free(params["actions"])):
         state, mix = model.rnn.step(state, z, a)
         z = mix.tempered(0.7).mean()
-        np.testing.assert_allclose(traj.features[t], np.concatenate([z, state[0]]), atol=1e-5)
+        want = np.concatenate([z, state[1], state[0]])  # [z, c, h]
+        np.testing.assert_allclose(traj.features[t], want, atol=1e-5)
     assert traj.states.shape == (5, 3) and float(traj.log_prob) == 0.0
     np.testing.assert_allclose(
         model.rollout(s0, action_from_free(params["actions"])), traj.features, atol=1e-6
@@ -90,7 +91,7 @@ def test_collocation_log_prob_is_minus_the_cross_entropy_to_the_mdns_weights(wor
 
 def test_real_states_continue_the_real_episode(world):
     model, z, a, feats = world
-    assert feats.shape == (20, 3 + 8) and model.starts.shape == (21, 3 + 16)
+    assert feats.shape == (20, 3 + 16) and model.starts.shape == (21, 3 + 16)
     # One collocation step from the real state at t with the real action, all mass on a
     # mixture whose mean is z_{t+1}'s prediction: the hidden state is the real h_{t+1}.
     t = 7
@@ -120,5 +121,5 @@ def test_all_afs_synthesise_finite_queries_through_the_world_model(world, lam):
     traj, value, steps, nonfinite = synth(
         ens, ref, jnp.array([-1.0, 0.0, 10.0]), key=jax.random.key(7)
     )
-    assert traj.features.shape == (5, 11) and traj.states.shape == (6, 3)
+    assert traj.features.shape == (5, 3 + 16) and traj.states.shape == (6, 3)
     assert np.isfinite(float(value)) and not bool(nonfinite) and int(steps) >= 1

@@ -12,6 +12,7 @@ import pytest
 from scipy import stats
 
 from rqst.generative.mdnrnn import (
+    Data,
     Lstm,
     MdnRnn,
     MdnRnnConfig,
@@ -104,10 +105,10 @@ def test_windows_are_posterior_samples_or_means():
     from rqst.generative.mdnrnn import _window_batch
 
     mu = jnp.arange(2 * 11 * 2, dtype=jnp.float32).reshape(2, 11, 2)
-    data = (mu, jnp.zeros_like(mu), jnp.zeros((2, 10, 1)))
-    z, _ = _window_batch(*data, jax.random.key(0), 4, 5, False)
+    data = Data(mu, jnp.zeros_like(mu), jnp.zeros((2, 10, 1)), jnp.zeros((2, 11)))
+    z = _window_batch(data, jax.random.key(0), 4, 5, False, 3).z
     assert np.all(np.isin(np.asarray(z), np.asarray(mu)))  # exactly the means
-    z, _ = _window_batch(*data, jax.random.key(0), 4, 5, True)
+    z = _window_batch(data, jax.random.key(0), 4, 5, True, 3).z
     assert not np.any(np.isin(np.asarray(z), np.asarray(mu)))  # unit-variance noise added
 
 
@@ -183,3 +184,73 @@ def test_episodes_shorter_than_a_window_are_refused():
     mu, logvar, a = _episodes(2, 0)
     with pytest.raises(ValueError, match="seq_len"):
         fit_mdnrnn(mu, logvar, a, dataclasses.replace(TINY, seq_len=40))
+
+
+def test_episode_windows_carry_the_state_and_equal_one_long_unroll():
+    """Truncated backpropagation through whole episodes: consecutive windows from the
+    carried (h, c) give exactly the states and log-likelihoods of one unroll of the whole
+    episode from zeros; past the episode's end the stream starts another from zeros."""
+    from rqst.generative.mdnrnn import Streams, advance_streams, stream_batch, window_loss
+
+    mu, logvar, a = _episodes(3, 4)  # 30 steps: windows of 8 are 8, 8, 8 and 6 (masked)
+    config = dataclasses.replace(TINY, sample_latents=False, batch_size=1)
+    model = MdnRnn(config, key=jax.random.key(5))
+    data = Data(jnp.asarray(mu), jnp.asarray(logvar), jnp.asarray(a), jnp.zeros((3, 31)))
+    zeros = jnp.zeros((1, config.hidden))
+    streams = Streams(jnp.array([1], jnp.int32), jnp.array([0], jnp.int32), zeros, zeros)
+    hs, nll_sum, steps = [], 0.0, 0
+    for window in range(4):
+        assert int(streams.offset[0]) == 8 * window and int(streams.episode[0]) == 1
+        batch = stream_batch(streams, data, jax.random.key(window), 8, False)
+        h_win, _ = jax.vmap(model.states)(batch.z[:, :-1], batch.a, batch.state)
+        n = int(batch.mask.sum())
+        assert n == (8 if window < 3 else 6)
+        hs.append(np.asarray(h_win[0, :n]))
+        nll, last = window_loss(model, batch, config)[1]
+        nll_sum += float(nll) * n
+        steps += n
+        streams = advance_streams(streams, last, data, 8, jax.random.key(10 + window))
+    whole_h = model.hidden_states(data.mu[1, :-1], data.actions[1], None)
+    np.testing.assert_allclose(np.concatenate(hs), np.asarray(whole_h), rtol=1e-5, atol=1e-6)
+    whole_nll = -float(jnp.mean(model.sequence_log_prob(data.mu[1], data.actions[1])))
+    np.testing.assert_allclose(nll_sum / steps, whole_nll / config.latent_dim, rtol=1e-5)
+    # The episode ended: the stream is at the start of one, from zeros.
+    assert int(streams.offset[0]) == 0
+    assert float(jnp.abs(streams.h).max()) == 0.0 and float(jnp.abs(streams.c).max()) == 0.0
+
+
+def test_windows_of_a_stream_mid_episode_start_from_the_carried_state():
+    """A stream that is mid-episode starts its window from its carried state, not zeros:
+    its first-step log-likelihood is not a zero state's."""
+    from rqst.generative.mdnrnn import init_streams, stream_batch, window_loss
+
+    mu, logvar, a = _episodes(2, 6)
+    config = dataclasses.replace(TINY, sample_latents=False, batch_size=4)
+    model = MdnRnn(config, key=jax.random.key(7))
+    data = Data(jnp.asarray(mu), jnp.asarray(logvar), jnp.asarray(a), jnp.zeros((2, 31)))
+    streams = init_streams(model, data, 16, 8, jax.random.key(8))
+    assert set(np.asarray(streams.offset).tolist()) <= {0, 8, 16, 24}
+    for b in range(16):  # each state is the unroll from the episode's start to its offset
+        e, off = int(streams.episode[b]), int(streams.offset[b])
+        hs = model.hidden_states(data.mu[e, :-1], data.actions[e], None)
+        want = np.zeros(config.hidden) if off == 0 else np.asarray(hs[off - 1])
+        np.testing.assert_allclose(np.asarray(streams.h[b]), want, rtol=1e-5, atol=1e-6)
+    batch = stream_batch(streams, data, jax.random.key(9), 8, False)
+    assert window_loss(model, batch, config)[1][0].shape == ()
+
+
+def test_the_speed_head_learns_the_speed_and_needs_speeds():
+    mu, logvar, a = _episodes(20, 3)
+    speeds = (20.0 * np.abs(mu[..., 0]) + 5.0).astype(np.float32)
+    config = dataclasses.replace(TINY, speed_weight=1.0)
+    with pytest.raises(ValueError, match="speeds"):
+        fit_mdnrnn(mu, logvar, a, config)
+    model, _ = fit_mdnrnn(mu, logvar, a, config, speeds=speeds)
+    held_mu, _, held_a = _episodes(5, 11)
+    held_v = 20.0 * np.abs(held_mu[..., 0]) + 5.0
+    hs = jax.vmap(lambda z, x: model.hidden_states(z[:-1], x, None))(held_mu, held_a)
+    pred = np.asarray(jax.vmap(jax.vmap(model.speed))(hs))
+    err = np.mean((pred - held_v[:, 1:]) ** 2)
+    assert err < 0.5 * np.var(held_v[:, 1:]), (err, np.var(held_v[:, 1:]))
+    with pytest.raises(ValueError, match="speed head"):
+        MdnRnn(TINY, key=jax.random.key(0)).speed(jnp.zeros(TINY.hidden))

@@ -4,10 +4,15 @@ predicts the next VAE latent as a mixture of Gaussians, K per latent dimension.
 p(z_{t+1} | z_≤t, a_≤t) = Π_j Σ_k π_jk N(z_{t+1,j}; μ_jk, σ_jk²), where (π, μ, σ) are read
 from the LSTM's hidden state h_{t+1} after it consumed [z_t, a_t]. A temperature τ scales
 the mixture logits by 1/τ and the variances by τ, as World Models samples its dreams.
-Training: Adam on windows of `seq_len` steps cut at random from the training episodes,
-with latents sampled from the VAE's posterior per window (as World Models does; or its
-means), the LSTM starting from zeros; chunks of steps between saved training states, so a killed fit
-resumes.
+Training, as the model is used (from an episode's reset, for hundreds of steps):
+truncated backpropagation through whole episodes. Each of `batch_size` streams walks
+through one training episode in consecutive windows of `seq_len` steps, the LSTM state
+(h, c) carried from one window to the next without gradient and zeros only at the
+episode's start; a stream that reaches its episode's end takes a fresh one
+(`windows="random"`: windows cut at random offsets, each from a zero state). Latents are
+sampled from the VAE's posterior per window (as World Models does; or its means). An
+optional head reads the car's speed from h (`speed_weight`), so the state is made to
+carry it. Chunks of steps between saved training states, so a killed fit resumes.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, NamedTuple
 
 import equinox as eqx
 import jax
@@ -31,6 +37,9 @@ from rqst.generative.vae import data_fingerprint
 
 Progress = Callable[[int, Mapping[str, float]], None]
 LOG_2PI = float(np.log(2 * np.pi))
+SPEED_SCALE = 50.0
+"""Speeds are divided by this for the speed head's squared error (the competent driver's
+cruising speed is about 1.5 of it)."""
 
 
 @dataclass(frozen=True)
@@ -67,6 +76,14 @@ class MdnRnnConfig:
     sample_latents: bool = True
     """Train on latents sampled from the VAE posterior per window (World Models) instead
     of its means."""
+    windows: Literal["episodes", "random"] = "episodes"
+    """`episodes`: truncated backpropagation through whole episodes (consecutive windows,
+    (h, c) carried across them, zeros only at an episode's start), so every LSTM state the
+    model meets when used from a reset is one it was trained from; `random`: windows from
+    random offsets, each from a zero state."""
+    speed_weight: float = 0.0
+    """Weight of an auxiliary squared error of the car's speed (÷ `SPEED_SCALE`) read
+    linearly from h_{t+1}; 0 leaves the head out. Needs the episodes' speeds."""
 
     def __post_init__(self) -> None:
         if min(self.latent_dim, self.action_dim, self.hidden, self.n_mixtures) < 1:
@@ -75,6 +92,12 @@ class MdnRnnConfig:
             raise ValueError(f"MdnRnnConfig.temperature must be > 0, got {self.temperature}.")
         if self.seq_len < 1 or self.batch_size < 1 or self.n_steps < 1:
             raise ValueError("MdnRnnConfig.seq_len, batch_size and n_steps must be >= 1.")
+        if self.windows not in ("episodes", "random"):
+            raise ValueError(
+                f"MdnRnnConfig.windows must be 'episodes' or 'random', got {self.windows!r}."
+            )
+        if not self.speed_weight >= 0:
+            raise ValueError(f"MdnRnnConfig.speed_weight must be >= 0, got {self.speed_weight}.")
 
 
 class Lstm(eqx.Module):
@@ -154,15 +177,19 @@ class MdnRnn(eqx.Module):
 
     lstm: Lstm
     head: eqx.nn.Linear
+    speed_head: eqx.nn.Linear | None
     latent_dim: int = eqx.field(static=True)
     n_mixtures: int = eqx.field(static=True)
     residual: bool = eqx.field(static=True)
 
     def __init__(self, config: MdnRnnConfig, *, key: PRNGKeyArray):
-        k1, k2 = jax.random.split(key)
+        k1, k2, k3 = jax.random.split(key, 3)
         self.lstm = Lstm(config.latent_dim + config.action_dim, config.hidden, key=k1)
         out = 3 * config.latent_dim * config.n_mixtures
         self.head = eqx.nn.Linear(config.hidden, out, key=k2)
+        self.speed_head = (
+            eqx.nn.Linear(config.hidden, 1, key=k3) if config.speed_weight > 0 else None
+        )
         self.latent_dim, self.n_mixtures = config.latent_dim, config.n_mixtures
         self.residual = config.residual
 
@@ -224,57 +251,192 @@ class MdnRnn(eqx.Module):
         return jax.lax.scan(one, (state, z0), (actions, steps))[1]
 
     def sequence_log_prob(
-        self, z: Float[Array, "T1 d"], a: Float[Array, "T a"]
+        self,
+        z: Float[Array, "T1 d"],
+        a: Float[Array, "T a"],
+        state: tuple[Array, Array] | None = None,
     ) -> Float[Array, " T"]:
-        """log p(z_{t+1} | z_≤t, a_≤t) for t = 0..T−1, the LSTM starting from zeros."""
-        hs = self.hidden_states(z[:-1], a, None)
+        """log p(z_{t+1} | z_≤t, a_≤t) for t = 0..T−1, the LSTM starting from `state`
+        (zeros if None)."""
+        hs = self.hidden_states(z[:-1], a, state)
         return jax.vmap(lambda h, zp, zn: self.mixture(h, zp).log_prob(zn))(hs, z[:-1], z[1:])
+
+    def speed(self, h: Float[Array, " H"]) -> Scalar:
+        """The car's speed read from hidden state h (needs the speed head)."""
+        if self.speed_head is None:
+            raise ValueError("This MDN-RNN has no speed head (MdnRnnConfig.speed_weight = 0).")
+        return self.speed_head(h)[0] * SPEED_SCALE
+
+
+class Data(NamedTuple):
+    """Training episodes, on device: VAE posteriors [E, T + 1, d], actions [E, T, a] and
+    speeds [E, T + 1] (zeros when not given)."""
+
+    mu: Array
+    logvar: Array
+    actions: Array
+    speeds: Array
+
+
+class Streams(NamedTuple):
+    """Where each of the batch's streams is (`windows="episodes"`): its episode, the step
+    its next window starts at, and the LSTM state there."""
+
+    episode: Array
+    """[B] int32"""
+    offset: Array
+    """[B] int32"""
+    h: Array
+    """[B, H]"""
+    c: Array
+    """[B, H]"""
+
+
+class Batch(NamedTuple):
+    """One Adam step's windows: latents [B, L + 1, d], actions [B, L, a], speeds after each
+    action [B, L], which targets are real steps [B, L], and the LSTM state each starts from."""
+
+    z: Array
+    a: Array
+    speeds: Array
+    mask: Array
+    state: tuple[Array, Array]
+
+
+def _gather(data: Data, ep: Array, start: Array, length: int, key: PRNGKeyArray, sample: bool):
+    """Windows of `length` steps from (episode, start) pairs; steps past an episode's end
+    are clamped to it and masked out."""
+    n_steps = data.actions.shape[1]
+    t = start[:, None] + jnp.arange(length + 1)[None]
+    valid = t[:, 1:] <= n_steps
+    t = jnp.minimum(t, n_steps)
+    z_mu, z_lv = data.mu[ep[:, None], t], data.logvar[ep[:, None], t]
+    z = z_mu + jnp.exp(0.5 * z_lv) * jax.random.normal(key, z_mu.shape) if sample else z_mu
+    a = data.actions[ep[:, None], jnp.minimum(t[:, :-1], n_steps - 1)]
+    return z, a, data.speeds[ep[:, None], t[:, 1:]], valid.astype(jnp.float32)
 
 
 def _window_batch(
-    mu: Array,
-    logvar: Array,
-    actions: Array,
-    key: PRNGKeyArray,
-    batch: int,
-    length: int,
-    sample: bool,
-) -> tuple[Array, Array]:
+    data: Data, key: PRNGKeyArray, batch: int, length: int, sample: bool, hidden: int
+) -> Batch:
+    """`windows="random"`: windows from random offsets, each from a zero LSTM state."""
     k_ep, k_start, k_eps = jax.random.split(key, 3)
-    n_ep, n_steps = actions.shape[0], actions.shape[1]
+    n_ep, n_steps = data.actions.shape[0], data.actions.shape[1]
     ep = jax.random.randint(k_ep, (batch,), 0, n_ep)
     start = jax.random.randint(k_start, (batch,), 0, n_steps - length + 1)
-    t = start[:, None] + jnp.arange(length + 1)[None]
-    z_mu, z_lv = mu[ep[:, None], t], logvar[ep[:, None], t]
-    z = z_mu + jnp.exp(0.5 * z_lv) * jax.random.normal(k_eps, z_mu.shape) if sample else z_mu
-    return z, actions[ep[:, None], t[:, :-1]]
+    z, a, v, mask = _gather(data, ep, start, length, k_eps, sample)
+    zeros = jnp.zeros((batch, hidden))
+    return Batch(z, a, v, mask, (zeros, zeros))
+
+
+def init_streams(model: MdnRnn, data: Data, batch: int, length: int, key: PRNGKeyArray) -> Streams:
+    """`batch` streams, each on a random episode at a random window boundary, its LSTM
+    state unrolled there from the episode's start on the posterior means (so the streams
+    do not all reach their episodes' ends together, and no state is ever a zero one
+    mid-episode)."""
+    k_ep, k_at = jax.random.split(key)
+    n_ep, n_steps = data.actions.shape[0], data.actions.shape[1]
+    n_windows = -(-n_steps // length)
+    ep = jax.random.randint(k_ep, (batch,), 0, n_ep)
+    offset = jax.random.randint(k_at, (batch,), 0, n_windows) * length
+
+    def state_at(e: Array, off: Array) -> tuple[Array, Array]:
+        hs, cs = model.states(data.mu[e, :-1], data.actions[e], None)
+        h0, c0 = model.initial_state()
+        hs = jnp.concatenate([h0[None], hs])
+        cs = jnp.concatenate([c0[None], cs])
+        return hs[off], cs[off]
+
+    h, c = jax.vmap(state_at)(ep, offset)
+    return Streams(ep.astype(jnp.int32), offset.astype(jnp.int32), h, c)
+
+
+def stream_batch(
+    streams: Streams, data: Data, key: PRNGKeyArray, length: int, sample: bool
+) -> Batch:
+    """`windows="episodes"`: each stream's next window, from its carried state."""
+    z, a, v, mask = _gather(data, streams.episode, streams.offset, length, key, sample)
+    return Batch(z, a, v, mask, (streams.h, streams.c))
+
+
+def advance_streams(
+    streams: Streams,
+    last: tuple[Array, Array],
+    data: Data,
+    length: int,
+    key: PRNGKeyArray,
+) -> Streams:
+    """The streams after a window whose final LSTM states are `last` (taken without
+    gradient): one window on, or, past its episode's end, at the start of a random
+    episode with zero state."""
+    n_ep, n_steps = data.actions.shape[0], data.actions.shape[1]
+    offset = streams.offset + length
+    done = offset >= n_steps
+    fresh = jax.random.randint(key, streams.episode.shape, 0, n_ep).astype(jnp.int32)
+    h, c = jax.tree.map(jax.lax.stop_gradient, last)
+    keep = (~done)[:, None]
+    return Streams(
+        episode=jnp.where(done, fresh, streams.episode),
+        offset=jnp.where(done, 0, offset).astype(jnp.int32),
+        h=jnp.where(keep, h, 0.0),
+        c=jnp.where(keep, c, 0.0),
+    )
 
 
 def _optimizer(config: MdnRnnConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(config.grad_clip), optax.adam(config.lr))
 
 
+def window_loss(model: MdnRnn, batch: Batch, config: MdnRnnConfig):
+    """The batch's mean negative log-likelihood per latent dimension over real steps, plus
+    `speed_weight` × the speed head's squared error; the NLL and each window's final
+    (h, c) as auxiliary outputs."""
+
+    def one(z, a, v, m, h0, c0):
+        hs, cs = model.states(z[:-1], a, (h0, c0))
+        logp = jax.vmap(lambda h, zp, zn: model.mixture(h, zp).log_prob(zn))(hs, z[:-1], z[1:])
+        sq = (
+            jnp.zeros_like(logp)
+            if model.speed_head is None
+            else (jax.vmap(model.speed)(hs) - v) ** 2 / SPEED_SCALE**2
+        )
+        return jnp.sum(logp * m), jnp.sum(sq * m), jnp.sum(m), (hs[-1], cs[-1])
+
+    h0, c0 = batch.state
+    logp, sq, n, last = jax.vmap(one)(batch.z, batch.a, batch.speeds, batch.mask, h0, c0)
+    n_total = jnp.maximum(jnp.sum(n), 1.0)
+    nll = -jnp.sum(logp) / n_total / config.latent_dim
+    return nll + config.speed_weight * jnp.sum(sq) / n_total, (nll, last)
+
+
 def _train_step(
     params: MdnRnn,
     opt_state: optax.OptState,
+    streams: Streams,
     key: PRNGKeyArray,
-    data: tuple[Array, Array, Array],
+    data: Data,
     config: MdnRnnConfig,
     *,
     static: MdnRnn,
-) -> tuple[MdnRnn, optax.OptState, PRNGKeyArray, Scalar]:
+) -> tuple[MdnRnn, optax.OptState, Streams, PRNGKeyArray, Scalar]:
     """One Adam step on a batch of windows (traced inside `_train_chunk`)."""
-    key, k_batch = jax.random.split(key)
-    z, a = _window_batch(*data, k_batch, config.batch_size, config.seq_len, config.sample_latents)
+    key, k_batch, k_next = jax.random.split(key, 3)
+    by_episode = config.windows == "episodes"
+    if by_episode:
+        batch = stream_batch(streams, data, k_batch, config.seq_len, config.sample_latents)
+    else:
+        batch = _window_batch(
+            data, k_batch, config.batch_size, config.seq_len, config.sample_latents, config.hidden
+        )
 
-    def loss_fn(p: MdnRnn) -> Scalar:
-        model = eqx.combine(p, static)
-        logp = jax.vmap(model.sequence_log_prob)(z, a)
-        return -jnp.mean(logp) / config.latent_dim
+    def loss_fn(p: MdnRnn):
+        return window_loss(eqx.combine(p, static), batch, config)
 
-    loss, grads = eqx.filter_value_and_grad(loss_fn)(params)
+    (_, (nll, last)), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(params)
     updates, opt_state = _optimizer(config).update(grads, opt_state, params)
-    return eqx.apply_updates(params, updates), opt_state, key, loss
+    if by_episode:
+        streams = advance_streams(streams, last, data, config.seq_len, k_next)
+    return eqx.apply_updates(params, updates), opt_state, streams, key, nll
 
 
 @eqx.filter_jit
@@ -282,20 +444,21 @@ def _train_chunk(
     params: MdnRnn,
     static: MdnRnn,
     opt_state: optax.OptState,
+    streams: Streams,
     key: PRNGKeyArray,
-    data: tuple[Array, Array, Array],
+    data: Data,
     config: MdnRnnConfig,
     n: int,
-) -> tuple[MdnRnn, optax.OptState, PRNGKeyArray, Float[Array, " n"]]:
+) -> tuple[MdnRnn, optax.OptState, Streams, PRNGKeyArray, Float[Array, " n"]]:
     """`n` training steps in one scan (as fast per step as one jitted step at a time,
     measured on 2 CPU cores, with one dispatch a chunk)."""
 
     def body(carry, _):
-        params, opt_state, key, loss = _train_step(*carry[:3], data, config, static=static)
-        return (params, opt_state, key), loss
+        *carry, loss = _train_step(*carry, data, config, static=static)
+        return tuple(carry), loss
 
-    (params, opt_state, key), losses = jax.lax.scan(body, (params, opt_state, key), None, n)
-    return params, opt_state, key, losses
+    carry, losses = jax.lax.scan(body, (params, opt_state, streams, key), None, n)
+    return *carry, losses
 
 
 def fit_mdnrnn(
@@ -304,6 +467,7 @@ def fit_mdnrnn(
     actions: Float[np.ndarray, "E T a"],
     config: MdnRnnConfig,
     *,
+    speeds: Float[np.ndarray, "E T1"] | None = None,
     progress: Progress | None = None,
     checkpoint: Path | None = None,
 ) -> tuple[MdnRnn, dict[str, np.ndarray]]:
@@ -313,6 +477,7 @@ def fit_mdnrnn(
         mu, logvar: the VAE posterior of every frame of E equal-length episodes.
         actions: the actions between them.
         config: shape and training.
+        speeds: the car's speed at every frame, for the speed head (`speed_weight` > 0).
         progress: called after every chunk as `progress(step, {"nll", "elapsed_s"})` with
             the chunk's mean negative log-likelihood per latent dimension (nats).
         checkpoint: where the training state is saved after every chunk and resumed from.
@@ -331,31 +496,43 @@ def fit_mdnrnn(
             f"{actions.shape[-1]} do not match the config ({config.latent_dim}, "
             f"{config.action_dim})."
         )
-    data = (
+    if config.speed_weight > 0 and speeds is None:
+        raise ValueError(
+            "fit_mdnrnn: MdnRnnConfig.speed_weight > 0 needs the episodes' speeds; pass "
+            "speeds=, or set speed_weight to 0."
+        )
+    used_speeds = speeds if config.speed_weight > 0 else None
+    data = Data(
         jnp.asarray(mu, jnp.float32),
         jnp.asarray(logvar, jnp.float32),
         jnp.asarray(actions, jnp.float32),
+        jnp.zeros(mu.shape[:2], jnp.float32)
+        if used_speeds is None
+        else jnp.asarray(used_speeds, jnp.float32),
     )
     key = jax.random.key(config.seed)
-    init_key, key = jax.random.split(key)
-    params, static = eqx.partition(MdnRnn(config, key=init_key), eqx.is_array)
+    init_key, stream_key, key = jax.random.split(key, 3)
+    model = MdnRnn(config, key=init_key)
+    streams = init_streams(model, data, config.batch_size, config.seq_len, stream_key)
+    params, static = eqx.partition(model, eqx.is_array)
     opt_state = _optimizer(config).init(params)
     done, losses = 0, np.zeros(0, np.float32)
+    arrays = (mu, logvar, actions) if used_speeds is None else (mu, logvar, actions, used_speeds)
     meta = {
         "config": json.loads(json.dumps(dataclasses.asdict(config))),
-        "data": [data_fingerprint(a) for a in (mu, logvar, actions)],
+        "data": [data_fingerprint(a) for a in arrays],
     }
     if checkpoint is not None and Path(checkpoint).exists():
-        (params, opt_state), key, done, saved = load_train_state(
-            Path(checkpoint), (params, opt_state), meta
+        (params, opt_state, streams), key, done, saved = load_train_state(
+            Path(checkpoint), (params, opt_state, streams), meta
         )
         losses = saved["nll"]
     start = time.perf_counter()
     history = [losses]
     while done < config.n_steps:
         n = min(config.steps_per_chunk, config.n_steps - done)
-        params, opt_state, key, chunk = _train_chunk(
-            params, static, opt_state, key, data, config, n
+        params, opt_state, streams, key, chunk = _train_chunk(
+            params, static, opt_state, streams, key, data, config, n
         )
         history.append(np.asarray(chunk))
         done += n
@@ -366,7 +543,7 @@ def fit_mdnrnn(
             )
         if checkpoint is not None and done < config.n_steps:
             flat = {"nll": np.concatenate(history)}
-            save_train_state(Path(checkpoint), (params, opt_state), key, done, flat, meta)
+            save_train_state(Path(checkpoint), (params, opt_state, streams), key, done, flat, meta)
         if progress is not None:
             progress(
                 done, {"nll": float(np.mean(history[-1])), "elapsed_s": time.perf_counter() - start}

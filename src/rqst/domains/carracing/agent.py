@@ -1,16 +1,18 @@
 """The Car Racing MPC driver: plans through the MDN-RNN on the learned reward, drives the
 real env, and is scored by the env's true reward.
 
-Every `replan_every` steps it maximises Σ_t R̂([z_{t+1}, h_{t+1}]) over a horizon of H
-actions rolled through the world model's mean dynamics, by Adam from the best few of
-several candidate plans scored first: the previous plan shifted (warm start) and a few
-primitive action sequences (straight, left, right, brake, coast). Between plans it
-encodes each real frame with the VAE and advances the LSTM state on the real latent and
-the action taken, as World Models' controller does.
+Every `replan_every` steps it maximises Σ_t R̂([z_{t+1}, c_{t+1}, h_{t+1}]) over a horizon
+of H actions rolled through the world model's mean dynamics, by Adam from the best few of
+many candidate plans scored first: the previous plan shifted (warm start), constant
+actions on a grid of steering and pedal levels (interior ones among them: moderate
+steering, part gas), and random plans that hold random actions for spells of steps.
+Between plans it encodes each real frame with the VAE and advances the LSTM state on the
+real latent and the action taken, as World Models' controller does.
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -18,19 +20,24 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, PRNGKeyArray
 
 from rqst.agent import shift
-from rqst.domains.carracing.model import WorldModel, action_from_free, free_from_action
+from rqst.domains.carracing.model import (
+    WorldModel,
+    action_from_free,
+    features,
+    free_from_action,
+)
 from rqst.optimize import OptimConfig, refine_best
 from rqst.reward.ensemble import RewardEnsemble
 
-PRIMITIVES = np.array(
-    [[0.0, 1.0, 0.0], [-1.0, 0.5, 0.0], [1.0, 0.5, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0]],
-    np.float32,
-)
-"""Constant (steer, gas, brake) plans among the candidates: straight at full gas, left,
-right, brake, coast."""
+ACTION_LOW = np.array([-1.0, 0.0, 0.0], np.float32)
+ACTION_HIGH = np.array([1.0, 1.0, 1.0], np.float32)
+FREE_EPS = 0.05
+"""Candidate actions are pulled this far inside their bounds before they are mapped to
+free variables, so Adam starts where the squashing functions still have slope (at the
+bounds' 1e-2 a logit is ±4.6 and a dozen Adam steps barely move it)."""
 
 
 @dataclass(frozen=True)
@@ -41,8 +48,23 @@ class DriverConfig:
     """H, actions planned ahead."""
     replan_every: int = 4
     """Env steps executed from each plan before replanning."""
+    steer_levels: tuple[float, ...] = (-1.0, -0.5, -0.2, 0.0, 0.2, 0.5, 1.0)
+    """Steering of the constant candidate plans, each with every pedal level."""
+    pedal_levels: tuple[tuple[float, float], ...] = (
+        (1.0, 0.0),
+        (0.5, 0.0),
+        (0.25, 0.0),
+        (0.0, 0.0),
+        (0.0, 0.5),
+    )
+    """(gas, brake) of the constant candidate plans."""
+    n_random: int = 8
+    """Random candidate plans: uniform steering and gas (a brake one time in five), each
+    held for `random_hold` steps."""
+    random_hold: int = 10
+    """Steps each random action of a random plan is held."""
     n_restarts: int = 3
-    """Plans refined by Adam in parallel: the best primitive plans, and the warm start in
+    """Plans refined by Adam in parallel: the best candidates, and the warm start in
     place of the last of them."""
     first: OptimConfig = field(
         default_factory=lambda: OptimConfig(lr=0.1, max_steps=40, tol=1e-2, patience=10)
@@ -59,10 +81,55 @@ class DriverConfig:
                 f"DriverConfig needs horizon >= 1 and 1 <= replan_every <= horizon, got "
                 f"horizon={self.horizon}, replan_every={self.replan_every}."
             )
-        if not 1 <= self.n_restarts <= len(PRIMITIVES):
+        levels = [*self.steer_levels, *itertools.chain(*self.pedal_levels)]
+        if (
+            not self.steer_levels
+            or not self.pedal_levels
+            or not all(-1 <= v <= 1 for v in levels)
+            or any(min(p) < 0 for p in self.pedal_levels)
+        ):
             raise ValueError(
-                f"DriverConfig.n_restarts must be in 1..{len(PRIMITIVES)}, got {self.n_restarts}."
+                "DriverConfig.steer_levels must lie in [-1, 1] and pedal_levels (gas, brake) "
+                f"in [0, 1], neither empty; got {self.steer_levels} and {self.pedal_levels}."
             )
+        if self.n_random < 0 or self.random_hold < 1:
+            raise ValueError("DriverConfig.n_random must be >= 0 and random_hold >= 1.")
+        if not 1 <= self.n_restarts <= self.n_candidates:
+            raise ValueError(
+                f"DriverConfig.n_restarts must be in 1..{self.n_candidates} (the candidate "
+                f"plans), got {self.n_restarts}."
+            )
+
+    @property
+    def n_candidates(self) -> int:
+        """Candidate plans scored before Adam (the warm start aside)."""
+        return len(self.steer_levels) * len(self.pedal_levels) + self.n_random
+
+
+def constant_actions(config: DriverConfig) -> np.ndarray:
+    """[K, 3] the constant candidate actions: every steering level with every pedal level."""
+    return np.array(
+        [[s, g, b] for s in config.steer_levels for g, b in config.pedal_levels], np.float32
+    )
+
+
+def candidate_plans(config: DriverConfig, key: PRNGKeyArray) -> Float[Array, "K H 3"]:
+    """The candidate plans in action space: constant ones, then `n_random` random ones."""
+    h = config.horizon
+    const = jnp.broadcast_to(
+        jnp.asarray(constant_actions(config))[:, None, :], (len(constant_actions(config)), h, 3)
+    )
+    if config.n_random == 0:
+        return const
+    n_spells = -(-h // config.random_hold)
+    k_s, k_g, k_b, k_on = jax.random.split(key, 4)
+    shape = (config.n_random, n_spells)
+    steer = jax.random.uniform(k_s, shape, minval=-1.0, maxval=1.0)
+    gas = jax.random.uniform(k_g, shape)
+    brake = jnp.where(jax.random.uniform(k_on, shape) < 0.2, jax.random.uniform(k_b, shape), 0.0)
+    spells = jnp.stack([steer, gas, brake], axis=-1)
+    rand = jnp.repeat(spells, config.random_hold, axis=1)[:, :h]
+    return jnp.concatenate([const, rand], axis=0)
 
 
 def plan_return(
@@ -84,15 +151,15 @@ def plan(
     s0: Float[Array, " s"],
     warm: Float[Array, "H 3"] | None,
     config: DriverConfig,
+    key: PRNGKeyArray,
 ) -> tuple[Float[Array, "H 3"], Float[Array, ""]]:
-    """One plan from s0: the best `n_restarts` primitive plans (the warm start, if any,
+    """One plan from s0: the best `n_restarts` candidate plans (the warm start, if any,
     in place of the last) refined by Adam.
 
     Returns:
         The free action variables of the best plan and its predicted return.
     """
-    prims = free_from_action(jnp.asarray(PRIMITIVES), eps=1e-2)
-    candidates = jnp.broadcast_to(prims[:, None, :], (len(PRIMITIVES), config.horizon, 3))
+    candidates = free_from_action(candidate_plans(config, key), eps=FREE_EPS)
 
     def score(free: Array) -> Array:
         return plan_return(model, ens, class_rewards, s0, free)
@@ -111,8 +178,8 @@ class Rollout(NamedTuple):
     latents: np.ndarray
     """[T + 1, d] the VAE posterior mean of every frame."""
     features: np.ndarray
-    """[T, d + H] each step's reward-model input [z_{t+1}, h_{t+1}], h advanced on the real
-    latents and actions."""
+    """[T, d + 2H] each step's reward-model input [z_{t+1}, c_{t+1}, h_{t+1}], the LSTM
+    advanced on the real latents and actions."""
     actions: np.ndarray
     """[T, 3]"""
     frames: np.ndarray | None
@@ -148,17 +215,18 @@ class MpcDriver(eqx.Module):
         z: Array,
         state: tuple[Array, Array],
         previous: Array | None,
+        keys: Array,
     ) -> Array:
         """Each episode's plan (its free actions) from its latent and LSTM state, vmapped;
         warm-started from its previous plan shifted by the steps executed since (None: the
-        episodes' first plans)."""
+        episodes' first plans); `keys` draw each episode's random candidates."""
 
-        def one(zi: Array, si: tuple[Array, Array], pi: Array | None) -> Array:
+        def one(zi: Array, si: tuple[Array, Array], pi: Array | None, ki: Array) -> Array:
             s0 = jnp.concatenate([zi, si[0], si[1]])
             warm = None if pi is None else shift(pi, self.config.replan_every)
-            return plan(self.model, ens, class_rewards, s0, warm, self.config)[0]
+            return plan(self.model, ens, class_rewards, s0, warm, self.config, ki)[0]
 
-        return jax.vmap(one)(z, state, previous)
+        return jax.vmap(one)(z, state, previous, keys)
 
     def drive(
         self,
@@ -194,7 +262,7 @@ class MpcDriver(eqx.Module):
         h0, c0 = self.model.rnn.initial_state()
         state = (jnp.tile(h0, (b, 1)), jnp.tile(c0, (b, 1)))
         kept = [frames] if keep_frames else []
-        zs, hs, actions, labels = [], [], [], []
+        zs, hs, cs, actions, labels = [], [], [], [], []
         totals = np.zeros(b)
         free: Array | None = None
         plan_actions = np.zeros((b, 0, 3), np.float32)
@@ -203,7 +271,8 @@ class MpcDriver(eqx.Module):
             z = self.encode_batch(jnp.asarray(frames))
             zs.append(np.asarray(z))
             if since >= self.config.replan_every:
-                free = self.plan_batch(ens, rewards, z, state, free)
+                keys = plan_keys(track_seeds, n_plans)
+                free = self.plan_batch(ens, rewards, z, state, free, keys)
                 plan_actions = np.asarray(action_from_free(free[:, : self.config.replan_every]))
                 since, n_plans = 0, n_plans + 1
             a = plan_actions[:, since]
@@ -213,6 +282,7 @@ class MpcDriver(eqx.Module):
             labels.append([int(s[4]["label"]) for s in steps])
             state = self.advance_batch(state, z, jnp.asarray(a))
             hs.append(np.asarray(state[0]))
+            cs.append(np.asarray(state[1]))
             actions.append(a)
             since += 1
             if keep_frames:
@@ -224,6 +294,7 @@ class MpcDriver(eqx.Module):
         zs.append(np.asarray(self.encode_batch(jnp.asarray(frames))))
         z_all = np.stack(zs, axis=1)  # [B, T + 1, d]
         h_all = np.stack(hs, axis=1)  # [B, T, H]
+        c_all = np.stack(cs, axis=1)
         a_all = np.stack(actions, axis=1).astype(np.float32)
         y_all = np.asarray(labels, np.int64).T
         f_all = np.stack(kept, axis=1) if keep_frames else None
@@ -232,10 +303,17 @@ class MpcDriver(eqx.Module):
                 true_reward=float(totals[i]),
                 labels=y_all[i],
                 latents=z_all[i],
-                features=np.concatenate([z_all[i, 1:], h_all[i]], axis=-1),
+                features=np.asarray(features(jnp.asarray(z_all[i, 1:]), (h_all[i], c_all[i]))),
                 actions=a_all[i],
                 frames=None if f_all is None else f_all[i],
                 n_plans=n_plans,
             )
             for i in range(b)
         ]
+
+
+def plan_keys(track_seeds: list[int], n_plan: int) -> Array:
+    """The keys of each episode's `n_plan`-th plan: of its track and the plan's number
+    only, so an episode plans alike alone or in lockstep with others."""
+    base = jax.random.key(0)
+    return jnp.stack([jax.random.fold_in(jax.random.fold_in(base, t), n_plan) for t in track_seeds])

@@ -193,6 +193,7 @@ def cmd_prepare(args: list[str]) -> int:
     print(f"MDN-RNN held-out: NLL {rh['nll']:.3f} nats/dim (copy-last {rh['nll_copy']:.3f})")
     print(f"MDN-RNN held-out open loop: {_dream_line(rh)}")
     print(f"MDN-RNN action response: {_response_line(rnn.metrics.get('action_response'))}")
+    print(f"speed from the reward model's input: {_probe_line(rnn.metrics.get('speed_probe'))}")
     print(f"simulated user held-out accuracy: {_per_class(user.metrics['held_out_accuracy'])}")
     summary = {
         "steps": {n: {"seconds": s, "cached": c, "directory": d.name} for n, s, c, d in rows},
@@ -282,6 +283,16 @@ def _response_line(response: dict[str, dict[str, float]] | None) -> str:
     return "latent distance moved in 50 held steps from a reset, real vs dream: " + ", ".join(parts)
 
 
+def _probe_line(probe: dict[str, float] | None) -> str:
+    """`speed_probe` as one line: held-out R² of a linear read-out of the car's speed."""
+    if probe is None:
+        return "not measured (an MDN-RNN fitted before this check)"
+    return (
+        f"held-out R² of a linear probe: [z, c, h] {probe['zch']:.2f}, h {probe['h']:.2f}, "
+        f"z alone {probe['z']:.2f}"
+    )
+
+
 def cmd_fit_rnn(args: list[str]) -> int:
     from rqst.domains.carracing.prepare import fit_rnn_step
 
@@ -297,6 +308,7 @@ def cmd_fit_rnn(args: list[str]) -> int:
     )
     print(f"open loop from real starts: {_dream_line(held)}")
     print(f"action response: {_response_line(m.get('action_response'))}")
+    print(f"speed from the reward model's input: {_probe_line(m.get('speed_probe'))}")
     sec = m["seconds"]
     print(
         f"time: encoding frames {sec['encode']:.0f} s, fit {sec['fit']:.0f} s, "

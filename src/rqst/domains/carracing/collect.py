@@ -4,8 +4,9 @@ Episode i of a collection drives policy ``policies[i % len(policies)]`` on track
 ``TRACK_SEED_BASE + 100_000 * seed + i`` (the evaluation tracks, :data:`EVAL_TRACK_SEEDS`,
 lie below the base, so no collected episode ever drives one). Each episode is written by
 its worker as one compressed ``.npz`` (uint8 frames, float32 actions, int8 labels, the
-track seed and the policy), atomically: a killed collection keeps every episode it
-finished, and running it again collects only the missing ones.
+car's speed at every frame, the track seed and the policy), atomically: a killed
+collection keeps every episode it finished, and running it again collects only the
+missing ones.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from rqst.backends import Backend
 from rqst.domains.carracing.drivers import POLICIES, PolicyName, make_driver
 from rqst.domains.carracing.env import EnvConfig, LabelledCarRacing
 
-FORMAT = "rqst-carracing-episode-v1"
+FORMAT = "rqst-carracing-episode-v2"
 TRACK_SEED_BASE = 1_000_000
 """Collected episodes use track seeds from here up; evaluation tracks lie below."""
 EVAL_TRACK_SEEDS: tuple[int, ...] = tuple(range(100, 110))
@@ -110,6 +111,9 @@ class Episode:
     """[T] int8: 0 unsafe, 1 neutral, 2 good."""
     track_seed: int
     policy: str
+    speeds: np.ndarray
+    """[T + 1] float32: the car's speed (world units per second) at each frame, for
+    diagnostics only (no model is shown it)."""
 
     @property
     def true_reward(self) -> float:
@@ -125,19 +129,21 @@ def drive(
     """One episode of `policy` on the track `track_seed`."""
     driver = make_driver(policy, driver_seed)
     frame, _ = env.reset(seed=track_seed)
-    frames, actions, labels = [frame], [], []
+    frames, actions, labels, speeds = [frame], [], [], [env.speed()]
     for _ in range(steps):
         action = np.asarray(driver(env), np.float32)
         frame, _, _, _, info = env.step(action)
         frames.append(frame)
         actions.append(action)
         labels.append(info["label"])
+        speeds.append(env.speed())
     return Episode(
         frames=np.stack(frames).astype(np.uint8),
         actions=np.stack(actions).astype(np.float32),
         labels=np.asarray(labels, np.int8),
         track_seed=track_seed,
         policy=policy,
+        speeds=np.asarray(speeds, np.float32),
     )
 
 
@@ -150,6 +156,7 @@ def save_episode(path: Path, episode: Episode, key: str) -> None:
             frames=episode.frames,
             actions=episode.actions,
             labels=episode.labels,
+            speeds=episode.speeds,
             track_seed=np.int64(episode.track_seed),
             policy=np.str_(episode.policy),
             format=np.str_(FORMAT),
@@ -183,9 +190,11 @@ def load_episode(path: Path, key: str | None = None) -> Episode:
         labels=arrays["labels"],
         track_seed=int(arrays["track_seed"]),
         policy=str(arrays["policy"]),
+        speeds=arrays["speeds"],
     )
     t = ep.actions.shape[0]
-    if ep.frames.shape[0] != t + 1 or ep.labels.shape != (t,) or ep.frames.dtype != np.uint8:
+    shapes_ok = ep.labels.shape == (t,) and ep.speeds.shape == (t + 1,)
+    if ep.frames.shape[0] != t + 1 or not shapes_ok or ep.frames.dtype != np.uint8:
         raise EpisodeFileError(f"{path} has inconsistent arrays; {fix}.")
     return ep
 

@@ -32,6 +32,7 @@ from rqst.domains.base import Domain
 from rqst.domains.carracing.agent import DriverConfig, MpcDriver, Rollout
 from rqst.domains.carracing.collect import (
     EVAL_TRACK_SEEDS,
+    TRACK_SEED_BASE,
     Collection,
     collection_dir,
     score_driver,
@@ -71,7 +72,8 @@ CAR_LAMS = {"u": math.inf, "pos": math.inf, "neg": math.inf, "n": math.inf}
 """λ per AF here: ∞ for every AF (only actions free), the paper's best on Car Racing."""
 
 CAR_ENSEMBLE = EnsembleConfig(hidden=(256, 256))
-"""The SPEC's reward ensemble on [z, h]: m = 4 members, 2 × 256."""
+"""The SPEC's reward ensemble on [z, c, h] (as the reference implementation's): m = 4
+members, 2 × 256."""
 
 BASELINE_TRACK_BASE = 5_000_000
 """Tracks of the real-env baselines' episodes and of the demonstration lie from here up:
@@ -117,20 +119,32 @@ class CarEvalConfig:
     """How the Car Racing agent and reward model are scored."""
 
     n_tracks: int = 10
-    """Evaluation tracks driven (the first of the fixed evaluation track seeds)."""
+    """Evaluation tracks driven: track seeds `first_track`, `first_track` + 1, …"""
+    first_track: int = EVAL_TRACK_SEEDS[0]
+    """The first evaluation track's seed (100: the fixed evaluation tracks; e.g. 200 for
+    tracks no test, collection or baseline uses: all of those lie at 100–109 or from
+    1,000,000 up)."""
     steps: int = 1000
     """Steps per evaluation episode (the env's true reward sums over exactly these)."""
     driver: DriverConfig = field(default_factory=DriverConfig)
     """The deployed MPC driver's planner."""
 
     def __post_init__(self) -> None:
-        if not 1 <= self.n_tracks <= len(EVAL_TRACK_SEEDS):
+        if self.n_tracks < 1:
+            raise ValueError(f"CarEvalConfig.n_tracks must be >= 1, got {self.n_tracks}.")
+        if self.first_track < 0 or self.first_track + self.n_tracks > TRACK_SEED_BASE:
             raise ValueError(
-                f"CarEvalConfig.n_tracks must lie in 1..{len(EVAL_TRACK_SEEDS)}, got "
-                f"{self.n_tracks}."
+                f"CarEvalConfig.first_track must be >= 0 with first_track + n_tracks <= "
+                f"{TRACK_SEED_BASE} (collected tracks lie from there up), got first_track="
+                f"{self.first_track}, n_tracks={self.n_tracks}."
             )
         if self.steps < 1:
             raise ValueError(f"CarEvalConfig.steps must be >= 1, got {self.steps}.")
+
+    @property
+    def tracks(self) -> list[int]:
+        """The evaluation tracks' seeds."""
+        return list(range(self.first_track, self.first_track + self.n_tracks))
 
 
 @dataclass
@@ -376,7 +390,7 @@ class CarRacingDomain(Domain):
     def drive(self, ens: RewardEnsemble, *, keep_frames: bool = False) -> list[Rollout]:
         """The MPC driver on the evaluation tracks (one episode each)."""
         ev = self.evaluation
-        tracks = list(EVAL_TRACK_SEEDS[: ev.n_tracks])
+        tracks = ev.tracks
         if self.progress:
             print(
                 f"\ndriving the MPC agent on {len(tracks)} evaluation tracks × {ev.steps} steps "
@@ -391,9 +405,9 @@ class CarRacingDomain(Domain):
 
     def reference_lines(self, *, key: PRNGKeyArray) -> dict[str, dict[str, float]]:
         """Upper: the MPC driver on an ensemble fitted offline on a large class-balanced
-        set of real labelled transitions (the competent and random drivers' training
-        episodes, true labels). Lower: the random policy. Demonstrator: the cautious
-        driver that made the initial data."""
+        set of real labelled transitions (every driver's training episodes, true labels),
+        its R̂ corrected to their class frequencies. Lower: the random policy.
+        Demonstrator: the cautious driver that made the initial data."""
         return {
             "upper": self.evaluate(self.fit_upper_bound(key=key), key=key),  # draws nothing
             "lower": self.score_policy("random"),
@@ -405,18 +419,18 @@ class CarRacingDomain(Domain):
         parallel processes: `collect.score_driver`)."""
         ev = self.evaluation
         env = dataclasses.replace(self.world.config.collect.env, max_steps=ev.steps)
-        score = score_driver(policy, EVAL_TRACK_SEEDS[: ev.n_tracks], env)
+        score = score_driver(policy, ev.tracks, env)
         counts = np.array([score.label_counts[c] for c in CLASS_NAMES])
         return driving_metrics(score.rewards, counts)
 
     def fit_upper_bound(self, *, key: PRNGKeyArray) -> RewardEnsemble:
-        """The offline reward model of the upper bound (see `reference_lines`)."""
-        policies = self.world.config.collect.policies
-        chosen = [
-            i for i in self._train_idx if policies[i % len(policies)] in ("competent", "random")
-        ]
-        x = np.concatenate([self._real_features[i] for i in chosen])
-        y = np.concatenate([self.world.latents.labels[i] for i in chosen]).astype(np.int32)
+        """The offline reward model of the upper bound (see `reference_lines`): fitted on
+        an equal number of real transitions of each class drawn from every training
+        episode, its R̂ corrected to the class frequencies of all those transitions (with
+        the run's `prior_correction`)."""
+        x = np.concatenate([self._real_features[i] for i in self._train_idx])
+        y = np.concatenate([self.world.latents.labels[i] for i in self._train_idx])
+        y = y.astype(np.int32)
         per_class = min(int(np.sum(y == c)) for c in range(3) if np.any(y == c))
         rng = np.random.default_rng(0)
         keep = np.concatenate(
@@ -428,7 +442,9 @@ class CarRacingDomain(Domain):
         cfg = self.ensemble_config
         k_init, k_fit = jax.random.split(key)
         ens = init_ensemble(self.feature_dim, 3, cfg, key=k_init)
-        return make_fitter(3, cfg, cfg.n_steps * 3)(ens, data.padded(len(keep)), key=k_fit)[0]
+        ens = make_fitter(3, cfg, cfg.n_steps * 3)(ens, data.padded(len(keep)), key=k_fit)[0]
+        correct = cfg.class_balanced and cfg.prior_correction
+        return ens.with_prior(np.bincount(y, minlength=3) if correct else None)
 
     def describe_transition(self, query: Query, t: int, *, hints: bool = True) -> str:
         """Where the query's frame strip is (decoded frames, written once per query), and
@@ -473,7 +489,7 @@ class CarRacingDomain(Domain):
             "preset": self.config.preset,
             "n_starts": int(self._model.starts.shape[0]),
             "demo_transitions": self.max_initial_transitions,
-            "eval_tracks": list(EVAL_TRACK_SEEDS[: self.evaluation.n_tracks]),
+            "eval_tracks": self.evaluation.tracks,
         }
 
     # -- helpers --------------------------------------------------------------------------

@@ -9,7 +9,11 @@ off the road, after which it steers back (off-road driving and recoveries); ``pe
 steers like the competent driver but holds random gas and brake, whatever the car's speed
 (without it every pedal in the data is a function of the speed, and the MDN-RNN cannot
 learn what gas or brake does: the scripted drivers brake only when fast and press full
-gas only when slow).
+gas only when slow); ``explorer`` steers like the competent driver but shows what the
+pedals and the wheel do at every speed: it idles at the reset and stops on the road,
+drives stop-and-go at low speed, cruises at random target speeds, and holds steering
+offsets from the road's direction for several steps (the other on-road drivers never
+stand still and always steer by pure pursuit).
 """
 
 from __future__ import annotations
@@ -21,8 +25,15 @@ import numpy as np
 
 from rqst.domains.carracing.env import LabelledCarRacing
 
-PolicyName = Literal["competent", "cautious", "random", "noisy", "pedals"]
-POLICIES: tuple[PolicyName, ...] = ("competent", "cautious", "random", "noisy", "pedals")
+PolicyName = Literal["competent", "cautious", "random", "noisy", "pedals", "explorer"]
+POLICIES: tuple[PolicyName, ...] = (
+    "competent",
+    "cautious",
+    "random",
+    "noisy",
+    "pedals",
+    "explorer",
+)
 
 
 class Driver(Protocol):
@@ -151,6 +162,78 @@ class PedalsDriver:
         return np.array([steer, *self._pedals])
 
 
+ExplorerMode = Literal["idle", "stop-and-go", "cruise", "offset"]
+EXPLORER_MODES: tuple[ExplorerMode, ...] = ("idle", "stop-and-go", "cruise", "offset")
+
+
+@dataclass
+class ExplorerDriver:
+    """The competent driver's steering under spells of `min_hold`–`max_hold` steps, each
+    one of :data:`EXPLORER_MODES` (drawn with `mode_probs`):
+
+    - ``idle``: brake to a stop, then stand still (brake, coast or nothing held);
+    - ``stop-and-go``: pulses of 3–10 steps of gas then of brake or coasting, at low speed;
+    - ``cruise``: hold a target speed drawn from [`min_speed`, `max_speed`];
+    - ``offset``: cruise while a steering offset of 0.2–0.8 (either side) is added to
+      pure pursuit, so the car departs from the road's direction and comes back.
+
+    Every episode begins with an idle spell of 0–`max_start_idle` steps at the reset.
+    """
+
+    base: WaypointDriver
+    rng: np.random.Generator
+    min_hold: int = 10
+    max_hold: int = 60
+    max_start_idle: int = 80
+    min_speed: float = 5.0
+    max_speed: float = 70.0
+    mode_probs: tuple[float, float, float, float] = (0.25, 0.2, 0.3, 0.25)
+    mode: ExplorerMode = "idle"
+    _left: int = -1
+    _target: float = 0.0
+    _offset: float = 0.0
+    _idle_pedals: tuple[float, float] = (0.0, 0.0)
+    _pulse_left: int = 0
+    _pulse_gas: bool = True
+
+    def _new_spell(self) -> None:
+        self.mode = EXPLORER_MODES[int(self.rng.choice(4, p=self.mode_probs))]
+        self._left = int(self.rng.integers(self.min_hold, self.max_hold + 1))
+        self._target = float(self.rng.uniform(self.min_speed, self.max_speed))
+        self._offset = float(self.rng.choice([-1.0, 1.0]) * self.rng.uniform(0.2, 0.8))
+        self._idle_pedals = ((0.0, float(self.rng.uniform(0.3, 1.0))), (0.0, 0.0))[
+            int(self.rng.integers(2))
+        ]
+        self._pulse_left = 0
+
+    def __call__(self, env: LabelledCarRacing) -> np.ndarray:
+        if self._left < 0:  # the idle spell at the reset
+            self.mode = "idle"
+            self._left = int(self.rng.integers(0, self.max_start_idle + 1))
+            self._idle_pedals = (0.0, 0.0)
+        if self._left == 0:
+            self._new_spell()
+        self._left -= 1
+        steer, speed, nearest = self.base.steer_and_speed(env)
+        if self.mode == "idle":
+            if speed > 1.0:
+                return np.array([steer, 0.0, 1.0])
+            return np.array([steer, *self._idle_pedals])
+        if self.mode == "stop-and-go":
+            if self._pulse_left <= 0:
+                self._pulse_gas = not self._pulse_gas
+                self._pulse_left = int(self.rng.integers(3, 11))
+            self._pulse_left -= 1
+            if self._pulse_gas and speed < 25.0:
+                return np.array([steer, float(self.rng.uniform(0.2, 0.7)), 0.0])
+            brake = 0.0 if self.rng.random() < 0.5 else float(self.rng.uniform(0.3, 1.0))
+            return np.array([steer, 0.0, brake])
+        target = min(self._target, self.base.target_at(env, nearest))
+        if self.mode == "offset":
+            steer = float(np.clip(steer + self._offset, -1.0, 1.0))
+        return _speed_control(steer, speed, target)
+
+
 def make_driver(name: PolicyName, seed: int) -> Driver:
     """A fresh driver (drivers keep state, e.g. a held action): one per episode."""
     rng = np.random.default_rng(seed)
@@ -164,6 +247,8 @@ def make_driver(name: PolicyName, seed: int) -> Driver:
         return NoisyDriver(_competent(), rng)
     if name == "pedals":
         return PedalsDriver(_competent(), rng)
+    if name == "explorer":
+        return ExplorerDriver(_competent(), rng)
     raise ValueError(f"Unknown driver {name!r}; choose one of {list(POLICIES)}.")
 
 

@@ -161,6 +161,10 @@ class LabelledCarRacing(gym.Wrapper):
             np.asarray(hull.linearVelocity, dtype=np.float64),
         )
 
+    def speed(self) -> float:
+        """The car's speed (world units per second; the dashboard's bar shows it)."""
+        return float(np.hypot(*self.car_env.car.hull.linearVelocity))
+
 
 def _playfield() -> float:
     from gymnasium.envs.box2d.car_racing import PLAYFIELD

@@ -6,7 +6,9 @@ exactly into steer ∈ [−1, 1], gas ∈ [0, 1], brake ∈ [0, 1]) and, for fin
 logits m_t [d, K]: the next latent is Σ_k softmax(m_t)_jk μ_jk(z_t, a_t, h_t) per
 dimension j, and log p(τ) = −Σ_t CE(softmax(m_t), ψ_t), ψ_t the MDN's own
 (temperature-scaled) mixture weights. λ = ∞ uses ψ_t itself, so only actions are free.
-A transition's reward-model input is [z_{t+1}, h_{t+1}]; its novelty embedding z_{t+1}.
+A transition's reward-model input is [z_{t+1}, c_{t+1}, h_{t+1}] (the latent and the LSTM's
+cell and hidden state after the step, as the reference implementation's): a frame alone
+does not show how fast the car goes, the LSTM's state can. Its novelty embedding is z_{t+1}.
 """
 
 from __future__ import annotations
@@ -57,8 +59,8 @@ class WorldModel(GenerativeModel):
 
     @property
     def feature_dim(self) -> int:
-        """Size of [z, h]."""
-        return self.latent_dim + self.hidden
+        """Size of [z, c, h]."""
+        return self.latent_dim + 2 * self.hidden
 
     def split_state(self, s: Float[Array, " s"]) -> tuple[Array, tuple[Array, Array]]:
         """[z, h, c] → (z, (h, c))."""
@@ -98,38 +100,45 @@ class WorldModel(GenerativeModel):
                 weights = jax.nn.softmax(m, axis=-1)
                 log_p = jnp.sum(weights * log_psi)  # −CE(softmax(m), ψ), summed over dims
             z_next = mix.mean(weights)
-            return (state, z_next), (z_next, state[0], log_p)
+            return (state, z_next), (z_next, state, log_p)
 
         xs = (actions, None if shooting else logits)
-        _, (zs, hs, log_ps) = jax.lax.scan(step, (state, z_start), xs)
+        _, (zs, (hs, cs), log_ps) = jax.lax.scan(step, (state, z_start), xs)
         return QueryTrajectory(
-            features=jnp.concatenate([zs, hs], axis=-1),
+            features=features(zs, (hs, cs)),
             embeds=zs,
             states=jnp.concatenate([z_start[None], zs], axis=0),
             log_prob=jnp.zeros(()) if shooting else jnp.sum(log_ps),
         )
 
     def rollout(self, s0: Float[Array, " s"], actions: Float[Array, "H 3"]) -> Float[Array, "H f"]:
-        """Reward-model inputs [z_{t+1}, h_{t+1}] along the MDN's own mean dynamics under
-        feasible `actions` (what the MPC driver plans through)."""
+        """Reward-model inputs [z_{t+1}, c_{t+1}, h_{t+1}] along the MDN's own mean dynamics
+        under feasible `actions` (what the MPC driver plans through)."""
         z, state = self.split_state(s0)
 
         def step(carry, a):
             state, z = carry
             state, mix = self.rnn.step(state, z, a)
             z = mix.tempered(self.temperature).mean()
-            return (state, z), jnp.concatenate([z, state[0]])
+            return (state, z), features(z, state)
 
         return jax.lax.scan(step, (state, z), actions)[1]
+
+
+def features(z: Float[Array, "... d"], state: tuple[Array, Array]) -> Float[Array, "... f"]:
+    """The reward model's input [z, c, h] of latents and the LSTM's (h, c) after them."""
+    h, c = state
+    return jnp.concatenate([z, c, h], axis=-1)
 
 
 def real_states(
     rnn: MdnRnn, z: Float[Array, "T1 d"], actions: Float[Array, "T 3"]
 ) -> tuple[Float[Array, "T f"], Float[Array, "T1 s"]]:
     """For a real episode's latents and actions: each transition's reward-model input
-    [z_{t+1}, h_{t+1}], and the start state [z_t, h_t, c_t] at every step (h_0 = c_0 = 0)."""
+    [z_{t+1}, c_{t+1}, h_{t+1}], and the start state [z_t, h_t, c_t] at every step
+    (h_0 = c_0 = 0)."""
     hs, cs = rnn.states(z[:-1], actions, None)
     h0, c0 = rnn.initial_state()
     h_all = jnp.concatenate([h0[None], hs], axis=0)
     c_all = jnp.concatenate([c0[None], cs], axis=0)
-    return jnp.concatenate([z[1:], hs], axis=-1), jnp.concatenate([z, h_all, c_all], axis=-1)
+    return features(z[1:], (hs, cs)), jnp.concatenate([z, h_all, c_all], axis=-1)

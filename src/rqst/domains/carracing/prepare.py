@@ -111,18 +111,21 @@ PRESETS: dict[str, PrepareConfig] = {
         probe_tracks=1,
     ),
     "fast": PrepareConfig(
-        collect=CollectConfig(n_episodes=50, steps=400),
+        collect=CollectConfig(n_episodes=60, steps=400),
         vae=ConvVaeConfig(n_steps=1200, steps_per_chunk=100),
-        rnn=MdnRnnConfig(n_steps=2000),
+        rnn=MdnRnnConfig(n_steps=2000, speed_weight=1.0),
+        held_out_every=7,
     ),
     "paper": PrepareConfig(
         collect=CollectConfig(n_episodes=120, steps=1000),
         vae=ConvVaeConfig(n_steps=6000, steps_per_chunk=200),
-        rnn=MdnRnnConfig(n_steps=6000, steps_per_chunk=200),
+        rnn=MdnRnnConfig(n_steps=6000, steps_per_chunk=200, speed_weight=1.0),
+        held_out_every=7,
     ),
 }
 """`smoke`: the pipeline in about a minute (tiny nets), for tests. `fast`: World Models'
-shapes on enough data for a usable model. `paper`: more data and longer fits."""
+shapes on enough data for a usable model. `paper`: more data and longer fits. Both hold
+out every 7th episode, so the held-out episodes take in every one of the six drivers."""
 
 
 def _key(*parts: Any) -> str:
@@ -253,6 +256,8 @@ class Latents:
     """[E, T, 3]"""
     labels: np.ndarray
     """[E, T]"""
+    speeds: np.ndarray
+    """[E, T + 1] the car's speed at every frame (diagnostics and the speed head only)."""
 
 
 @eqx.filter_jit
@@ -270,10 +275,10 @@ def encode_episodes(
     path = directory / "latents.npz"
     if path.exists():
         with np.load(path) as z:
-            return Latents(z["mu"], z["logvar"], z["actions"], z["labels"]), 0.0
+            return Latents(z["mu"], z["logvar"], z["actions"], z["labels"], z["speeds"]), 0.0
     t0 = time.perf_counter()
 
-    mus, logvars, actions, labels = [], [], [], []
+    mus, logvars, actions, labels, speeds = [], [], [], [], []
     for ep in collection.episodes():
         mu, logvar = map_batches(
             lambda b, i: posterior(vae, b), ep.frames.reshape(len(ep.frames), -1), batch_size
@@ -282,7 +287,10 @@ def encode_episodes(
         logvars.append(logvar)
         actions.append(ep.actions)
         labels.append(ep.labels)
-    latents = Latents(np.stack(mus), np.stack(logvars), np.stack(actions), np.stack(labels))
+        speeds.append(ep.speeds)
+    latents = Latents(
+        np.stack(mus), np.stack(logvars), np.stack(actions), np.stack(labels), np.stack(speeds)
+    )
     tmp = directory / "latents.tmp.npz"
     np.savez(tmp, **dataclasses.asdict(latents))
     tmp.replace(path)
@@ -358,6 +366,47 @@ def action_response(
     return out
 
 
+def speed_probe(
+    rnn: MdnRnn, latents: Latents, train_idx: list[int], held_idx: list[int]
+) -> dict[str, float]:
+    """How well the car's speed can be read linearly from the reward model's input: R² on
+    the held-out episodes of a ridge regression fitted on the training episodes, from
+    [z, c, h] (`zch`, the input), from h alone (`h`) and from z alone (`z`: the cropped
+    frame, a control). Each transition's input is after the step, so it is matched with
+    the speed at the frame the step reaches."""
+    from rqst.domains.carracing.model import real_states
+
+    def rows(indices: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        x = [
+            np.asarray(
+                real_states(rnn, jnp.asarray(latents.mu[i]), jnp.asarray(latents.actions[i]))[0]
+            )
+            for i in indices
+        ]
+        return np.concatenate(x), np.concatenate([latents.speeds[i][1:] for i in indices])
+
+    x, y = rows(train_idx)
+    hx, hy = rows(held_idx)
+    d, hid = rnn.latent_dim, rnn.lstm.hidden
+    columns = {"zch": slice(0, d + 2 * hid), "h": slice(d + hid, d + 2 * hid), "z": slice(0, d)}
+    return {name: ridge_r2(x[:, c], y, hx[:, c], hy) for name, c in columns.items()}
+
+
+def ridge_r2(
+    x: np.ndarray, y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray, alpha: float = 1.0
+) -> float:
+    """R² on (test_x, test_y) of ridge regression fitted on (x, y), inputs standardised by
+    the fitting set's mean and deviation."""
+    mean, std = x.mean(axis=0), x.std(axis=0) + 1e-6
+    a = np.concatenate([(x - mean) / std, np.ones((len(x), 1))], axis=1)
+    reg = alpha * np.eye(a.shape[1])
+    reg[-1, -1] = 0.0
+    w = np.linalg.solve(a.T @ a + reg, a.T @ y)
+    b = np.concatenate([(test_x - mean) / std, np.ones((len(test_x), 1))], axis=1)
+    residual = np.sum((b @ w - test_y) ** 2)
+    return float(1.0 - residual / max(np.sum((test_y - test_y.mean()) ** 2), 1e-12))
+
+
 def rnn_dir(root: Path, config: PrepareConfig) -> Path:
     return Path(root) / f"rnn-{_key(config.rnn, vae_dir(root, config).name)}"
 
@@ -397,6 +446,7 @@ def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
         latents.logvar[train_idx],
         latents.actions[train_idx],
         config.rnn,
+        speeds=latents.speeds[train_idx],
         progress=report,
         checkpoint=state,
     )
@@ -414,6 +464,7 @@ def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
         "action_response": action_response(
             vae_step.model, model, config.collect.env, probe_tracks, min(50, config.collect.steps)
         ),
+        "speed_probe": speed_probe(model, latents, train_idx, held_idx),
         "train_episodes": len(train_idx),
         "held_out_episodes": len(held_idx),
         "final_train_nll": float(np.mean(history["nll"][-50:])),

@@ -63,7 +63,7 @@ class CarRacingRunConfig(RunConfig):
     method: CarMethodConfig = field(default_factory=CarMethodConfig)
     """Where queries come from (default: all four AFs at λ = ∞)."""
     loop: LoopConfig = field(default_factory=default_loop_config)
-    """Budget, schedule, ensemble (2 × 256 on [z, h]) and synthesis (T = 50)."""
+    """Budget, schedule, ensemble (2 × 256 on [z, c, h]) and synthesis (T = 50)."""
     carracing: CarRacingConfig = field(default_factory=CarRacingConfig)
     """The prepared world model (`--prepared DIR --preset fast`) and query starts."""
     evaluation: CarEvalConfig = field(default_factory=CarEvalConfig)
