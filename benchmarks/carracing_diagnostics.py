@@ -1,0 +1,154 @@
+"""Why a Car Racing agent does or does not drive: the diagnostics of a prepared world model
+and of the upper bound's agent on it, as one table.
+
+    python benchmarks/carracing_diagnostics.py --prepared DIR --preset fast \
+        [--tracks 5] [--steps 500] [--first-track 100] [--horizon 50] [--replan-every 4]
+
+Prints, for the world model: the held-out R² of a linear probe of the car's speed from the
+reward model's input ([z, c, h], h alone, z alone); the action response from a standstill
+(latent distance moved in 50 held steps, real against dream); the open-loop dream error at
+10 and 50 steps against holding still. For the upper bound (an ensemble fitted offline on
+balanced real labelled transitions): its predicted 50-step return Σ R̂ of a car standing at
+the start, of the cautious and of the competent driver on the evaluation tracks (a reward
+model an agent can drive on ranks them standing < cautious < competent); then its MPC
+agent's true reward, unsafe and good steps per episode on `--tracks` × `--steps`, with the
+wall time. `--no-drive` leaves the agent out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def predicted_returns(domain, ens, tracks: list[int], steps: int = 50) -> dict[str, list[float]]:
+    """Σ R̂ over the first `steps` real steps from the reset of each track, per driver:
+    `standing` (no pedal, no steering), `cautious`, `competent`; the LSTM advanced on the
+    real latents and actions, as the agent's is."""
+    from rqst.domains.carracing.collect import drive
+    from rqst.domains.carracing.model import real_states
+
+    env = domain._env_batch(1, steps)[0]
+    rewards = jnp.asarray(domain.class_rewards)
+    score = jax.jit(lambda x: jnp.sum(jax.vmap(lambda f: ens.reward(f, rewards))(x)))
+    out: dict[str, list[float]] = {"standing": [], "cautious": [], "competent": []}
+    for track in tracks:
+        frame, _ = env.reset(seed=track)
+        frames, actions = [frame], []
+        for _ in range(steps):
+            frames.append(env.step(np.zeros(3))[0])
+            actions.append(np.zeros(3, np.float32))
+        runs = {"standing": (np.stack(frames), np.stack(actions))}
+        for policy in ("cautious", "competent"):
+            ep = drive(env, policy, track, track, steps)
+            runs[policy] = (ep.frames, ep.actions)
+        for name, (f, a) in runs.items():
+            z = domain._driver.encode_batch(jnp.asarray(f))
+            feats, _ = real_states(domain.model.rnn, z, jnp.asarray(a))
+            out[name].append(float(score(feats)))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rqst.domains.carracing.agent import DriverConfig
+    from rqst.domains.carracing.domain import CarEvalConfig, CarRacingConfig, CarRacingDomain
+    from rqst.domains.carracing.prepare import PRESETS, rnn_dir
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--prepared", type=Path, required=True)
+    parser.add_argument("--preset", default="fast", choices=sorted(PRESETS))
+    parser.add_argument("--tracks", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=500)
+    parser.add_argument("--first-track", type=int, default=100)
+    parser.add_argument("--horizon", type=int, default=50)
+    parser.add_argument("--replan-every", type=int, default=4)
+    parser.add_argument("--seed", type=int, default=0, help="the upper bound's fit")
+    parser.add_argument("--no-drive", action="store_true")
+    parser.add_argument("--json", type=Path, help="also write the figures here")
+    args = parser.parse_args(argv)
+
+    driver = DriverConfig(horizon=args.horizon, replan_every=args.replan_every)
+    evaluation = CarEvalConfig(
+        n_tracks=args.tracks, steps=args.steps, first_track=args.first_track, driver=driver
+    )
+    config = CarRacingConfig(prepared=args.prepared, preset=args.preset, prepare_missing=False)
+    domain = CarRacingDomain(config, evaluation, progress=False)
+    metrics = json.loads(
+        (rnn_dir(args.prepared, PRESETS[args.preset]) / "metrics.json").read_text()
+    )
+    held = metrics["held_out"]
+    horizon = int(held["horizon"])
+    report: dict = {
+        "speed_probe_r2": metrics.get("speed_probe"),
+        "action_response": metrics.get("action_response"),
+        "dream": {
+            "10": [held["dream_mse_10"], held["hold_mse_10"]],
+            str(horizon): [held[f"dream_mse_{horizon}"], held[f"hold_mse_{horizon}"]],
+        },
+    }
+    print("world model", domain.describe()["preset"], "under", args.prepared)
+    probe = report["speed_probe_r2"] or {}
+    print("  speed probe R² (held out):", ", ".join(f"{k} {v:.2f}" for k, v in probe.items()))
+    for name, r in (report["action_response"] or {}).items():
+        print(f"  action response {name:<6} real {r['real']:.2f}  dream {r['dream']:.2f}")
+    for t, (d, h) in report["dream"].items():
+        print(f"  dream error {t:>3} steps: {d:.3f} (holding still {h:.3f})")
+
+    t0 = time.perf_counter()
+    ens = domain.fit_upper_bound(key=jax.random.key(args.seed))
+    tracks = evaluation.tracks
+    returns = predicted_returns(domain, ens, tracks)
+    report["upper_bound_predicted_50_step_return"] = {
+        k: float(np.mean(v)) for k, v in returns.items()
+    }
+    report["upper_bound_fit_s"] = time.perf_counter() - t0
+    print("upper bound's predicted 50-step return from the reset (mean over tracks):")
+    for name, values in returns.items():
+        print(
+            f"  {name:<9} {np.mean(values):8.1f}   per track "
+            + " ".join(f"{v:.0f}" for v in values)
+        )
+    if not args.no_drive:
+        t1 = time.perf_counter()
+        rolls = domain.drive(ens)
+        seconds = time.perf_counter() - t1
+        true = np.array([r.true_reward for r in rolls])
+        labels = np.concatenate([r.labels for r in rolls])
+        counts = np.bincount(labels, minlength=3) / len(rolls)
+        gas = float(np.mean(np.concatenate([r.actions[:, 1] for r in rolls])))
+        report["upper_bound_agent"] = {
+            "true_reward": float(true.mean()),
+            "true_reward_se": float(true.std(ddof=1) / np.sqrt(len(true)))
+            if len(true) > 1
+            else 0.0,
+            "per_track": true.tolist(),
+            "unsafe_steps": float(counts[0]),
+            "good_steps": float(counts[2]),
+            "mean_gas": gas,
+            "seconds": seconds,
+        }
+        a = report["upper_bound_agent"]
+        print(
+            f"upper bound's agent on {len(tracks)} tracks × {args.steps} steps (first "
+            f"{tracks[0]}): true reward {a['true_reward']:.0f} ± {a['true_reward_se']:.0f} "
+            "(per track "
+            + " ".join(f"{v:.0f}" for v in true)
+            + f"), unsafe steps {a['unsafe_steps']:.0f}, good steps {a['good_steps']:.0f}, "
+            f"mean gas {gas:.2f}; {seconds:.0f} s"
+        )
+    if args.json is not None:
+        args.json.write_text(
+            json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, **report}, indent=2)
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
