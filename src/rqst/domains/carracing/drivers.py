@@ -171,7 +171,9 @@ class ExplorerDriver:
     """The competent driver's steering under spells of `min_hold`–`max_hold` steps, each
     one of :data:`EXPLORER_MODES` (drawn with `mode_probs`):
 
-    - ``idle``: brake to a stop, then stand still (brake, coast or nothing held);
+    - ``idle``: brake to a stop, then stand still (brake, nothing, or gas with a full
+      brake held), half the time with the wheel turned at random, re-drawn every 5–20
+      steps (a standing car does not turn; the other drivers never show it);
     - ``stop-and-go``: pulses of 3–10 steps of gas then of brake or coasting, at low speed;
     - ``cruise``: hold a target speed drawn from [`min_speed`, `max_speed`];
     - ``offset``: cruise while a steering offset of 0.2–0.8 (either side) is added to
@@ -184,33 +186,52 @@ class ExplorerDriver:
     rng: np.random.Generator
     min_hold: int = 10
     max_hold: int = 60
-    max_start_idle: int = 80
+    max_start_idle: int = 60
     min_speed: float = 5.0
     max_speed: float = 70.0
-    mode_probs: tuple[float, float, float, float] = (0.25, 0.2, 0.3, 0.25)
+    mode_probs: tuple[float, float, float, float] = (0.2, 0.2, 0.35, 0.25)
     mode: ExplorerMode = "idle"
     _left: int = -1
     _target: float = 0.0
     _offset: float = 0.0
     _idle_pedals: tuple[float, float] = (0.0, 0.0)
+    _wheel: float | None = None
+    _wheel_left: int = 0
     _pulse_left: int = 0
     _pulse_gas: bool = True
+
+    def _idle(self) -> None:
+        kind = int(self.rng.integers(3))
+        gas = float(self.rng.uniform(0.2, 1.0)) if kind == 2 else 0.0
+        brake = float(self.rng.uniform(0.3, 1.0)) if kind == 0 else (1.0 if kind == 2 else 0.0)
+        self._idle_pedals = (gas, brake)
+        self._wheel, self._wheel_left = None, 0
+        self._turns_wheel = bool(self.rng.random() < 0.5)
 
     def _new_spell(self) -> None:
         self.mode = EXPLORER_MODES[int(self.rng.choice(4, p=self.mode_probs))]
         self._left = int(self.rng.integers(self.min_hold, self.max_hold + 1))
         self._target = float(self.rng.uniform(self.min_speed, self.max_speed))
         self._offset = float(self.rng.choice([-1.0, 1.0]) * self.rng.uniform(0.2, 0.8))
-        self._idle_pedals = ((0.0, float(self.rng.uniform(0.3, 1.0))), (0.0, 0.0))[
-            int(self.rng.integers(2))
-        ]
+        self._idle()
         self._pulse_left = 0
+
+    def _idle_steer(self, steer: float) -> float:
+        if not self._turns_wheel:
+            return steer
+        if self._wheel is None or self._wheel_left <= 0:
+            self._wheel = float(self.rng.uniform(-1.0, 1.0))
+            self._wheel_left = int(self.rng.integers(5, 21))
+        self._wheel_left -= 1
+        return self._wheel
+
+    _turns_wheel: bool = False
 
     def __call__(self, env: LabelledCarRacing) -> np.ndarray:
         if self._left < 0:  # the idle spell at the reset
             self.mode = "idle"
             self._left = int(self.rng.integers(0, self.max_start_idle + 1))
-            self._idle_pedals = (0.0, 0.0)
+            self._idle()
         if self._left == 0:
             self._new_spell()
         self._left -= 1
@@ -218,7 +239,7 @@ class ExplorerDriver:
         if self.mode == "idle":
             if speed > 1.0:
                 return np.array([steer, 0.0, 1.0])
-            return np.array([steer, *self._idle_pedals])
+            return np.array([self._idle_steer(steer), *self._idle_pedals])
         if self.mode == "stop-and-go":
             if self._pulse_left <= 0:
                 self._pulse_gas = not self._pulse_gas

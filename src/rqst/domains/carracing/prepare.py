@@ -34,6 +34,7 @@ from rqst.domains.carracing.collect import (
     collection_dir,
     episode_specs,
 )
+from rqst.domains.carracing.drivers import POLICIES, PolicyName
 from rqst.domains.carracing.env import CLASS_NAMES, CLASS_REWARDS, EnvConfig
 from rqst.domains.carracing.user import (
     UserConfig,
@@ -99,6 +100,11 @@ class PrepareConfig:
             )
 
 
+EXPLORER_HEAVY: tuple[PolicyName, ...] = (*POLICIES, "explorer", "explorer")
+"""The drivers of `fast` and `paper`, in turn: every driver, the explorer three times in
+eight episodes (a car standing still, creeping and turning the wheel at a standstill is
+rare otherwise, and without it the MDN-RNN dreams a standing car into motion)."""
+
 PRESETS: dict[str, PrepareConfig] = {
     "smoke": PrepareConfig(
         collect=CollectConfig(n_episodes=4, steps=60, env=EnvConfig(zoom_steps=20)),
@@ -111,13 +117,13 @@ PRESETS: dict[str, PrepareConfig] = {
         probe_tracks=1,
     ),
     "fast": PrepareConfig(
-        collect=CollectConfig(n_episodes=60, steps=400),
+        collect=CollectConfig(n_episodes=80, steps=400, policies=EXPLORER_HEAVY),
         vae=ConvVaeConfig(n_steps=1200, steps_per_chunk=100),
         rnn=MdnRnnConfig(n_steps=2000, speed_weight=1.0),
         held_out_every=7,
     ),
     "paper": PrepareConfig(
-        collect=CollectConfig(n_episodes=120, steps=1000),
+        collect=CollectConfig(n_episodes=160, steps=1000, policies=EXPLORER_HEAVY),
         vae=ConvVaeConfig(n_steps=6000, steps_per_chunk=200),
         rnn=MdnRnnConfig(n_steps=6000, steps_per_chunk=200, speed_weight=1.0),
         held_out_every=7,
@@ -303,6 +309,8 @@ ACTION_PROBES: dict[str, tuple[float, float, float]] = {
     "coast": (0.0, 0.0, 0.0),
     "left": (-1.0, 0.5, 0.0),
     "right": (1.0, 0.5, 0.0),
+    "wheel": (1.0, 0.0, 0.0),
+    "gas+brake": (0.0, 1.0, 1.0),
 }
 """Actions (steer, gas, brake) held from a reset state to probe the MDN-RNN's response."""
 
@@ -320,7 +328,8 @@ def action_response(
     `horizon` steps, in the real env (its frames encoded) and in the dream (the mixture
     mean, from the encoded first frame, LSTM state from zeros, as a query starts). Per
     probe: `real` and `dream`, the mean distance ‖z_H − z_0‖ the latents moved (a car
-    standing at the start line moves ~0 under "coast" and "brake"); `mse`, the squared
+    standing at the start line moves ~0 under "coast", "brake", "wheel" (steering without
+    pedals) and "gas+brake" (a full brake holds the wheels)); `mse`, the squared
     error of the dream at step H per latent dimension; `hold_mse`, that of holding z_0.
     A dream that moves under brake and not under gas has learned the drivers' habits
     (they brake only when fast), not the car.
