@@ -37,7 +37,7 @@ def predicted_returns(domain, ens, tracks: list[int], steps: int = 50) -> dict[s
 
     env = domain._env_batch(1, steps)[0]
     rewards = jnp.asarray(domain.class_rewards)
-    score = jax.jit(lambda x: jnp.sum(jax.vmap(lambda f: ens.reward(f, rewards))(x)))
+    score = jax.jit(lambda x: jnp.sum(jax.vmap(lambda f: ens.planning_reward(f, rewards))(x)))
     out: dict[str, list[float]] = {"standing": [], "cautious": [], "competent": []}
     for track in tracks:
         frame, _ = env.reset(seed=track)

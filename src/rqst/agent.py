@@ -87,7 +87,7 @@ def plan_return(
     nexts = model.rollout_mean(z0, actions)
     prevs = jnp.concatenate([z0[None], nexts[:-1]], axis=0)
     feats = jax.vmap(model.features)(prevs, actions, nexts)
-    return jnp.sum(jax.vmap(lambda x: ens.reward(x, class_rewards))(feats))
+    return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(feats))
 
 
 def heading_starts(

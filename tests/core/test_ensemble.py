@@ -216,8 +216,8 @@ def test_ensemble_config_rejects(kwargs, match):
 
 def test_a_balanced_fit_recovers_the_true_posterior_for_its_reward():
     """A skewed toy (class 0 at 10 %, x ~ N(−1, 1); class 2 at 90 %, x ~ N(1, 1)): the
-    class-balanced fit's own probabilities are the equal-prior posterior, and R̂ is
-    computed from the true one, p(c | x) ∝ p_bal(c | x) π_c."""
+    class-balanced fit's own probabilities are the equal-prior posterior, and the agent's
+    R̂ is computed from the true one, p(c | x) ∝ p_bal(c | x) π_c."""
     rng = np.random.default_rng(0)
     n = 4000
     y = np.where(rng.random(n) < 0.1, 0, 2).astype(np.int32)
@@ -237,15 +237,18 @@ def test_a_balanced_fit_recovers_the_true_posterior_for_its_reward():
     pi0 = float(np.mean(y == 0))
     ens = fitted(cfg)
     balanced = np.asarray(jax.vmap(ens.mean_probs)(grid))[:, 0]
-    corrected = np.asarray(jax.vmap(ens.reward_probs)(grid))[:, 0]
+    corrected = np.asarray(jax.vmap(ens.planning_probs)(grid))[:, 0]
     np.testing.assert_allclose(balanced, truth(0.5), atol=0.08)
     np.testing.assert_allclose(corrected, truth(pi0), atol=0.06)
     assert np.max(np.abs(corrected - balanced)) > 0.3  # the correction matters here
     r = jnp.asarray(REWARDS)
-    rewards = np.asarray(jax.vmap(lambda v: ens.reward(v, r))(grid))
+    rewards = np.asarray(jax.vmap(lambda v: ens.planning_reward(v, r))(grid))
     np.testing.assert_allclose(rewards, -10.0 * corrected + 1.0 * (1 - corrected), atol=1e-4)
+    # The acquisition functions' R̂ stays the balanced one.
+    acquired = np.asarray(jax.vmap(lambda v: ens.reward(v, r))(grid))
+    np.testing.assert_allclose(acquired, -10.0 * balanced + 1.0 * (1 - balanced), atol=1e-4)
     # Switched off, R̂ reads the balanced posterior.
     off = fitted(dataclasses.replace(cfg, prior_correction=False))
     np.testing.assert_allclose(
-        np.asarray(jax.vmap(off.reward_probs)(grid)), np.asarray(jax.vmap(off.mean_probs)(grid))
+        np.asarray(jax.vmap(off.planning_probs)(grid)), np.asarray(jax.vmap(off.mean_probs)(grid))
     )

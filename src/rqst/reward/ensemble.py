@@ -6,11 +6,12 @@ and Lakshminarayanan et al. (2017).
 
 A class-balanced fit learns p_bal(c | x) ∝ p(x | c), the posterior under equal class
 priors. The classes' probabilities (`probs`, what J_u's disagreement and the classification
-metrics read) stay balanced, but the reward R̂ an agent plans on is computed from the
-posterior under the labelled data's class frequencies π: p(c | x) ∝ p_bal(c | x) π_c, i.e.
-softmax(logits + log π) (`log_prior`, set by the fit). Without it R̂ carries a balanced
-prior: a class that is rare in the data (Car Racing's "good", about 0.15) gets about 1/3
-wherever the model cannot tell, and an agent is paid for standing still.
+metrics read) and the reward the acquisition functions read (`reward`) stay balanced, but
+the reward an agent plans on (`planning_reward`) is computed from the posterior under the
+labelled data's class frequencies π: p(c | x) ∝ p_bal(c | x) π_c, i.e.
+softmax(logits + log π) (`log_prior`, set by the fit). Without it the agent's R̂ carries a
+balanced prior: a class that is rare in the data (Car Racing's "good", about 0.15) gets
+about 1/3 wherever the model cannot tell, and an agent is paid for standing still.
 """
 
 from __future__ import annotations
@@ -60,8 +61,8 @@ class EnsembleConfig:
     class_balanced: bool = True
     """Weight each class by inverse frequency in the labelled set."""
     prior_correction: bool = True
-    """With `class_balanced`, compute the reward R̂ from the posterior under the labelled
-    set's class frequencies (see the module's notes); False: from the balanced one."""
+    """With `class_balanced`, agents plan on R̂ from the posterior under the labelled set's
+    class frequencies (see the module's notes); False: on the balanced one."""
     warm_start: bool = True
     """Refit from the previous ensemble and optimiser state for `refit_steps`; False: the
     paper's refit, a fresh initialisation fitted for `n_steps` every iteration."""
@@ -86,7 +87,7 @@ class RewardEnsemble(eqx.Module):
 
     members: eqx.nn.MLP
     log_prior: Float[Array, "m C"]
-    """log π_c added to each member's logits for R̂ (zeros: no correction)."""
+    """log π_c added to each member's logits for the agent's R̂ (zeros: no correction)."""
 
     def logits(self, x: Float[Array, " d"]) -> Float[Array, "m C"]:
         """Per-member class logits for one input."""
@@ -100,14 +101,21 @@ class RewardEnsemble(eqx.Module):
         """p̄(c | x), the ensemble mean."""
         return jnp.mean(self.probs(x), axis=0)
 
-    def reward_probs(self, x: Float[Array, " d"]) -> Float[Array, " C"]:
+    def reward(self, x: Float[Array, " d"], class_rewards: Float[Array, " C"]) -> Float[Array, ""]:
+        """R̂(x) = Σ_c p̄(c | x) R_c, the balanced posterior (what J_+ and J_- read)."""
+        return jnp.dot(self.mean_probs(x), class_rewards)
+
+    def planning_probs(self, x: Float[Array, " d"]) -> Float[Array, " C"]:
         """The ensemble mean of softmax(logits_i + log π): the posterior under the labelled
-        data's class frequencies, which R̂ is computed from."""
+        data's class frequencies, which the agent's R̂ is computed from."""
         return jnp.mean(jax.nn.softmax(self.logits(x) + self.log_prior, axis=-1), axis=0)
 
-    def reward(self, x: Float[Array, " d"], class_rewards: Float[Array, " C"]) -> Float[Array, ""]:
-        """R̂(x) = Σ_c p(c | x) R_c, p under the data's class frequencies (`reward_probs`)."""
-        return jnp.dot(self.reward_probs(x), class_rewards)
+    def planning_reward(
+        self, x: Float[Array, " d"], class_rewards: Float[Array, " C"]
+    ) -> Float[Array, ""]:
+        """The R̂(x) an agent plans on: Σ_c p(c | x) R_c under the data's class frequencies
+        (`planning_probs`; the balanced `reward` where the fit made no correction)."""
+        return jnp.dot(self.planning_probs(x), class_rewards)
 
     def with_prior(self, freqs: Float[Array, " C"] | np.ndarray | None) -> RewardEnsemble:
         """This ensemble with R̂ corrected to class frequencies `freqs` (None: no

@@ -141,7 +141,7 @@ def plan_return(
 ) -> Float[Array, ""]:
     """Σ_t R̂ along the world model's rollout of the plan from state s0."""
     feats = model.rollout(s0, action_from_free(free))
-    return jnp.sum(jax.vmap(lambda x: ens.reward(x, class_rewards))(feats))
+    return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(feats))
 
 
 def plan(
