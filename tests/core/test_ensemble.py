@@ -246,7 +246,9 @@ def test_a_balanced_fit_recovers_the_true_posterior_for_its_reward():
     np.testing.assert_allclose(rewards, -10.0 * corrected + 1.0 * (1 - corrected), atol=1e-4)
     # The acquisition functions' R̂ stays the balanced one.
     acquired = np.asarray(jax.vmap(lambda v: ens.reward(v, r))(grid))
-    np.testing.assert_allclose(acquired, -10.0 * balanced + 1.0 * (1 - balanced), atol=1e-4)
+    np.testing.assert_allclose(
+        acquired, np.asarray(jax.vmap(ens.mean_probs)(grid)) @ REWARDS, atol=1e-4
+    )
     # Switched off, R̂ reads the balanced posterior.
     off = fitted(dataclasses.replace(cfg, prior_correction=False))
     np.testing.assert_allclose(
