@@ -76,6 +76,21 @@ def test_candidate_plans_stay_within_the_action_bounds_and_include_interior_acti
     np.testing.assert_array_equal(plans, again)
 
 
+def test_a_throttle_driver_never_presses_both_pedals():
+    from rqst.domains.carracing.agent import driver_actions, driver_free
+
+    free = jax.random.normal(jax.random.key(0), (200, 3)) * 3
+    a = np.asarray(driver_actions(free, "throttle"))
+    assert np.all(a >= ACTION_LOW) and np.all(a <= ACTION_HIGH)
+    assert np.all(np.minimum(a[:, 1], a[:, 2]) == 0.0)  # gas or brake, never both
+    plans = candidate_plans(CONFIG, jax.random.key(1))
+    back = np.asarray(driver_actions(driver_free(plans, "throttle", FREE_EPS), "throttle"))
+    pedal = np.asarray(plans[..., 1] - plans[..., 2])
+    np.testing.assert_allclose(back[..., 1] - back[..., 2], pedal, atol=FREE_EPS + 1e-6)
+    with pytest.raises(ValueError, match="pedals"):
+        DriverConfig(pedals="clutch")
+
+
 def test_driver_config_refuses_levels_outside_the_bounds():
     with pytest.raises(ValueError, match="steer_levels"):
         DriverConfig(steer_levels=(1.5,))
