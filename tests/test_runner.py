@@ -133,16 +133,17 @@ def _baselines(domain: str) -> tuple[str, ...]:
 
 def test_configs_written_before_keep_their_fingerprints():
     """Run directories of this algorithm version resume: same config, same fingerprint."""
-    saved = json.loads((Path(__file__).parent / "data" / "configs-0.2.0.json").read_text())
+    saved = json.loads((Path(__file__).parent / "data" / "configs-0.3.0.json").read_text())
     for name, entry in saved.items():
         assert fingerprint(config_from_dict(entry["config"])) == entry["fingerprint"], name
 
 
-def test_configs_of_an_earlier_algorithm_get_new_fingerprints():
-    """rqst 0.1.0 configs still load, but their results came from an earlier algorithm
-    (RESULTS_VERSION), so their fingerprints differ and their stores are refused on
-    resume (the mismatch itself: test_fingerprint_mismatch_is_refused)."""
-    saved = json.loads((Path(__file__).parent / "data" / "configs-0.1.0.json").read_text())
+@pytest.mark.parametrize("version", ["0.1.0", "0.2.0"])
+def test_configs_of_an_earlier_algorithm_get_new_fingerprints(version):
+    """Configs of rqst 0.1.0 and 0.2.0 still load, but their results came from an earlier
+    algorithm (RESULTS_VERSION), so their fingerprints differ and their stores are refused
+    on resume (the mismatch itself: test_fingerprint_mismatch_is_refused)."""
+    saved = json.loads((Path(__file__).parent / "data" / f"configs-{version}.json").read_text())
     for name, entry in saved.items():
         config = config_from_dict(entry["config"])
         assert fingerprint(config) != entry["fingerprint"], name

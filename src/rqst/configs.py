@@ -22,9 +22,11 @@ from rqst.loop import LoopConfig, MethodConfig
 
 UserName = Literal["simulated", "terminal", "web"]
 
-RESULTS_VERSION = 2
+RESULTS_VERSION = 3
 """Raised whenever the same config gives different results (2: Algorithm 1's order,
-per-member minibatches, carried optimiser state, the planner). Part of every
+per-member minibatches, carried optimiser state, the planner; 3: agents plan on R̂ at the
+labelled data's class frequencies, Car Racing's world model, reward input and planner).
+Part of every
 fingerprint, so a run directory written by an earlier algorithm is refused on resume
 instead of replayed into a mismatch."""
 

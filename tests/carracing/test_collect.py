@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
@@ -24,8 +25,12 @@ from rqst.domains.carracing.collect import (
     load_episode,
 )
 from rqst.domains.carracing.env import EnvConfig
+from rqst.domains.carracing.prepare import PRESETS
 
-TINY = CollectConfig(n_episodes=4, steps=15, env=EnvConfig(zoom_steps=5))
+# The command line's collection is the default preset's (`fast`) with these overrides.
+TINY = dataclasses.replace(
+    PRESETS["fast"].collect, n_episodes=4, steps=15, env=EnvConfig(zoom_steps=5)
+)
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +92,7 @@ def test_ray_drives_the_same_episodes(reference, tmp_path, capsys):
 
 
 def test_a_killed_collection_keeps_its_episodes_and_resumes_without_repeats(reference, tmp_path):
-    config = CollectConfig(n_episodes=4, steps=80, env=TINY.env)
+    config = dataclasses.replace(TINY, steps=80)
     cmd = [
         sys.executable,
         "-m",

@@ -34,7 +34,7 @@ def test_the_smoke_preset_makes_every_step_with_finite_figures(prepared):
     assert all(np.isfinite(v) for v in vae["held_out"].values())
     assert all(np.isfinite(v) for v in rnn["held_out"].values())
     response = rnn["action_response"]
-    assert set(response) == {"gas", "brake", "coast", "left", "right"}
+    assert set(response) == {"gas", "brake", "coast", "left", "right", "wheel", "gas+brake"}
     assert all(np.isfinite(v) for r in response.values() for v in r.values())
     user = json.loads((user_dir(prepared, SMOKE) / "metrics.json").read_text())
     matrix = np.array(user["held_out_confusion"]["rows_true_cols_predicted"])

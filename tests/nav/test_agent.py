@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests.reference import member_probs_np
 
 from rqst.agent import MpcConfig, heading_starts, mpc_episode, plan_return
 from rqst.domains.nav.config import NavConfig
@@ -54,18 +55,6 @@ def oracle_ensemble():
     return _oracle(CFG)
 
 
-def member_probs_np(ens, x):
-    layers = ens.members.layers
-    h = np.broadcast_to(np.asarray(x, np.float64), (layers[0].weight.shape[0], x.shape[-1]))
-    for i, layer in enumerate(layers):
-        h = np.einsum("moi,mi->mo", np.asarray(layer.weight, np.float64), h)
-        h = h + np.asarray(layer.bias, np.float64)
-        if i < len(layers) - 1:
-            h = np.maximum(h, 0.0)
-    p = np.exp(h - h.max(-1, keepdims=True))
-    return p / p.sum(-1, keepdims=True)
-
-
 def test_plan_return_scores_every_step_as_the_env_steps(oracle_ensemble):
     ens = oracle_ensemble
     # Start by the right wall, heading into it: the env clips each step, so a closed form
@@ -88,7 +77,7 @@ def test_plan_return_scores_every_step_as_the_env_steps(oracle_ensemble):
         for _ in range(repeat):
             walled |= bool(np.any(pos + a > 1.0))
             pos = np.clip(pos + a, 0.0, 1.0)
-            expected += float(member_probs_np(ens, pos).mean(0) @ REWARDS)
+            expected += float(member_probs_np(ens, pos, planning=True).mean(0) @ REWARDS)
     assert walled  # the wall clips the path, so the rollout is tested there
     assert abs(expected) > 1.0  # the path visits the goal region, so the check is not 0 == 0
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
