@@ -220,8 +220,8 @@ def test_episode_windows_carry_the_state_and_equal_one_long_unroll():
 
 
 def test_windows_of_a_stream_mid_episode_start_from_the_carried_state():
-    """A stream that is mid-episode starts its window from its carried state, not zeros:
-    its first-step log-likelihood is not a zero state's."""
+    """Streams start at window boundaries with the state unrolled there from the episode's
+    start, and a stream's window starts from that carried state, not from zeros."""
     from rqst.generative.mdnrnn import init_streams, stream_batch, window_loss
 
     mu, logvar, a = _episodes(2, 6)
@@ -235,8 +235,15 @@ def test_windows_of_a_stream_mid_episode_start_from_the_carried_state():
         hs = model.hidden_states(data.mu[e, :-1], data.actions[e], None)
         want = np.zeros(config.hidden) if off == 0 else np.asarray(hs[off - 1])
         np.testing.assert_allclose(np.asarray(streams.h[b]), want, rtol=1e-5, atol=1e-6)
+    mid = np.asarray(streams.offset) > 0
+    assert mid.any() and not mid.all()
     batch = stream_batch(streams, data, jax.random.key(9), 8, False)
-    assert window_loss(model, batch, config)[1][0].shape == ()
+    np.testing.assert_array_equal(np.asarray(batch.state[0]), np.asarray(streams.h))
+    _, (_, (h_last, _)) = window_loss(model, batch, config)
+    zeros = jnp.zeros_like(streams.h)
+    _, (_, (h_zero, _)) = window_loss(model, batch._replace(state=(zeros, zeros)), config)
+    moved = np.abs(np.asarray(h_last) - np.asarray(h_zero)).max(axis=1)
+    assert np.all(moved[mid] > 1e-4) and np.all(moved[~mid] < 1e-6)
 
 
 def test_the_speed_head_learns_the_speed_and_needs_speeds():

@@ -251,14 +251,15 @@ class MdnRnn(eqx.Module):
         return jax.lax.scan(one, (state, z0), (actions, steps))[1]
 
     def sequence_log_prob(
-        self,
-        z: Float[Array, "T1 d"],
-        a: Float[Array, "T a"],
-        state: tuple[Array, Array] | None = None,
+        self, z: Float[Array, "T1 d"], a: Float[Array, "T a"]
     ) -> Float[Array, " T"]:
-        """log p(z_{t+1} | z_≤t, a_≤t) for t = 0..T−1, the LSTM starting from `state`
-        (zeros if None)."""
-        hs = self.hidden_states(z[:-1], a, state)
+        """log p(z_{t+1} | z_≤t, a_≤t) for t = 0..T−1, the LSTM starting from zeros."""
+        return self.step_log_probs(self.hidden_states(z[:-1], a, None), z)
+
+    def step_log_probs(
+        self, hs: Float[Array, "T H"], z: Float[Array, "T1 d"]
+    ) -> Float[Array, " T"]:
+        """log p(z_{t+1}) of each step, read from the hidden state h_{t+1} after z_t."""
         return jax.vmap(lambda h, zp, zn: self.mixture(h, zp).log_prob(zn))(hs, z[:-1], z[1:])
 
     def speed(self, h: Float[Array, " H"]) -> Scalar:
@@ -394,7 +395,7 @@ def window_loss(model: MdnRnn, batch: Batch, config: MdnRnnConfig):
 
     def one(z, a, v, m, h0, c0):
         hs, cs = model.states(z[:-1], a, (h0, c0))
-        logp = jax.vmap(lambda h, zp, zn: model.mixture(h, zp).log_prob(zn))(hs, z[:-1], z[1:])
+        logp = model.step_log_probs(hs, z)
         sq = (
             jnp.zeros_like(logp)
             if model.speed_head is None

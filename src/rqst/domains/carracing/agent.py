@@ -124,9 +124,8 @@ def constant_actions(config: DriverConfig) -> np.ndarray:
 def candidate_plans(config: DriverConfig, key: PRNGKeyArray) -> Float[Array, "K H 3"]:
     """The candidate plans in action space: constant ones, then `n_random` random ones."""
     h = config.horizon
-    const = jnp.broadcast_to(
-        jnp.asarray(constant_actions(config))[:, None, :], (len(constant_actions(config)), h, 3)
-    )
+    actions = constant_actions(config)
+    const = jnp.broadcast_to(jnp.asarray(actions)[:, None, :], (len(actions), h, 3))
     if config.n_random == 0:
         return const
     n_spells = -(-h // config.random_hold)
@@ -243,18 +242,22 @@ class MpcDriver(eqx.Module):
         z: Array,
         state: tuple[Array, Array],
         previous: Array | None,
-        keys: Array,
+        tracks: Array,
+        n_plan: Array,
     ) -> Array:
         """Each episode's plan (its free actions) from its latent and LSTM state, vmapped;
         warm-started from its previous plan shifted by the steps executed since (None: the
-        episodes' first plans); `keys` draw each episode's random candidates."""
+        episodes' first plans). Each episode's random candidates are drawn from its track
+        seed (`tracks`) and the plan's number `n_plan` only, so an episode plans alike
+        alone or in lockstep with others."""
 
-        def one(zi: Array, si: tuple[Array, Array], pi: Array | None, ki: Array) -> Array:
+        def one(zi: Array, si: tuple[Array, Array], pi: Array | None, ti: Array) -> Array:
             s0 = jnp.concatenate([zi, si[0], si[1]])
             warm = None if pi is None else shift(pi, self.config.replan_every)
-            return plan(self.model, ens, class_rewards, s0, warm, self.config, ki)[0]
+            key = jax.random.fold_in(jax.random.fold_in(jax.random.key(0), ti), n_plan)
+            return plan(self.model, ens, class_rewards, s0, warm, self.config, key)[0]
 
-        return jax.vmap(one)(z, state, previous, keys)
+        return jax.vmap(one)(z, state, previous, tracks)
 
     def drive(
         self,
@@ -287,6 +290,7 @@ class MpcDriver(eqx.Module):
             [env.reset(seed=seed)[0] for env, seed in zip(envs, track_seeds, strict=True)]
         )
         b = len(envs)
+        tracks = jnp.asarray(track_seeds, jnp.int32)
         h0, c0 = self.model.rnn.initial_state()
         state = (jnp.tile(h0, (b, 1)), jnp.tile(c0, (b, 1)))
         kept = [frames] if keep_frames else []
@@ -299,8 +303,7 @@ class MpcDriver(eqx.Module):
             z = self.encode_batch(jnp.asarray(frames))
             zs.append(np.asarray(z))
             if since >= self.config.replan_every:
-                keys = plan_keys(track_seeds, n_plans)
-                free = self.plan_batch(ens, rewards, z, state, free, keys)
+                free = self.plan_batch(ens, rewards, z, state, free, tracks, jnp.asarray(n_plans))
                 head = free[:, : self.config.replan_every]
                 plan_actions = np.asarray(driver_actions(head, self.config.pedals))
                 since, n_plans = 0, n_plans + 1
@@ -339,10 +342,3 @@ class MpcDriver(eqx.Module):
             )
             for i in range(b)
         ]
-
-
-def plan_keys(track_seeds: list[int], n_plan: int) -> Array:
-    """The keys of each episode's `n_plan`-th plan: of its track and the plan's number
-    only, so an episode plans alike alone or in lockstep with others."""
-    base = jax.random.key(0)
-    return jnp.stack([jax.random.fold_in(jax.random.fold_in(base, t), n_plan) for t in track_seeds])

@@ -195,6 +195,7 @@ class ExplorerDriver:
     _target: float = 0.0
     _offset: float = 0.0
     _idle_pedals: tuple[float, float] = (0.0, 0.0)
+    _turns_wheel: bool = False
     _wheel: float | None = None
     _wheel_left: int = 0
     _pulse_left: int = 0
@@ -224,8 +225,6 @@ class ExplorerDriver:
             self._wheel_left = int(self.rng.integers(5, 21))
         self._wheel_left -= 1
         return self._wheel
-
-    _turns_wheel: bool = False
 
     def __call__(self, env: LabelledCarRacing) -> np.ndarray:
         if self._left < 0:  # the idle spell at the reset
