@@ -69,12 +69,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--first-track", type=int, default=100)
     parser.add_argument("--horizon", type=int, default=50)
     parser.add_argument("--replan-every", type=int, default=4)
+    parser.add_argument("--search", default="candidates", choices=["candidates", "cem"])
+    parser.add_argument("--dreams", type=int, default=1)
+    parser.add_argument("--cem-samples", type=int, default=64)
+    parser.add_argument("--cem-iters", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0, help="the upper bound's fit")
     parser.add_argument("--no-drive", action="store_true")
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
 
-    driver = DriverConfig(horizon=args.horizon, replan_every=args.replan_every)
+    driver = DriverConfig(
+        horizon=args.horizon,
+        replan_every=args.replan_every,
+        search=args.search,
+        dreams=args.dreams,
+        cem_samples=args.cem_samples,
+        cem_iters=args.cem_iters,
+    )
     evaluation = CarEvalConfig(
         n_tracks=args.tracks, steps=args.steps, first_track=args.first_track, driver=driver
     )

@@ -3,6 +3,7 @@ real env is planned, executed and scored by the true reward."""
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,6 +17,7 @@ from rqst.domains.carracing.agent import (
     DriverConfig,
     MpcDriver,
     candidate_plans,
+    cem,
     plan,
     plan_return,
 )
@@ -126,3 +128,58 @@ def test_an_episode_is_planned_in_the_model_and_scored_in_the_real_env(parts):
     lo, hi = np.array([-1, 0, 0]), np.array([1, 1, 1])
     assert np.all(first.actions >= lo) and np.all(first.actions <= hi)
     np.testing.assert_array_equal(first.actions, again.actions)
+
+
+def test_cem_finds_a_plan_at_least_as_good_as_the_candidates_within_the_bounds(parts):
+    model, ens = parts
+    s0 = jnp.concatenate([jnp.array([0.5, -0.3, 0.2, 0.1]), jnp.zeros(16)])
+    key = jax.random.key(3)
+    config = DriverConfig(
+        horizon=10,
+        n_restarts=2,
+        n_random=3,
+        random_hold=4,
+        search="cem",
+        cem_samples=16,
+        cem_elites=4,
+        cem_iters=3,
+    )
+    cands = free_from_action(candidate_plans(config, key), eps=FREE_EPS)
+    best_candidate = max(float(plan_return(model, ens, REWARDS, s0, c)) for c in cands)
+
+    def score(a):
+        return plan_return(model, ens, REWARDS, s0, free_from_action(a, eps=FREE_EPS))
+
+    mean = jnp.clip(jax.random.uniform(jax.random.key(4), (10, 3)), 0.1, 0.9)
+    elites = np.asarray(jax.jit(lambda k: cem(score, mean, config, k))(jax.random.key(5)))
+    assert elites.shape == (4, 10, 3)
+    assert np.all(elites >= ACTION_LOW + FREE_EPS - 1e-6)
+    assert np.all(elites <= ACTION_HIGH - FREE_EPS + 1e-6)
+    # The rounds improve on their start: the best elite beats the mean it began from.
+    assert float(score(jnp.asarray(elites[0]))) > float(score(mean)) + 0.05
+    free, value = jax.jit(lambda s: plan(model, ens, REWARDS, s, None, config, key))(s0)
+    np.testing.assert_allclose(value, plan_return(model, ens, REWARDS, s0, free), rtol=1e-4)
+    assert float(value) > best_candidate + 0.05, (float(value), best_candidate)
+    with pytest.raises(ValueError, match="cem_elites"):
+        DriverConfig(search="cem", cem_samples=4, cem_elites=8)
+    with pytest.raises(ValueError, match="search"):
+        DriverConfig(search="mppi")
+
+
+def test_sampled_dreams_average_returns_over_fixed_draws(parts):
+    model, ens = parts
+    s0 = jnp.concatenate([jnp.array([0.5, -0.3, 0.2, 0.1]), jnp.zeros(16)])
+    free = free_from_action(jnp.full((10, 3), 0.5), eps=FREE_EPS)
+    keys = jax.random.split(jax.random.key(7), 3)
+    ret = eqx.filter_jit(lambda f, k: plan_return(model, ens, REWARDS, s0, f, dream_keys=k))
+    mean_dream = float(plan_return(model, ens, REWARDS, s0, free))
+    sampled = float(ret(free, keys))
+    by_hand = np.mean([float(ret(free, keys[i : i + 1])) for i in range(3)])
+    np.testing.assert_allclose(sampled, by_hand, rtol=1e-5)
+    assert sampled != mean_dream  # a sampled dream is not the mean dynamics
+    assert float(ret(free, keys)) == sampled  # the same draws for the same keys
+    # Still differentiable in the actions (Adam refines over sampled dreams).
+    grad = eqx.filter_jit(jax.grad(lambda f: ret(f, keys)))(free)
+    assert np.all(np.isfinite(grad)) and np.any(np.abs(grad) > 0)
+    feats = model.rollout(s0, jnp.full((10, 3), 0.5), jax.random.key(1))
+    assert feats.shape == (10, model.feature_dim)

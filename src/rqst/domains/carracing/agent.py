@@ -6,6 +6,8 @@ of H actions rolled through the world model's mean dynamics, by Adam from the be
 many candidate plans scored first: the previous plan shifted (warm start), constant
 actions on a grid of steering and pedal levels (interior ones among them: moderate
 steering, part gas), and random plans that hold random actions for spells of steps.
+Options: the cross-entropy method from the best candidate before Adam (`search="cem"`),
+and plans scored on dreams sampled from the mixture rather than its mean (`dreams`).
 Between plans it encodes each real frame with the VAE and advances the LSTM state on the
 real latent and the action taken, as World Models' controller does.
 """
@@ -13,6 +15,7 @@ real latent and the action taken, as World Models' controller does.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple
 
@@ -70,6 +73,25 @@ class DriverConfig:
     """`both`: gas and brake free, as queries have them; `throttle`: one pedal variable
     t ∈ [−1, 1], gas = max(t, 0) and brake = max(−t, 0), so the driver never presses both
     (on the `fast` upper bound it left the road more: 45 unsafe steps per 300 against 9)."""
+    search: Literal["candidates", "cem"] = "candidates"
+    """How the plans Adam refines are found: the best of the candidate plans
+    (`candidates`), or the cross-entropy method started from the best of them (`cem`:
+    `cem_iters` rounds of `cem_samples` plans drawn around the current mean with a
+    per-step, per-action standard deviation, refitted to the best `cem_elites`; Adam then
+    refines the best plans found)."""
+    cem_iters: int = 3
+    """Rounds of the cross-entropy method."""
+    cem_samples: int = 64
+    """Plans drawn per round (the current mean among them)."""
+    cem_elites: int = 8
+    """Best plans of a round the next round's distribution is fitted to."""
+    cem_std: float = 0.3
+    """The first round's standard deviation of every action, in action units (later
+    rounds' never fall below 0.05)."""
+    dreams: int = 1
+    """Dreams a plan is scored on: 1, the MDN's mean dynamics; more, the mean return over
+    that many dreams sampled from the mixture (the same draws for every plan of a replan),
+    so a plan is not chosen for what only the mean dream promises."""
     first: OptimConfig = field(
         default_factory=lambda: OptimConfig(lr=0.1, max_steps=40, tol=1e-2, patience=10)
     )
@@ -102,6 +124,27 @@ class DriverConfig:
             )
         if self.n_random < 0 or self.random_hold < 1:
             raise ValueError("DriverConfig.n_random must be >= 0 and random_hold >= 1.")
+        if self.search not in ("candidates", "cem"):
+            raise ValueError(
+                f"DriverConfig.search must be 'candidates' or 'cem', got {self.search!r}."
+            )
+        if (
+            self.cem_iters < 1
+            or not 2 <= self.cem_elites <= self.cem_samples
+            or not self.cem_std > 0
+            or self.dreams < 1
+        ):
+            raise ValueError(
+                "DriverConfig needs cem_iters >= 1, 2 <= cem_elites <= cem_samples, "
+                f"cem_std > 0 and dreams >= 1; got cem_iters={self.cem_iters}, "
+                f"cem_elites={self.cem_elites}, cem_samples={self.cem_samples}, "
+                f"cem_std={self.cem_std}, dreams={self.dreams}."
+            )
+        if self.search == "cem" and self.n_restarts > self.cem_elites:
+            raise ValueError(
+                f"DriverConfig.n_restarts ({self.n_restarts}) must not exceed cem_elites "
+                f"({self.cem_elites}) with search='cem': Adam refines the best elites."
+            )
         if not 1 <= self.n_restarts <= self.n_candidates:
             raise ValueError(
                 f"DriverConfig.n_restarts must be in 1..{self.n_candidates} (the candidate "
@@ -165,10 +208,60 @@ def plan_return(
     s0: Float[Array, " s"],
     free: Float[Array, "H 3"],
     pedals: str = "both",
+    dream_keys: PRNGKeyArray | None = None,
 ) -> Float[Array, ""]:
-    """Σ_t R̂ along the world model's rollout of the plan from state s0."""
-    feats = model.rollout(s0, driver_actions(free, pedals))
-    return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(feats))
+    """Σ_t R̂ along the world model's rollout of the plan from state s0: its mean dynamics,
+    or the mean over dreams sampled with `dream_keys` (one key a dream)."""
+    actions = driver_actions(free, pedals)
+
+    def total(key: PRNGKeyArray | None) -> Array:
+        feats = model.rollout(s0, actions, key)
+        return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(feats))
+
+    if dream_keys is None:
+        return total(None)
+    return jnp.mean(jax.vmap(total)(dream_keys))
+
+
+def cem(
+    score: Callable[[Array], Array],
+    mean: Float[Array, "H 3"],
+    config: DriverConfig,
+    key: PRNGKeyArray,
+) -> Float[Array, "E H 3"]:
+    """The cross-entropy method over plans in action space from `mean`: each round draws
+    `cem_samples` plans (the mean among them), clipped `FREE_EPS` inside the bounds, and
+    refits a per-step, per-action Gaussian to the best `cem_elites`. `score` takes a plan
+    in action space.
+
+    Returns:
+        The last round's elites, best first, with the best plan of every round in place
+        of the last elite when it beat them all.
+    """
+    low = jnp.asarray(ACTION_LOW) + FREE_EPS
+    high = jnp.asarray(ACTION_HIGH) - FREE_EPS
+    n, e = config.cem_samples, config.cem_elites
+
+    def round_(carry, k):
+        mean, std, best, best_score = carry
+        noise = jax.random.normal(k, (n - 1, *mean.shape))
+        plans = jnp.concatenate([mean[None], jnp.clip(mean + std * noise, low, high)], axis=0)
+        scores = jax.vmap(score)(plans)
+        scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
+        top, idx = jax.lax.top_k(scores, e)
+        elites = plans[idx]
+        better = top[0] > best_score
+        best = jnp.where(better, elites[0], best)
+        best_score = jnp.where(better, top[0], best_score)
+        std = jnp.maximum(jnp.std(elites, axis=0), 0.05)
+        return (jnp.mean(elites, axis=0), std, best, best_score), (elites, top)
+
+    start = (mean, jnp.full_like(mean, config.cem_std), mean, jnp.asarray(-jnp.inf))
+    (_, _, best, best_score), (elites, top) = jax.lax.scan(
+        round_, start, jax.random.split(key, config.cem_iters)
+    )
+    last, last_top = elites[-1], top[-1]
+    return last.at[-1].set(jnp.where(best_score > last_top[0], best, last[-1]))
 
 
 def plan(
@@ -181,17 +274,28 @@ def plan(
     key: PRNGKeyArray,
 ) -> tuple[Float[Array, "H 3"], Float[Array, ""]]:
     """One plan from s0: the best `n_restarts` candidate plans (the warm start, if any,
-    in place of the last) refined by Adam.
+    in place of the last) refined by Adam; with `search="cem"`, the cross-entropy method
+    from the best of the candidates and the warm start first, and Adam from its elites.
 
     Returns:
         The free action variables of the best plan and its predicted return.
     """
-    candidates = driver_free(candidate_plans(config, key), config.pedals, FREE_EPS)
+    k_cand, k_cem, k_dream = jax.random.split(key, 3)
+    dream_keys = None if config.dreams == 1 else jax.random.split(k_dream, config.dreams)
+    candidates = driver_free(candidate_plans(config, k_cand), config.pedals, FREE_EPS)
 
     def score(free: Array) -> Array:
-        return plan_return(model, ens, class_rewards, s0, free, config.pedals)
+        return plan_return(model, ens, class_rewards, s0, free, config.pedals, dream_keys)
 
     optim = config.first if warm is None else config.replan
+    if config.search == "cem":
+        pool = candidates if warm is None else jnp.concatenate([warm[None], candidates])
+        scores = jax.vmap(score)(pool)
+        scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
+        mean = driver_actions(pool[jnp.argmax(scores)], config.pedals)
+        elites = cem(lambda a: score(driver_free(a, config.pedals, FREE_EPS)), mean, config, k_cem)
+        candidates = driver_free(elites, config.pedals, FREE_EPS)
+        warm = None  # the warm start seeded the search; Adam refines its best plans
     result = refine_best(score, candidates, config.n_restarts, warm, optim)
     return result.params, result.value
 

@@ -111,18 +111,29 @@ class WorldModel(GenerativeModel):
             log_prob=jnp.zeros(()) if shooting else jnp.sum(log_ps),
         )
 
-    def rollout(self, s0: Float[Array, " s"], actions: Float[Array, "H 3"]) -> Float[Array, "H f"]:
+    def rollout(
+        self,
+        s0: Float[Array, " s"],
+        actions: Float[Array, "H 3"],
+        key: PRNGKeyArray | None = None,
+    ) -> Float[Array, "H f"]:
         """Reward-model inputs [z_{t+1}, c_{t+1}, h_{t+1}] along the MDN's own mean dynamics
-        under feasible `actions` (what the MPC driver plans through)."""
+        under feasible `actions` (what the MPC driver plans through); with a `key`, along
+        a dream sampled from the mixture instead (each step's component and noise drawn
+        from the key, so the same key gives the same draws for every plan, and the
+        return stays differentiable in the actions through μ and σ)."""
         z, state = self.split_state(s0)
+        keys = None if key is None else jax.random.split(key, actions.shape[0])
 
-        def step(carry, a):
+        def step(carry, x):
             state, z = carry
+            a, k = x
             state, mix = self.rnn.step(state, z, a)
-            z = mix.tempered(self.temperature).mean()
+            mix = mix.tempered(self.temperature)
+            z = mix.mean() if k is None else mix.sample(k)
             return (state, z), features(z, state)
 
-        return jax.lax.scan(step, (state, z), actions)[1]
+        return jax.lax.scan(step, (state, z), (actions, keys))[1]
 
 
 def features(z: Float[Array, "... d"], state: tuple[Array, Array]) -> Float[Array, "... f"]:
