@@ -13,6 +13,16 @@ the start, of the cautious and of the competent driver on the evaluation tracks 
 model an agent can drive on ranks them standing < cautious < competent); then its MPC
 agent's true reward, unsafe and good steps per episode on `--tracks` × `--steps`, with the
 wall time. `--no-drive` leaves the agent out.
+
+The planner's view against the world's (`--exploit-tracks N`, default 3): from the reset of
+the first N evaluation tracks, the driver's first plan and the competent driver's first
+`--horizon` actions, each scored by Σ R̂ in the dream (with the ensemble members' spread),
+by Σ R̂ on the real frames when executed open loop, and by the true reward; the speed
+head's reading on those real states against the car's speed. A planner that exploits the
+models shows a plan whose dream return is far above the competent driver's while its true
+reward is below it. `--relabel-rounds N` adds, N times, the agent's own real transitions
+(true labels; 4 tracks × `--steps` from track 400) to the upper bound's data and refits,
+reporting the agent after each round.
 """
 
 from __future__ import annotations
@@ -56,6 +66,89 @@ def predicted_returns(domain, ens, tracks: list[int], steps: int = 50) -> dict[s
     return out
 
 
+def plan_against_world(domain, ens, tracks: list[int], horizon: int) -> list[dict]:
+    """For each track from the reset: the driver's first plan and the competent driver's
+    first `horizon` actions, scored in the dream, on the real frames, and by the env."""
+    from rqst.domains.carracing.agent import driver_actions, plan
+    from rqst.domains.carracing.collect import drive
+    from rqst.domains.carracing.model import real_states
+
+    model, config = domain.model, domain.evaluation.driver
+    rewards = jnp.asarray(domain.class_rewards)
+    members = jax.jit(
+        lambda x: jnp.sum(
+            jax.vmap(lambda f: jax.nn.softmax(ens.logits(f) + ens.log_prior, -1) @ rewards)(x),
+            0,
+        )
+    )
+    speed = jax.jit(jax.vmap(lambda f: model.rnn.speed(f[-model.hidden :])))
+    first = jax.jit(lambda s, k: plan(model, ens, rewards, s, None, config, k)[0])
+    env = domain._env_batch(1, horizon)[0]
+    h0, c0 = model.rnn.initial_state()
+    out = []
+    for track in tracks:
+        frame, _ = env.reset(seed=track)
+        s0 = jnp.concatenate([domain._driver.encode_batch(jnp.asarray(frame[None]))[0], h0, c0])
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.key(0), track), 0)
+        plans = {
+            "plan": np.asarray(driver_actions(first(s0, key), config.pedals)),
+            "competent": drive(env, "competent", track, track, horizon).actions,
+        }
+        for name, actions in plans.items():
+            actions = actions.astype(np.float32)
+            dream = np.asarray(members(model.rollout(s0, jnp.asarray(actions))))
+            frame, _ = env.reset(seed=track)
+            frames, true, speeds = [frame], 0.0, []
+            for a in actions:
+                frame, r, *_ = env.step(a.astype(np.float64))
+                frames.append(frame)
+                true += r
+                speeds.append(env.speed())
+            z = domain._driver.encode_batch(jnp.asarray(np.stack(frames)))
+            feats, _ = real_states(model.rnn, z, jnp.asarray(actions))
+            head = np.asarray(speed(feats)) if model.rnn.speed_head is not None else None
+            out.append(
+                {
+                    "track": track,
+                    "actions": name,
+                    "dream_return": float(dream.mean()),
+                    "dream_members_sd": float(dream.std()),
+                    "real_return": float(np.asarray(members(feats)).mean()),
+                    "true_reward": true,
+                    "mean_abs_steer": float(np.abs(actions[:, 0]).mean()),
+                    "speed": float(np.mean(speeds)),
+                    "speed_head": None if head is None else float(head.mean()),
+                }
+            )
+    return out
+
+
+def relabelled(domain, rounds: int, steps: int, seed: int) -> list[dict]:
+    """The upper bound refitted after each of `rounds` rounds of adding its agent's own
+    real transitions (true labels, 4 tracks from track 400) to its data; its agent on the
+    evaluation tracks after each."""
+    x, y = domain.upper_bound_data()
+    n0, out = len(y), []
+    for r in range(rounds + 1):
+        ens = domain.fit_offline(x, y, key=jax.random.key(seed))
+        rolls = domain.drive(ens)
+        true = [roll.true_reward for roll in rolls]
+        unsafe = [int(np.sum(roll.labels == 0)) for roll in rolls]
+        out.append({"round": r, "added": len(y) - n0, "true_reward": true, "unsafe": unsafe})
+        print(
+            f"  round {r}: {len(y) - n0} own transitions added; true reward "
+            f"{np.mean(true):.0f} ({' '.join(f'{v:.0f}' for v in true)}), unsafe steps per "
+            f"episode {np.mean(unsafe):.0f}"
+        )
+        if r < rounds:
+            tracks = [400 + 4 * r + k for k in range(4)]
+            envs = domain._env_batch(len(tracks), steps)
+            for roll in domain._driver.drive_batch(envs, ens, domain.class_rewards, tracks):
+                x = np.concatenate([x, roll.features])
+                y = np.concatenate([y, roll.labels.astype(np.int32)])
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     from rqst.domains.carracing.agent import DriverConfig
     from rqst.domains.carracing.domain import CarEvalConfig, CarRacingConfig, CarRacingDomain
@@ -74,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cem-samples", type=int, default=64)
     parser.add_argument("--cem-iters", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0, help="the upper bound's fit")
+    parser.add_argument("--exploit-tracks", type=int, default=3)
+    parser.add_argument("--relabel-rounds", type=int, default=0)
     parser.add_argument("--no-drive", action="store_true")
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
@@ -126,6 +221,23 @@ def main(argv: list[str] | None = None) -> int:
             f"  {name:<9} {np.mean(values):8.1f}   per track "
             + " ".join(f"{v:.0f}" for v in values)
         )
+    if args.exploit_tracks:
+        rows = plan_against_world(
+            ens=ens, domain=domain, tracks=tracks[: args.exploit_tracks], horizon=args.horizon
+        )
+        report["plan_against_world"] = rows
+        print(f"first plan against the competent driver, {args.horizon} steps from the reset:")
+        for row in rows:
+            head = "" if row["speed_head"] is None else f" (speed head {row['speed_head']:.1f})"
+            print(
+                f"  track {row['track']} {row['actions']:<9} dream Σ R̂ {row['dream_return']:6.1f} "
+                f"(members' sd {row['dream_members_sd']:4.1f}), on the real frames "
+                f"{row['real_return']:6.1f}, true {row['true_reward']:5.1f}; |steer| "
+                f"{row['mean_abs_steer']:.2f}, speed {row['speed']:.1f}{head}"
+            )
+    if args.relabel_rounds:
+        print("upper bound with its agent's own transitions added, each round:")
+        report["relabelled"] = relabelled(domain, args.relabel_rounds, args.steps, args.seed)
     if not args.no_drive:
         t1 = time.perf_counter()
         rolls = domain.drive(ens)

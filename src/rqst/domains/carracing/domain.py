@@ -428,9 +428,18 @@ class CarRacingDomain(Domain):
         an equal number of real transitions of each class drawn from every training
         episode, its R̂ corrected to the class frequencies of all those transitions (with
         the run's `prior_correction`)."""
+        return self.fit_offline(*self.upper_bound_data(), key=key)
+
+    def upper_bound_data(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every training episode's real transitions: features [N, f] and true labels [N]."""
         x = np.concatenate([self._real_features[i] for i in self._train_idx])
         y = np.concatenate([self.world.latents.labels[i] for i in self._train_idx])
-        y = y.astype(np.int32)
+        return x, y.astype(np.int32)
+
+    def fit_offline(self, x: np.ndarray, y: np.ndarray, *, key: PRNGKeyArray) -> RewardEnsemble:
+        """An ensemble fitted on an equal number of the transitions (x, y) of each class
+        present, its R̂ corrected to their class frequencies (with `prior_correction`)."""
+        y = np.asarray(y, np.int32)
         per_class = min(int(np.sum(y == c)) for c in range(3) if np.any(y == c))
         rng = np.random.default_rng(0)
         keep = np.concatenate(
