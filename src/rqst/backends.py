@@ -12,6 +12,11 @@ A local pool is spawned processes, each pinned to its own share of the cores wit
 :data:`WORKER_XLA_FLAGS`; one worker runs the jobs in this process, in order. On Ray each
 job is one task of one CPU, retried (`RAY_RETRIES`) when its worker dies, so a job must be
 safe to start again: a run resumes from its label store, an episode is written whole.
+
+Stopping (Ctrl-C, or SIGTERM through the command line) stops the workers too: a local
+pool's queued jobs are cancelled and its running workers killed within a few seconds,
+Ray's pending tasks cancelled; what finished jobs stored stays. A local worker ignores
+Ctrl-C (its parent stops it) and exits by itself if its parent dies.
 """
 
 from __future__ import annotations
@@ -21,7 +26,10 @@ import contextlib
 import functools
 import multiprocessing as mp
 import os
+import signal
 import socket
+import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,8 +132,10 @@ class Workers:
     def __enter__(self) -> Workers:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, *exc: Any) -> None:
+        # The exception, if any, reaches the pool: an interrupted pool is stopped, not
+        # waited for.
+        self._stack.__exit__(*exc)
 
 
 def connect_ray(address: str | None, workers: int) -> tuple[Any, bool]:
@@ -270,7 +280,12 @@ def available_cores() -> list[int]:
 def _pin_worker(slots: Any, cache: Path | None = None) -> None:
     """Pool initialiser: pins this worker to its own cores before XLA starts its threads
     (XLA and BLAS size their thread pools by the cores a process may use), and points
-    JAX's persistent compilation cache at `cache`."""
+    JAX's persistent compilation cache at `cache`. The worker ignores Ctrl-C (the
+    terminal sends it to the whole process group; the parent stops its workers) and
+    watches its parent, exiting when it is gone."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent = os.getppid()
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
     cores = slots.get()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, cores)
@@ -291,10 +306,36 @@ def enable_compile_cache(path: Path, min_compile_time_s: float = 1.0) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def _exit_with_parent(parent: int, every_s: float = 1.0) -> None:
+    """A worker's watch: ends the process once its parent `parent` is gone (it was
+    killed), so no worker outlives the command that started it."""
+    while os.getppid() == parent:
+        time.sleep(every_s)
+    os._exit(1)
+
+
+def stop_pool(pool: cf.ProcessPoolExecutor, timeout_s: float = 5.0) -> None:
+    """Stops `pool` now: its queued jobs are cancelled and its running workers terminated
+    (killed after `timeout_s`); what their finished jobs stored stays."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        with contextlib.suppress(Exception):
+            process.terminate()
+    deadline = time.monotonic() + timeout_s
+    for process in processes:
+        with contextlib.suppress(Exception):
+            process.join(max(0.0, deadline - time.monotonic()))
+            if process.is_alive():
+                process.kill()
+                process.join(1.0)
+
+
 @contextlib.contextmanager
 def worker_pool(workers: int, cache: Path | None = None) -> Iterator[cf.ProcessPoolExecutor]:
     """A pool of `workers` spawned processes, each pinned to its own share of the cores,
-    started with :data:`WORKER_XLA_FLAGS` and sharing the compilation cache `cache`."""
+    started with :data:`WORKER_XLA_FLAGS` and sharing the compilation cache `cache`. Left
+    by an exception (Ctrl-C among them), the pool is stopped (`stop_pool`), not waited for."""
     ctx = mp.get_context("spawn")
     slots = ctx.Queue()
     for cores in worker_core_sets(workers):
@@ -302,10 +343,15 @@ def worker_pool(workers: int, cache: Path | None = None) -> Iterator[cf.ProcessP
     flags = os.environ.get("XLA_FLAGS")
     os.environ["XLA_FLAGS"] = worker_xla_flags()
     try:
-        with cf.ProcessPoolExecutor(
+        pool = cf.ProcessPoolExecutor(
             workers, mp_context=ctx, initializer=_pin_worker, initargs=(slots, cache)
-        ) as pool:
+        )
+        try:
             yield pool
+        except BaseException:
+            stop_pool(pool)
+            raise
+        pool.shutdown(wait=True)
     finally:
         if flags is None:
             os.environ.pop("XLA_FLAGS", None)

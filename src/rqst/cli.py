@@ -13,7 +13,9 @@ import argparse
 import dataclasses
 import json
 import shlex
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
@@ -536,17 +538,39 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    previous = _stop_on_sigterm()
     try:
         return command(argv[1:])
     except _Interrupted as stop:
         print("\n" + stop.hint, file=sys.stderr)
         return 130
-    except KeyboardInterrupt:
-        print("\ninterrupted: nothing is lost that was stored.", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as stop:
+        what = "terminated" if isinstance(stop, _Terminated) else "interrupted"
+        print(f"\n{what}: nothing is lost that was stored.", file=sys.stderr)
+        return 143 if isinstance(stop, _Terminated) else 130
     except (ValueError, RuntimeError, ArithmeticError) as err:
         print(f"rqst: error: {err}", file=sys.stderr)
         return 1
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, stopped as Ctrl-C stops a command: its workers too, what was stored kept."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated()
+
+
+def _stop_on_sigterm() -> Any:
+    """Makes SIGTERM stop the command as Ctrl-C does (so its worker processes are stopped
+    with it rather than left running); returns the handler it replaced (None off the main
+    thread, where signals cannot be handled)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 if __name__ == "__main__":
