@@ -102,7 +102,7 @@ def test_driver_config_refuses_levels_outside_the_bounds():
         DriverConfig(steer_levels=(0.0,), pedal_levels=((1.0, 0.0),), n_random=0, n_restarts=2)
 
 
-def test_an_episode_is_planned_in_the_model_and_scored_in_the_real_env(parts):
+def test_an_episode_is_planned_in_the_model_and_scored_in_the_real_env(parts, capsys):
     model, ens = parts
     vae = Vae(
         ConvVaeConfig(latent_dim=4, channels=(4, 8, 8, 8), decoder_hidden=()),
@@ -115,10 +115,12 @@ def test_an_episode_is_planned_in_the_model_and_scored_in_the_real_env(parts):
         first = driver.drive(env, ens, CLASS_REWARDS, track_seed=100)
         again = driver.drive(env, ens, CLASS_REWARDS, track_seed=100)
         # In lockstep with another track, each episode is what it is alone.
-        pair = driver.drive_batch([other, env], ens, CLASS_REWARDS, [101, 100])
+        pair = driver.drive_batch([other, env], ens, CLASS_REWARDS, [101, 100], progress=True)
     finally:
         env.close()
         other.close()
+    # Driving shows its progress: steps of the episodes driven side by side.
+    assert "[drive] 10/10 steps × 2" in capsys.readouterr().err
     np.testing.assert_allclose(pair[1].actions, first.actions, atol=1e-5)
     np.testing.assert_array_equal(pair[1].labels, first.labels)
     assert pair[0].features.shape == (10, model.feature_dim) and pair[0].frames is None

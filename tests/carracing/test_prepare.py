@@ -89,9 +89,7 @@ def test_show_writes_the_figure_and_the_dream_gif(prepared, tmp_path):
         main(
             [
                 "carracing",
-                "show",
-                "--preset",
-                "smoke",
+                "show",  # the directory's preset by default: smoke, nothing prepared
                 "--out",
                 str(prepared),
                 "--png",

@@ -15,6 +15,7 @@ real latent and the action taken, as World Models' controller does.
 from __future__ import annotations
 
 import itertools
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple
@@ -383,12 +384,18 @@ class MpcDriver(eqx.Module):
         track_seeds: list[int],
         *,
         keep_frames: bool = False,
+        progress: bool = False,
     ) -> list[Rollout]:
         """One episode per env in lockstep (env i on track `track_seeds[i]`), planning for
         all of them in one vmapped call; each env runs until it truncates (its
-        `max_steps`), and all must have the same step cap."""
+        `max_steps`), and all must have the same step cap. `progress` shows the steps
+        driven, with the rate and the time left, on stderr."""
+        from rqst.progress import Bar
+
         if len(envs) != len(track_seeds) or not envs:
             raise ValueError("drive_batch needs one track seed per env, and at least one env.")
+        cap = getattr(getattr(envs[0], "config", None), "max_steps", None)
+        bar = Bar("drive", int(cap) if cap else 0, f"steps × {len(envs)}", enabled=progress)
         rewards = jnp.asarray(class_rewards, jnp.float32)
         frames = np.stack(
             [env.reset(seed=seed)[0] for env, seed in zip(envs, track_seeds, strict=True)]
@@ -427,6 +434,11 @@ class MpcDriver(eqx.Module):
             if any(truncated) != all(truncated):
                 raise ValueError("drive_batch's envs must share one step cap.")
             done = all(truncated)
+            if bar.total:
+                t = len(actions)
+                rate = t / max(time.perf_counter() - bar.t0, 1e-9)
+                bar.update(t, {"mean reward": f"{totals.mean():.0f}", "steps/s": f"{rate:.1f}"})
+        bar.close()
         zs.append(np.asarray(self.encode_batch(jnp.asarray(frames))))
         z_all = np.stack(zs, axis=1)  # [B, T + 1, d]
         h_all = np.stack(hs, axis=1)  # [B, T, H]

@@ -109,10 +109,34 @@ class DriveArgs:
 
 
 def _preset(args: list[str]) -> tuple[str, list[str]]:
+    """`--preset` (by default the one the `--out` directory holds, else fast), and the
+    other arguments."""
+    from rqst.domains.carracing.domain import default_preset
+
     parser = argparse.ArgumentParser(add_help=False)
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="fast")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=None)
     ns, rest = parser.parse_known_args(args)
-    return ns.preset, rest
+    out = argparse.ArgumentParser(add_help=False)
+    out.add_argument("--out", type=Path, default=Path("carracing"))
+    where, _ = out.parse_known_args(rest)
+    return ns.preset or default_preset(where.out), rest
+
+
+def _note(preset: str) -> None:
+    """Says what the smoke preset's figures are worth, beside them."""
+    from rqst.domains.carracing.domain import SMOKE_NOTE
+
+    if preset == "smoke":
+        print(f"note: {SMOKE_NOTE}")
+
+
+def _announce(step: str, preset: str, root: Path, needed: list[Path]) -> None:
+    """Says, before a step that must prepare first, what it prepares and how long it takes."""
+    from rqst.domains.carracing.domain import announce_preparing
+
+    missing = [d.name for d in needed if not (d / "metrics.json").exists()]
+    if missing:
+        print(f"{step}: " + announce_preparing(root, preset, missing), file=sys.stderr, flush=True)
 
 
 def cmd_collect(args: list[str]) -> int:
@@ -145,9 +169,9 @@ def cmd_collect(args: list[str]) -> int:
     return 0
 
 
-def _prepare_args(step: str, args: list[str], cls: type = PrepareArgs) -> Any:
+def _prepare_args(step: str, args: list[str], cls: type = PrepareArgs) -> tuple[str, Any]:
     preset, rest = _preset(args)
-    return tyro.cli(
+    return preset, tyro.cli(
         cls,
         args=rest,
         default=cls(prepare=PRESETS[preset]),
@@ -161,10 +185,19 @@ def cmd_prepare(args: list[str]) -> int:
     import time
 
     from rqst.domains.carracing.collect import collect
-    from rqst.domains.carracing.prepare import fit_rnn_step, fit_user_step, fit_vae_step
+    from rqst.domains.carracing.prepare import (
+        fit_rnn_step,
+        fit_user_step,
+        fit_vae_step,
+        rnn_dir,
+        user_dir,
+        vae_dir,
+    )
 
-    opts = _prepare_args("prepare", args)
+    preset, opts = _prepare_args("prepare", args)
     config, root = opts.prepare, opts.out
+    steps = [vae_dir(root, config), rnn_dir(root, config), user_dir(root, config)]
+    _announce("prepare", preset, root, steps)
     t0 = time.perf_counter()
     collection = collect(
         config.collect, root, workers=opts.workers, progress=opts.progress,
@@ -195,6 +228,7 @@ def cmd_prepare(args: list[str]) -> int:
     print(f"MDN-RNN action response: {_response_line(rnn.metrics.get('action_response'))}")
     print(f"speed from the reward model's input: {_probe_line(rnn.metrics.get('speed_probe'))}")
     print(f"simulated user held-out accuracy: {_per_class(user.metrics['held_out_accuracy'])}")
+    _note(preset)
     summary = {
         "steps": {n: {"seconds": s, "cached": c, "directory": d.name} for n, s, c, d in rows},
         "vae": vae.metrics,
@@ -212,11 +246,14 @@ def cmd_show(args: list[str]) -> int:
         encode_episodes,
         fit_rnn_step,
         fit_vae_step,
+        rnn_dir,
         split,
+        vae_dir,
     )
 
-    opts = _prepare_args("show", args, ShowArgs)
+    preset, opts = _prepare_args("show", args, ShowArgs)
     config = opts.prepare
+    _announce("show", preset, opts.out, [vae_dir(opts.out, config), rnn_dir(opts.out, config)])
     rnn = fit_rnn_step(config, opts.out, progress=opts.progress)
     vae = fit_vae_step(config, opts.out, progress=False)
     collection = collected(config, opts.out)
@@ -232,13 +269,15 @@ def cmd_show(args: list[str]) -> int:
     print(
         dream_gif(vae.model, rnn.model, episodes[0], mu[0], opts.gif, temperature=opts.temperature)
     )
+    _note(preset)
     return 0
 
 
 def cmd_fit_vae(args: list[str]) -> int:
-    from rqst.domains.carracing.prepare import fit_vae_step
+    from rqst.domains.carracing.prepare import fit_vae_step, vae_dir
 
-    opts = _prepare_args("fit-vae", args)
+    preset, opts = _prepare_args("fit-vae", args)
+    _announce("fit-vae", preset, opts.out, [vae_dir(opts.out, opts.prepare)])
     result = fit_vae_step(opts.prepare, opts.out, progress=opts.progress)
     m = result.metrics
     held = m["held_out"]
@@ -253,6 +292,7 @@ def cmd_fit_vae(args: list[str]) -> int:
         f"time: loading frames {sec['load_frames']:.0f} s, fit {sec['fit']:.0f} s "
         f"({m['train_frames']} training frames), evaluation {sec['evaluate']:.0f} s"
     )
+    _note(preset)
     return 0
 
 
@@ -294,9 +334,10 @@ def _probe_line(probe: dict[str, float] | None) -> str:
 
 
 def cmd_fit_rnn(args: list[str]) -> int:
-    from rqst.domains.carracing.prepare import fit_rnn_step
+    from rqst.domains.carracing.prepare import fit_rnn_step, rnn_dir
 
-    opts = _prepare_args("fit-rnn", args)
+    preset, opts = _prepare_args("fit-rnn", args)
+    _announce("fit-rnn", preset, opts.out, [rnn_dir(opts.out, opts.prepare)])
     result = fit_rnn_step(opts.prepare, opts.out, progress=opts.progress)
     m, held = result.metrics, result.metrics["held_out"]
     print(f"mdn-rnn: {result.directory}" + (" (cached)" if result.reused else ""))
@@ -314,13 +355,15 @@ def cmd_fit_rnn(args: list[str]) -> int:
         f"time: encoding frames {sec['encode']:.0f} s, fit {sec['fit']:.0f} s, "
         f"evaluation {sec['evaluate']:.0f} s"
     )
+    _note(preset)
     return 0
 
 
 def cmd_fit_user(args: list[str]) -> int:
-    from rqst.domains.carracing.prepare import fit_user_step
+    from rqst.domains.carracing.prepare import fit_user_step, user_dir
 
-    opts = _prepare_args("fit-user", args)
+    preset, opts = _prepare_args("fit-user", args)
+    _announce("fit-user", preset, opts.out, [user_dir(opts.out, opts.prepare)])
     result = fit_user_step(opts.prepare, opts.out, progress=opts.progress)
     m = result.metrics
     print(f"simulated user: {result.directory}" + (" (cached)" if result.reused else ""))
@@ -352,12 +395,14 @@ def cmd_fit_user(args: list[str]) -> int:
             f"{held['still_good_probability']:.3f}"
         )
     print(f"time: fit {m['seconds']['fit']:.0f} s on {m['train_transitions']} transitions")
+    _note(preset)
     return 0
 
 
 def cmd_drive(args: list[str]) -> int:
     from rqst.domains.carracing.collect import score_driver
-    from rqst.domains.carracing.plots import write_gif
+    from rqst.domains.carracing.domain import plural
+    from rqst.domains.carracing.plots import step_captions, write_gif
 
     opts = tyro.cli(DriveArgs, args=args, prog="rqst carracing drive")
     if not 1 <= opts.episodes <= len(EVAL_TRACK_SEEDS):
@@ -376,12 +421,15 @@ def cmd_drive(args: list[str]) -> int:
     stderr = rewards.std(ddof=1) / np.sqrt(len(rewards)) if len(rewards) > 1 else 0.0
     print(
         f"{opts.policy}: true reward {rewards.mean():.1f} ± {stderr:.1f} "
-        f"over {len(rewards)} evaluation tracks ({opts.steps} steps each)"
+        f"over {plural(len(rewards), 'evaluation track')} ({opts.steps} steps each)"
     )
     print("per track: " + ", ".join(f"{r:.0f}" for r in rewards))
     print("labels: " + json.dumps(score.label_counts))
     if opts.gif is not None:
-        print(f"gif: {write_gif(score.first.frames, opts.gif)}")
+        first = score.first
+        what = f"{opts.policy} driver, real, track {first.track_seed}"
+        captions = step_captions(first.labels, what)
+        print(f"gif: {write_gif(first.frames, opts.gif, captions=captions)}")
     return 0
 
 

@@ -18,7 +18,7 @@ import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, cast
 
 import equinox as eqx
 import jax
@@ -75,6 +75,23 @@ CAR_ENSEMBLE = EnsembleConfig(hidden=(256, 256))
 """The SPEC's reward ensemble on [z, c, h] (as the reference implementation's): m = 4
 members, 2 × 256."""
 
+EVAL_SIZES: dict[str, tuple[int, int]] = {"smoke": (2, 100), "fast": (5, 500), "paper": (10, 1000)}
+"""Each preset's default evaluation: (tracks, steps per track). `paper` drives the
+paper's 10 × 1,000; `smoke` only checks the plumbing."""
+
+PREPARE_TIMES = {
+    "smoke": "1–2 minutes",
+    "fast": "about 20 minutes",
+    "paper": "about 1.5 hours (estimated)",
+}
+"""How long preparing each preset takes from nothing on a 2-core laptop-class CPU."""
+
+SMOKE_NOTE = (
+    "the smoke world model is for testing the plumbing only: its tiny models learn next to "
+    "nothing (flat reconstructions, a user that answers one class); use --preset fast for "
+    "results."
+)
+
 BASELINE_TRACK_BASE = 5_000_000
 """Tracks of the real-env baselines' episodes and of the demonstration lie from here up:
 neither the evaluation tracks (below 1,000,000) nor any collection's."""
@@ -86,8 +103,9 @@ class CarRacingConfig:
 
     prepared: Annotated[Path, tyro.conf.arg(aliases=("--prepared",))] = Path("carracing")
     """The directory `rqst carracing prepare --out DIR` writes (also `--prepared DIR`)."""
-    preset: Annotated[PresetName, tyro.conf.arg(aliases=("--preset",))] = "fast"
-    """Which world model of that directory (also `--preset`): `smoke`, `fast` or `paper`."""
+    preset: Annotated[PresetName | None, tyro.conf.arg(aliases=("--preset",))] = None
+    """Which world model of that directory (also `--preset`): `smoke`, `fast` or `paper`;
+    by default the one the directory holds (`fast` for a directory that holds none)."""
     prepare_missing: bool = True
     """Prepare the preset's world model first when the directory has none of it yet (a
     directory that holds only another preset's is refused either way)."""
@@ -113,38 +131,61 @@ class CarRacingConfig:
         if not self.temperature > 0:
             raise ValueError(f"CarRacingConfig.temperature must be > 0, got {self.temperature}.")
 
+    def resolved(self) -> CarRacingConfig:
+        """This config with its preset named: the one `prepared` holds when none is given."""
+        if self.preset is not None:
+            return self
+        return dataclasses.replace(self, preset=cast(PresetName, default_preset(self.prepared)))
+
 
 @dataclass(frozen=True)
 class CarEvalConfig:
     """How the Car Racing agent and reward model are scored."""
 
-    n_tracks: int = 10
-    """Evaluation tracks driven: track seeds `first_track`, `first_track` + 1, …"""
+    n_tracks: int | None = None
+    """Evaluation tracks driven: track seeds `first_track`, `first_track` + 1, … (default:
+    the preset's, `EVAL_SIZES`: 2 for smoke, 5 for fast, 10 for paper)."""
     first_track: int = EVAL_TRACK_SEEDS[0]
     """The first evaluation track's seed (100: the fixed evaluation tracks; e.g. 200 for
     tracks no test, collection or baseline uses: all of those lie at 100–109 or from
     1,000,000 up)."""
-    steps: int = 1000
-    """Steps per evaluation episode (the env's true reward sums over exactly these)."""
+    steps: int | None = None
+    """Steps per evaluation episode, over which the env's true reward sums (default: the
+    preset's: 100 for smoke, 500 for fast, 1,000 for paper)."""
     driver: DriverConfig = field(default_factory=DriverConfig)
     """The deployed MPC driver's planner."""
 
     def __post_init__(self) -> None:
-        if self.n_tracks < 1:
+        if self.n_tracks is not None and self.n_tracks < 1:
             raise ValueError(f"CarEvalConfig.n_tracks must be >= 1, got {self.n_tracks}.")
-        if self.first_track < 0 or self.first_track + self.n_tracks > TRACK_SEED_BASE:
+        n_tracks = self.n_tracks or 0
+        if self.first_track < 0 or self.first_track + n_tracks > TRACK_SEED_BASE:
             raise ValueError(
                 f"CarEvalConfig.first_track must be >= 0 with first_track + n_tracks <= "
                 f"{TRACK_SEED_BASE} (collected tracks lie from there up), got first_track="
                 f"{self.first_track}, n_tracks={self.n_tracks}."
             )
-        if self.steps < 1:
+        if self.steps is not None and self.steps < 1:
             raise ValueError(f"CarEvalConfig.steps must be >= 1, got {self.steps}.")
+
+    def sized(self, preset: str) -> CarEvalConfig:
+        """This config with the preset's evaluation size wherever it gives none."""
+        n_tracks, steps = EVAL_SIZES[preset]
+        return dataclasses.replace(
+            self,
+            n_tracks=n_tracks if self.n_tracks is None else self.n_tracks,
+            steps=steps if self.steps is None else self.steps,
+        )
 
     @property
     def tracks(self) -> list[int]:
-        """The evaluation tracks' seeds."""
-        return list(range(self.first_track, self.first_track + self.n_tracks))
+        """The evaluation tracks' seeds (10 when no size is set: `sized` sets it)."""
+        return list(range(self.first_track, self.first_track + (self.n_tracks or 10)))
+
+    @property
+    def n_steps(self) -> int:
+        """Steps per evaluation episode (1,000 when no size is set: `sized` sets it)."""
+        return self.steps or 1000
 
 
 @dataclass
@@ -159,27 +200,74 @@ class Prepared:
     latents: Latents
 
 
+def presets_in(root: Path) -> dict[str, str]:
+    """The presets whose world model the directory `root` holds: `complete` (its VAE,
+    MDN-RNN and simulated user are fitted) or `partial` (begun, e.g. some episodes)."""
+    held = {}
+    for name, config in PRESETS.items():
+        fitted = (vae_dir(root, config), rnn_dir(root, config), user_dir(root, config))
+        if all((d / "metrics.json").exists() for d in fitted):
+            held[name] = "complete"
+        elif collection_dir(root, config.collect).exists():
+            held[name] = "partial"
+    return held
+
+
+def default_preset(root: Path) -> str:
+    """The preset a run of the directory `root` uses when none is named: the one whose
+    world model it holds (`fast` among several), else the one it has begun, else `fast`."""
+    held = presets_in(Path(root))
+    for state in ("complete", "partial"):
+        names = [n for n, s in held.items() if s == state]
+        if names:
+            return "fast" if "fast" in names else names[0]
+    return "fast"
+
+
+def _describe_held(held: dict[str, str]) -> str:
+    complete = [n for n, s in held.items() if s == "complete"]
+    partial = [n for n, s in held.items() if s == "partial"]
+    parts = []
+    if complete:
+        parts.append(f"the world model of preset {' and '.join(complete)}")
+    if partial:
+        parts.append(f"an unfinished preparation of {' and '.join(partial)}")
+    return ", and ".join(parts)
+
+
 def check_prepared(root: Path, preset: str) -> None:
     """Refuses a directory that holds another preset's world model and none of this one.
 
     Raises:
-        ConfigError: naming the preset(s) it holds and what to do.
+        ConfigError: naming the preset(s) it holds (finished or not) and what to do.
     """
-    config = PRESETS[preset]
     root = Path(root)
-    if not root.exists() or collection_dir(root, config.collect).exists():
+    if not root.exists():
         return
-    others = [
-        name
-        for name, other in PRESETS.items()
-        if name != preset and collection_dir(root, other.collect).exists()
-    ]
-    if others:
+    held = presets_in(root)
+    if preset in held:
+        return
+    if held:
+        first = next((n for n, s in held.items() if s == "complete"), next(iter(held)))
         raise ConfigError(
-            f"{root} holds the world model of preset {' and '.join(others)}, not {preset!r}. "
-            f"Pass --preset {others[0]}, or prepare {preset!r} with `rqst carracing prepare "
+            f"{root} holds {_describe_held(held)}, not {preset!r}. Pass --preset {first} "
+            f"(or leave --preset out), or prepare {preset!r} with `rqst carracing prepare "
             f"--preset {preset} --out {root}` (or pick another --prepared directory)."
         )
+
+
+def announce_preparing(root: Path, preset: str, missing: list[str]) -> str:
+    """The line said before a world model is prepared: what, where and how long."""
+    where = (
+        f"{root} does not exist (check the path if you meant an existing one): preparing"
+        if not Path(root).exists()
+        else f"{root} lacks the {preset!r} world model's {', '.join(missing)}: preparing"
+    )
+    return (
+        f"{where} the {preset!r} world model there (collect episodes, fit the VAE, the "
+        f"MDN-RNN and the simulated user; {PREPARE_TIMES[preset]} on 2 cores from nothing, "
+        "resumable: Ctrl-C keeps every finished step)."
+    )
 
 
 def load_prepared(config: CarRacingConfig, *, progress: bool = True) -> Prepared:
@@ -190,29 +278,45 @@ def load_prepared(config: CarRacingConfig, *, progress: bool = True) -> Prepared
         ConfigError: another preset's directory, or missing steps with prepare_missing off.
         CheckpointError / EpisodeFileError: a corrupt file, naming it and the fix.
     """
+    config = config.resolved()
+    preset = str(config.preset)
     root = Path(config.prepared)
-    check_prepared(root, config.preset)
-    prep = PRESETS[config.preset]
-    if not config.prepare_missing:
-        missing = [
-            d.name
-            for d in (vae_dir(root, prep), rnn_dir(root, prep), user_dir(root, prep))
-            if not (d / "metrics.json").exists()
-        ]
-        if missing:
+    check_prepared(root, preset)
+    prep = PRESETS[preset]
+    missing = [
+        d.name
+        for d in (vae_dir(root, prep), rnn_dir(root, prep), user_dir(root, prep))
+        if not (d / "metrics.json").exists()
+    ]
+    if missing and not config.prepare_missing:
+        if not root.exists():
             raise ConfigError(
-                f"{root} lacks the {config.preset!r} world model ({', '.join(missing)}); "
-                f"run `rqst carracing prepare --preset {config.preset} --out {root}`, or "
-                "allow --carracing.prepare-missing."
+                f"--prepared {root} does not exist. Check the path, or prepare a world "
+                f"model there with `rqst carracing prepare --preset {preset} --out {root}` "
+                "(or allow --carracing.prepare-missing)."
             )
-    if progress:
-        print(f"loading the {config.preset!r} world model from {root}", file=sys.stderr)
+        raise ConfigError(
+            f"{root} lacks the {preset!r} world model ({', '.join(missing)}); "
+            f"run `rqst carracing prepare --preset {preset} --out {root}`, or "
+            "allow --carracing.prepare-missing."
+        )
+    if missing:
+        print(announce_preparing(root, preset, missing), file=sys.stderr, flush=True)
+    elif progress:
+        print(f"loading the {preset!r} world model from {root}", file=sys.stderr)
+    if preset == "smoke":
+        print(f"note: {SMOKE_NOTE}", file=sys.stderr)
     vae = fit_vae_step(prep, root, progress=progress)
     rnn = fit_rnn_step(prep, root, progress=progress).model
     user = fit_user_step(prep, root, progress=progress).model
     collection = collected(prep, root)
     latents, _ = encode_episodes(vae.model, collection, vae.directory)
     return Prepared(prep, vae.model, rnn, user, collection, latents)
+
+
+def plural(n: int, noun: str) -> str:
+    """`1 evaluation track`, `5 evaluation tracks`."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 class CarRacingDomain(Domain):
@@ -243,8 +347,8 @@ class CarRacingDomain(Domain):
         progress: bool = True,
         prepared: Prepared | None = None,
     ) -> None:
-        self.config = config = config or CarRacingConfig()
-        self.evaluation = evaluation or CarEvalConfig()
+        self.config = config = (config or CarRacingConfig()).resolved()
+        self.evaluation = (evaluation or CarEvalConfig()).sized(str(config.preset))
         self.ensemble_config = ensemble or CAR_ENSEMBLE
         self.length = length
         self.baseline_length = length
@@ -393,14 +497,14 @@ class CarRacingDomain(Domain):
         tracks = ev.tracks
         if self.progress:
             print(
-                f"\ndriving the MPC agent on {len(tracks)} evaluation tracks × {ev.steps} steps "
-                "(in lockstep)…",
+                f"\ndriving the MPC agent on {plural(len(tracks), 'evaluation track')} × "
+                f"{ev.n_steps} steps (in lockstep)…",
                 file=sys.stderr,
                 flush=True,
             )
-        envs = self._env_batch(len(tracks), ev.steps)
+        envs = self._env_batch(len(tracks), ev.n_steps)
         return self._driver.drive_batch(
-            envs, ens, self.class_rewards, tracks, keep_frames=keep_frames
+            envs, ens, self.class_rewards, tracks, keep_frames=keep_frames, progress=self.progress
         )
 
     def reference_lines(self, *, key: PRNGKeyArray) -> dict[str, dict[str, float]]:
@@ -418,7 +522,7 @@ class CarRacingDomain(Domain):
         """A scripted driver's metrics on the evaluation tracks (one episode each, in
         parallel processes: `collect.score_driver`)."""
         ev = self.evaluation
-        env = dataclasses.replace(self.world.config.collect.env, max_steps=ev.steps)
+        env = dataclasses.replace(self.world.config.collect.env, max_steps=ev.n_steps)
         score = score_driver(policy, ev.tracks, env)
         counts = np.array([score.label_counts[c] for c in CLASS_NAMES])
         return driving_metrics(score.rewards, counts)

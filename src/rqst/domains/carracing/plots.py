@@ -10,16 +10,53 @@ import numpy as np
 from PIL import Image
 
 
-def write_gif(frames: np.ndarray, path: Path, *, scale: int = 4, every: int = 2) -> Path:
+def write_gif(
+    frames: np.ndarray,
+    path: Path,
+    *,
+    scale: int = 4,
+    every: int = 2,
+    captions: list[str] | None = None,
+) -> Path:
     """Writes frames [T, S, S, 3] (uint8) as a GIF, each enlarged `scale`× (nearest
-    neighbour) and every `every`-th frame kept, at the env's 50 frames/s."""
+    neighbour) and every `every`-th frame kept, at the env's 50 frames/s; `captions` (one
+    per frame) are written in a band above each frame."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    kept = np.asarray(frames, np.uint8)[::every]
+    frames = np.asarray(frames, np.uint8)
+    if captions is not None and len(captions) != len(frames):
+        raise ValueError(
+            f"write_gif needs one caption per frame: {len(captions)} for {len(frames)}."
+        )
+    kept = frames[::every]
     big = kept.repeat(scale, axis=1).repeat(scale, axis=2)
     images = [Image.fromarray(f) for f in big]
+    if captions is not None:
+        images = [_captioned(im, text) for im, text in zip(images, captions[::every], strict=True)]
     images[0].save(path, save_all=True, append_images=images[1:], duration=20 * every, loop=0)
     return path
+
+
+def _captioned(image: Image.Image, text: str, band: int = 14) -> Image.Image:
+    """`image` under a black band that reads `text`."""
+    from PIL import ImageDraw
+
+    out = Image.new("RGB", (image.width, image.height + band))
+    out.paste(image, (0, band))
+    ImageDraw.Draw(out).text((3, 1), text, fill=(255, 255, 255))
+    return out
+
+
+def step_captions(labels: np.ndarray, what: str, first_step: int = 0) -> list[str]:
+    """One caption per frame of an episode or query with `labels` [T] (the class of the
+    step into each frame after the first): `what, step t: label`."""
+    from rqst.domains.carracing.env import CLASS_NAMES
+
+    out = [f"{what}, step {first_step}: start"]
+    out += [
+        f"{what}, step {first_step + t + 1}: {CLASS_NAMES[int(y)]}" for t, y in enumerate(labels)
+    ]
+    return out
 
 
 def dream(
@@ -151,7 +188,8 @@ def dream_gif(
     length: int = 50,
     temperature: float = 1.0,
 ) -> Path:
-    """A GIF of a real rollout (left) beside the MDN-RNN's open-loop dream of it (right)."""
+    """A GIF of a real rollout (left) beside the MDN-RNN's open-loop dream of it (right),
+    each frame captioned with which half is which and the step."""
     import jax
 
     length = min(length, len(episode.actions) - start)
@@ -162,7 +200,12 @@ def dream_gif(
     dreamed_frames = decode_latents(vae, dreamed, size)
     real = episode.frames[start + 1 : start + length + 1]
     gap = np.full((length, size, 2, 3), 255, np.uint8)
-    return write_gif(np.concatenate([real, gap, dreamed_frames], axis=2), path, every=1)
+    captions = [
+        f"left real, right dreamed: step {start + 1 + t} ({t + 1} after the dream's start)"
+        for t in range(length)
+    ]
+    joined = np.concatenate([real, gap, dreamed_frames], axis=2)
+    return write_gif(joined, path, every=1, captions=captions)
 
 
 def frame_strip_png(frames: np.ndarray, path: Path, *, per_row: int = 10, scale: int = 2) -> Path:
@@ -200,7 +243,8 @@ def query_figure(
     title: str = "",
 ) -> Path:
     """One row per query (e.g. per AF): every `every`-th decoded frame, with a bar under
-    each frame coloured by the label of the step into it (frame 0, the real start, none).
+    each frame coloured by the label of the step into it (frame 0, the real start, none),
+    and a legend of the bar's colours.
 
     Args:
         rows: name → (frames [T + 1, S, S, 3] uint8, labels [T]).
@@ -218,6 +262,23 @@ def query_figure(
             bar = np.zeros((4, frames.shape[2], 3), np.uint8) + colour
             tiles.append(np.concatenate([frames[i], bar], axis=0))
         _strip(ax, np.asarray(tiles), f"{name} (frames 0, {every}, {2 * every}, ...)")
+    from matplotlib.patches import Patch
+
+    from rqst.domains.carracing.env import CLASS_NAMES
+
+    handles = [
+        Patch(color=LABEL_COLOURS[c] / 255, label=name) for c, name in enumerate(CLASS_NAMES)
+    ]
+    handles.append(Patch(facecolor="white", edgecolor="0.6", label="the real start (no label)"))
+    fig.legend(
+        handles=handles,
+        loc="outside lower center",
+        ncols=len(handles),
+        fontsize=8,
+        frameon=False,
+        title="bar under each frame: the label given to the step into it",
+        title_fontsize=8,
+    )
     if title:
         fig.suptitle(title, fontsize=10)
     path = Path(path)
@@ -250,7 +311,9 @@ def run_figures(run_dir: Path) -> list[Path]:
     for source, (z, labels) in last.items():
         frames = decode_latents(world.vae, z, size)
         rows[source] = (frames, labels)
-        out.append(write_gif(frames, run_dir / f"query-{source.replace('+', '_')}.gif", every=1))
+        gif = run_dir / f"query-{source.replace('+', '_')}.gif"
+        what = f"query {source}, all dreamed"
+        out.append(write_gif(frames, gif, every=1, captions=step_captions(labels, what)))
     title = f"last query per source, {config.method.label}"
     out.insert(0, query_figure(rows, run_dir / "queries.png", title=title))
     return out

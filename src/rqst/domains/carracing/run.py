@@ -67,7 +67,16 @@ class CarRacingRunConfig(RunConfig):
     carracing: CarRacingConfig = field(default_factory=CarRacingConfig)
     """The prepared world model (`--prepared DIR --preset fast`) and query starts."""
     evaluation: CarEvalConfig = field(default_factory=CarEvalConfig)
-    """The evaluation tracks and the MPC driver."""
+    """The evaluation tracks and the MPC driver (by default as many as the preset's size:
+    2 × 100 steps for smoke, 5 × 500 for fast, 10 × 1,000 for paper)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        # The preset (by default the one the --prepared directory holds) and the
+        # evaluation's size are made explicit, so config.json records what a run used.
+        carracing = self.carracing.resolved()
+        object.__setattr__(self, "carracing", carracing)
+        object.__setattr__(self, "evaluation", self.evaluation.sized(str(carracing.preset)))
 
 
 def build(config: Any) -> CarRacingDomain:
