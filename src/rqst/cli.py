@@ -220,7 +220,15 @@ def experiment_cli_class(run_config: type) -> type:
     for name, (tp, default) in suppressed.items():
         dflt = field(default_factory=tp) if default is None else field(default=default)
         fields_.append((name, Annotated[tp, tyro.conf.Suppress], dflt))
-    base = make_dataclass(f"{run_config.__name__}Base", fields_, bases=(run_config,), frozen=True)
+    # The options as given: what the run config makes of them (e.g. a default read from a
+    # directory) is made when the experiment builds its base config from them.
+    base = make_dataclass(
+        f"{run_config.__name__}Base",
+        fields_,
+        bases=(run_config,),
+        frozen=True,
+        namespace={"__post_init__": lambda self: None},
+    )
     return make_dataclass(
         "ExperimentCli",
         [

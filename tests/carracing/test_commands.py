@@ -131,3 +131,20 @@ def test_drive_counts_its_tracks_and_captions_its_gif(tmp_path, capsys):
     assert "over 1 evaluation track (20 steps each)" in capsys.readouterr().out
     with Image.open(gif) as im:
         assert im.size[1] == 64 * 4 + 14
+
+
+def test_an_experiment_takes_the_directory_s_preset_too(smoke_prepared):
+    import dataclasses
+
+    import tyro
+
+    from rqst.cli import experiment_cli_class
+
+    opts = tyro.cli(
+        experiment_cli_class(CarRacingRunConfig), args=["--prepared", str(smoke_prepared)]
+    )
+    fields = dataclasses.fields(CarRacingRunConfig)
+    base = CarRacingRunConfig(**{f.name: getattr(opts.base, f.name) for f in fields})
+    assert base.carracing.preset == "smoke"
+    assert (base.evaluation.n_tracks, base.evaluation.steps) == (2, 100)
+    assert base.method.lam == float("inf")  # the method is still resolved
