@@ -108,3 +108,35 @@ def test_experiment_never_reuses_a_finished_run_of_another_config(q5):
     # A different budget says the same, before any run starts.
     with pytest.raises(ExperimentError, match=r"loop\.budget: 8 → 4"):
         run_experiment("nav-q5", seeds=2, out=out, workers=1, base=base, budget=4)
+
+
+def test_labels_export_says_which_answers_are_the_initial_data(tmp_path, capsys):
+    import numpy as np
+
+    from rqst.configs import config_to_dict, fingerprint
+    from rqst.store import LabelStore
+    from rqst.types import Query
+    from tests.conftest import tiny_nav_config
+
+    config = tiny_nav_config(tmp_path / "run")
+    config.run_dir.mkdir()
+    (config.run_dir / "config.json").write_text(json.dumps(config_to_dict(config)))
+    store = LabelStore(config.run_dir / "labels.sqlite", fingerprint(config))
+
+    def query(n: int, source: str) -> Query:
+        x = np.full((n, 2), 0.5, np.float32)
+        return Query(features=x, embeds=x, states=np.zeros((n + 1, 2), np.float32), source=source)
+
+    store.add(-1, 0, query(3, "demo"), np.array([0, 1, 2]), answered_by="simulated")
+    store.add(0, 0, query(1, "u"), np.array([1]), answered_by="web")
+    store.add(0, 1, query(1, "pos"), np.array([2]), answered_by="web")
+    store.retract(0, 1)  # undone in the browser: kept, and exported
+    out = tmp_path / "labels.csv"
+    assert main(["labels", "export", str(config.run_dir), "--out", str(out)]) == 0
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"exported 3 answers of {config.run_dir} (1 query, 1 undone answer and the initial "
+        "data: 1 answer of 3 labels)"
+    )
+    rows = list(csv.DictReader(out.read_text().splitlines()))
+    assert [r["iteration"] for r in rows] == ["-1", "-1", "-1", "0", "0"]

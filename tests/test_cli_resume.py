@@ -12,8 +12,9 @@ import pytest
 
 from rqst import __version__
 from rqst.cli import main
-from rqst.configs import config_to_dict
+from rqst.configs import config_to_dict, fingerprint
 from rqst.runner import RunDirError, execute
+from rqst.store import LabelStore
 from tests.conftest import tiny_nav_config
 
 
@@ -38,6 +39,29 @@ def test_help_and_version(capsys):
     assert capsys.readouterr().out.strip() == f"rqst {__version__}"
     assert main(["experiment", "--help"]) == 0
     assert "nav-q1" in capsys.readouterr().out
+
+
+def test_help_keeps_wrapped_phrases_together_and_names_empty_defaults(monkeypatch, capsys):
+    from rqst.cli import join_wrapped_lines
+
+    wrapped = "one Ray task per run (pip\ninstall 'rqst[ray]'); a task\n\n- an item\n- another"
+    assert join_wrapped_lines(wrapped) == (
+        "one Ray task per run (pip install 'rqst[ray]'); a task\n\n- an item\n- another"
+    )
+    # One column of help (80 characters): the phrase wraps only where the width ends a
+    # line, not before each source line that starts with punctuation.
+    monkeypatch.setenv("COLUMNS", "80")
+    with pytest.raises(SystemExit):
+        main(["experiment", "nav-q1", "--help"])
+    out = capsys.readouterr().out
+    assert "install 'rqst[ray]'); a task whose" in out
+    assert "sets the base of all its runs" in " ".join(out.split())
+    with pytest.raises(SystemExit):
+        main(["run", "nav", "--help"])
+    out = capsys.readouterr().out
+    flat = " ".join(out.replace("│", " ").split())
+    assert "(default: )" not in flat
+    assert "(empty: use `lam`). (default: empty)" in flat
 
 
 def test_error_messages_name_commands_that_work(tmp_path, capsys):
@@ -101,9 +125,14 @@ def test_resume_counts_queries_from_where_the_run_stopped(tmp_path, monkeypatch,
     assert "goal (good): centre (0.30, 0.30)" in first and "@" in first  # hints by default
     answers = iter(["g"] * 5)
     monkeypatch.setattr(builtins, "input", lambda prompt: next(answers))
-    assert main(["run", "--resume", str(config.run_dir), "--user", "terminal"]) == 0
-    second = capsys.readouterr().out
-    assert "query 4 of 8" in second and "query 1 of" not in second
+    argv = ["run", "--resume", str(config.run_dir), "--user", "terminal", "--progress"]
+    assert main(argv) == 0
+    second = capsys.readouterr()
+    assert "query 4 of 8" in second.out and "query 1 of" not in second.out
+    # The progress line counts the 3 labels already stored from its first line on.
+    lines = [line for line in second.err.splitlines() if " queries" in line]
+    assert "] 3/8 queries" in lines[0] and "0/8 queries" not in second.err
+    assert "] 8/8 queries" in lines[-1]
 
 
 def test_experiment_takes_every_run_option_as_its_base(tmp_path, capsys):
@@ -165,3 +194,26 @@ def test_reference_lines_are_keyed_by_the_base_config(tmp_path):
     _reference(moved, tmp_path)
     assert json.loads((tmp_path / "reference.json").read_text())["config"] == reference_key(moved)
     assert _reference(base, tmp_path) == first  # recomputed for base again, identically
+
+
+def test_input_that_ends_at_a_prompt_stops_the_run_as_ctrl_c_does(tmp_path, monkeypatch, capsys):
+    config = tiny_nav_config(tmp_path / "run")
+    answers = iter(["neutral"] * 2)
+
+    def answer(prompt: str) -> str:
+        return next(answers)  # then EOFError, as `input()` at the end of piped input
+
+    def ended(prompt: str) -> str:
+        try:
+            return answer(prompt)
+        except StopIteration:
+            raise EOFError from None
+
+    monkeypatch.setattr(builtins, "input", ended)
+    _write(config)
+    assert main(["run", "--resume", str(config.run_dir), "--user", "terminal"]) == 130
+    err = capsys.readouterr().err
+    assert "input ended at a label prompt" in err and "Traceback" not in err
+    assert f"`rqst run --resume {config.run_dir}`" in err
+    stored = LabelStore(config.run_dir / "labels.sqlite", fingerprint(config), read_only=True)
+    assert stored.count() == 2  # the two answers given are kept

@@ -14,6 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.colors import to_rgba
 
+from rqst.cli import main
 from rqst.domains.nav.config import NavConfig
 from rqst.plotting import draw_experiment, draw_runs, plot_nav_queries, pretty
 from rqst.results import write_results
@@ -62,6 +63,9 @@ def test_metric_names_are_readable_everywhere():
         assert "/" not in pretty(key) and "_" not in pretty(key), pretty(key)
     assert pretty("eval/unsafe_recall") == "unsafe recall"
     assert pretty("eval/test_steps") == "test-env episode length (steps)"
+    # Names shared by every domain say nothing of one domain's states.
+    assert pretty("eval/balanced_accuracy") == "balanced accuracy"
+    assert pretty("eval/true_reward") == "true reward per episode"
 
 
 def _experiment_dir(tmp_path: Path) -> Path:
@@ -111,6 +115,45 @@ def test_experiment_figure_from_files_with_coincident_lines_visible(tmp_path, mo
         b.get_linestyle(),
         b.get_marker(),
     )  # ... yet differ
+
+
+def _sweep_dir(tmp_path: Path) -> Path:
+    """A sweep's results.csv as `rqst sweep --grid method.lam=0,1,inf loop.seed=0..1`
+    writes it: a column per grid key, then run, n_queries, metric, value."""
+    out = tmp_path / "lam"
+    lines = ["method.lam,loop.seed,run,n_queries,metric,value"]
+    for i, lam in enumerate(("0", "1", "inf")):
+        for seed in (0, 1):
+            run = f"lam{lam}-seed{seed}"
+            for n in (0, 4, 8):
+                value = i / 10 + n / 10 + seed / 100  # the seeds differ by 0.01
+                lines.append(f"{lam},{seed},{run},{n},eval/test_success,{value}")
+                lines.append(f"{lam},{seed},{run},{n},eval/unsafe_recall,{1 - value}")
+    out.mkdir()
+    (out / "results.csv").write_text("\n".join(lines) + "\n")
+    return out
+
+
+def test_plot_draws_a_sweep_a_line_per_grid_value_over_its_seeds(tmp_path, monkeypatch, capsys):
+    out = _sweep_dir(tmp_path)
+    figures = []
+    monkeypatch.setattr(plt.Figure, "savefig", lambda self, *a, **k: figures.append(self))
+    assert main(["plot", str(out)]) == 0
+    assert capsys.readouterr().out.strip() == str(out / "sweep.png")  # where it went
+    (fig,) = figures
+    curves, finals = fig.axes[:2], fig.axes[2:4]
+    assert [ax.get_ylabel() for ax in curves] == ["test-env success rate", "unsafe recall"]
+    lines = {line.get_label(): line for line in curves[0].lines}
+    assert list(lines) == ["method.lam=0", "method.lam=1", "method.lam=inf"]
+    assert list(lines["method.lam=1"].get_xdata()) == [0, 4, 8]
+    # The mean over the two seeds, and a band of its standard error (0.005) around it.
+    assert np.allclose(lines["method.lam=1"].get_ydata(), [0.105, 0.505, 0.905])
+    band = curves[0].collections[1].get_paths()[0].vertices[:, 1]
+    assert np.isclose(band.max() - band.min(), 0.8 + 2 * 0.005)
+    # Below: each metric's final value against the grid axis, in grid order.
+    assert [t.get_text() for t in finals[0].get_xticklabels()] == ["0", "1", "inf"]
+    assert finals[0].get_xlabel() == "method.lam (in grid order)"
+    assert "over 2 seeds (loop.seed)" in fig._suptitle.get_text()
 
 
 def test_several_runs_overlay_in_one_figure(tmp_path):

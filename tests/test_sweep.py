@@ -77,6 +77,35 @@ def test_an_unknown_grid_key_names_the_fields_there_are(key, message):
         check_keys(NavRunConfig, [Axis(key, ("1",))])
 
 
+@pytest.mark.parametrize("key", ["run-dir", "run_dir", "user", "progress", "hints", "port"])
+def test_a_grid_key_that_does_not_change_results_is_refused(key):
+    with pytest.raises(SweepError) as refused:
+        check_keys(NavRunConfig, [Axis("loop.seed", ("0",)), Axis(key, ("a", "b"))])
+    message = str(refused.value)
+    assert f"Grid key {key!r} cannot vary: it does not change results" in message
+    assert "A grid varies options that change results: method.*, loop.*, nav.*, " in message
+
+
+@pytest.mark.parametrize("grid", [["run-dir=a,b"], ["progress=true,false", "loop.seed=0..1"]])
+def test_a_grid_over_a_display_option_writes_nothing(tmp_path, capsys, grid):
+    out = tmp_path / "sweep"
+    assert main(["sweep", "nav", "--grid", *grid, "--out", str(out), *TINY]) == 1
+    err = capsys.readouterr().err
+    key = grid[0].split("=")[0]
+    assert f"Grid key {key!r} cannot vary" in err and "evaluation.*" in err
+    assert not out.exists()
+
+
+def test_a_bad_acquisition_function_in_a_grid_is_named_in_full(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(["sweep", "nav", "--grid", "method.afs=pos+x", "--out", str(out), *TINY]) == 1
+    err = capsys.readouterr().err
+    assert "Unknown acquisition function 'x' in 'pos+x'" in err
+    assert "combine them as e.g. 'pos+n' or 'u+0.5*n'. (`rqst run nav --help`" in err
+    assert "---" not in err  # tyro's rules are not part of the reason
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(
     ("grid", "message"),
     [
@@ -134,6 +163,19 @@ def test_a_sweep_runs_every_point_and_a_rerun_reuses_them(local_sweep, tmp_path)
         if r["run"] == "random-states-seed1" and r["n_queries"] == "8"
     }
     assert final and final == {k: alone.records[-1][k] for k in final}
+
+
+def test_plot_draws_a_sweep_by_grid_value(local_sweep, capsys):
+    out, _, _ = local_sweep
+    table = (out / "results.csv").read_text()
+    assert main(["plot", str(out)]) == 0
+    assert capsys.readouterr().out.strip() == str(out / "sweep.png")
+    assert (out / "sweep.png").stat().st_size > 10_000
+    assert (out / "results.csv").read_text() == table  # plotting only reads
+    # Its runs one by one: an overlay, and a pointer to the sweep's own figure.
+    runs = sorted(str(d) for d in (out / "runs").glob("*-seed*"))
+    assert main(["plot", *runs]) == 0
+    assert f"these are runs of the sweep {out}: `rqst plot {out}`" in capsys.readouterr().err
 
 
 def test_a_failed_run_is_reported_after_the_others_and_retried_by_the_same_command(

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import shlex
 import signal
 import sys
@@ -27,6 +28,65 @@ from rqst import __version__
 from rqst.backends import BACKENDS, BackendOptions
 from rqst.configs import UserName
 from rqst.domains.mnist.config import MnistConfig
+
+_LIST_ITEM = re.compile(r"^(?:[-*•]|\d+[.)])\s")
+
+
+def join_wrapped_lines(text: str) -> str:
+    """A docstring as help text: its wrapped lines joined into paragraphs (a blank line
+    between them), a list item (`- `, `* `, `1. `) kept on a line of its own.
+
+    tyro's own joining keeps the break before every line that starts with punctuation, so
+    a phrase wrapped in the source, `(pip install` / `'rqst[ray]')`, would break in the
+    help wherever the terminal's width put it, and leave a gap.
+    """
+    paragraphs: list[list[str]] = [[]]
+    for raw in text.split("\n"):
+        line = raw.strip()
+        if not line:
+            if paragraphs[-1]:
+                paragraphs.append([])
+        elif _LIST_ITEM.match(line) or not paragraphs[-1]:
+            paragraphs[-1].append(line)
+        else:
+            paragraphs[-1][-1] += " " + line
+    return "\n\n".join("\n".join(p) for p in paragraphs if p)
+
+
+def _empty_default_named(helptext: Any) -> Any:
+    """tyro's help of one option with an empty default (`()`, `""`) saying so, instead of
+    `(default: )`."""
+    segments = getattr(helptext, "_segments", None)
+    if isinstance(segments, tuple):
+        helptext._segments = tuple(
+            seg.replace("(default: )", "(default: empty)")
+            if isinstance(seg, str)
+            else _empty_default_named(seg)
+            for seg in segments
+        )
+    return helptext
+
+
+def _readable_help() -> None:
+    """Makes every `--help` of tyro's (run, experiment, vae, carracing, ...) readable: see
+    :func:`join_wrapped_lines` and :func:`_empty_default_named`. tyro offers no option
+    for either, so its two functions are wrapped; with another tyro that lacks them, the
+    help is tyro's own."""
+    from tyro import _arguments, _strings
+
+    if getattr(_strings, "remove_single_line_breaks", None) is not None:
+        _strings.remove_single_line_breaks = join_wrapped_lines  # type: ignore[assignment]
+    helptext = getattr(_arguments, "generate_argument_helptext", None)
+    if helptext is not None and not getattr(helptext, "rqst_readable", False):
+
+        def readable(*args: Any, **kwargs: Any) -> Any:
+            return _empty_default_named(helptext(*args, **kwargs))
+
+        readable.rqst_readable = True  # type: ignore[attr-defined]
+        _arguments.generate_argument_helptext = readable  # type: ignore[assignment]
+
+
+_readable_help()
 
 USAGE = """usage: rqst COMMAND ...
 
@@ -162,9 +222,12 @@ class _Interrupted(Exception):
         self.hint = hint
 
 
-def _resume_hint(run_dir: Path) -> str:
+def _resume_hint(run_dir: Path, stop: BaseException | None = None) -> str:
+    from rqst.users.terminal import InputEnded
+
+    what = "input ended at a label prompt" if isinstance(stop, InputEnded) else "interrupted"
     return (
-        f"interrupted: every label given so far is stored in {run_dir}; continue with "
+        f"{what}: every label given so far is stored in {run_dir}; continue with "
         f"`rqst run --resume {shlex.quote(str(run_dir))}`."
     )
 
@@ -182,8 +245,8 @@ def cmd_run(args: list[str]) -> int:
         options = {k: v for k, v in {**given, "browser": ns.browser}.items() if v is not None}
         try:
             result = resume(ns.run_dir, progress=ns.progress, options=options)
-        except KeyboardInterrupt:
-            raise _Interrupted(_resume_hint(ns.run_dir)) from None
+        except KeyboardInterrupt as stop:
+            raise _Interrupted(_resume_hint(ns.run_dir, stop)) from None
     else:
         domains = _domains()
         if args[0] not in domains:
@@ -197,8 +260,8 @@ def cmd_run(args: list[str]) -> int:
         config: Any = tyro.cli(cls, args=args[1:], prog=f"rqst run {args[0]}")
         try:
             result = execute(config)
-        except KeyboardInterrupt:
-            raise _Interrupted(_resume_hint(Path(config.run_dir))) from None
+        except KeyboardInterrupt as stop:
+            raise _Interrupted(_resume_hint(Path(config.run_dir), stop)) from None
     print(json.dumps(result.records[-1], indent=2))
     return 0
 
@@ -288,7 +351,10 @@ def cmd_sweep(args: list[str]) -> int:
             "interrupted: every finished run and every stored label is kept; run the same "
             "`rqst sweep` command again to reuse finished runs and resume the others."
         ) from None
-    print(f"{len({r['run'] for r in rows})} runs → {ns.out / 'results.csv'}")
+    print(
+        f"{len({r['run'] for r in rows})} runs → {ns.out / 'results.csv'} "
+        f"(`rqst plot {shlex.quote(str(ns.out))}` draws them)"
+    )
     return 0
 
 
@@ -310,7 +376,8 @@ def cmd_experiment(args: list[str]) -> int:
         experiment_cli_class(cls),
         args=args[1:],
         prog=f"rqst experiment {name}",
-        description=f"{exp.name}: {exp.title}. " + (ExperimentOptions.__doc__ or ""),
+        description=f"{exp.name}: {exp.title}. "
+        + join_wrapped_lines(ExperimentOptions.__doc__ or ""),
     )
     base = cls(**{f.name: getattr(opts.base, f.name) for f in dataclasses.fields(cls)})
     try:
@@ -355,8 +422,10 @@ def _plot_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rqst plot",
         description="Redraw figures from results files (never re-runs anything): an "
-        "experiment's figure from its results.csv and summary.json, a run's metrics.png and "
-        "its domain's query figure; several runs are also overlaid in one figure.",
+        "experiment's figure from its results.csv and summary.json, a sweep's sweep.png from "
+        "its results.csv (a line per grid value, mean ± s.e. over seeds), a run's "
+        "metrics.png and its domain's query figure; several runs are also overlaid in one "
+        "figure.",
     )
     parser.add_argument("dirs", nargs="+", type=Path, metavar="DIR")
     parser.add_argument(
@@ -371,8 +440,9 @@ def _plot_parser() -> argparse.ArgumentParser:
 
 def cmd_plot(args: list[str]) -> int:
     from rqst.configs import load_config_file
-    from rqst.plotting import draw_experiment, draw_run, draw_runs
+    from rqst.plotting import draw_experiment, draw_run, draw_runs, draw_sweep
     from rqst.registry import get_domain
+    from rqst.results import is_sweep_results
 
     if not args:
         _plot_parser().print_usage(sys.stderr)
@@ -384,6 +454,8 @@ def cmd_plot(args: list[str]) -> int:
         if (path / "results.csv").exists() and (path / "summary.json").exists():
             for fig in draw_experiment(path):
                 print(fig)
+        elif is_sweep_results(path / "results.csv"):
+            print(draw_sweep(path))
         elif (path / "metrics.jsonl").exists():
             run_dirs.append(path)
             print(draw_run(path))
@@ -392,13 +464,20 @@ def cmd_plot(args: list[str]) -> int:
                 print(fig)
         else:
             print(
-                f"rqst plot: {path} has neither results.csv + summary.json (an experiment) "
-                "nor metrics.jsonl (a run).",
+                f"rqst plot: {path} has neither results.csv + summary.json (an experiment), "
+                "a sweep's results.csv (`rqst sweep --out DIR`) nor metrics.jsonl (a run).",
                 file=sys.stderr,
             )
             status = 2
     if len(run_dirs) > 1:
         print(draw_runs(run_dirs, ns.out))
+        sweeps = {d.parent.parent for d in run_dirs if d.parent.name == "runs"}
+        for sweep in sorted(s for s in sweeps if is_sweep_results(s / "results.csv")):
+            print(
+                f"these are runs of the sweep {sweep}: `rqst plot {shlex.quote(str(sweep))}` "
+                "draws a line per grid value, mean ± s.e. over seeds",
+                file=sys.stderr,
+            )
     return status
 
 
@@ -514,7 +593,11 @@ def cmd_labels(args: list[str]) -> int:
         with tmp.open("w", newline="") as f:
             n = export_labels(ns.run_dir, ns.format, f)
         tmp.replace(ns.out)
-    print(f"exported {n} answers of {ns.run_dir}", file=sys.stderr)
+    print(
+        f"exported {n.answers} answer{'' if n.answers == 1 else 's'} of {ns.run_dir} "
+        f"({n.describe()})",
+        file=sys.stderr,
+    )
     return 0
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import json
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TextIO
 
@@ -66,7 +67,49 @@ def _rows(run_dir: Path) -> Iterator[dict[str, Any]]:
         }
 
 
-def export_labels(run_dir: Path, fmt: ExportFormat, out: TextIO) -> int:
+@dataclass
+class Exported:
+    """What an export wrote: answers to the run's queries, undone answers, and the
+    initial data D (iteration -1: one answer per part of D, of `initial_labels` labels)."""
+
+    queries: int = 0
+    retracted: int = 0
+    initial: int = 0
+    initial_labels: int = 0
+
+    @property
+    def answers(self) -> int:
+        """Every answer written: the queries', the undone ones and D's."""
+        return self.queries + self.retracted + self.initial
+
+    def count(self, row: dict[str, Any]) -> None:
+        if row["retracted"]:
+            self.retracted += 1
+        elif row["iteration"] < 0:
+            self.initial += 1
+            self.initial_labels += len(row["labels"])
+        else:
+            self.queries += 1
+
+    def describe(self) -> str:
+        """What the answers are: `8 queries, 1 undone answer and the initial data: 1
+        answer of 110 labels`."""
+        parts = [_plural(self.queries, "query", "queries")]
+        if self.retracted:
+            parts.append(_plural(self.retracted, "undone answer"))
+        if self.initial:
+            parts.append(
+                f"the initial data: {_plural(self.initial, 'answer')} of "
+                f"{_plural(self.initial_labels, 'label')}"
+            )
+        return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " and " + parts[-1]
+
+
+def _plural(n: int, one: str, many: str | None = None) -> str:
+    return f"{n} {one if n == 1 else (many or one + 's')}"
+
+
+def export_labels(run_dir: Path, fmt: ExportFormat, out: TextIO) -> Exported:
     """Writes every query and label of the run in `run_dir` to `out`.
 
     csv: one row per labelled transition (`CSV_FIELDS`). jsonl: one object per answer, with
@@ -74,12 +117,12 @@ def export_labels(run_dir: Path, fmt: ExportFormat, out: TextIO) -> int:
     (for a query's T transitions, T + 1 rows, or T for single-state queries).
 
     Returns:
-        The number of answers written (undone ones included).
+        How many answers were written, of queries, undone and of the initial data.
 
     Raises:
         ConfigError / StoreError: not a run directory, or a store that is not this run's.
     """
-    n = 0
+    written = Exported()
     if fmt == "csv":
         writer = csv.DictWriter(out, fieldnames=CSV_FIELDS, lineterminator="\n")
         writer.writeheader()
@@ -88,11 +131,11 @@ def export_labels(run_dir: Path, fmt: ExportFormat, out: TextIO) -> int:
                 writer.writerow(
                     {**{k: row[k] for k in CSV_FIELDS[:5]}, "t": t, "label": label, "class": name}
                 )
-            n += 1
+            written.count(row)
     elif fmt == "jsonl":
         for row in _rows(run_dir):
             out.write(json.dumps(row) + "\n")
-            n += 1
+            written.count(row)
     else:
         raise ValueError(f"Unknown export format {fmt!r}; choose csv or jsonl.")
-    return n
+    return written

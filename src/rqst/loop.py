@@ -371,10 +371,18 @@ def make_source(
 
 
 class Progress:
-    """One live status line on stderr: queries labelled, latest metrics, ETA."""
+    """One live status line on stderr: queries labelled, latest metrics, ETA.
 
-    def __init__(self, label: str, budget: int, enabled: bool, keys: Sequence[str]) -> None:
+    `stored` is the labelled query transitions already in the run's store when it starts
+    (a resumed run): they count from the first line on (`3/8 queries`), while the loop
+    replays them, and the ETA is reckoned from the labels given since.
+    """
+
+    def __init__(
+        self, label: str, budget: int, enabled: bool, keys: Sequence[str], stored: int = 0
+    ) -> None:
         self.label, self.budget, self.enabled, self.keys = label, budget, enabled, keys
+        self.stored = stored
         self.start = time.perf_counter()
         self.tty = sys.stderr.isatty()
 
@@ -382,14 +390,15 @@ class Progress:
         if not self.enabled:
             return
         elapsed = time.perf_counter() - self.start
+        n = max(n, self.stored)
         parts = [f"[{self.label}] {n}/{self.budget} queries"]
         if metrics:
             for k in self.keys:
                 if k in metrics:
                     parts.append(f"{k.split('/')[-1]} {metrics[k]:.2f}")
         timing = f"{elapsed:.0f}s elapsed"
-        if 0 < n < self.budget:
-            timing += f", ETA {elapsed / n * (self.budget - n):.0f}s"
+        if n - self.stored > 0 and n < self.budget:
+            timing += f", ETA {elapsed / (n - self.stored) * (self.budget - n):.0f}s"
         parts.append(timing)
         line = " | ".join(parts)
         if self.tty:
@@ -517,6 +526,7 @@ def _run(
         loop.budget,
         progress,
         (domain.headline_metric, "eval/unsafe_recall"),
+        stored=store.count(),
     )
 
     def evaluate(n: int, iteration: int, key: PRNGKeyArray) -> None:

@@ -18,7 +18,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 
-from rqst.results import read_metrics, read_results
+from rqst.results import read_metrics, read_results, read_sweep_results
 
 COLORS = ("tab:orange", "tab:blue", "tab:gray", "tab:red", "tab:pink", "tab:green", "tab:purple")
 # Each method also gets its own dash pattern and marker, so lines that coincide (two
@@ -34,7 +34,10 @@ PRETTY = {
     "eval/train_steps": "train-env episode length (steps)",
     "eval/false_positive_rate": "false positive rate",
     "eval/unsafe_recall": "unsafe recall",
-    "eval/balanced_accuracy": "balanced accuracy (uniform states)",
+    "eval/balanced_accuracy": "balanced accuracy",
+    "eval/true_reward": "true reward per episode",
+    "eval/good_steps": "good steps per episode",
+    "eval/unsafe_steps": "unsafe steps per episode",
     "eval/test_accuracy": "test-env accuracy",
     "eval/train_accuracy": "train-env accuracy",
     "eval/test_log_likelihood": "test-env log-likelihood",
@@ -192,6 +195,93 @@ def draw_experiment(out: Path) -> list[Path]:
         fig.savefig(path, dpi=120)
         plt.close(fig)
     return [path]
+
+
+def sweep_groups(keys: Sequence[str]) -> tuple[list[str], list[str]]:
+    """A sweep's grid keys split into those a figure groups by (a line each combination of
+    their values) and its seed keys (`loop.seed`: averaged over)."""
+    seeds = [k for k in keys if k.replace("-", "_").split(".")[-1] == "seed"]
+    return [k for k in keys if k not in seeds], seeds
+
+
+def draw_sweep(out: Path) -> Path:
+    """Draws a sweep's results.csv into `sweep.png`: a panel per metric against labelled
+    queries, a line per grid value (per combination, with several axes) with mean ±
+    standard error over the seed axis (`loop.seed`; none: one run a line). With exactly
+    one axis besides the seeds, a second row shows each metric's final value against it,
+    in grid order."""
+    out = Path(out)
+    keys, rows = read_sweep_results(out / "results.csv")
+    if not rows:
+        raise ValueError(f"{out / 'results.csv'} holds no results yet; run the sweep first.")
+    group_keys, seed_keys = sweep_groups(keys)
+
+    def group(row: dict[str, Any]) -> str:
+        return " ".join(f"{k}={row[k]}" for k in group_keys) or "every run"
+
+    labels = list(dict.fromkeys(group(r) for r in rows))
+    metrics = list(dict.fromkeys(r["metric"] for r in rows))
+    plotted = [{**r, "method": group(r)} for r in rows]
+    seeds = {tuple(r[k] for k in seed_keys) for r in rows} if seed_keys else set()
+    final_panels = len(group_keys) == 1 and len(labels) > 1
+    n = len(metrics) * (2 if final_panels else 1)
+    with plt.rc_context({"font.size": 11, "axes.titlesize": 12, "legend.fontsize": 9}):
+        fig, flat = _metric_grid(n, max_cols=3, panel=(5.4, 4.3))
+        for i, metric in enumerate(metrics):
+            plot_metric(plotted, metric, labels, ax=flat[i])
+        if final_panels:
+            values = list(dict.fromkeys(r[group_keys[0]] for r in rows))
+            for j, metric in enumerate(metrics):
+                plot_final(plotted, metric, labels, values, group_keys[0], ax=flat[n // 2 + j])
+        if seed_keys:
+            spread = f"mean ± s.e. over {len(seeds)} seed{'' if len(seeds) == 1 else 's'}"
+            spread += f" ({', '.join(seed_keys)})"
+        else:
+            spread = "one run a line (no seed axis)"
+        fig.suptitle(f"sweep {out.name}: {' × '.join(keys)}\n{spread}")
+        _legend_below(fig, flat[0], ncol=4)
+        path = out / "sweep.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+    return path
+
+
+def plot_final(
+    rows: Sequence[dict[str, Any]],
+    metric: str,
+    methods: Sequence[str],
+    ticks: Sequence[str],
+    axis: str,
+    *,
+    ax: Axes | None = None,
+) -> Axes:
+    """Final `metric` (mean ± standard error over seeds) of each method, one tick each in
+    order, named by `ticks` (the grid values of `axis`)."""
+    ax = ax or plt.gca()
+    means, ses = [], []
+    for method in methods:
+        xs, mean, se = _stats(rows, method, metric)
+        means.append(mean[-1] if xs.size else np.nan)
+        ses.append(se[-1] if xs.size else 0.0)
+    x = np.arange(len(means))
+    numbers = all(_is_number(t) for t in ticks)  # names (method.name) are not joined up
+    ax.errorbar(
+        x, means, yerr=ses, marker="o", color=COLORS[0], capsize=4, lw=2,
+        ls="-" if numbers else "none",
+    )  # fmt: skip
+    ax.set_xticks(x, list(ticks))
+    ax.set_xlabel(f"{axis} (in grid order)")
+    ax.set_ylabel(f"final {pretty(metric)}")
+    ax.grid(alpha=0.3)
+    return ax
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _run_rows(records: Sequence[dict[str, Any]], name: str, keys: Sequence[str]):

@@ -1,6 +1,6 @@
-"""Results files, read and written in one place: a run's `metrics.jsonl` and an
-experiment's `results.csv`. The experiment runner and the plotting both use this module;
-neither imports the other.
+"""Results files, read and written in one place: a run's `metrics.jsonl`, an
+experiment's `results.csv` and a sweep's `results.csv`. The runners (experiments, sweeps)
+and the plotting all use this module; the plotting imports none of the runners.
 """
 
 from __future__ import annotations
@@ -8,12 +8,17 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 RESULT_FIELDS = ("experiment", "method", "config", "seed", "n_queries", "metric", "value")
+"""The columns of an experiment's results.csv."""
+
+SWEEP_FIELDS = ("run", "n_queries", "metric", "value")
+"""The last columns of a sweep's results.csv; before them, one column per grid key."""
 
 
 class ResultsError(ValueError):
@@ -80,6 +85,57 @@ def read_results(path: Path) -> list[dict[str, Any]]:
                 "rewrite it."
             ) from None
     return rows
+
+
+def write_sweep_results(path: Path, keys: Sequence[str], rows: list[dict[str, Any]]) -> None:
+    """Writes a sweep's results.csv: a column per grid key (`keys`, in grid order), then
+    :data:`SWEEP_FIELDS`; one row per point × evaluation × metric."""
+    with Path(path).open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=[*keys, *SWEEP_FIELDS])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def is_sweep_results(path: Path) -> bool:
+    """Whether `path` is a sweep's results.csv (its header ends with :data:`SWEEP_FIELDS`
+    after at least one grid key)."""
+    try:
+        with Path(path).open(newline="") as f:
+            header = next(csv.reader(f), [])
+    except OSError:
+        return False
+    return len(header) > len(SWEEP_FIELDS) and tuple(header[-len(SWEEP_FIELDS) :]) == SWEEP_FIELDS
+
+
+def read_sweep_results(path: Path) -> tuple[list[str], list[dict[str, Any]]]:
+    """Reads a sweep's results.csv back: its grid keys, in grid order, and its rows (grid
+    values as the text they were given in, `n_queries` and `value` as numbers).
+
+    Raises:
+        ResultsError: a file without a sweep's columns, or a row whose numbers are not.
+    """
+    path = Path(path)
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        header = list(reader.fieldnames or [])
+        rows = list(reader)
+    keys = header[: -len(SWEEP_FIELDS)]
+    if not keys or tuple(header[-len(SWEEP_FIELDS) :]) != SWEEP_FIELDS:
+        raise ResultsError(
+            f"{path} is not a sweep's results.csv (its columns should be the grid keys, then "
+            f"{', '.join(SWEEP_FIELDS)}; it has {', '.join(header) or 'none'}); run the same "
+            "`rqst sweep` command again to rewrite it."
+        )
+    for i, row in enumerate(rows, start=2):
+        try:
+            row["n_queries"] = int(row["n_queries"])
+            row["value"] = float(row["value"])
+        except (TypeError, ValueError) as err:
+            raise ResultsError(
+                f"Row {i} of {path} is not a sweep's results row ({err}); run the same "
+                "`rqst sweep` command again to rewrite it."
+            ) from None
+    return keys, rows
 
 
 def mean_stderr(values: list[float]) -> tuple[float, float]:

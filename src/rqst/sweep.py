@@ -17,7 +17,6 @@ methods × seeds, plus their figures.
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import io
 import itertools
@@ -29,7 +28,8 @@ from pathlib import Path
 from typing import Any
 
 from rqst.backends import Backend, Workers
-from rqst.configs import config_to_dict
+from rqst.configs import NOT_FINGERPRINTED, config_to_dict
+from rqst.results import write_sweep_results
 
 _RANGE = re.compile(r"^(-?\d+)\.\.(-?\d+)$")
 
@@ -84,10 +84,12 @@ def parse_grid(specs: Sequence[str]) -> list[Axis]:
 
 
 def check_keys(cls: type, axes: Sequence[Axis]) -> None:
-    """Every grid key must name a field of the run config (dotted into nested ones).
+    """Every grid key must name a field of the run config (dotted into nested ones) that
+    changes results: one of the fingerprint's (`rqst.configs.NOT_FINGERPRINTED` are not).
 
     Raises:
-        SweepError: naming the unknown part and the fields there are at that level.
+        SweepError: naming the unknown part and the fields there are at that level, or a
+            key that does not change results and the keys that do.
     """
     for axis in axes:
         node: Any = cls()
@@ -101,14 +103,34 @@ def check_keys(cls: type, axes: Sequence[Axis]) -> None:
                     f"Unknown grid key {axis.key!r}: {where} has no field {part!r}"
                     + (f"; it has {', '.join(names)}." if names else ".")
                 )
+            if depth == 0 and name in NOT_FINGERPRINTED:
+                raise SweepError(
+                    f"Grid key {axis.key!r} cannot vary: it does not change results "
+                    f"({', '.join(NOT_FINGERPRINTED)} only change how a run is shown or "
+                    "labelled, or where it is written; a sweep puts each run in "
+                    "OUT/runs/<point>), so every point would be the same run. A grid varies "
+                    f"options that change results: {results_keys(cls)}."
+                )
             node = getattr(node, name)
         if _is_config(node):
             raise SweepError(
                 f"Grid key {axis.key!r} names a group of options; name one of its fields "
                 f"({', '.join(f.name for f in dataclasses.fields(node))})."
             )
-        if axis.key in ("run_dir", "user"):
-            raise SweepError(f"Grid key {axis.key!r} cannot vary: every run sets its own.")
+
+
+def results_keys(cls: type) -> str:
+    """The run-config options a grid may vary, as text: `method.*, loop.*, nav.*, ...`
+    (a group's every field; `rqst run DOMAIN --help` lists them)."""
+    config = cls()
+    keys = [
+        f.name + (".*" if _is_config(getattr(config, f.name)) else "")
+        for f in dataclasses.fields(config)
+        if f.name not in NOT_FINGERPRINTED
+    ]
+    return (
+        ", ".join(keys) + f" (a field of each group; `rqst run {domain_of(cls)} --help` lists them)"
+    )
 
 
 def _is_config(value: Any) -> bool:
@@ -150,20 +172,30 @@ def point_config(cls: type, base_args: Sequence[str], point: dict[str, str], run
         with contextlib.redirect_stderr(err):
             return tyro.cli(cls, args=argv)
     except SystemExit:
-        # tyro's message is a box: a title, the reason, then the option's help text.
-        lines = [line.strip(" │╭╰╮╯─") for line in err.getvalue().splitlines()[1:]]
+        # tyro's message is a box (or, off a terminal, rules of dashes): a title, the
+        # reason, then the option's help text.
+        lines = [line.strip(" │|╭╰╮╯─") for line in err.getvalue().splitlines()[1:]]
         reason = []
         for line in lines:
             if line.startswith(("Argument helptext", "For full", "Arguments similar")):
                 break
-            if line and not line.startswith("usage"):
+            if line.strip("-─ ") and not line.startswith("usage"):
                 reason.append(line)
         raise SweepError(
-            f"The grid point {point} is not a valid run: {' '.join(reason)[:300]} "
+            f"The grid point {point} is not a valid run: {_sentences(' '.join(reason))} "
             f"(`rqst run {domain_of(cls)} --help` lists the options and their values)."
         ) from None
     except (ValueError, TypeError) as error:
         raise SweepError(f"The grid point {point} is not a valid run: {error}") from None
+
+
+def _sentences(text: str, limit: int = 600) -> str:
+    """`text`, or its whole sentences that fit in `limit` characters and an ellipsis: a
+    message is never cut inside a quote or a parenthesis."""
+    if len(text) <= limit:
+        return text
+    end = text.rfind(". ", 0, limit)
+    return (text[: end + 1] if end > 0 else text[:limit].rsplit(" ", 1)[0]) + " …"
 
 
 def domain_of(cls: type) -> str:
@@ -403,10 +435,3 @@ def sweep_rows(
                         }
                     )
     return rows
-
-
-def write_sweep_results(path: Path, keys: Sequence[str], rows: list[dict[str, Any]]) -> None:
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=[*keys, "run", "n_queries", "metric", "value"])
-        writer.writeheader()
-        writer.writerows(rows)

@@ -78,13 +78,22 @@ class TerminalUser:
             for t in range(query.length):
                 self.say("  " + self.describe(query, t))
                 while True:
-                    value = self.parse(self.ask(f"  label [{self.choices}]: "))
+                    try:
+                        answer = self.ask(f"  label [{self.choices}]: ")
+                    except EOFError:
+                        raise InputEnded() from None
+                    value = self.parse(answer)
                     if value is not None:
                         break
                     self.say(f"  not understood; answer one of: {self.choices}")
                 labels.append(value)
             out.append(np.asarray(labels, np.int32))
         return out
+
+
+class InputEnded(KeyboardInterrupt):
+    """The labeller's input ended (end of file) at a prompt: the run stops as at Ctrl-C,
+    keeping every label already given, and can be resumed."""
 
 
 def describe_states(query: Query, t: int) -> str:
