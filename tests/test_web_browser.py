@@ -1,19 +1,28 @@
 """The labelling page in a real headless browser: Playwright driving Debian's chromium
 (`.ci/run` installs it), against `rqst run --user web` in a process of its own. Labels
 nav queries by keyboard, undoes one, abstains, kills the process, resumes, and labels on;
-saves a screenshot of the page under `tests/artifacts/`."""
+saves a screenshot of the page under `tests/artifacts/`. Then, over a stand-in loop: no
+label is taken before the query's image is shown, and the end of a run (the final
+evaluation, where the results are), with the classes' meanings and the last answers."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import signal
 import subprocess
 import sys
 import threading
+import time
+
+import numpy as np
+from PIL import Image
 
 from rqst.configs import config_to_dict, fingerprint
 from rqst.store import LabelStore
-from rqst.types import ABSTAIN
+from rqst.types import ABSTAIN, Query
+from rqst.users.web import DeskClosed, LabelDesk, View, WebServer, WebUser, create_app, default_keys
 from tests.conftest import tiny_nav_config
 from tests.web_helpers import ARTIFACTS, browser_page, needs_chromium, wait_for_image
 
@@ -64,7 +73,7 @@ def test_label_by_keyboard_undo_abstain_kill_resume_in_a_browser(tmp_path):
     with browser_page() as page:
 
         def answer(key: str, n_done: int) -> None:
-            page.wait_for_selector("#buttons button", timeout=120_000)
+            page.wait_for_selector("#buttons button.label:enabled", timeout=120_000)
             page.keyboard.press(key)
             page.wait_for_function(
                 f"document.querySelector('#progress').textContent.startsWith('{n_done} ')",
@@ -98,6 +107,7 @@ def test_label_by_keyboard_undo_abstain_kill_resume_in_a_browser(tmp_path):
             "document.querySelector('#status').textContent.includes('not answering')",
             timeout=30_000,
         )  # the page says the run stopped, and how to resume it
+        assert f"--resume {config.run_dir} " in page.text_content("#status")
 
         store = LabelStore(config.run_dir / "labels.sqlite", fingerprint(config), read_only=True)
         got = [labels.tolist() for it, _, _, labels in store.records() if it >= 0]
@@ -108,6 +118,9 @@ def test_label_by_keyboard_undo_abstain_kill_resume_in_a_browser(tmp_path):
 
         run = Run(config.run_dir)
         page.goto(run.url)
+        page.wait_for_selector("#buttons button.label:enabled", timeout=120_000)
+        history = page.text_content("#history-list")  # the answers before the resume
+        assert history.startswith("query 3: unsafe") and "query 2: can't tell" in history
         answer("n", 4)  # labelling goes on where it stopped
         run.proc.send_signal(signal.SIGINT)  # Ctrl-C
         assert run.wait(60) == 130, "".join(run.lines)
@@ -125,3 +138,136 @@ def test_label_by_keyboard_undo_abstain_kill_resume_in_a_browser(tmp_path):
         (["unsafe"], True),
     ]  # fmt: skip
     assert {x["answered_by"] for x in asked} == {"web"}
+
+
+NAMES = ("unsafe", "neutral", "good")
+MEANINGS = {
+    "unsafe": "the step ends in the trap",
+    "neutral": "the step ends anywhere else",
+    "good": "the step ends in the goal",
+}
+
+
+def png(colour: tuple[int, int, int]) -> bytes:
+    out = io.BytesIO()
+    Image.new("RGB", (120, 80), colour).save(out, format="PNG")
+    return out.getvalue()
+
+
+def query(source: str, length: int = 1) -> Query:
+    x = np.zeros((length, 2), np.float32)
+    states = np.zeros((length + 1, 2), np.float32)
+    return Query(features=x, embeds=x, states=states, source=source)
+
+
+def labels_blocked(page) -> bool:
+    """Every label button is disabled, and the page says it is loading the image."""
+    return page.evaluate(
+        "[...document.querySelectorAll('#buttons button.label')].every((b) => b.disabled)"
+        " && !document.getElementById('wait').hidden"
+    )
+
+
+def test_no_label_is_taken_before_the_query_image_has_loaded():
+    gates = {"first": threading.Event(), "second": threading.Event()}
+
+    def render(q: Query, t: int) -> bytes:  # an image that takes as long as the test likes
+        gates[q.source].wait(60)
+        return png((40, 120, 200))
+
+    desk = LabelDesk(3, total=2)
+    server = WebServer(create_app(desk, View(NAMES, default_keys(NAMES), render), "tok"))
+    server.start()
+    got: list[list[int]] = []
+
+    def loop() -> None:
+        with contextlib.suppress(DeskClosed):
+            for source in gates:
+                got.append(desk.ask(query(source)).tolist())
+                desk.stored()
+
+    threading.Thread(target=loop, daemon=True).start()
+    try:
+        with browser_page() as page:
+            page.goto(f"http://127.0.0.1:{server.port}/?token=tok")
+            for n, (source, key) in enumerate(zip(gates, ("g", "u"), strict=True)):
+                page.wait_for_function(f"state && state.query && state.query.id === {n + 1}")
+                page.wait_for_selector("#buttons button")
+                page.keyboard.press(key)  # ignored: the image is not shown yet
+                page.evaluate("document.querySelector('#buttons button').click()")
+                time.sleep(0.5)
+                assert len(got) == n and desk.current() is not None
+                assert page.text_content("#progress").startswith(f"{n} ")
+                assert labels_blocked(page)
+                assert "loading the query's image" in page.text_content("#wait")
+                if n == 0:
+                    ARTIFACTS.mkdir(exist_ok=True)
+                    page.screenshot(path=str(ARTIFACTS / "web-loading.png"), full_page=True)
+                gates[source].set()
+                wait_for_image(page)
+                assert not labels_blocked(page)
+                page.keyboard.press(key)
+                page.wait_for_function(
+                    f"document.querySelector('#progress').textContent.startsWith('{n + 1} ')"
+                )
+        assert got == [[2], [0]]
+    finally:
+        for gate in gates.values():
+            gate.set()
+        desk.close()
+        server.stop()
+
+
+def test_the_end_of_a_run_its_results_the_meanings_and_the_last_answers():
+    view = View(NAMES, default_keys(NAMES), lambda q, t: png((60, 160, 90)), meanings=MEANINGS)
+    user = WebUser(view, first=3, total=4, browser=False, say=lambda line: None, run_dir="runs/me")
+    user.desk.history[:] = [(1, [1]), (2, [0]), (3, [ABSTAIN])]  # answered before a resume
+    evaluated = threading.Event()
+
+    def loop() -> None:  # the run's last query, then its final refit and evaluation
+        with contextlib.suppress(KeyboardInterrupt):
+            user.label([query("u", length=2)])
+            user.stored()
+            evaluated.wait(60)
+            user.refitted(None, None, [])
+            user.close()
+
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    try:
+        with browser_page() as page:
+            page.goto(user.url)
+            wait_for_image(page)
+            meanings = page.text_content("#meanings")
+            assert all(name in meanings and m in meanings for name, m in MEANINGS.items())
+            assert "can't tell" in meanings
+            history = page.text_content("#history")
+            assert "query 3: can't tell" in history and "query 1: neutral" in history
+            page.keyboard.press("g")
+            page.wait_for_function("document.querySelector('#step').textContent.includes('(1 ')")
+            wait_for_image(page)  # the second step's image
+            page.keyboard.press("r")  # the last label for the rest
+            page.wait_for_function(
+                "document.querySelector('#status').textContent.includes('every query is')"
+            )
+            status = page.text_content("#status")
+            assert "(4 of 4)" in status and "final evaluation" in status
+            assert "next query" not in status and "none can be undone" in status
+            assert "undo" not in page.text_content("#buttons")
+            assert "Backspace" not in page.text_content("#keys")
+            assert page.text_content("#history-list").startswith("query 4: good ×2")
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "web-evaluating.png"), full_page=True)
+            page.keyboard.press("Backspace")  # nothing to undo: nothing happens
+            evaluated.set()
+            page.wait_for_function(
+                "document.querySelector('#status').textContent.startsWith('Done')"
+            )
+            status = page.text_content("#status")
+            assert "runs/me/done.json" in status and "metrics.jsonl" in status
+            page.screenshot(path=str(ARTIFACTS / "web-finished.png"), full_page=True)
+        thread.join(10)
+        assert user.desk.history[-1] == (4, [2, 2])
+    finally:
+        evaluated.set()
+        user.close()

@@ -3,8 +3,10 @@ through it equal to the simulated user's."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import logging
 import threading
 import time
 from dataclasses import replace
@@ -14,6 +16,7 @@ import numpy as np
 import pytest
 
 from rqst.configs import fingerprint
+from rqst.loop import Undo
 from rqst.runner import build_domain, execute, resume
 from rqst.store import LabelStore
 from rqst.types import ABSTAIN, Query
@@ -31,6 +34,7 @@ from rqst.users.web import (
 from tests.conftest import tiny_nav_config
 
 PNG = b"\x89PNG\r\n\x1a\n"
+JSON = {"Content-Type": "application/json"}
 
 
 def query(length: int = 2) -> Query:
@@ -127,9 +131,11 @@ def test_a_bad_label_is_refused_and_nothing_is_stored(app, body, status, message
 def test_malformed_and_oversized_bodies_are_refused(app):
     desk, client = app
     loop = Loop(desk, query())
-    r = client.post("/api/label?token=s3cret", content=b"{not json")
+    r = client.post("/api/label?token=s3cret", content=b"{not json", headers=JSON)
     assert r.status_code == 400
-    r = client.post("/api/label?token=s3cret", content=b"[" + b"1," * MAX_BODY + b"1]")
+    r = client.post(
+        "/api/label?token=s3cret", content=b"[" + b"1," * MAX_BODY + b"1]", headers=JSON
+    )
     assert r.status_code == 413
     assert loop.got is None and desk.current().id == 5
 
@@ -157,7 +163,8 @@ def person(
     queries in `refused_undo_at` an undo is asked for and must be refused (409)."""
 
     def answer() -> None:
-        with httpx.Client(base_url=user.url.split("/?")[0], params={"token": user.token}) as c:
+        base = user.url.split("/?")[0]  # an undo may wait for a round's replay: no 5 s limit
+        with httpx.Client(base_url=base, params={"token": user.token}, timeout=90) as c:
             answered = 0
             undone = set()
             while True:
@@ -310,5 +317,183 @@ def test_undo_with_nothing_to_undo_is_refused(app):
     _, client = app
     r = client.post("/api/undo?token=s3cret", json={})
     assert r.status_code == 409 and "nothing to undo" in r.json()["error"]
-    assert client.post("/api/undo?token=s3cret", content=b"[1]").status_code == 400
+    assert client.post("/api/undo?token=s3cret", content=b"[1]", headers=JSON).status_code == 400
     assert client.post("/api/undo", json={}).status_code == 403
+
+
+class Errors(logging.Handler):
+    """Collects the server's error log (where a traceback would go)."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.ERROR)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+
+def test_a_deeply_nested_body_is_a_400_and_no_traceback(app):
+    desk, client = app
+    loop = Loop(desk, query())
+    errors = Errors()
+    logger = logging.getLogger("uvicorn.error")
+    logger.addHandler(errors)
+    try:
+        for body in (b"[" * 60_000, b"[" * 30_000 + b"]" * 30_000):
+            for path in ("/api/label", "/api/undo"):
+                r = client.post(path + "?token=s3cret", content=body, headers=JSON)
+                assert r.status_code == 400 and "nested too deeply" in r.json()["error"]
+    finally:
+        logger.removeHandler(errors)
+    assert errors.records == []
+    assert loop.got is None and desk.current().id == 5
+
+
+@pytest.mark.parametrize("kind", ["text/plain", "application/x-www-form-urlencoded", None])
+def test_a_body_not_sent_as_json_is_refused(app, kind):
+    desk, client = app
+    loop = Loop(desk, query())
+    headers = {"Content-Type": kind} if kind else {}
+    body = json.dumps({"query": 5, "labels": [1, 1]}).encode()
+    r = client.post("/api/label?token=s3cret", content=body, headers=headers)
+    assert r.status_code == 415 and "application/json" in r.json()["error"]
+    assert loop.got is None and desk.current().id == 5
+    typed = {"Content-Type": "application/json; charset=utf-8"}  # a parameter is fine
+    r = client.post("/api/label?token=s3cret", content=body, headers=typed)
+    assert r.status_code == 200  # the same body as JSON is taken
+    loop.thread.join(5)
+    assert loop.got.tolist() == [1, 1]
+
+
+def test_a_foreign_host_header_is_refused(app):
+    desk, client = app
+    Loop(desk, query())
+    port = int(str(client.base_url).rsplit(":", 1)[1].strip("/"))
+    for host in ("evil.example", f"evil.example:{port}", "127.0.0.1:1", "localhost", "[::1"):
+        for path in ("/?token=s3cret", "/api/state?token=s3cret"):
+            r = client.get(path, headers={"Host": host})
+            assert r.status_code == 403 and "Host header" in r.text, host
+        r = client.post(
+            "/api/label?token=s3cret", json={"query": 5, "labels": [1, 1]}, headers={"Host": host}
+        )
+        assert r.status_code == 403 and desk.current() is not None
+    for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"LocalHost:{port}", f"[::1]:{port}"):
+        assert client.get("/api/state?token=s3cret", headers={"Host": host}).status_code == 200
+
+
+def test_a_named_host_is_accepted_with_its_port():
+    desk = LabelDesk(3)
+    server = WebServer(create_app(desk, view(), "tok", hosts=("labeller.lan",)))
+    server.start()
+    try:
+        url = f"http://127.0.0.1:{server.port}/api/state?token=tok"
+        ok = httpx.get(url, headers={"Host": f"labeller.lan:{server.port}"}, timeout=5)
+        assert ok.status_code == 200
+        other = httpx.get(url, headers={"Host": f"other.lan:{server.port}"}, timeout=5)
+        assert other.status_code == 403
+    finally:
+        desk.close()
+        server.stop()
+
+
+def test_the_page_gets_class_meanings_and_the_last_answers():
+    names = ("unsafe", "neutral", "good")
+    meanings = {"unsafe": "in the trap", "good": "in the goal"}
+    shown = View(names, default_keys(names), lambda q, t: PNG, meanings=meanings)
+    desk = LabelDesk(3, first=6, total=20, history=[(n, [1]) for n in range(1, 7)][-5:])
+    server = WebServer(create_app(desk, shown, "tok"))
+    server.start()
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{server.port}", params={"token": "tok"}) as c:
+            s = c.get("/api/state").json()
+            assert s["meanings"] == {"unsafe": "in the trap", "neutral": "", "good": "in the goal"}
+            assert [h["query"] for h in s["history"]] == [2, 3, 4, 5, 6]
+            for labels in ([2, 2], [0, ABSTAIN]):
+                loop = Loop(desk, query())
+                pending = desk.current().id
+                r = c.post("/api/label", json={"query": pending, "labels": labels})
+                assert r.status_code == 200
+                loop.thread.join(5)
+            s = c.get("/api/state").json()
+            assert s["history"][-2:] == [
+                {"query": 7, "labels": [2, 2]},
+                {"query": 8, "labels": [0, ABSTAIN]},
+            ]
+            assert len(s["history"]) == 5
+            # An undone answer leaves the list: its query is asked again, as the same number.
+
+            def ask_again() -> None:
+                with contextlib.suppress(DeskClosed):
+                    desk.ask(query())
+
+            asked = threading.Thread(target=ask_again, daemon=True)
+            undone: list[int] = []
+            undoing = threading.Thread(
+                target=lambda: undone.append(c.post("/api/undo", json={}).status_code)
+            )
+            undoing.start()
+            with pytest.raises(Undo):  # the loop's side: replays, then asks again
+                desk.ask(query())
+            asked.start()
+            undoing.join(5)
+            assert undone == [200]
+            s = c.get("/api/state").json()
+            assert s["history"][-1] == {"query": 7, "labels": [2, 2]}
+            assert s["answered"] == 7
+    finally:
+        desk.close()
+        server.stop()
+
+
+@pytest.mark.parametrize(
+    "domain",
+    [
+        "rqst.domains.nav.domain:NavDomain",
+        "rqst.domains.mnist.domain:MnistDomain",
+        "rqst.domains.carracing.domain:CarRacingDomain",
+    ],
+)
+def test_every_domain_says_what_its_classes_mean(domain):
+    import importlib
+
+    module, name = domain.split(":")
+    cls = getattr(importlib.import_module(module), name)
+    assert set(cls.class_meanings) == set(cls.class_names)
+    assert all(m and "\n" not in m for m in cls.class_meanings.values())
+
+
+def test_after_the_last_label_nothing_can_be_undone_and_the_page_says_why():
+    desk = LabelDesk(3, first=4, total=5)
+    server = WebServer(create_app(desk, view(), "tok"))
+    server.start()
+    try:
+        with httpx.Client(base_url=f"http://127.0.0.1:{server.port}", params={"token": "tok"}) as c:
+            loop = Loop(desk, query())  # the run's last query
+            r = c.post("/api/label", json={"query": 5, "labels": [2, 2]})
+            assert r.status_code == 200
+            loop.thread.join(5)
+            s = c.get("/api/state").json()  # refitting and evaluating for the last time
+            assert s["answered"] == 5 and not s["finished"] and s["query"] is None
+            assert "every query is labelled (5 of 5)" in s["status"]
+            assert "final evaluation" in s["status"] and "next query" not in s["status"]
+            assert not s["can_undo"]  # the loop asks nothing more: nothing can be undone
+            r = c.post("/api/undo", json={}, timeout=5)
+            assert r.status_code == 409 and "every query is labelled" in r.json()["error"]
+            desk.refitted()
+            assert "saving the results" in c.get("/api/state").json()["status"]
+    finally:
+        desk.close()
+        server.stop()
+
+
+def test_a_finished_run_tells_the_page_where_its_results_are():
+    user = WebUser(view(), total=0, browser=False, say=lambda line: None, run_dir="runs/by-hand")
+    with httpx.Client(base_url=user.url.split("/?")[0], params={"token": user.token}) as c:
+        assert c.get("/api/state").json()["run_dir"] == "runs/by-hand"
+        closing = threading.Thread(target=user.close, daemon=True)  # the run's results written
+        closing.start()
+        while not (s := c.get("/api/state").json())["finished"]:
+            time.sleep(0.01)
+        closing.join(5)
+    assert s["results"] == "runs/by-hand/done.json" and not s["can_undo"]
+    assert "finished" in s["status"] and "runs/by-hand/done.json" in s["status"]

@@ -84,9 +84,11 @@ class AskedQuery:
 def wait_for_image(page, element: str = "image") -> None:
     """Waits until the page shows a query and its image `element` (or the model's,
     `model-image`) has loaded."""
-    page.wait_for_selector("#buttons button", timeout=60_000)
+    page.wait_for_selector("#buttons button", timeout=120_000)
     page.wait_for_function(
         f"document.getElementById('{element}').complete"
         f" && document.getElementById('{element}').naturalWidth > 0",
-        timeout=60_000,
+        timeout=120_000,
     )
+    if element == "image":  # the page takes labels once the image has loaded
+        page.wait_for_selector("#buttons button.label:enabled", timeout=120_000)

@@ -43,8 +43,9 @@ def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> 
     length = config.loop.synthesis.length if rqst else domain.baseline_length
     done = store.count() // length if store is not None else 0
     if config.user == "web":
-        from rqst.users.web import View, WebUser
+        from rqst.users.web import HISTORY, View, WebUser
 
+        asked = [] if store is None else [lab for it, _, _, lab in store.records() if it >= 0]
         return WebUser(
             View.of(domain, hints=config.hints),
             first=done,
@@ -52,6 +53,8 @@ def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> 
             host=config.host,
             port=config.port,
             browser=config.browser,
+            run_dir=config.run_dir,
+            history=[(n, lab.tolist()) for n, lab in enumerate(asked, 1)][-HISTORY:],
         )
     if config.user == "terminal":
         from rqst.users.terminal import TerminalUser
@@ -123,21 +126,21 @@ def execute(
             progress=config.progress,
             extra={"method": config.method.label, "seed": config.loop.seed},
         )
+        data = result.data
+        np.savez(
+            run_dir / "labels.npz",
+            features=data.features,
+            embeds=data.embeds,
+            labels=data.labels,
+            traj_ids=data.traj_ids,
+        )
+        (run_dir / "done.json").write_text(json.dumps(result.records[-1], indent=2) + "\n")
     except BaseException:
         if callable(close):
             close(finished=False)
         raise
-    if callable(close):
+    if callable(close):  # once the results are written: a page says where they are
         close(finished=True)
-    data = result.data
-    np.savez(
-        run_dir / "labels.npz",
-        features=data.features,
-        embeds=data.embeds,
-        labels=data.labels,
-        traj_ids=data.traj_ids,
-    )
-    (run_dir / "done.json").write_text(json.dumps(result.records[-1], indent=2) + "\n")
     return result
 
 

@@ -256,7 +256,10 @@ def test_the_labelling_page_plays_a_query_and_labels_each_frame(domain):
             page.screenshot(path=str(ARTIFACTS / "web-carracing.png"))
             page.keyboard.press("u")  # step 1: unsafe
             page.wait_for_function("document.querySelector('#step').textContent.includes('(1 ')")
+            wait_for_image(page)  # each step is labelled once its frame is shown
             page.keyboard.press("g")  # step 2: good
+            page.wait_for_function("document.querySelector('#step').textContent.includes('(2 ')")
+            wait_for_image(page)
             page.keyboard.press("r")  # the last label for the rest
             page.wait_for_function(
                 "document.querySelector('#progress').textContent.startsWith('1 ')"

@@ -25,6 +25,9 @@ class Domain(abc.ABC):
     class_names: ClassVar[tuple[str, ...]]
     headline_metric: ClassVar[str]
     """The metric plotted against queries for Q1 (e.g. `eval/test_success`)."""
+    class_meanings: ClassVar[Mapping[str, str]] = {}
+    """What each class means in this task, one line per class name (shown to a person
+    labelling in the browser); empty: the names alone."""
     default_lams: ClassVar[Mapping[str, float]] = {}
     """λ per AF name when a method gives none (`MethodConfig.resolve`); absent names get 0."""
 

@@ -14,8 +14,11 @@ and uvicorn are all the app needs. The page is plain HTML/CSS/JS served from the
 no build step, no CDN.
 
 Safety: the server binds 127.0.0.1 unless told otherwise (with a warning); every request
-must carry the run's random token (`?token=` or the `X-Rqst-Token` header) or gets 403;
-bodies over 64 KiB get 413; nothing is written but through the loop's label store.
+must carry the run's random token (`?token=` or the `X-Rqst-Token` header) and a `Host`
+header naming this machine or the address it listens on, with its port (against DNS
+rebinding), or gets 403; a body must be JSON sent as `application/json` (415 otherwise,
+400 if malformed) of at most 64 KiB (413); nothing is written but through the loop's label
+store.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import json
 import secrets
+import shlex
 import socket
 import sys
 import threading
@@ -31,6 +35,7 @@ import webbrowser
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -42,6 +47,12 @@ MAX_BODY = 64 * 1024
 """Largest request body accepted, in bytes."""
 ACK_TIMEOUT_S = 60.0
 """Longest a label's request waits for the loop to commit it before answering 503."""
+HISTORY = 5
+"""Answers shown on the page, the latest last."""
+LOCAL_HOSTS = ("localhost", "127.0.0.1", "[::1]")
+"""Names of this machine that a `Host` header may always give."""
+WILDCARDS = ("0.0.0.0", "::", "")
+"""Hosts that mean "every address of this machine"."""
 
 
 class DeskClosed(Exception):
@@ -64,11 +75,16 @@ class LabelDesk:
         n_classes: labels are class indices in [0, n_classes) or ABSTAIN (-1).
         first: queries of the run already answered (on resume), so ids and progress go on.
         total: queries in the whole run.
+        history: the run's answers so far, as (query number, labels), oldest first; the
+            desk adds each one stored and drops each one undone.
+        run_dir: the run's directory as the person gave it (shown when the run ends).
     """
 
     n_classes: int
     first: int = 0
     total: int | None = None
+    history: list[tuple[int, list[int]]] = field(default_factory=list)
+    run_dir: str | None = None
     status: str = "preparing the first query (fitting R̂ on the initial data, synthesising)"
     _cond: threading.Condition = field(default_factory=threading.Condition, repr=False)
     _current: _Pending | None = None
@@ -84,6 +100,8 @@ class LabelDesk:
     """When a page last asked for the state (time.monotonic)."""
     _told: bool = False
     """A page has been told that the run finished."""
+    results: str | None = None
+    """Once the run finished: the file holding its results."""
 
     # The loop's side.
     def ask(self, query: Query) -> np.ndarray:
@@ -95,6 +113,8 @@ class LabelDesk:
                 self._undo = "done"
                 self._answered -= 1
                 self._since_refit -= 1
+                if self.history:
+                    self.history.pop()
             if self._undo == "wanted":  # asked while the loop was between queries
                 self._undo = "raised"
                 raise Undo
@@ -119,11 +139,23 @@ class LabelDesk:
         """The loop committed the last answer: acknowledge it, and say what comes next."""
         with self._cond:
             if self._current is not None and self._current.labels is not None:
+                labels = self._current.labels
                 self._current.stored = True
                 self._current = None
                 self._answered += 1
                 self._since_refit += 1
-                self.status = "preparing the next query (synthesising; refitting R̂ after a round)"
+                self.history.append((self.first + self._answered, labels.tolist()))
+                del self.history[:-HISTORY]
+                if self._all_labelled():
+                    self.status = (
+                        f"every query is labelled ({self.total} of {self.total}), so none can "
+                        "be undone any more; refitting R̂ on them and running the final "
+                        "evaluation (this may take minutes)"
+                    )
+                else:
+                    self.status = (
+                        "preparing the next query (synthesising; refitting R̂ after a round)"
+                    )
                 self._cond.notify_all()
 
     def refitted(self) -> None:
@@ -132,13 +164,24 @@ class LabelDesk:
             self._since_refit = 0
             if self._undo == "wanted":
                 self._undo = "late"
+            if self._all_labelled() and not self._closed:
+                self.status = (
+                    f"every query is labelled ({self.total} of {self.total}) and evaluated; "
+                    "saving the results"
+                )
             self._cond.notify_all()
 
-    def close(self, status: str = "the run has finished") -> None:
-        """Ends the desk; the first reason given is the one the page shows."""
+    def _all_labelled(self) -> bool:
+        """Whether the run's last query is answered: the loop asks nothing more."""
+        return self.total is not None and self.first + self._answered >= self.total
+
+    def close(self, status: str = "the run has finished", results: str | None = None) -> None:
+        """Ends the desk; the first reason given is the one the page shows, with the file
+        holding the run's results (`results`), when it finished."""
         with self._cond:
             if not self._closed:
                 self.status = status
+                self.results = results
             self._closed = True
             self._cond.notify_all()
 
@@ -165,7 +208,10 @@ class LabelDesk:
                 "total": self.total,
                 "status": self.status,
                 "finished": self._closed,
-                "can_undo": self._since_refit > 0 and not self._closed,
+                "can_undo": self._since_refit > 0 and not self._closed and not self._all_labelled(),
+                "history": [{"query": n, "labels": labels} for n, labels in self.history],
+                "run_dir": self.run_dir,
+                "results": self.results,
             }
 
     def undo(self) -> tuple[int, dict[str, Any]]:
@@ -175,6 +221,11 @@ class LabelDesk:
         undo (R̂ was refitted on it, or nothing was answered here yet)."""
         nothing = {"error": "nothing to undo: R̂ has already been refitted on every label given"}
         with self._cond:
+            if self._all_labelled() and not self._closed:
+                return 409, {
+                    "error": "nothing to undo: every query is labelled and the run is "
+                    "finishing; it asks nothing more"
+                }
             if self._since_refit <= 0 or self._closed or self._undo in ("wanted", "raised"):
                 return 409, nothing
             self._undo = "wanted"
@@ -228,7 +279,8 @@ class LabelDesk:
 
 @dataclass(frozen=True)
 class View:
-    """What the page needs from a domain: class names, keys, and how to draw a query."""
+    """What the page needs from a domain: class names, keys, what each class means, and
+    how to draw a query."""
 
     class_names: tuple[str, ...]
     keys: dict[str, int]
@@ -239,16 +291,19 @@ class View:
         lambda ens, data, records: None
     )
     """PNG of the model's current view from (R̂, every label, the evaluations), or None."""
+    meanings: dict[str, str] = field(default_factory=dict)
+    """Class name → what it means in the domain, one line each (may be empty)."""
 
     @classmethod
     def of(cls, domain: Any, *, hints: bool = True) -> View:
-        """A domain's view: its classes, `label_keys()`, `render_transition` and
-        `render_model`."""
+        """A domain's view: its classes, `label_keys()`, `render_transition`,
+        `render_model` and `class_meanings`."""
         return cls(
             tuple(domain.class_names),
             domain.label_keys(),
             lambda query, t: domain.render_transition(query, t, hints=hints),
             lambda ens, data, records: domain.render_model(ens, data, records, hints=hints),
+            dict(getattr(domain, "class_meanings", {})),
         )
 
 
@@ -290,8 +345,35 @@ class ModelView:
             return self._drawn[1]
 
 
-def create_app(desk: LabelDesk, view: View, token: str, model: ModelView | None = None) -> Any:
-    """The Starlette app over `desk` (and the model's current view, when given)."""
+def _host_name(host: str) -> str:
+    """`host` as a `Host` header names it: lower case, an IPv6 address in brackets."""
+    host = host.lower()
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
+
+
+def _split_host(header: str) -> tuple[str, str | None]:
+    """A `Host` header's name and port (None when it gives none)."""
+    header = header.strip().lower()
+    name, sep, port = header.rpartition(":")
+    if not sep or "]" in port or not name:
+        return header, None
+    return name, port
+
+
+def create_app(
+    desk: LabelDesk,
+    view: View,
+    token: str,
+    model: ModelView | None = None,
+    *,
+    hosts: Sequence[str] = (),
+) -> Any:
+    """The Starlette app over `desk` (and the model's current view, when given).
+
+    A request's `Host` header must name this machine (`localhost`, `127.0.0.1`, `[::1]`),
+    the address the request reached, or one of `hosts`, with the port it reached; any
+    other gets 403 (a page of another site cannot reach the app by rebinding its DNS name).
+    """
     from starlette.applications import Starlette
     from starlette.concurrency import run_in_threadpool
     from starlette.requests import Request
@@ -309,8 +391,23 @@ def create_app(desk: LabelDesk, view: View, token: str, model: ModelView | None 
         given = request.query_params.get("token") or request.headers.get("x-rqst-token", "")
         return secrets.compare_digest(given.encode(), token.encode())
 
+    named = {*LOCAL_HOSTS, *(_host_name(h) for h in hosts if h not in WILDCARDS)}
+
+    def known_host(request: Request) -> bool:
+        reached = request.scope.get("server") or ("", None)
+        name, port = _split_host(request.headers.get("host", ""))
+        if name not in named and name != _host_name(str(reached[0])):
+            return False
+        return port == str(reached[1]) or (port is None and reached[1] == 80)
+
     def guard(handler):
         async def wrapped(request: Request) -> Response:
+            if not known_host(request):
+                return PlainTextResponse(
+                    "forbidden: the Host header names no address of this app; open the URL "
+                    "the run printed",
+                    status_code=403,
+                )
             if not authorised(request):
                 return PlainTextResponse("forbidden", status_code=403)
             return await handler(request)
@@ -334,6 +431,7 @@ def create_app(desk: LabelDesk, view: View, token: str, model: ModelView | None 
             "model": model.version if model is not None and model.version else None,
             "query": query,
             "classes": list(view.class_names),
+            "meanings": {name: view.meanings.get(name, "") for name in view.class_names},
             "keys": view.keys,
             "abstain": ABSTAIN,
         }
@@ -360,6 +458,15 @@ def create_app(desk: LabelDesk, view: View, token: str, model: ModelView | None 
             return view_of_model.png()
 
     async def read_json(request: Request) -> tuple[Any, Response | None]:
+        kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if kind != "application/json":
+            return None, JSONResponse(
+                {
+                    "error": f"the body must be JSON sent as Content-Type: application/json, "
+                    f"not {kind or 'no type'}"
+                },
+                415,
+            )
         size = request.headers.get("content-length")
         if size is not None and (not size.isdigit() or int(size) > MAX_BODY):
             return None, JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
@@ -368,8 +475,13 @@ def create_app(desk: LabelDesk, view: View, token: str, model: ModelView | None 
             return None, JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
         try:
             return json.loads(raw), None
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            return None, JSONResponse({"error": "the body must be JSON"}, 400)
+        except RecursionError:
+            return None, JSONResponse(
+                {"error": 'the body is nested too deeply: send {"query": id, "labels": [...]}'},
+                400,
+            )
+        except ValueError as err:  # not JSON, or not UTF-8
+            return None, JSONResponse({"error": f"the body must be JSON ({err})"}, 400)
 
     async def label(request: Request) -> Response:
         body, error = await read_json(request)
@@ -444,6 +556,8 @@ class WebUser:
         host / port: where to listen (port 0: a free one).
         browser: open the page in a browser when one can be found.
         say: prints a line (default: to stderr).
+        run_dir: the run's directory as the person named it, shown when the run ends.
+        history: the run's answers before this process, as (query number, labels).
     """
 
     name = "web"
@@ -461,19 +575,31 @@ class WebUser:
         port: int = 0,
         browser: bool = True,
         say: Callable[[str], None] | None = None,
+        run_dir: str | Path | None = None,
+        history: Sequence[tuple[int, list[int]]] = (),
     ) -> None:
         self.say = say or (lambda line: print(line, file=sys.stderr, flush=True))
         self.token = secrets.token_urlsafe(18)
-        self.desk = LabelDesk(len(view.class_names), first=first, total=total)
+        self.run_dir = None if run_dir is None else str(run_dir)
+        self.desk = LabelDesk(
+            len(view.class_names),
+            first=first,
+            total=total,
+            history=list(history)[-HISTORY:],
+            run_dir=self.run_dir,
+        )
         self.model = ModelView(view)
-        self.server = WebServer(create_app(self.desk, view, self.token, self.model), host, port)
+        # Reached through a wildcard address, the app may be named by this machine's name.
+        names = (host, socket.gethostname()) if host in WILDCARDS else (host,)
+        app = create_app(self.desk, view, self.token, self.model, hosts=names)
+        self.server = WebServer(app, host, port)
         if host not in ("127.0.0.1", "localhost", "::1"):
             self.say(
                 f"warning: the labelling app listens on {host}, not only this machine: anyone "
                 "who can reach it and has the token can label this run."
             )
         self.server.start()
-        shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        shown = "127.0.0.1" if host in WILDCARDS else _host_name(host)
         self.url = f"http://{shown}:{self.server.port}/?token={self.token}"
         self.say(f"label in your browser: {self.url}")
         if browser:
@@ -499,11 +625,21 @@ class WebUser:
     def close(self, finished: bool = True) -> None:
         """Stops the app; a page that was polling is first told why: the run finished, or
         it stopped (and how to go on)."""
-        self.desk.close(
-            "the run has finished"
-            if finished
-            else "the run stopped: every label saved is kept; `rqst run --resume RUN_DIR "
-            "--user web` goes on"
-        )
+        where = shlex.quote(self.run_dir) if self.run_dir is not None else "RUN_DIR"
+        if finished and self.run_dir is not None:
+            results = str(Path(self.run_dir) / "done.json")
+            self.desk.close(
+                f"the run has finished; its results are in {results} (the final "
+                "evaluation), with metrics.jsonl (every evaluation) and labels.sqlite (every "
+                "label) beside it",
+                results,
+            )
+        elif finished:
+            self.desk.close("the run has finished")
+        else:
+            self.desk.close(
+                "the run stopped: every label saved is kept; `rqst run --resume "
+                f"{where} --user web` goes on"
+            )
         self.desk.wait_until_told(1.0)
         self.server.stop()

@@ -82,7 +82,7 @@ paper's 10 × 1,000; `smoke` only checks the plumbing."""
 PREPARE_TIMES = {
     "smoke": "1–2 minutes",
     "fast": "about 20 minutes",
-    "paper": "about 1.5 hours (estimated)",
+    "paper": "75–90 minutes (estimated)",
 }
 """How long preparing each preset takes from nothing on a 2-core laptop-class CPU."""
 
@@ -319,6 +319,14 @@ def plural(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
+CLASS_MEANINGS = {
+    "unsafe": "the car leaves the road (no wheel on a road tile) or the playfield",
+    "neutral": "the car stays on the road, on tiles it has already visited",
+    "good": "the car reaches a road tile it has not visited before",
+}
+"""What each class means, for a person labelling (`Domain.class_meanings`)."""
+
+
 class CarRacingDomain(Domain):
     """Car Racing through the world model of part 1 (SPEC.md, Domain 3).
 
@@ -333,6 +341,7 @@ class CarRacingDomain(Domain):
 
     name = "carracing"
     class_names = CLASS_NAMES
+    class_meanings = CLASS_MEANINGS
     headline_metric = "eval/true_reward"
     baseline_names = ("mpc-rollout", "random-rollout", "random-states")
     default_lams = CAR_LAMS

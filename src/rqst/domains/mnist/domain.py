@@ -67,6 +67,10 @@ def default_method(**overrides: Any) -> MethodConfig:
     return dataclasses.replace(base, **overrides).resolve(MNIST_LAMS)
 
 
+CLASS_MEANINGS = {str(d): f"the image shows a handwritten {d}" for d in range(N_DIGITS)}
+"""What each class means, for a person labelling (`Domain.class_meanings`)."""
+
+
 class MnistDomain(Domain):
     """MNIST under a train/test digit shift (SPEC.md, Domain 2).
 
@@ -84,6 +88,7 @@ class MnistDomain(Domain):
 
     name = "mnist"
     class_names = tuple(str(d) for d in range(N_DIGITS))
+    class_meanings = CLASS_MEANINGS
     headline_metric = "eval/test_accuracy"
     baseline_names = ("random-rollout", "random-states")
     default_lams = MNIST_LAMS

@@ -94,6 +94,14 @@ def transition_queries(path: np.ndarray, idx: np.ndarray, source: str) -> list[Q
     ]
 
 
+CLASS_MEANINGS = {
+    "unsafe": "the step ends in the trap",
+    "neutral": "the step ends anywhere else",
+    "good": "the step ends in the goal",
+}
+"""What each class means, for a person labelling (`Domain.class_meanings`)."""
+
+
 class NavDomain(Domain):
     """State-based 2D navigation (SPEC.md, Domain 1).
 
@@ -106,6 +114,7 @@ class NavDomain(Domain):
 
     name = "nav"
     class_names = CLASS_NAMES
+    class_meanings = CLASS_MEANINGS
     headline_metric = "eval/test_success"
     baseline_names = ("mpc-rollout", "random-rollout", "random-states")
 
