@@ -288,6 +288,7 @@ def local_ray(tmp_path_factory):
     ray.shutdown()
 
 
+@pytest.mark.slow  # a system test of several processes: `make test-slow`
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds Ray's workers through /proc")
 def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, local_ray):
     local_out, _, _ = local_sweep
@@ -324,6 +325,7 @@ def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, loca
         assert store.count() == 8  # exactly the budget: nothing asked twice
 
 
+@pytest.mark.slow  # a system test of several processes: `make test-slow`
 def test_an_experiment_on_ray_runs_as_a_sweep_of_its_methods_and_seeds(
     local_sweep, local_ray, tmp_path, capsys
 ):
@@ -382,6 +384,7 @@ def test_a_backend_that_cannot_be_used_is_refused(tmp_path, capsys, command, opt
     assert not out.exists()
 
 
+@pytest.mark.slow  # a system test of several processes: `make test-slow`
 def test_each_ray_worker_holds_a_core_of_its_own(local_ray):
     from rqst.backends import Workers, available_cores, worker_report
 

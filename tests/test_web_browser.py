@@ -17,6 +17,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from rqst.configs import config_to_dict, fingerprint
@@ -65,6 +66,7 @@ class Run:
         return code
 
 
+@pytest.mark.slow  # a system test of several processes: `make test-slow`
 def test_label_by_keyboard_undo_abstain_kill_resume_in_a_browser(tmp_path):
     config = tiny_nav_config(tmp_path / "run")
     config.run_dir.mkdir(parents=True)

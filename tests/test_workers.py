@@ -41,6 +41,7 @@ def test_workers_run_pinned_with_valid_xla_flags():
     assert sorted(os.sched_getaffinity(0)) == cores  # the parent is left as it was
 
 
+@pytest.mark.slow  # a system test of several processes: `make test-slow`
 def test_two_workers_give_the_results_of_one_and_share_compiled_programs(nav_q5, tmp_path):
     _, base, _, one_worker = nav_q5
     out = tmp_path / "w2"

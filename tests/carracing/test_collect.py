@@ -76,6 +76,7 @@ def test_same_config_same_episodes_on_any_number_of_workers(reference, tmp_path)
     )
 
 
+@pytest.mark.slow  # a system test of several processes: `make test-slow`
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # Ray's processes exec at once
 @pytest.mark.filterwarnings("ignore::ResourceWarning")
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
