@@ -284,36 +284,3 @@ def query_figure(
     path = Path(path)
     fig.savefig(path, dpi=110)
     return path
-
-
-def run_figures(run_dir: Path) -> list[Path]:
-    """A Car Racing run's synthesised queries: per AF, the last query as a frame strip
-    (`queries.png`) and as a GIF (`query-<AF>.gif`), decoded by the run's VAE."""
-    from dataclasses import replace
-
-    from rqst.configs import fingerprint, load_config_file
-    from rqst.domains.carracing.domain import load_prepared
-    from rqst.store import LabelStore
-
-    run_dir = Path(run_dir)
-    config = load_config_file(run_dir / "config.json")
-    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
-    last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    for iteration, _, query, labels in store.records():
-        if iteration >= 0:
-            last[query.source] = (np.asarray(query.states), np.asarray(labels))
-    if not last:
-        return []
-    # Drawing never prepares: a run's world model is there, or this names the fix.
-    world = load_prepared(replace(config.carracing, prepare_missing=False), progress=False)
-    size = world.config.vae.frame_size
-    rows, out = {}, []
-    for source, (z, labels) in last.items():
-        frames = decode_latents(world.vae, z, size)
-        rows[source] = (frames, labels)
-        gif = run_dir / f"query-{source.replace('+', '_')}.gif"
-        what = f"query {source}, all dreamed"
-        out.append(write_gif(frames, gif, every=1, captions=step_captions(labels, what)))
-    title = f"last query per source, {config.method.label}"
-    out.insert(0, query_figure(rows, run_dir / "queries.png", title=title))
-    return out

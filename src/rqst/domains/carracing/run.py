@@ -3,21 +3,26 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar, Literal, get_args
 
-from rqst.configs import RunConfig
+import numpy as np
+
+from rqst.configs import RunConfig, fingerprint, load_config_file
 from rqst.domains.carracing.domain import (
     CAR_ENSEMBLE,
     CarEvalConfig,
     CarRacingConfig,
     CarRacingDomain,
+    load_prepared,
 )
+from rqst.domains.carracing.plots import decode_latents, query_figure, step_captions, write_gif
 from rqst.experiments.registry import Experiment, leave_one_out
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.optimize import OptimConfig
 from rqst.registry import DomainSpec
+from rqst.store import LabelStore
 from rqst.synthesis import SynthesisConfig
 
 CarMethodName = Literal["rqst", "mpc-rollout", "random-rollout", "random-states"]
@@ -91,10 +96,30 @@ def build(config: Any) -> CarRacingDomain:
 
 
 def run_figures(run_dir: Path) -> list[Path]:
-    """The last synthesised query per AF as frame strips (`queries.png`) and GIFs."""
-    from rqst.domains.carracing.plots import run_figures as figures
-
-    return figures(run_dir)
+    """A Car Racing run's synthesised queries: per AF, the last query as a frame strip
+    (`queries.png`) and as a GIF (`query-<AF>.gif`), decoded by the run's VAE."""
+    run_dir = Path(run_dir)
+    config = load_config_file(run_dir / "config.json")
+    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
+    last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for iteration, _, query, labels in store.records():
+        if iteration >= 0:
+            last[query.source] = (np.asarray(query.states), np.asarray(labels))
+    if not last:
+        return []
+    # Drawing never prepares: a run's world model is there, or this names the fix.
+    world = load_prepared(replace(config.carracing, prepare_missing=False), progress=False)
+    size = world.config.vae.frame_size
+    rows, out = {}, []
+    for source, (z, labels) in last.items():
+        frames = decode_latents(world.vae, z, size)
+        rows[source] = (frames, labels)
+        gif = run_dir / f"query-{source.replace('+', '_')}.gif"
+        what = f"query {source}, all dreamed"
+        out.append(write_gif(frames, gif, every=1, captions=step_captions(labels, what)))
+    title = f"last query per source, {config.method.label}"
+    out.insert(0, query_figure(rows, run_dir / "queries.png", title=title))
+    return out
 
 
 def _rqst(afs: tuple[str, ...] = CAR_AFS, lam: float = math.inf) -> MethodConfig:

@@ -104,22 +104,3 @@ def mnist_query_figure(
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     return path
-
-
-def run_query_figure(run_dir: str | os.PathLike[str], n_per_source: int = 20) -> Path:
-    """Draws the queries a finished (or running) MNIST run asked, per AF: `queries.png`.
-
-    Reads the run's label store; loads its VAE from the cache (never refits silently:
-    the cache key is the run's VAE config and data).
-    """
-    from dataclasses import replace
-
-    from rqst.configs import fingerprint, load_config_file
-    from rqst.domains.mnist.run import build
-
-    run_dir = Path(run_dir)
-    config = load_config_file(run_dir / "config.json")
-    domain = build(replace(config, progress=False))
-    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
-    picked = queries_by_source(store, n_per_source)
-    return mnist_query_figure(domain, picked, run_dir / "queries.png")

@@ -59,11 +59,22 @@ def build(config: Any) -> MnistDomain:
     return MnistDomain(config.mnist, ensemble=config.loop.ensemble, progress=config.progress)
 
 
-def run_figures(run_dir: Path) -> list[Path]:
-    """Example queries per AF with the user's labels (`queries.png`)."""
-    from rqst.domains.mnist.plots import run_query_figure
+def run_figures(run_dir: Path, n_per_source: int = 20) -> list[Path]:
+    """The queries a finished (or running) MNIST run asked, per AF, with the user's labels
+    (`queries.png`). Reads the run's label store; loads its VAE from the cache (never
+    refits silently: the cache key is the run's VAE config and data)."""
+    from dataclasses import replace
 
-    return [run_query_figure(run_dir)]
+    from rqst.configs import fingerprint, load_config_file
+    from rqst.domains.mnist.plots import mnist_query_figure, queries_by_source
+    from rqst.store import LabelStore
+
+    run_dir = Path(run_dir)
+    config = load_config_file(run_dir / "config.json")
+    domain = build(replace(config, progress=False))
+    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
+    picked = queries_by_source(store, n_per_source)
+    return [mnist_query_figure(domain, picked, run_dir / "queries.png")]
 
 
 _RQST = default_method()
