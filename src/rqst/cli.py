@@ -574,6 +574,7 @@ def cmd_carracing(args: list[str]) -> int:
 
 def cmd_labels(args: list[str]) -> int:
     from rqst.export import export_labels
+    from rqst.progress import plural
 
     parser = argparse.ArgumentParser(
         prog="rqst labels export",
@@ -594,8 +595,7 @@ def cmd_labels(args: list[str]) -> int:
             n = export_labels(ns.run_dir, ns.format, f)
         tmp.replace(ns.out)
     print(
-        f"exported {n.answers} answer{'' if n.answers == 1 else 's'} of {ns.run_dir} "
-        f"({n.describe()})",
+        f"exported {plural(n.answers, 'answer')} of {ns.run_dir} ({n.describe()})",
         file=sys.stderr,
     )
     return 0

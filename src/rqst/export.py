@@ -20,6 +20,7 @@ from typing import Any, Literal, TextIO
 import numpy as np
 
 from rqst.configs import fingerprint, load_config_file
+from rqst.progress import plural
 from rqst.store import LabelStore
 from rqst.types import ABSTAIN
 
@@ -94,19 +95,15 @@ class Exported:
     def describe(self) -> str:
         """What the answers are: `8 queries, 1 undone answer and the initial data: 1
         answer of 110 labels`."""
-        parts = [_plural(self.queries, "query", "queries")]
+        parts = [plural(self.queries, "query", "queries")]
         if self.retracted:
-            parts.append(_plural(self.retracted, "undone answer"))
+            parts.append(plural(self.retracted, "undone answer"))
         if self.initial:
             parts.append(
-                f"the initial data: {_plural(self.initial, 'answer')} of "
-                f"{_plural(self.initial_labels, 'label')}"
+                f"the initial data: {plural(self.initial, 'answer')} of "
+                f"{plural(self.initial_labels, 'label')}"
             )
         return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " and " + parts[-1]
-
-
-def _plural(n: int, one: str, many: str | None = None) -> str:
-    return f"{n} {one if n == 1 else (many or one + 's')}"
 
 
 def export_labels(run_dir: Path, fmt: ExportFormat, out: TextIO) -> Exported:

@@ -18,6 +18,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 
+from rqst.progress import plural
 from rqst.results import read_metrics, read_results, read_sweep_results
 
 COLORS = ("tab:orange", "tab:blue", "tab:gray", "tab:red", "tab:pink", "tab:green", "tab:purple")
@@ -187,8 +188,7 @@ def draw_experiment(out: Path) -> list[Path]:
                 plot_lambda(rows, metric, lams, ax=flat[len(metrics) + j])
         seeds = summary.get("seeds")
         fig.suptitle(
-            f"{summary['experiment']}: {summary['title']}\n"
-            f"mean ± s.e. over {seeds} seed{'' if seeds == 1 else 's'}"
+            f"{summary['experiment']}: {summary['title']}\nmean ± s.e. over {plural(seeds, 'seed')}"
         )
         _legend_below(fig, flat[0], ncol=4)
         path = out / f"{summary['experiment']}.png"
@@ -234,7 +234,7 @@ def draw_sweep(out: Path) -> Path:
             for j, metric in enumerate(metrics):
                 plot_final(plotted, metric, labels, values, group_keys[0], ax=flat[n // 2 + j])
         if seed_keys:
-            spread = f"mean ± s.e. over {len(seeds)} seed{'' if len(seeds) == 1 else 's'}"
+            spread = f"mean ± s.e. over {plural(len(seeds), 'seed')}"
             spread += f" ({', '.join(seed_keys)})"
         else:
             spread = "one run a line (no seed axis)"

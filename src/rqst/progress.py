@@ -1,10 +1,16 @@
-"""A one-line progress bar for long steps (collection, fits): count, rate, ETA, figures."""
+"""A one-line progress bar for long steps (collection, fits): count, rate, ETA, figures;
+and `plural`, the count of a noun in every message."""
 
 from __future__ import annotations
 
 import sys
 import time
 from typing import TextIO
+
+
+def plural(n: int, one: str, many: str | None = None) -> str:
+    """`1 query`, `2 queries` (`many`; by default `one` + s)."""
+    return f"{n} {one if n == 1 else (many or one + 's')}"
 
 
 class Bar:

@@ -186,6 +186,8 @@ def test_the_evaluation_tracks_start_where_asked():
         CarEvalConfig(n_tracks=5, first_track=999_999)  # collected tracks start at 1,000,000
     with pytest.raises(ValueError, match="n_tracks"):
         CarEvalConfig(n_tracks=0)
+    with pytest.raises(ValueError, match=r"n_tracks is not set.*sized"):
+        _ = CarEvalConfig().tracks  # no size until a preset's is taken
 
 
 def test_resume_after_a_kill_gives_identical_records(smoke_prepared, tmp_path):

@@ -303,7 +303,7 @@ class View:
             domain.label_keys(),
             lambda query, t: domain.render_transition(query, t, hints=hints),
             lambda ens, data, records: domain.render_model(ens, data, records, hints=hints),
-            dict(getattr(domain, "class_meanings", {})),
+            dict(domain.class_meanings),
         )
 
 

@@ -394,8 +394,8 @@ class MpcDriver(eqx.Module):
 
         if len(envs) != len(track_seeds) or not envs:
             raise ValueError("drive_batch needs one track seed per env, and at least one env.")
-        cap = getattr(getattr(envs[0], "config", None), "max_steps", None)
-        bar = Bar("drive", int(cap) if cap else 0, f"steps × {len(envs)}", enabled=progress)
+        cap = int(envs[0].config.max_steps)
+        bar = Bar("drive", cap, f"steps × {len(envs)}", enabled=progress)
         rewards = jnp.asarray(class_rewards, jnp.float32)
         frames = np.stack(
             [env.reset(seed=seed)[0] for env, seed in zip(envs, track_seeds, strict=True)]
@@ -434,7 +434,7 @@ class MpcDriver(eqx.Module):
             if any(truncated) != all(truncated):
                 raise ValueError("drive_batch's envs must share one step cap.")
             done = all(truncated)
-            if bar.total:
+            if progress:
                 t = len(actions)
                 rate = t / max(time.perf_counter() - bar.t0, 1e-9)
                 bar.update(t, {"mean reward": f"{totals.mean():.0f}", "steps/s": f"{rate:.1f}"})

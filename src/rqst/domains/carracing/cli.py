@@ -401,8 +401,8 @@ def cmd_fit_user(args: list[str]) -> int:
 
 def cmd_drive(args: list[str]) -> int:
     from rqst.domains.carracing.collect import score_driver
-    from rqst.domains.carracing.domain import plural
     from rqst.domains.carracing.plots import step_captions, write_gif
+    from rqst.progress import plural
 
     opts = tyro.cli(DriveArgs, args=args, prog="rqst carracing drive")
     if not 1 <= opts.episodes <= len(EVAL_TRACK_SEEDS):

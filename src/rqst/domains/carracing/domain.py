@@ -57,6 +57,7 @@ from rqst.domains.carracing.prepare import (
 from rqst.domains.carracing.user import UserModel
 from rqst.generative.mdnrnn import MdnRnn
 from rqst.generative.vae import Vae
+from rqst.progress import plural
 from rqst.reward.ensemble import (
     EnsembleConfig,
     RewardEnsemble,
@@ -179,13 +180,22 @@ class CarEvalConfig:
 
     @property
     def tracks(self) -> list[int]:
-        """The evaluation tracks' seeds (10 when no size is set: `sized` sets it)."""
-        return list(range(self.first_track, self.first_track + (self.n_tracks or 10)))
+        """The evaluation tracks' seeds."""
+        return list(range(self.first_track, self.first_track + _set(self.n_tracks, "n_tracks")))
 
     @property
     def n_steps(self) -> int:
-        """Steps per evaluation episode (1,000 when no size is set: `sized` sets it)."""
-        return self.steps or 1000
+        """Steps per evaluation episode."""
+        return _set(self.steps, "steps")
+
+
+def _set(value: int | None, name: str) -> int:
+    """A size field of CarEvalConfig, which must be set by now."""
+    if value is None:
+        raise ValueError(
+            f"CarEvalConfig.{name} is not set: give it, or take a preset's with .sized(preset)."
+        )
+    return value
 
 
 @dataclass
@@ -312,11 +322,6 @@ def load_prepared(config: CarRacingConfig, *, progress: bool = True) -> Prepared
     collection = collected(prep, root)
     latents, _ = encode_episodes(vae.model, collection, vae.directory)
     return Prepared(prep, vae.model, rnn, user, collection, latents)
-
-
-def plural(n: int, noun: str) -> str:
-    """`1 evaluation track`, `5 evaluation tracks`."""
-    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 CLASS_MEANINGS = {
