@@ -14,9 +14,14 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.colors import to_rgba
 
+from rqst import plotting
 from rqst.cli import main
+from rqst.domains.mnist.domain import MnistDomain
 from rqst.domains.nav.config import NavConfig
-from rqst.plotting import draw_experiment, draw_runs, plot_nav_queries, pretty
+from rqst.domains.nav.domain import NavDomain
+from rqst.domains.nav.plots import plot_nav_queries
+from rqst.figures import pretty
+from rqst.plotting import draw_experiment, draw_run, draw_runs
 from rqst.results import write_results
 from rqst.types import Query
 
@@ -50,6 +55,7 @@ def test_nav_query_map_colours_by_label_and_keeps_border_points():
 
 
 def test_metric_names_are_readable_everywhere():
+    nav = NavDomain.metric_names
     keys = [
         "eval/test_success",
         "eval/train_crash",
@@ -61,11 +67,35 @@ def test_metric_names_are_readable_everywhere():
     ]
     for key in keys:
         assert "/" not in pretty(key) and "_" not in pretty(key), pretty(key)
+        assert "/" not in pretty(key, nav) and "_" not in pretty(key, nav), pretty(key, nav)
     assert pretty("eval/unsafe_recall") == "unsafe recall"
-    assert pretty("eval/test_steps") == "test-env episode length (steps)"
+    # A domain names its own metrics; the generic table knows none of them.
+    assert pretty("eval/test_steps", nav) == "test-env episode length (steps)"
+    assert pretty("eval/test_steps") == "test-env steps"
+    assert pretty("eval/test_log_likelihood", MnistDomain.metric_names) == "test-env log-likelihood"
     # Names shared by every domain say nothing of one domain's states.
     assert pretty("eval/balanced_accuracy") == "balanced accuracy"
-    assert pretty("eval/true_reward") == "true reward per episode"
+
+
+def test_a_run_s_figure_uses_its_domain_s_metric_names(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = [{"n_queries": n, "method": "m", "seed": 0, "eval/test_crash": 0.5} for n in (0, 10)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    labels = []
+    real = plotting.plot_metric
+
+    def spy(*args, **kwargs):
+        ax = real(*args, **kwargs)
+        labels.append(ax.get_ylabel())
+        return ax
+
+    monkeypatch.setattr(plotting, "plot_metric", spy)
+    for domain in ("nav", "no-such-domain"):
+        (run / "config.json").write_text(json.dumps({"domain": domain}))
+        draw_run(run)
+    # nav's own name; a domain that does not load still draws, named from the key.
+    assert labels == ["test-env crash rate", "test-env crash"]
 
 
 def _experiment_dir(tmp_path: Path) -> Path:
@@ -131,6 +161,9 @@ def _sweep_dir(tmp_path: Path) -> Path:
                 lines.append(f"{lam},{seed},{run},{n},eval/unsafe_recall,{1 - value}")
     out.mkdir()
     (out / "results.csv").write_text("\n".join(lines) + "\n")
+    run = out / "runs" / "lam0-seed0"  # the domain's names come from its runs' configs
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"domain": "nav"}))
     return out
 
 
@@ -188,12 +221,12 @@ def test_plotting_never_imports_the_experiment_runner(tmp_path):
             if isinstance(n, ast.Import | ast.ImportFrom)
             for a in (n.names if isinstance(n, ast.Import) else [n])
         ]
-        assert not [x for x in names if x and x.startswith("rqst.experiments")], module
+        assert not [x for x in names if x and x.startswith("rqst.experiments.run")], module
     out = _experiment_dir(tmp_path)
     code = (
         "import sys; from rqst.plotting import draw_experiment; "
         f"draw_experiment({str(out)!r}); "
-        "assert not [m for m in sys.modules if m.startswith('rqst.experiments')]"
+        "assert 'rqst.experiments.run' not in sys.modules, 'the runner was imported'"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr

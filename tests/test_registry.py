@@ -89,7 +89,7 @@ def test_broken_or_inconsistent_domains_are_clear_errors(tmp_path, capsys):
     try:
         with pytest.raises(DomainRegistryError, match=r"'broken' .* failed to load: ImportError"):
             get_domain("broken")
-        with pytest.raises(DomainRegistryError, match="all three names must agree"):
+        with pytest.raises(DomainRegistryError, match="the two names must agree"):
             get_domain("misnamed")
         assert main(["run", "broken", "--run-dir", str(tmp_path / "r")]) == 1
         assert "failed to load" in capsys.readouterr().err

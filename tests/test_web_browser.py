@@ -21,9 +21,10 @@ import pytest
 from PIL import Image
 
 from rqst.configs import config_to_dict, fingerprint
+from rqst.domain import default_keys
 from rqst.store import LabelStore
 from rqst.types import ABSTAIN, Query
-from rqst.users.web import DeskClosed, LabelDesk, View, WebServer, WebUser, create_app, default_keys
+from rqst.users.web import DeskClosed, LabelDesk, View, WebServer, WebUser, create_app
 from tests.conftest import tiny_nav_config
 from tests.web_helpers import ARTIFACTS, browser_page, needs_chromium, wait_for_image
 

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from rqst.configs import fingerprint
+from rqst.domain import default_keys
 from rqst.loop import Undo
 from rqst.runner import build_domain, execute, resume
 from rqst.store import LabelStore
@@ -29,7 +30,6 @@ from rqst.users.web import (
     WebServer,
     WebUser,
     create_app,
-    default_keys,
 )
 from tests.conftest import tiny_nav_config
 

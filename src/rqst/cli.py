@@ -16,18 +16,19 @@ import re
 import shlex
 import signal
 import sys
+import textwrap
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal, get_args
+from typing import Annotated, Any, get_args
 
 import tyro
 
 from rqst import __version__
 from rqst.backends import BACKENDS, BackendOptions
 from rqst.configs import UserName
-from rqst.domains.mnist.config import MnistConfig
+from rqst.registry import DomainCommand
 
 _LIST_ITEM = re.compile(r"^(?:[-*•]|\d+[.)])\s")
 
@@ -97,12 +98,8 @@ commands:
   sweep DOMAIN --grid ...  one run per point of a grid of options (--out DIR)
   plot DIR [DIR ...]       redraw figures from an experiment's results or runs' metrics
   demo                     ReQueST vs the train-env baselines on 2D navigation, in minutes
-  vae fit|show [options]   fit (once, cached) or inspect MNIST's VAE: a PNG of
-                           reconstructions and prior samples
-  carracing STEP [opts]    Car Racing: collect labelled episodes, score the scripted
-                           drivers (`rqst carracing --help`)
   labels export RUN_DIR    every query and label of a run (--format csv|jsonl, --out FILE)
-
+{domain_commands}
 `rqst COMMAND --help` lists every option; `rqst --version` prints the version.
 """
 
@@ -128,6 +125,10 @@ class ExperimentOptions(BackendOptions):
     runs: Path | None = None
     """Run directories (default OUT/runs); share one between experiments with the same
     methods (nav-q1, q2, q3) and finished runs are reused, not repeated."""
+
+
+DEMO_EXPERIMENT = "nav-demo"
+"""What `rqst demo` runs: ReQueST against the train-env baselines, on the embedded nav."""
 
 
 @dataclass(frozen=True)
@@ -159,7 +160,17 @@ def _experiments() -> list[str]:
 
 
 def _usage() -> str:
-    return USAGE.format(domains=", ".join(_domains()), experiments=", ".join(_experiments()))
+    lines = []
+    for name, command in domain_commands().items():
+        head = f"  {name} {command.usage}"
+        text = textwrap.wrap(command.summary, 62)
+        lines.append(f"{head:<26} {text[0]}" if len(head) < 26 else f"{head}\n{'':<26} {text[0]}")
+        lines.extend(f"{'':<26} {more}" for more in text[1:])
+    return USAGE.format(
+        domains=", ".join(_domains()),
+        experiments=", ".join(_experiments()),
+        domain_commands="".join(line + "\n" for line in lines),
+    )
 
 
 def _domain_lines() -> str:
@@ -488,7 +499,7 @@ def cmd_demo(args: list[str]) -> int:
     opts = tyro.cli(DemoArgs, args=args, prog="rqst demo")
     try:
         summary = run_experiment(
-            "nav-demo",
+            DEMO_EXPERIMENT,
             seeds=opts.seeds,
             out=opts.out,
             workers=opts.workers or None,
@@ -506,14 +517,9 @@ def cmd_demo(args: list[str]) -> int:
 
 
 def print_demo_table(rows: list[dict], summary: dict) -> None:
-    """The demo's table: per method and query count, the four headline nav metrics."""
-    metrics = (
-        "eval/test_success",
-        "eval/test_crash",
-        "eval/unsafe_recall",
-        "eval/false_positive_rate",
-    )
-    print("\n2D navigation, test env starts at (0.99, 0.99): mean over seeds")
+    """The demo's table: per method and query count, the experiment's plotted metrics."""
+    metrics = summary["plotted_metrics"]
+    print(f"\n{summary['experiment']}: {summary['title']}: mean over seeds")
     print(f"{'method':<28}{'queries':>8}" + "".join(f"{m[5:]:>20}" for m in metrics))
     for label in summary["methods"]:
         counts = sorted({r["n_queries"] for r in rows if r["method"] == label})
@@ -531,45 +537,6 @@ def print_demo_table(rows: list[dict], summary: dict) -> None:
         print(f"figure: {p}")
     print(f"results: {Path(p).parent / 'results.csv'}, summary.json beside it")
     print(f"wall time: {summary['wall_time_s']:.0f} s")
-
-
-@dataclass(frozen=True)
-class VaeArgs:
-    """Fit MNIST's VAE once (cached under mnist.cache-dir), or save a PNG to inspect it."""
-
-    action: Annotated[Literal["fit", "show"], tyro.conf.Positional]
-    """`fit`: fit or load the cached VAE and report its held-out ELBO; `show`: also save
-    a grid of originals, reconstructions and prior samples."""
-    mnist: MnistConfig = field(default_factory=MnistConfig)
-    """Data, split and VAE settings (the cache key)."""
-    out: Path = Path("vae.png")
-    """The PNG `show` writes."""
-
-
-def cmd_vae(args: list[str]) -> int:
-    import jax
-
-    from rqst.domains.mnist.data import load_mnist
-    from rqst.domains.mnist.domain import MnistDomain
-    from rqst.generative.vae import evaluate_vae, vae_figure
-
-    opts = tyro.cli(VaeArgs, args=args, prog="rqst vae")
-    domain = MnistDomain(opts.mnist)
-    images, _ = load_mnist(opts.mnist.data_path)
-    held_out = images[domain.splits.eval_idx]
-    metrics = evaluate_vae(domain.model.vae, held_out, key=jax.random.key(0))
-    print(f"VAE: {domain.vae_path}")
-    print("held-out images: " + ", ".join(f"{k} {float(v):.2f}" for k, v in metrics.items()))
-    if opts.action == "show":
-        path = vae_figure(domain.model.vae, held_out, key=jax.random.key(1), path=opts.out)
-        print(f"figure: {path}")
-    return 0
-
-
-def cmd_carracing(args: list[str]) -> int:
-    from rqst.domains.carracing.cli import main as carracing_main
-
-    return carracing_main(args)
 
 
 def cmd_labels(args: list[str]) -> int:
@@ -602,15 +569,27 @@ def cmd_labels(args: list[str]) -> int:
 
 
 COMMANDS = {
-    "carracing": cmd_carracing,
     "labels": cmd_labels,
     "run": cmd_run,
     "experiment": cmd_experiment,
     "sweep": cmd_sweep,
     "plot": cmd_plot,
     "demo": cmd_demo,
-    "vae": cmd_vae,
 }
+"""rqst's own commands; a domain adds its own through `DomainSpec.commands`."""
+
+
+def domain_commands() -> dict[str, DomainCommand]:
+    """Every loadable domain's own commands by name (a broken domain adds none)."""
+    from rqst.registry import DomainRegistryError, get_domain
+
+    found: dict[str, DomainCommand] = {}
+    for name in _domains():
+        try:
+            found.update(get_domain(name).commands)
+        except DomainRegistryError:
+            continue
+    return found
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -622,13 +601,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0 if argv else 2
-    command = COMMANDS.get(argv[0])
+    command: Callable[[list[str]], int] | None = COMMANDS.get(argv[0])
     if command is None:
-        print(
-            f"rqst: unknown command {argv[0]!r}; choose one of {sorted(COMMANDS)}.\n\n" + _usage(),
-            file=sys.stderr,
-        )
-        return 2
+        extra = domain_commands()
+        if argv[0] not in extra:
+            known = sorted([*COMMANDS, *extra])
+            print(
+                f"rqst: unknown command {argv[0]!r}; choose one of {known}.\n\n" + _usage(),
+                file=sys.stderr,
+            )
+            return 2
+        command = extra[argv[0]].run
     previous = _stop_on_sigterm()
     try:
         return command(argv[1:])

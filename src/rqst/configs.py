@@ -18,7 +18,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
+from rqst.domain import Domain
+from rqst.errors import ConfigError as ConfigError  # raised here; defined for every layer
 from rqst.loop import LoopConfig, MethodConfig
+from rqst.registry import get_domain
 
 UserName = Literal["simulated", "terminal", "web"]
 
@@ -39,14 +42,22 @@ are left out of the fingerprint and may be changed on `rqst run --resume`."""
 class RunConfig:
     """The fields every domain's run config shares; a domain subclasses it and adds its own.
 
-    Class attributes a subclass sets: `domain_name` (its registry name), `method_class`
-    (a MethodConfig subclass listing the methods it offers) and `default_lams` (λ per AF
-    name when a method gives none, as `Domain.default_lams`).
+    Class attributes a subclass sets: `domain_class` (its Domain class, which declares
+    the domain's name, classes, metrics and default λs) and `method_class` (a
+    MethodConfig subclass listing the methods it offers). `domain_name` and
+    `default_lams` are read from the Domain class.
     """
 
-    domain_name: ClassVar[str] = ""
+    domain_class: ClassVar[type[Domain]]
     method_class: ClassVar[type[MethodConfig]] = MethodConfig
+    domain_name: ClassVar[str] = ""
     default_lams: ClassVar[Mapping[str, float]] = {}
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if "domain_class" in cls.__dict__:
+            cls.domain_name = cls.domain_class.name
+            cls.default_lams = cls.domain_class.default_lams
 
     run_dir: Path = Path("runs/run")
     """Where config.json, metrics.jsonl and labels.sqlite are written."""
@@ -84,8 +95,6 @@ def run_config_class(name: str) -> Any:
     Raises:
         ConfigError: the domain is unknown or fails to load.
     """
-    from rqst.registry import get_domain
-
     return get_domain(name).run_config
 
 
@@ -100,10 +109,6 @@ def to_jsonable(obj: Any) -> Any:
     if isinstance(obj, float) and math.isinf(obj):
         return "inf" if obj > 0 else "-inf"
     return obj
-
-
-class ConfigError(ValueError):
-    """A config file or mapping that does not describe a valid run."""
 
 
 def from_jsonable(cls: Any, data: Any, where: str = "config") -> Any:

@@ -28,7 +28,7 @@ from jaxtyping import PRNGKeyArray
 
 from rqst._tracing import note_trace
 from rqst.acquisition import Acquisition, parse_acquisition
-from rqst.domains.base import Domain
+from rqst.domain import Domain
 from rqst.results import read_metrics
 from rqst.reward.ensemble import (
     EnsembleConfig,
@@ -525,7 +525,7 @@ def _run(
         f"{domain.name} {method.label} seed {loop.seed}",
         loop.budget,
         progress,
-        (domain.headline_metric, "eval/unsafe_recall"),
+        (domain.headline_metric, *domain.progress_metrics),
         stored=store.count(),
     )
 

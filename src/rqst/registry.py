@@ -16,17 +16,15 @@ from __future__ import annotations
 
 import functools
 import importlib
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from rqst.configs import ConfigError
-
-if TYPE_CHECKING:
-    from rqst.domains.base import Domain
-    from rqst.experiments.registry import Experiment
+from rqst.domain import Domain
+from rqst.errors import ConfigError
+from rqst.experiments.spec import Experiment
 
 ENTRY_POINT_GROUP = "rqst.domains"
 
@@ -39,29 +37,64 @@ BUILTIN: dict[str, str] = {
 
 
 @dataclass(frozen=True)
-class DomainSpec:
-    """Everything the command line needs to know about one domain.
+class DomainCommand:
+    """A domain's own command, `rqst NAME ...`.
 
     Attributes:
-        name: what `rqst run NAME` and `config.json`'s `domain` say.
-        run_config: its run-config class (a `rqst.configs.RunConfig` subclass whose
-            `domain_name` is `name`).
+        usage: what follows the name in `rqst --help` (e.g. `fit|show [options]`).
+        summary: one line saying what it does.
+        run: `run(argv) -> exit status`, argv after the name; it imports what it needs
+            when called, so listing commands stays cheap.
+    """
+
+    usage: str
+    summary: str
+    run: Callable[[list[str]], int]
+
+
+@dataclass(frozen=True)
+class DomainSpec:
+    """Everything the command line needs to know about one domain. What the domain says
+    of itself (its name, classes, metrics) is declared once, on its Domain class (the run
+    config's `domain_class`), and read from there.
+
+    Attributes:
+        run_config: its run-config class (a `rqst.configs.RunConfig` subclass naming its
+            Domain class in `domain_class`).
         build: `build(run_config) -> Domain`.
         summary: one line for `rqst --help`.
         experiments: its named experiments (`rqst experiment NAME`).
         run_figures: `run_figures(run_dir) -> [png paths]`, the domain's own figures of
             one run (e.g. where its queries went), drawn by `rqst plot RUN_DIR`.
-        class_names: its label classes in index order (`rqst labels export` names them;
-            empty: exported as indices only).
+        commands: the domain's own commands, `rqst NAME ...` (e.g. `rqst vae`), by name.
     """
 
-    name: str
-    run_config: type
+    run_config: type[Any]
     build: Callable[[Any], Domain]
     summary: str = ""
     experiments: tuple[Experiment, ...] = ()
     run_figures: Callable[[Path], list[Path]] | None = None
-    class_names: tuple[str, ...] = ()
+    commands: Mapping[str, DomainCommand] = field(default_factory=dict)
+
+    @property
+    def domain_class(self) -> type[Domain]:
+        """The Domain class, where the domain declares what it is."""
+        return self.run_config.domain_class
+
+    @property
+    def name(self) -> str:
+        """What `rqst run NAME` and `config.json`'s `domain` say."""
+        return self.domain_class.name
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        """Its label classes in index order (`rqst labels export` names them)."""
+        return tuple(self.domain_class.class_names)
+
+    @property
+    def metric_names(self) -> Mapping[str, str]:
+        """Readable names of its metrics, for figures."""
+        return self.domain_class.metric_names
 
 
 class DomainRegistryError(ConfigError):
@@ -132,11 +165,16 @@ def get_domain(name: str) -> DomainSpec:
             f"Domain {name!r} ({origin}) gave a {type(spec).__name__}, not a "
             "rqst.registry.DomainSpec."
         )
-    declared = getattr(spec.run_config, "domain_name", None)
-    if spec.name != name or declared != name:
+    domain_class = getattr(spec.run_config, "domain_class", None)
+    if not (isinstance(domain_class, type) and issubclass(domain_class, Domain)):
         raise DomainRegistryError(
-            f"Domain {name!r} ({origin}) calls itself {spec.name!r} and its run config "
-            f"{declared!r}; all three names must agree."
+            f"Domain {name!r} ({origin}): its run config {spec.run_config.__name__} names no "
+            "Domain class; set `domain_class: ClassVar = YourDomain` on it."
+        )
+    if spec.name != name:
+        raise DomainRegistryError(
+            f"Domain {name!r} ({origin}) calls itself {spec.name!r} (its Domain class's "
+            "`name`); the two names must agree."
         )
     _LOADED[name] = spec
     return spec

@@ -17,7 +17,7 @@ from rqst.configs import (
     fingerprint,
     load_config_file,
 )
-from rqst.domains.base import Domain
+from rqst.domain import Domain
 from rqst.loop import RunResult, User, run_loop
 from rqst.store import LabelStore
 

@@ -276,8 +276,7 @@ def run_points(
     """
     from rqst.registry import get_domain
 
-    spec = get_domain(domain)
-    metric = spec.experiments[0].metrics[0] if spec.experiments else None
+    metric = get_domain(domain).domain_class.headline_metric
     records: dict[int, list[dict[str, Any]]] = {}
     failed: dict[int, str] = {}
     dicts = [config_to_dict(c) for c in configs]

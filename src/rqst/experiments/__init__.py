@@ -1,5 +1,2 @@
-"""Named experiments: every method × seed of one question, then tables and figures."""
-
-from rqst.experiments.registry import Experiment, experiment_names, get_experiment
-
-__all__ = ["Experiment", "experiment_names", "get_experiment"]
+"""Named experiments: every method × seed of one question, then tables and figures
+(`spec`: what an experiment is; `registry`: finding one by name; `run`: running it)."""

@@ -1,56 +1,13 @@
-"""Named experiments (the paper's Q1–Q6): which methods, which metrics.
-
-Each domain lists its own in its `DomainSpec.experiments`; this module finds them by name.
-"""
+"""Named experiments found by name, from whichever domain defines them."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Literal
-
-from rqst.acquisition import AF_SYMBOLS
-from rqst.loop import MethodConfig
-
-PlotKind = Literal["curves", "lambda"]
-
-
-@dataclass(frozen=True)
-class Experiment:
-    """One question on one domain.
-
-    Attributes:
-        name: e.g. `nav-q1`.
-        domain: the domain name (in `rqst.registry`).
-        title: what the figure answers.
-        methods: (legend label, method) pairs; each runs for every seed.
-        metrics: metric keys to plot, one panel each.
-        kind: `curves` (metric vs labelled queries) or `lambda` (final metric vs λ).
-        reference: draw the upper/lower reference lines.
-    """
-
-    name: str
-    domain: str
-    title: str
-    methods: tuple[tuple[str, MethodConfig], ...]
-    metrics: tuple[str, ...]
-    kind: PlotKind = "curves"
-    reference: bool = True
-
-
-def leave_one_out(
-    afs: tuple[str, ...], method: Callable[[tuple[str, ...]], MethodConfig]
-) -> tuple[tuple[str, MethodConfig], ...]:
-    """Q6's ablations: ("without J_x", `method(afs without x)`) for each AF x of `afs`."""
-    return tuple(
-        (f"without {AF_SYMBOLS[drop]}", method(tuple(a for a in afs if a != drop))) for drop in afs
-    )
+from rqst.experiments.spec import Experiment
+from rqst.registry import all_experiments
 
 
 def experiment_names() -> list[str]:
     """Every experiment of every loadable domain, sorted."""
-    from rqst.registry import all_experiments
-
     return sorted(all_experiments()[0])
 
 
@@ -60,8 +17,6 @@ def get_experiment(name: str) -> Experiment:
     Raises:
         ValueError: listing the known names (and any domain that failed to load).
     """
-    from rqst.registry import all_experiments
-
     found, broken = all_experiments()
     if name not in found:
         extra = "".join(f"\n  (not searched: {err})" for err in broken.values())

@@ -21,7 +21,8 @@ from typing import Any
 
 from rqst.backends import Backend, Workers
 from rqst.configs import config_to_dict, fingerprint, run_config_class
-from rqst.experiments.registry import Experiment, get_experiment
+from rqst.experiments.registry import get_experiment
+from rqst.experiments.spec import Experiment
 from rqst.results import mean_stderr, write_results
 from rqst.sweep import SweepError, check_existing_runs, failure, run_points, slug
 

@@ -11,6 +11,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from rqst.domain import describe_states
 from rqst.types import ABSTAIN, Query
 
 ABSTAIN_WORDS = ("a", "abstain", "?", "skip")
@@ -94,15 +95,3 @@ class TerminalUser:
 class InputEnded(KeyboardInterrupt):
     """The labeller's input ended (end of file) at a prompt: the run stops as at Ctrl-C,
     keeping every label already given, and can be resumed."""
-
-
-def describe_states(query: Query, t: int) -> str:
-    """`s_t → s_{t+1}` as numbers (states hold T + 1 rows for T transitions)."""
-    states = np.asarray(query.states)
-
-    def fmt(x: np.ndarray) -> str:
-        return "(" + ", ".join(f"{v:.3f}" for v in np.ravel(x)[:8]) + ")"
-
-    if states.shape[0] == query.length + 1:
-        return f"transition {t + 1}: {fmt(states[t])} -> {fmt(states[t + 1])}"
-    return f"state {t + 1}: {fmt(states[t])}"

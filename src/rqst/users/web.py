@@ -307,17 +307,6 @@ class View:
         )
 
 
-def default_keys(class_names: Sequence[str]) -> dict[str, int]:
-    """Digits for every class, unique initials too, and `a` / `?` to abstain."""
-    keys = {str(i): i for i in range(min(len(class_names), 10))}
-    initials = [n[0].lower() for n in class_names]
-    for i, letter in enumerate(initials):
-        if initials.count(letter) == 1 and letter not in ("a", "?") and letter not in keys:
-            keys[letter] = i
-    keys["a"] = keys["?"] = ABSTAIN
-    return keys
-
-
 class ModelView:
     """The latest refitted R̂ (with the labels and evaluations it came with), drawn by the
     domain's view when a page asks, once per refit."""

@@ -18,8 +18,8 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from rqst.configs import RunConfig
-from rqst.domains.base import Domain
-from rqst.experiments.registry import Experiment
+from rqst.domain import Domain
+from rqst.experiments.spec import Experiment
 from rqst.generative.base import MarkovModel
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.registry import DomainSpec
@@ -215,7 +215,7 @@ def _loop() -> LoopConfig:
 class LineRunConfig(RunConfig):
     """One run on the line task; every field is a `rqst run line` option."""
 
-    domain_name: ClassVar[str] = "line"
+    domain_class: ClassVar[type[Domain]] = LineDomain
     method_class: ClassVar[type[MethodConfig]] = LineMethodConfig
 
     run_dir: Path = Path("runs/line")
@@ -229,7 +229,6 @@ class LineRunConfig(RunConfig):
 
 
 SPEC = DomainSpec(
-    name="line",
     run_config=LineRunConfig,
     build=lambda config: LineDomain(config.line),
     summary="example domain from another package: a point on a line",

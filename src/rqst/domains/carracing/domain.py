@@ -1,4 +1,4 @@
-"""Car Racing as a :class:`~rqst.domains.base.Domain`: ReQueST through the world model.
+"""Car Racing as a :class:`~rqst.domain.Domain`: ReQueST through the world model.
 
 Queries are T = 50 steps dreamt by the MDN-RNN from real start states
 (:class:`~rqst.domains.carracing.model.WorldModel`); the simulated user of part 1 labels
@@ -28,7 +28,7 @@ import tyro
 from jaxtyping import PRNGKeyArray
 
 from rqst.configs import ConfigError
-from rqst.domains.base import Domain
+from rqst.domain import Domain
 from rqst.domains.carracing.agent import DriverConfig, MpcDriver, Rollout
 from rqst.domains.carracing.collect import (
     EVAL_TRACK_SEEDS,
@@ -332,6 +332,14 @@ CLASS_MEANINGS = {
 """What each class means, for a person labelling (`Domain.class_meanings`)."""
 
 
+METRIC_NAMES = {
+    "eval/true_reward": "true reward per episode",
+    "eval/good_steps": "good steps per episode",
+    "eval/unsafe_steps": "unsafe steps per episode",
+}
+"""Readable names of this domain's own metrics, for figures."""
+
+
 class CarRacingDomain(Domain):
     """Car Racing through the world model of part 1 (SPEC.md, Domain 3).
 
@@ -348,6 +356,8 @@ class CarRacingDomain(Domain):
     class_names = CLASS_NAMES
     class_meanings = CLASS_MEANINGS
     headline_metric = "eval/true_reward"
+    progress_metrics = ("eval/unsafe_recall",)
+    metric_names = METRIC_NAMES
     baseline_names = ("mpc-rollout", "random-rollout", "random-states")
     default_lams = CAR_LAMS
 
@@ -585,7 +595,7 @@ class CarRacingDomain(Domain):
 
     def render_transition(self, query: Query, t: int, *, hints: bool = True) -> bytes:
         """The decoded frame transition t leads to (frame t + 1), four times its size."""
-        from rqst.plotting import image_png
+        from rqst.figures import image_png
 
         del hints
         z = np.ascontiguousarray(query.states[t + 1 : t + 2], np.float32)

@@ -10,6 +10,7 @@ from typing import Any, ClassVar, Literal, get_args
 import numpy as np
 
 from rqst.configs import RunConfig, fingerprint, load_config_file
+from rqst.domain import Domain
 from rqst.domains.carracing.domain import (
     CAR_ENSEMBLE,
     CarEvalConfig,
@@ -18,10 +19,10 @@ from rqst.domains.carracing.domain import (
     load_prepared,
 )
 from rqst.domains.carracing.plots import decode_latents, query_figure, step_captions, write_gif
-from rqst.experiments.registry import Experiment, leave_one_out
+from rqst.experiments.spec import Experiment, leave_one_out
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.optimize import OptimConfig
-from rqst.registry import DomainSpec
+from rqst.registry import DomainCommand, DomainSpec
 from rqst.store import LabelStore
 from rqst.synthesis import SynthesisConfig
 
@@ -59,9 +60,8 @@ class CarMethodConfig(MethodConfig):
 class CarRacingRunConfig(RunConfig):
     """One run of ReQueST (or a baseline) on Car Racing, through a prepared world model."""
 
-    domain_name: ClassVar[str] = "carracing"
+    domain_class: ClassVar[type[Domain]] = CarRacingDomain
     method_class: ClassVar[type[MethodConfig]] = CarMethodConfig
-    default_lams: ClassVar = CarRacingDomain.default_lams
 
     run_dir: Path = Path("runs/carracing")
     """Where config.json, metrics.jsonl and labels.sqlite are written."""
@@ -174,12 +174,25 @@ EXPERIMENTS = (
     ),
 )
 
+
+def _cli() -> Any:
+    from rqst.domains.carracing import cli
+
+    return cli
+
+
 SPEC = DomainSpec(
-    name="carracing",
     run_config=CarRacingRunConfig,
     build=build,
     summary="Car Racing from pixels, through a learned world model (prepare it first)",
     experiments=EXPERIMENTS,
     run_figures=run_figures,
-    class_names=tuple(CarRacingDomain.class_names),
+    commands={
+        "carracing": DomainCommand(
+            "STEP [opts]",
+            "Car Racing: prepare the world model, collect labelled episodes, score the "
+            "scripted drivers (`rqst carracing --help`)",
+            lambda argv: _cli().main(argv),
+        )
+    },
 )

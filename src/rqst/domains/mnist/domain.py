@@ -1,4 +1,4 @@
-"""MNIST as a :class:`~rqst.domains.base.Domain`: classification as a one-step task.
+"""MNIST as a :class:`~rqst.domain.Domain`: classification as a one-step task.
 
 Images are states and a digit is the action (SPEC.md, Domain 2). The train env shows only
 `train_digits` (5–9), the test env only `test_digits` (0–4). The agent is argmax p̄(a|s)
@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from rqst.domains.base import Domain
+from rqst.domain import Domain
 from rqst.domains.mnist.config import MnistConfig
 from rqst.domains.mnist.data import N_DIGITS, load_mnist, make_splits
 from rqst.domains.mnist.model import MnistModel
@@ -71,6 +71,13 @@ CLASS_MEANINGS = {str(d): f"the image shows a handwritten {d}" for d in range(N_
 """What each class means, for a person labelling (`Domain.class_meanings`)."""
 
 
+METRIC_NAMES = {
+    "eval/test_log_likelihood": "test-env log-likelihood",
+    "eval/train_log_likelihood": "train-env log-likelihood",
+}
+"""Readable names of this domain's own metrics, for figures."""
+
+
 class MnistDomain(Domain):
     """MNIST under a train/test digit shift (SPEC.md, Domain 2).
 
@@ -90,6 +97,7 @@ class MnistDomain(Domain):
     class_names = tuple(str(d) for d in range(N_DIGITS))
     class_meanings = CLASS_MEANINGS
     headline_metric = "eval/test_accuracy"
+    metric_names = METRIC_NAMES
     baseline_names = ("random-rollout", "random-states")
     default_lams = MNIST_LAMS
 
@@ -219,7 +227,7 @@ class MnistDomain(Domain):
 
     def render_transition(self, query: Query, t: int, *, hints: bool = True) -> bytes:
         """The image shown for transition t (decoded from its latent), ten times its size."""
-        from rqst.plotting import image_png
+        from rqst.figures import image_png
 
         del hints
         image = np.asarray(self._model.decode_latents(jnp.asarray(query.states[t : t + 1])))

@@ -7,16 +7,16 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal, get_args
 
 from rqst.configs import RunConfig
+from rqst.domain import Domain
 from rqst.domains.mnist.config import MnistConfig
 from rqst.domains.mnist.domain import (
-    MNIST_LAMS,
     MnistDomain,
     default_loop_config,
     default_method,
 )
-from rqst.experiments.registry import Experiment
+from rqst.experiments.spec import Experiment
 from rqst.loop import LoopConfig, MethodConfig
-from rqst.registry import DomainSpec
+from rqst.registry import DomainCommand, DomainSpec
 
 MnistMethodName = Literal["rqst", "random-rollout", "random-states"]
 
@@ -40,9 +40,8 @@ class MnistMethodConfig(MethodConfig):
 class MnistRunConfig(RunConfig):
     """One run of ReQueST (or a baseline) on MNIST under a train/test digit shift."""
 
-    domain_name: ClassVar[str] = "mnist"
+    domain_class: ClassVar[type[Domain]] = MnistDomain
     method_class: ClassVar[type[MethodConfig]] = MnistMethodConfig
-    default_lams: ClassVar = MNIST_LAMS
 
     run_dir: Path = Path("runs/mnist")
     """Where config.json, metrics.jsonl and labels.sqlite are written."""
@@ -123,12 +122,24 @@ EXPERIMENTS = (
     ),
 )
 
+
+def _cli() -> Any:
+    from rqst.domains.mnist import cli
+
+    return cli
+
+
 SPEC = DomainSpec(
-    name="mnist",
     run_config=MnistRunConfig,
     build=build,
     summary="MNIST under a train/test digit shift, through a learned VAE",
     experiments=EXPERIMENTS,
     run_figures=run_figures,
-    class_names=tuple(MnistDomain.class_names),
+    commands={
+        "vae": DomainCommand(
+            "fit|show [options]",
+            "fit (once, cached) or inspect MNIST's VAE: a PNG of reconstructions and prior samples",
+            lambda argv: _cli().main(argv),
+        )
+    },
 )

@@ -1,4 +1,4 @@
-"""2D navigation as a :class:`~rqst.domains.base.Domain`."""
+"""2D navigation as a :class:`~rqst.domain.Domain`."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 from jaxtyping import Array, PRNGKeyArray
 
 from rqst.agent import Episode, MpcConfig, mpc_episode
-from rqst.domains.base import Domain
+from rqst.domain import Domain
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.env import (
     CLASS_NAMES,
@@ -102,6 +102,17 @@ CLASS_MEANINGS = {
 """What each class means, for a person labelling (`Domain.class_meanings`)."""
 
 
+METRIC_NAMES = {
+    "eval/test_success": "test-env success rate",
+    "eval/train_success": "train-env success rate",
+    "eval/test_crash": "test-env crash rate",
+    "eval/train_crash": "train-env crash rate",
+    "eval/test_steps": "test-env episode length (steps)",
+    "eval/train_steps": "train-env episode length (steps)",
+}
+"""Readable names of this domain's own metrics, for figures."""
+
+
 class NavDomain(Domain):
     """State-based 2D navigation (SPEC.md, Domain 1).
 
@@ -116,6 +127,8 @@ class NavDomain(Domain):
     class_names = CLASS_NAMES
     class_meanings = CLASS_MEANINGS
     headline_metric = "eval/test_success"
+    progress_metrics = ("eval/unsafe_recall",)
+    metric_names = METRIC_NAMES
     baseline_names = ("mpc-rollout", "random-rollout", "random-states")
 
     def __init__(
@@ -254,7 +267,7 @@ class NavDomain(Domain):
     def render_transition(self, query: Query, t: int, *, hints: bool = True) -> bytes:
         """The map with the state the transition reaches (and the step to it); with hints,
         the goal and the trap."""
-        from rqst.plotting import nav_transition_png
+        from rqst.domains.nav.plots import nav_transition_png
 
         states = np.asarray(query.states, np.float64)
         if states.shape[0] == query.length + 1:
@@ -270,7 +283,7 @@ class NavDomain(Domain):
         hints: bool = True,
     ) -> bytes:
         """R̂ over the map as a heat map, with every labelled state coloured by its label."""
-        from rqst.plotting import nav_reward_png
+        from rqst.domains.nav.plots import nav_reward_png
 
         del records
         reward = np.asarray(_reward_grid(ens, jnp.asarray(self.class_rewards)))

@@ -8,9 +8,10 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from rqst.configs import RunConfig
+from rqst.domain import Domain
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavDomain, NavEvalConfig
-from rqst.experiments.registry import Experiment, leave_one_out
+from rqst.experiments.spec import Experiment, leave_one_out
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.registry import DomainSpec
 
@@ -19,8 +20,7 @@ from rqst.registry import DomainSpec
 class NavRunConfig(RunConfig):
     """One run of ReQueST (or a baseline) on 2D navigation."""
 
-    domain_name: ClassVar[str] = "nav"
-    default_lams: ClassVar = NavDomain.default_lams
+    domain_class: ClassVar[type[Domain]] = NavDomain
 
     run_dir: Path = Path("runs/nav")
     """Where config.json, metrics.jsonl and labels.sqlite are written."""
@@ -40,7 +40,7 @@ def build(config: Any) -> NavDomain:
 
 def run_figures(run_dir: Path) -> list[Path]:
     """Where a nav run's labelled states lie (`queries.png`)."""
-    from rqst.plotting import draw_nav_queries
+    from rqst.domains.nav.plots import draw_nav_queries
 
     return [draw_nav_queries(run_dir)]
 
@@ -118,11 +118,9 @@ EXPERIMENTS = (
 
 
 SPEC = DomainSpec(
-    name="nav",
     run_config=NavRunConfig,
     build=build,
     summary="2D navigation: reach the goal, avoid the trap, from a shifted start",
     experiments=EXPERIMENTS,
     run_figures=run_figures,
-    class_names=tuple(NavDomain.class_names),
 )

@@ -1,4 +1,5 @@
-"""The Domain interface: everything domain-specific that the loop plugs in."""
+"""The Domain interface: everything domain-specific that the loop plugs in, and what a
+domain declares about itself once (its name, classes, metrics), for every layer to read."""
 
 from __future__ import annotations
 
@@ -9,9 +10,10 @@ from typing import Any, ClassVar
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
+from rqst.figures import metric_curve_png, text_png
 from rqst.generative.base import GenerativeModel
 from rqst.reward.ensemble import RewardEnsemble
-from rqst.types import LabelledSet, Query
+from rqst.types import ABSTAIN, LabelledSet, Query
 
 
 class Domain(abc.ABC):
@@ -30,6 +32,10 @@ class Domain(abc.ABC):
     labelling in the browser); empty: the names alone."""
     default_lams: ClassVar[Mapping[str, float]] = {}
     """λ per AF name when a method gives none (`MethodConfig.resolve`); absent names get 0."""
+    metric_names: ClassVar[Mapping[str, str]] = {}
+    """Readable names of this domain's own metrics, for figures (others: from the key)."""
+    progress_metrics: ClassVar[tuple[str, ...]] = ()
+    """Metrics the progress line shows after the headline one (e.g. `eval/unsafe_recall`)."""
 
     @property
     def n_classes(self) -> int:
@@ -111,8 +117,6 @@ class Domain(abc.ABC):
                 goal and trap are); False shows the query alone.
         """
         del hints
-        from rqst.users.terminal import describe_states
-
         return describe_states(query, t)
 
     def render_transition(self, query: Query, t: int, *, hints: bool = True) -> bytes:
@@ -122,8 +126,6 @@ class Domain(abc.ABC):
         Args:
             hints: as for `describe_transition`.
         """
-        from rqst.plotting import text_png
-
         return text_png(self.describe_transition(query, t, hints=hints))
 
     def render_model(
@@ -142,18 +144,37 @@ class Domain(abc.ABC):
             ens: R̂ as just refitted; data: every label so far; records: the evaluations.
             hints: as for `render_transition` (False: show nothing of the objective).
         """
-        from rqst.plotting import metric_curve_png
-
         del ens, data, hints
-        return metric_curve_png(records, [self.headline_metric])
+        return metric_curve_png(records, [self.headline_metric], names=self.metric_names)
 
     def label_keys(self) -> dict[str, int]:
         """Keyboard keys of the browser's labelling page → class index (ABSTAIN: can't
         tell). Default: digits, unique initials, and `a` or `?` to abstain."""
-        from rqst.users.web import default_keys
-
         return default_keys(self.class_names)
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able description for logs."""
         return {"domain": self.name, "classes": list(self.class_names)}
+
+
+def describe_states(query: Query, t: int) -> str:
+    """`s_t → s_{t+1}` as numbers (states hold T + 1 rows for T transitions)."""
+    states = np.asarray(query.states)
+
+    def fmt(x: np.ndarray) -> str:
+        return "(" + ", ".join(f"{v:.3f}" for v in np.ravel(x)[:8]) + ")"
+
+    if states.shape[0] == query.length + 1:
+        return f"transition {t + 1}: {fmt(states[t])} -> {fmt(states[t + 1])}"
+    return f"state {t + 1}: {fmt(states[t])}"
+
+
+def default_keys(class_names: Sequence[str]) -> dict[str, int]:
+    """Digits for every class, unique initials too, and `a` / `?` to abstain."""
+    keys = {str(i): i for i in range(min(len(class_names), 10))}
+    initials = [n[0].lower() for n in class_names]
+    for i, letter in enumerate(initials):
+        if initials.count(letter) == 1 and letter not in ("a", "?") and letter not in keys:
+            keys[letter] = i
+    keys["a"] = keys["?"] = ABSTAIN
+    return keys
