@@ -136,3 +136,33 @@ def nav_q5(tmp_path_factory):
     out = tmp / "q5"
     summary = run_experiment("nav-q5", seeds=2, out=out, workers=1, base=base)
     return out, base, summary, read_results(out / "results.csv")
+
+
+@pytest.fixture
+def saved_figures(monkeypatch) -> dict[str, object]:
+    """Every matplotlib figure saved during the test, by file name (still written), so a
+    test asserts what a figure shows rather than how large its file is."""
+    from matplotlib.figure import Figure
+
+    saved: dict[str, object] = {}
+    real = Figure.savefig
+
+    def record(self, fname, *args, **kwargs):
+        saved[Path(str(fname)).name] = self
+        return real(self, fname, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", record)
+    return saved
+
+
+def texts(fig) -> list[str]:
+    """A figure's titles, axis labels, tick labels and legend entries, in order."""
+    out = [fig._suptitle.get_text()] if getattr(fig, "_suptitle", None) else []
+    for ax in fig.axes:
+        out += [ax.get_title(), ax.get_xlabel(), ax.get_ylabel()]
+        out += [t.get_text() for t in ax.get_xticklabels()]
+        legend = ax.get_legend()
+        out += [t.get_text() for t in legend.get_texts()] if legend else []
+    for legend in fig.legends:
+        out += [t.get_text() for t in legend.get_texts()]
+    return [t for t in out if t]

@@ -9,6 +9,8 @@ import pytest
 
 from rqst.cli import main
 from rqst.experiments.run import run_experiment
+from rqst.plotting import draw_experiment
+from tests.conftest import texts
 
 
 def test_help_lists_commands_domains_and_experiments(capsys):
@@ -58,9 +60,15 @@ def q5(nav_q5):
     return out, base, summary
 
 
-def test_experiment_writes_results_summary_and_figure(q5, tmp_path, capsys):
+def test_experiment_writes_results_summary_and_figure(q5, tmp_path, capsys, saved_figures):
     out, _, summary = q5
-    assert (out / "nav-q5.png").stat().st_size > 10_000
+    assert (out / "nav-q5.png").exists()
+    draw_experiment(out)  # what the figure shows, redrawn from the files alone
+    shown = texts(saved_figures["nav-q5.png"])
+    assert shown[0].startswith("nav-q5: Q5: λ, realistic vs informative queries")
+    for name in ("test-env success rate", "final test-env success rate", "unsafe recall"):
+        assert name in shown, shown
+    assert {"λ=0", "λ=∞"} <= set(shown)  # both methods, in the legend
     with (out / "results.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert {r["method"] for r in rows} == {"λ=0", "λ=∞"}

@@ -24,6 +24,7 @@ from rqst.figures import pretty
 from rqst.plotting import draw_experiment, draw_run, draw_runs
 from rqst.results import write_results
 from rqst.types import Query
+from tests.conftest import texts
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "rqst"
 
@@ -189,7 +190,7 @@ def test_plot_draws_a_sweep_a_line_per_grid_value_over_its_seeds(tmp_path, monke
     assert "over 2 seeds (loop.seed)" in fig._suptitle.get_text()
 
 
-def test_several_runs_overlay_in_one_figure(tmp_path):
+def test_several_runs_overlay_in_one_figure(tmp_path, saved_figures):
     dirs = []
     for seed in (0, 1):
         d = tmp_path / f"seed{seed}"
@@ -209,7 +210,9 @@ def test_several_runs_overlay_in_one_figure(tmp_path):
         (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
         dirs.append(d)
     path = draw_runs(dirs)
-    assert path == tmp_path / "runs-overlay.png" and path.stat().st_size > 5000
+    assert path == tmp_path / "runs-overlay.png"
+    shown = texts(saved_figures["runs-overlay.png"])
+    assert "rqst seed 0" in shown and "rqst seed 1" in shown and "2 runs" in shown, shown
 
 
 def test_plotting_never_imports_the_experiment_runner(tmp_path):

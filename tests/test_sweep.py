@@ -28,6 +28,8 @@ from rqst.experiments.run import ExperimentError, run_configs, run_experiment
 from rqst.runner import execute
 from rqst.store import LabelStore
 from rqst.sweep import Axis, SweepError, check_keys, parse_grid, point_name, points, run_sweep
+from tests.conftest import texts
+from tests.threads import Helper
 
 TINY = [
     *("--loop.budget", "8", "--loop.eval-every", "8", "--nav.max-steps", "120"),
@@ -165,12 +167,14 @@ def test_a_sweep_runs_every_point_and_a_rerun_reuses_them(local_sweep, tmp_path)
     assert final and final == {k: alone.records[-1][k] for k in final}
 
 
-def test_plot_draws_a_sweep_by_grid_value(local_sweep, capsys):
+def test_plot_draws_a_sweep_by_grid_value(local_sweep, capsys, saved_figures):
     out, _, _ = local_sweep
     table = (out / "results.csv").read_text()
     assert main(["plot", str(out)]) == 0
     assert capsys.readouterr().out.strip() == str(out / "sweep.png")
-    assert (out / "sweep.png").stat().st_size > 10_000
+    shown = texts(saved_figures["sweep.png"])
+    assert "test-env success rate" in shown and "unsafe recall" in shown, shown
+    assert "over 2 seeds (loop.seed)" in shown[0]
     assert (out / "results.csv").read_text() == table  # plotting only reads
     # Its runs one by one: an overlay, and a pointer to the sweep's own figure.
     runs = sorted(str(d) for d in (out / "runs").glob("*-seed*"))
@@ -309,8 +313,7 @@ def test_ray_gives_the_local_results_though_a_worker_is_killed(local_sweep, loca
                     break
             time.sleep(0.02)
 
-    killer = threading.Thread(target=kill_mid_run, daemon=True)
-    killer.start()
+    killer = Helper(kill_mid_run)
     try:
         run_sweep("nav", GRID, out, base_args=TINY, backend="ray", workers=2)
     finally:

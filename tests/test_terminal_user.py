@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from rqst.loop import SimulatedUser
 from rqst.types import ABSTAIN, Query
 from rqst.users.terminal import TerminalUser
 
@@ -41,7 +42,7 @@ def test_run_config_chooses_the_user(tmp_path):
 
     config = tiny_nav_config(tmp_path)
     domain = NavDomain(config.nav, config.evaluation)
-    assert build_user(config, domain) is None
+    assert isinstance(build_user(config, domain), SimulatedUser)
     human = replace(config, user="terminal")
     assert isinstance(build_user(human, domain), TerminalUser)
     assert fingerprint(human) == fingerprint(config)

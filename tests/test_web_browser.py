@@ -26,6 +26,7 @@ from rqst.store import LabelStore
 from rqst.types import ABSTAIN, Query
 from rqst.users.web import DeskClosed, LabelDesk, View, WebServer, WebUser, create_app
 from tests.conftest import tiny_nav_config
+from tests.threads import Helper
 from tests.web_helpers import ARTIFACTS, browser_page, needs_chromium, wait_for_image
 
 pytestmark = needs_chromium()
@@ -53,8 +54,7 @@ class Run:
                 if "label in your browser: " in line:
                     found.set()
 
-        self.reader = threading.Thread(target=read, daemon=True)
-        self.reader.start()
+        self.reader = Helper(read)
         assert found.wait(120), "".join(self.lines)
         (line,) = [x for x in self.lines if "label in your browser: " in x]
         self.url = line.split("label in your browser: ")[1].strip()
@@ -189,7 +189,7 @@ def test_no_label_is_taken_before_the_query_image_has_loaded():
                 got.append(desk.ask(query(source)).tolist())
                 desk.stored()
 
-    threading.Thread(target=loop, daemon=True).start()
+    asking = Helper(loop)
     try:
         with browser_page() as page:
             page.goto(f"http://127.0.0.1:{server.port}/?token=tok")
@@ -219,6 +219,7 @@ def test_no_label_is_taken_before_the_query_image_has_loaded():
             gate.set()
         desk.close()
         server.stop()
+        asking.join(10)
 
 
 def test_the_end_of_a_run_its_results_the_meanings_and_the_last_answers():
@@ -235,8 +236,7 @@ def test_the_end_of_a_run_its_results_the_meanings_and_the_last_answers():
             user.refitted(None, None, [])
             user.close()
 
-    thread = threading.Thread(target=loop, daemon=True)
-    thread.start()
+    thread = Helper(loop)
     try:
         with browser_page() as page:
             page.goto(user.url)

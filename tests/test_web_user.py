@@ -7,7 +7,6 @@ import contextlib
 import csv
 import json
 import logging
-import threading
 import time
 from dataclasses import replace
 
@@ -32,6 +31,7 @@ from rqst.users.web import (
     create_app,
 )
 from tests.conftest import tiny_nav_config
+from tests.threads import Helper
 
 PNG = b"\x89PNG\r\n\x1a\n"
 JSON = {"Content-Type": "application/json"}
@@ -52,9 +52,9 @@ class Loop:
 
     def __init__(self, desk: LabelDesk, q: Query) -> None:
         self.desk, self.got = desk, None
-        self.thread = threading.Thread(target=self.run, args=(q,), daemon=True)
-        self.thread.start()
+        self.thread = Helper(self.run, q)
         while desk.current() is None:
+            self.thread.check()
             time.sleep(0.005)
 
     def run(self, q: Query) -> None:
@@ -157,7 +157,7 @@ def person(
     *,
     undo_at: int | None = None,
     refused_undo_at: tuple[int, ...] = (),
-) -> threading.Thread:
+) -> Helper:
     """A "person" answering through the HTTP API with the domain's true labels; with
     `undo_at`, that query is first answered wrongly and the answer undone; before the
     queries in `refused_undo_at` an undo is asked for and must be refused (409)."""
@@ -201,9 +201,9 @@ def person(
                     user.desk.close("stopped")  # as if the process were killed here
                     return
 
-    thread = threading.Thread(target=answer, daemon=True)
-    thread.start()
-    return thread
+    # A failed assertion closes the desk, so the run the test waits on ends at once; the
+    # test's `join()` then raises it.
+    return Helper(answer, on_fail=lambda: user.desk.close("the test's person failed"))
 
 
 def test_a_run_labelled_in_the_browser_equals_the_simulated_one_and_resumes(tmp_path):
@@ -214,9 +214,11 @@ def test_a_run_labelled_in_the_browser_equals_the_simulated_one_and_resumes(tmp_
     user = WebUser(_view(domain), total=8, browser=False, say=lines.append)
     assert user.url.startswith("http://127.0.0.1:") and any(user.token in x for x in lines)
     helper = person(user, domain, stop_after=3, undo_at=1)
-    with pytest.raises(KeyboardInterrupt):
-        execute(config, domain=domain, user=user)
-    helper.join(10)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            execute(config, domain=domain, user=user)
+    finally:
+        helper.join(10)
     store = LabelStore(tmp_path / "web" / "labels.sqlite", fingerprint(config), read_only=True)
     assert store.count() == 3 * config.loop.synthesis.length  # every acknowledged label kept
     ((it, slot, _, undone, who),) = store.retracted()  # the undone answer is kept apart
@@ -225,8 +227,10 @@ def test_a_run_labelled_in_the_browser_equals_the_simulated_one_and_resumes(tmp_
     # Resumed: nothing of this process to undo; after the 4th query's refit, nothing either.
     user = WebUser(_view(domain), first=3, total=8, browser=False, say=lines.append)
     helper = person(user, domain, refused_undo_at=(0, 1))
-    resumed = resume(tmp_path / "web", user=user)
-    helper.join(10)
+    try:
+        resumed = resume(tmp_path / "web", user=user)
+    finally:
+        helper.join(10)
     strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]
     assert strip(resumed.records) == strip(simulated.records)
     a = json.loads((tmp_path / "web" / "done.json").read_text())
@@ -426,12 +430,9 @@ def test_the_page_gets_class_meanings_and_the_last_answers():
                 with contextlib.suppress(DeskClosed):
                     desk.ask(query())
 
-            asked = threading.Thread(target=ask_again, daemon=True)
+            asked = Helper(ask_again, start=False)
             undone: list[int] = []
-            undoing = threading.Thread(
-                target=lambda: undone.append(c.post("/api/undo", json={}).status_code)
-            )
-            undoing.start()
+            undoing = Helper(lambda: undone.append(c.post("/api/undo", json={}).status_code))
             with pytest.raises(Undo):  # the loop's side: replays, then asks again
                 desk.ask(query())
             asked.start()
@@ -490,8 +491,7 @@ def test_a_finished_run_tells_the_page_where_its_results_are():
     user = WebUser(view(), total=0, browser=False, say=lambda line: None, run_dir="runs/by-hand")
     with httpx.Client(base_url=user.url.split("/?")[0], params={"token": user.token}) as c:
         assert c.get("/api/state").json()["run_dir"] == "runs/by-hand"
-        closing = threading.Thread(target=user.close, daemon=True)  # the run's results written
-        closing.start()
+        closing = Helper(user.close)  # the run's results written
         while not (s := c.get("/api/state").json())["finished"]:
             time.sleep(0.01)
         closing.join(5)

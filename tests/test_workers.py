@@ -140,7 +140,8 @@ def test_workers_exit_when_their_parent_is_killed():
         "import time; from rqst.backends import worker_pool\n"
         "with worker_pool(2) as pool:\n"
         "    jobs = [pool.submit(time.sleep, 120) for _ in range(2)]\n"
-        "    time.sleep(1.0)\n"
+        "    while len(pool._processes) < 2 or not all(jobs[i].running() for i in range(2)):\n"
+        "        time.sleep(0.01)\n"
         "    print(' '.join(str(p) for p in pool._processes), flush=True)\n"
         "    time.sleep(120)\n"
     )

@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,6 +14,7 @@ import pytest
 
 from rqst.types import Query
 from rqst.users.web import DeskClosed, LabelDesk, ModelView, View, WebServer, create_app
+from tests.threads import Helper
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 ARTIFACTS = Path(__file__).parent / "artifacts"
@@ -66,9 +66,9 @@ class AskedQuery:
         self.server.start()
         self.url = f"http://127.0.0.1:{self.server.port}/?token=tok"
         self.got = None
-        self.thread = threading.Thread(target=self._ask, args=(query,), daemon=True)
-        self.thread.start()
+        self.thread = Helper(self._ask, query)
         while self.desk.current() is None:
+            self.thread.check()
             time.sleep(0.005)
 
     def _ask(self, query: Query) -> None:

@@ -277,14 +277,15 @@ def available_cores() -> list[int]:
     return list(range(os.cpu_count() or 1))
 
 
-def _pin_worker(slots: Any, cache: Path | None = None) -> None:
+def _pin_worker(slots: Any, cache: Path | None = None, parent: int | None = None) -> None:
     """Pool initialiser: pins this worker to its own cores before XLA starts its threads
     (XLA and BLAS size their thread pools by the cores a process may use), and points
     JAX's persistent compilation cache at `cache`. The worker ignores Ctrl-C (the
     terminal sends it to the whole process group; the parent stops its workers) and
-    watches its parent, exiting when it is gone."""
+    watches its parent (`parent`: the pool's process, named by it, since a parent killed
+    before this runs has already been replaced), exiting when it is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    parent = os.getppid()
+    parent = os.getppid() if parent is None else parent
     threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
     cores = slots.get()
     if hasattr(os, "sched_setaffinity"):
@@ -344,7 +345,7 @@ def worker_pool(workers: int, cache: Path | None = None) -> Iterator[cf.ProcessP
     os.environ["XLA_FLAGS"] = worker_xla_flags()
     try:
         pool = cf.ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_pin_worker, initargs=(slots, cache)
+            workers, mp_context=ctx, initializer=_pin_worker, initargs=(slots, cache, os.getpid())
         )
         try:
             yield pool

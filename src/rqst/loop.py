@@ -9,6 +9,7 @@ fitted is the one evaluated.
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import json
 import math
@@ -18,7 +19,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Literal, Protocol, get_args
+from typing import Any, ClassVar, Literal, get_args
 
 import equinox as eqx
 import jax
@@ -190,21 +191,53 @@ class LearnerState:
     iteration: int
 
 
-class QuerySource(Protocol):
+class QuerySource(abc.ABC):
     """Proposes the queries of one iteration, one at a time."""
 
+    @abc.abstractmethod
     def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
         """Yields this iteration's queries; each is labelled and added to `state.data`
         before the next is asked for."""
-        ...
+
+    def warm_up(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """Compiles what the first proposal will need, while a person waits for the first
+        fit anyway (the loop calls it only for a user that asks to `work_ahead`); the
+        results are discarded. Default: nothing to compile ahead."""
+        del state, key
 
 
-class User(Protocol):
-    """Labels queries: one class index (or -1, abstain) per transition."""
+class User(abc.ABC):
+    """Labels queries: one class index (or -1, abstain) per transition.
 
+    A subclass implements `label`; the hooks let a user that answers from elsewhere (a
+    browser) follow the loop, and do nothing by default.
+    """
+
+    name: ClassVar[str] = ""
+    """Who answers, as the label store records it (`simulated`, `terminal`, `web`);
+    empty: the class's name."""
+    work_ahead: ClassVar[bool] = False
+    """Asks the loop to compile and synthesise what it can on a thread while this user
+    answers (a person at a browser waits for each query; a program does not)."""
+
+    @abc.abstractmethod
     def label(self, queries: Sequence[Query]) -> list[np.ndarray]:
         """The labels of each query, in order."""
-        ...
+
+    def stored(self) -> None:
+        """The last answer is stored durably (a browser confirms it to the person only
+        now). Default: nothing to confirm."""
+        return None
+
+    def refitted(self, ens: RewardEnsemble, data: LabelledSet, records: list[dict]) -> None:
+        """R̂ was refitted on every label so far (`records`: the evaluations); answers given
+        before it can no longer be undone."""
+        del ens, data, records
+
+    def close(self, finished: bool = True) -> None:
+        """The run is over (`finished`: its results are written) or stopped: release what
+        the user holds (a web server, which tells its page which). Default: nothing held."""
+        del finished
 
 
 class Undo(Exception):
@@ -213,30 +246,12 @@ class Undo(Exception):
     table and replays the iteration, so the same query is asked again."""
 
 
-def answerer(user: Any) -> str:
-    """Who a user is, as the label store records it: its `name` (`simulated`, `terminal`,
-    `web`), else its class's name."""
-    return str(getattr(user, "name", None) or type(user).__name__)
+def answerer(user: User) -> str:
+    """Who a user is, as the label store records it: its `name`, else its class's name."""
+    return user.name or type(user).__name__
 
 
-def _acknowledge(user: Any) -> None:
-    """Tells a user that answers from elsewhere (a browser) that its last answer is stored:
-    an optional `stored()` method, so it can confirm the label to the person only now."""
-    stored = getattr(user, "stored", None)
-    if callable(stored):
-        stored()
-
-
-def _refitted(user: Any, ens: RewardEnsemble, data: LabelledSet, records: list) -> None:
-    """Tells a user that shows the model to a person (a browser) that R̂ was refitted on
-    every label so far: an optional `refitted(ensemble, data, records)`; answers given
-    before it can no longer be undone."""
-    refitted = getattr(user, "refitted", None)
-    if callable(refitted):
-        refitted(ens, data, list(records))
-
-
-class SimulatedUser:
+class SimulatedUser(User):
     """A user that answers with the domain's ground-truth labeller."""
 
     name = "simulated"
@@ -248,7 +263,7 @@ class SimulatedUser:
         return [self.domain.true_labels(q) for q in queries]
 
 
-class SynthesisSource:
+class SynthesisSource(QuerySource):
     """ReQueST: one synthesised query per acquisition function."""
 
     def __init__(
@@ -343,7 +358,7 @@ def settle(future: Future | None) -> None:
         future.result()
 
 
-class BaselineSource:
+class BaselineSource(QuerySource):
     """A baseline from the domain (train-env rollouts, random generative samples)."""
 
     def __init__(self, domain: Domain, name: str, n: int) -> None:
@@ -457,7 +472,7 @@ def run_loop(
     user = user or SimulatedUser(domain)
     extra = dict(extra or {})
     # A person at a browser waits for each query: work ahead on a thread while they answer.
-    ahead = ThreadPoolExecutor(1, "rqst-ahead") if getattr(user, "work_ahead", False) else None
+    ahead = ThreadPoolExecutor(1, "rqst-ahead") if user.work_ahead else None
     try:
         return _run(
             domain, method, loop, user, ahead, store=store, metrics_path=metrics_path,
@@ -513,9 +528,7 @@ def _run(
 
     compiling_refit: Future | None = None
     if ahead is not None:  # compile what the person will wait for while R̂ fits on D
-        warm_up = getattr(source, "warm_up", None)
-        if callable(warm_up):
-            warm_up(LearnerState(ens0, padded, 0), k_loop)  # results are discarded
+        source.warm_up(LearnerState(ens0, padded, 0), k_loop)  # results are discarded
         if loop.ensemble.warm_start:
             opt0 = init_optimizer(ens0, loop.ensemble)
             compiling_refit = ahead.submit(refit_ahead, ens0, opt0, padded)
@@ -573,7 +586,7 @@ def _run(
                     raise
         labels = validate_labels(query, answer, n_classes)
         store.add(iteration, slot, query, labels, answered_by=answerer(user))
-        _acknowledge(user)
+        user.stored()
         return labels
 
     def one_round(start: LabelledSet, iteration: int, key: PRNGKeyArray):
@@ -606,7 +619,7 @@ def _run(
     n = 0
     iteration = 0
     evaluate(0, -1, jax.random.fold_in(k_loop, 2**31))
-    _refitted(user, ens, data, records)
+    user.refitted(ens, data, list(records))
     while n < loop.budget:
         k_prop, k_fit, k_eval = jax.random.split(jax.random.fold_in(k_loop, iteration), 3)
         while True:
@@ -631,7 +644,7 @@ def _run(
             evaluate(n, iteration, k_eval)
         else:
             bar(n)
-        _refitted(user, ens, data, records)
+        user.refitted(ens, data, list(records))
         iteration += 1
     bar.close()
     return RunResult(records=sorted(records, key=lambda r: r["n_queries"]), ensemble=ens, data=data)

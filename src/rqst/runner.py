@@ -18,7 +18,7 @@ from rqst.configs import (
     load_config_file,
 )
 from rqst.domain import Domain
-from rqst.loop import RunResult, User, run_loop
+from rqst.loop import RunResult, SimulatedUser, User, run_loop
 from rqst.store import LabelStore
 
 
@@ -33,8 +33,8 @@ def build_domain(config: Any) -> Domain:
     return get_domain(config.domain_name).build(config)
 
 
-def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> User | None:
-    """The User a run config names (None: the domain's simulated user).
+def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> User:
+    """The User a run config names (`simulated`: the domain's true labeller).
 
     A terminal user counts the run's queries (`query k of N`), starting after those
     already in `store`.
@@ -65,7 +65,7 @@ def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> 
             first=done,
             total=config.loop.budget // length,
         )
-    return None
+    return SimulatedUser(domain)
 
 
 def is_complete(run_dir: Path) -> bool:
@@ -114,7 +114,6 @@ def execute(
         config_path.write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
     store = LabelStore(run_dir / "labels.sqlite", fp)
     user = user or build_user(config, domain, store)
-    close = getattr(user, "close", None)  # a web user's server
     try:
         result = run_loop(
             domain,
@@ -136,11 +135,9 @@ def execute(
         )
         (run_dir / "done.json").write_text(json.dumps(result.records[-1], indent=2) + "\n")
     except BaseException:
-        if callable(close):
-            close(finished=False)
+        user.close(finished=False)
         raise
-    if callable(close):  # once the results are written: a page says where they are
-        close(finished=True)
+    user.close(finished=True)  # once the results are written: a page says where they are
     return result
 
 

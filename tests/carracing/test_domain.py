@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from PIL import Image
 from tests.web_helpers import ARTIFACTS, AskedQuery, browser_page, needs_chromium, wait_for_image
 
 from rqst._tracing import TRACES
@@ -154,7 +155,10 @@ def test_baselines_label_real_segments_and_world_model_dreams(domain):
     # A person at a terminal is pointed at the query's decoded frames.
     text = domain.describe_transition(queries[0], 3)
     path = domain.frame_strip(queries[0])
-    assert "step 4 of 10" in text and str(path) in text and path.stat().st_size > 0
+    assert "step 4 of 10" in text and str(path) in text
+    strip = np.asarray(Image.open(path))  # the query's frames, ten a row
+    assert strip.ndim == 3 and strip.shape[2] == 3 and strip.shape[1] % 10 == 0
+    assert strip.std() > 1  # decoded frames, not a blank grid
 
 
 def test_reference_lines_score_the_upper_bound_random_policy_and_demonstrator(domain):

@@ -205,7 +205,7 @@ def test_same_seed_same_records(domain, tmp_path):
         np.testing.assert_array_equal(lab_a, lab_b)
 
 
-def test_any_digit_split_works(cache_dir, tmp_path):
+def test_any_digit_split_works(cache_dir, tmp_path, saved_figures):
     config = MnistConfig(
         vae=TINY_VAE, cache_dir=str(cache_dir), train_digits=(0, 1), test_digits=(2, 3, 4, 5)
     )
@@ -222,7 +222,12 @@ def test_any_digit_split_works(cache_dir, tmp_path):
     assert set(queries) == {"u", "n"}
     assert all(len(qs) == 2 for qs in queries.values())
     path = mnist_query_figure(domain, queries, tmp_path / "queries.png")
-    assert path.stat().st_size > 1000
+    titles = [ax.get_title() for ax in saved_figures["queries.png"].axes]
+    labels = {
+        s: " ".join(str(v) for q in qs for v in domain.true_labels(q)) for s, qs in queries.items()
+    }
+    assert titles == [f"{s} queries (user's labels: {labels[s]})" for s in queries]
+    assert path.exists()
 
 
 def test_reward_afs_are_refused_where_rewards_mean_nothing(domain, tmp_path):

@@ -175,12 +175,15 @@ def test_fit_or_load_caches(tmp_path, mnist):
         fit_or_load_vae(tmp_path, train, config)
 
 
-def test_vae_figure_writes_png(tmp_path, mnist, fitted):
+def test_vae_figure_writes_png(tmp_path, mnist, fitted, saved_figures):
     _, held_out = mnist
     vae, _ = fitted
     path = vae_figure(vae, held_out, key=jax.random.key(0), path=tmp_path / "fig" / "vae.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert path.stat().st_size > 5_000
+    fig = saved_figures["vae.png"]
+    assert [ax.get_title() for ax in fig.axes] == ["images", "reconstructions", "prior samples"]
+    originals = fig.axes[0].get_images()[0].get_array()
+    assert float(originals.std()) > 0.05  # digits, not a blank mosaic
 
 
 def test_load_builds_the_right_structure(tmp_path):

@@ -12,12 +12,13 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from rqst.domain import describe_states
+from rqst.loop import User
 from rqst.types import ABSTAIN, Query
 
 ABSTAIN_WORDS = ("a", "abstain", "?", "skip")
 
 
-class TerminalUser:
+class TerminalUser(User):
     """Asks for one class per transition: a class name, its first letter, its index, or
     `a` to abstain.
 

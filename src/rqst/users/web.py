@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from rqst.loop import Undo
+from rqst.loop import Undo, User
 from rqst.types import ABSTAIN, LabelledSet, Query
 
 MAX_BODY = 64 * 1024
@@ -536,7 +536,7 @@ class WebServer:
         self.sock.close()
 
 
-class WebUser:
+class WebUser(User):
     """Labels queries through the browser (see the module's docstring).
 
     Args:
