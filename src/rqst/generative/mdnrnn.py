@@ -455,7 +455,8 @@ def _train_chunk(
     measured on 2 CPU cores, with one dispatch a chunk)."""
 
     def body(carry, _):
-        *carry, loss = _train_step(*carry, data, config, static=static)
+        params, opt_state, streams, key = carry
+        *carry, loss = _train_step(params, opt_state, streams, key, data, config, static=static)
         return tuple(carry), loss
 
     carry, losses = jax.lax.scan(body, (params, opt_state, streams, key), None, n)
