@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import builtins
 import json
+import math
 import re
 import shlex
 
@@ -164,15 +165,17 @@ def test_experiment_takes_every_run_option_as_its_base(tmp_path, capsys):
 
 
 def test_progress_line_never_shows_eta_nan(capsys):
-    from rqst.loop import Progress
+    from rqst.progress import Bar
 
-    bar = Progress("nav rqst seed 0", 8, True, ("eval/test_success",))
-    bar(0, {"eval/test_success": 0.0})
-    bar(4, {"eval/test_success": 0.5})
-    bar(8, {"eval/test_success": 1.0})
-    err = capsys.readouterr().err
-    assert "nan" not in err.lower()
-    assert err.count("ETA") == 1  # only while some of the budget is left
+    bar = Bar("nav rqst seed 0", 8, "queries", every_s=math.inf)
+    bar.update(0, {"test_success": "0.00"}, force=True)
+    bar.update(4, {"test_success": "0.50"}, force=True)
+    bar.update(6)  # off a terminal, no line between evaluations
+    bar.update(8, {"test_success": "1.00"}, force=True)
+    lines = capsys.readouterr().err.splitlines()
+    assert "nan" not in " ".join(lines).lower() and len(lines) == 3
+    assert [line.count("ETA") for line in lines] == [0, 1, 0]  # only once some are done
+    assert lines[1].startswith("[nav rqst seed 0] 4/8 queries | test_success 0.50 | ")
 
 
 def test_reference_lines_are_keyed_by_the_base_config(tmp_path):

@@ -4,17 +4,20 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import pytest
 
 from rqst.configs import (
+    NOT_FINGERPRINTED,
+    SHOWN,
     ConfigError,
     config_from_dict,
     config_to_dict,
     fingerprint,
     load_config_file,
+    not_fingerprinted,
 )
 from rqst.domains.nav.run import NavRunConfig
 from rqst.loop import MethodConfig
@@ -98,6 +101,19 @@ def test_fingerprint_ignores_only_where_and_how_it_is_shown(tmp_path):
     b = NavRunConfig(run_dir=tmp_path / "b", progress=False)
     assert fingerprint(a) == fingerprint(b)
     assert fingerprint(a) != fingerprint(replace(a, method=MethodConfig(lam=1.0)))
+
+
+def test_a_field_is_outside_the_fingerprint_by_its_declaration():
+    @dataclass(frozen=True)
+    class Shown(NavRunConfig):
+        run_dir: Path = Path("elsewhere")  # a new default keeps it outside
+        theme: str = field(default="dark", metadata=SHOWN)
+        budget_note: str = "x"  # undeclared: it changes the fingerprint
+
+    assert not_fingerprinted(Shown) == (*NOT_FINGERPRINTED, "theme")
+    a = Shown()
+    assert fingerprint(a) == fingerprint(replace(a, theme="light", run_dir=Path("b")))
+    assert fingerprint(a) != fingerprint(replace(a, budget_note="y"))
 
 
 def test_every_registered_domain_config_round_trips(tmp_path):

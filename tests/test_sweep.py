@@ -133,7 +133,7 @@ GRID = ["method.name=random-rollout,random-states", "loop.seed=0..1"]
 def local_sweep(tmp_path_factory):
     """2 methods × 2 seeds on the local backend, one process: `(out, argv, stderr)`."""
     out = tmp_path_factory.mktemp("local") / "sweep"
-    argv = ["sweep", "nav", "--grid", *GRID, "--out", str(out), *TINY]
+    argv = ["sweep", "nav", "--grid", *GRID, "--workers", "1", "--out", str(out), *TINY]
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
         assert main(argv) == 0
@@ -142,7 +142,8 @@ def local_sweep(tmp_path_factory):
 
 def test_a_sweep_runs_every_point_and_a_rerun_reuses_them(local_sweep, tmp_path):
     out, argv, err = local_sweep
-    assert "sweep: 4/4 done, 0 running, 0 failed" in err and "latest: method.name=" in err
+    assert "[sweep] 4/4 runs finished | running 0 | failed 0" in err
+    assert "latest: method.name=" in err
     table = (out / "results.csv").read_text()
     rows = list(csv.DictReader(table.splitlines()))
     runs = {(r["method.name"], r["loop.seed"], r["run"]) for r in rows}
@@ -198,7 +199,7 @@ def test_a_failed_run_is_reported_after_the_others_and_retried_by_the_same_comma
     assert "run the same `rqst sweep` command again" in err.lower()
     log = (out / "sweep.log").read_text()
     assert "FAILED method.name=random-rollout loop.seed=1" in log
-    assert "sweep: 3/4 done, 0 running, 1 failed" in err
+    assert "[sweep] 4/4 runs finished | running 0 | failed 1" in err
     rows = list(csv.DictReader((out / "results.csv").read_text().splitlines()))
     assert {r["run"] for r in rows} == {"random-rollout-seed0", "random-states-seed0",
                                         "random-states-seed1"}  # fmt: skip
@@ -338,7 +339,7 @@ def test_an_experiment_on_ray_runs_as_a_sweep_of_its_methods_and_seeds(
     argv = ["experiment", "nav-q4", "--seeds", "1", "--out", str(out), "--backend", "ray"]
     assert main([*argv, "--runs", str(shared / "runs"), *TINY]) == 0
     err = capsys.readouterr().err
-    assert "nav-q4: 2 runs on Ray (2 CPUs)" in err and "sweep: 2/2 done" in err
+    assert "nav-q4: 2 runs on Ray (2 CPUs)" in err and "[sweep] 2/2 runs finished" in err
     assert (out / "sweep.log").read_text().count(" done method=") == 2
     # Its random-states seed-0 run is the sweep's point of the same config.
     final = {
@@ -373,7 +374,7 @@ def test_an_unreachable_ray_address_is_a_clear_error_within_seconds(tmp_path):
         (["--ray-address", "auto"], "--ray-address needs --backend ray"),
         (["--backend", "ray", "--ray-address", "nowhere"], "is not HOST:PORT"),
         (["--backend", "spark"], "invalid choice"),
-        (["--workers", "-1"], "--workers must be at least 1"),
+        (["--workers", "-1"], "--workers must be 0 (one per core) or more"),
     ],
 )
 def test_a_backend_that_cannot_be_used_is_refused(tmp_path, capsys, command, options, message):

@@ -50,8 +50,25 @@ class BackendError(ValueError):
 
 
 @dataclass(frozen=True)
-class BackendOptions:
-    """Where the jobs of a command run: its `--backend` and `--ray-address` options."""
+class WorkerOptions:
+    """How many of a command's jobs run at once: `--workers`, one meaning everywhere."""
+
+    workers: int = 0
+    """Parallel processes, one job each, or the CPUs of a local Ray (0: one per core);
+    never more than there are jobs."""
+
+
+def worker_count(workers: int, jobs: int) -> int:
+    """`--workers` as a number of processes for `jobs` jobs: 0 means one per core."""
+    if workers < 0:
+        raise BackendError(f"--workers must be 0 (one per core) or more, got {workers}.")
+    return max(1, min(workers or len(available_cores()), jobs))
+
+
+@dataclass(frozen=True)
+class ExecutionOptions(WorkerOptions):
+    """Where the jobs of a command run, and how many at once: `--backend`,
+    `--ray-address` and `--workers`."""
 
     backend: Backend = "local"
     """This machine's processes, or one Ray task per run or episode (pip install
@@ -60,6 +77,10 @@ class BackendOptions:
     """The Ray cluster to join with --backend ray (auto, HOST:PORT or ray://HOST:PORT;
     none starts a local Ray of --workers CPUs). Its workers must see the output
     directories (a shared filesystem)."""
+
+    def n_workers(self, jobs: int) -> int:
+        """`workers` for `jobs` jobs (see :func:`worker_count`)."""
+        return worker_count(self.workers, jobs)
 
 
 class Workers:

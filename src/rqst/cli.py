@@ -26,7 +26,7 @@ from typing import Annotated, Any, get_args
 import tyro
 
 from rqst import __version__
-from rqst.backends import BACKENDS, BackendOptions
+from rqst.backends import BACKENDS, ExecutionOptions
 from rqst.configs import UserName
 from rqst.registry import DomainCommand
 
@@ -112,7 +112,7 @@ domains:
 
 
 @dataclass(frozen=True)
-class ExperimentOptions(BackendOptions):
+class ExperimentOptions(ExecutionOptions):
     """How an experiment runs; every `rqst run DOMAIN` option below sets the base of all
     its runs (the experiment sets the method and seed of each)."""
 
@@ -120,8 +120,6 @@ class ExperimentOptions(BackendOptions):
     """Seeds per method: --loop.seed S gives S, S+1, ..., S+seeds-1 (default S = 0)."""
     out: Path | None = None
     """Output directory (default runs/experiments/NAME)."""
-    workers: int = 0
-    """Parallel processes, or the CPUs of a local Ray (0: one per core, at most 4)."""
     runs: Path | None = None
     """Run directories (default OUT/runs); share one between experiments with the same
     methods (nav-q1, q2, q3) and finished runs are reused, not repeated."""
@@ -132,7 +130,7 @@ DEMO_EXPERIMENT = "nav-demo"
 
 
 @dataclass(frozen=True)
-class DemoArgs:
+class DemoArgs(ExecutionOptions):
     """ReQueST vs the two train-env baselines on 2D navigation, one seed, a small budget."""
 
     out: Path = Path("demo-out")
@@ -143,8 +141,6 @@ class DemoArgs:
     """Evaluation interval."""
     seeds: int = 1
     """Seeds per method."""
-    workers: int = 0
-    """Parallel processes (0: one per core)."""
 
 
 def _domains() -> list[str]:
@@ -327,7 +323,8 @@ OUT/sweep.log a line per run. KEY is a dotted `rqst run` option (method.lam, loo
 loop.budget, ...); a tuple option's items are joined by / (method.afs=u/n,u/pos/neg/n).
 --backend ray runs each run as a Ray task (pip install 'rqst[ray]'): on a local Ray of
 --workers CPUs, or on the cluster at --ray-address, whose workers must see --out (a shared
-filesystem). A run whose worker dies is retried and resumes from its label store.
+filesystem). --workers N runs N at once (default 0: one per core). A run whose worker
+dies is retried and resumes from its label store.
 
 example: rqst sweep nav --grid method.lam=0,1,inf loop.seed=0..2 --out runs/lam-sweep
 """
@@ -348,9 +345,10 @@ def cmd_sweep(args: list[str]) -> int:
     parser = argparse.ArgumentParser(prog=f"rqst sweep {domain}", add_help=False)
     parser.add_argument("--grid", nargs="+", default=[])
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--backend", choices=BACKENDS, default="local")
-    parser.add_argument("--ray-address", default=None)
+    defaults = ExecutionOptions()  # the options' one meaning, as every command's
+    parser.add_argument("--workers", type=int, default=defaults.workers)
+    parser.add_argument("--backend", choices=BACKENDS, default=defaults.backend)
+    parser.add_argument("--ray-address", default=defaults.ray_address)
     ns, base_args = parser.parse_known_args(rest)
     try:
         rows = run_sweep(
@@ -396,7 +394,7 @@ def cmd_experiment(args: list[str]) -> int:
             name,
             seeds=opts.seeds,
             out=opts.out,
-            workers=opts.workers or None,
+            workers=opts.workers,
             base=base,
             runs=opts.runs,
             backend=opts.backend,
@@ -502,9 +500,11 @@ def cmd_demo(args: list[str]) -> int:
             DEMO_EXPERIMENT,
             seeds=opts.seeds,
             out=opts.out,
-            workers=opts.workers or None,
+            workers=opts.workers,
             budget=opts.budget,
             eval_every=opts.eval_every,
+            backend=opts.backend,
+            ray_address=opts.ray_address,
         )
     except KeyboardInterrupt:
         raise _Interrupted(

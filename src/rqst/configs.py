@@ -33,9 +33,24 @@ Part of every
 fingerprint, so a run directory written by an earlier algorithm is refused on resume
 instead of replayed into a mismatch."""
 
-NOT_FINGERPRINTED = ("run_dir", "progress", "user", "hints", "port", "host", "browser")
-"""Run-config fields that change where and how a run is shown, never its results: they
-are left out of the fingerprint and may be changed on `rqst run --resume`."""
+
+SHOWN = types.MappingProxyType({"fingerprint": False})
+"""The metadata of a run-config field that changes where and how a run is shown or
+labelled, never its results (`field(default=..., metadata=SHOWN)`): it is left out of the
+fingerprint and may change on `rqst run --resume`, by its declaration rather than by a
+list of names."""
+
+
+def not_fingerprinted(cls: type) -> tuple[str, ...]:
+    """The fields of run-config class `cls` declared SHOWN, here or in a base class (a
+    subclass that only changes such a field's default keeps it outside)."""
+    shown = {
+        name
+        for base in cls.__mro__
+        for name, f in getattr(base, "__dataclass_fields__", {}).items()
+        if f.metadata.get("fingerprint") is False
+    }
+    return tuple(f.name for f in dataclasses.fields(cls) if f.name in shown)
 
 
 @dataclass(frozen=True)
@@ -59,27 +74,27 @@ class RunConfig:
             cls.domain_name = cls.domain_class.name
             cls.default_lams = cls.domain_class.default_lams
 
-    run_dir: Path = Path("runs/run")
+    run_dir: Path = field(default=Path("runs/run"), metadata=SHOWN)
     """Where config.json, metrics.jsonl and labels.sqlite are written."""
     method: MethodConfig = field(default_factory=MethodConfig)
     """Where queries come from."""
     loop: LoopConfig = field(default_factory=LoopConfig)
     """Budget, schedule, ensemble and synthesis."""
-    progress: bool = True
+    progress: bool = field(default=True, metadata=SHOWN)
     """Show a live progress line."""
-    user: UserName = "simulated"
+    user: UserName = field(default="simulated", metadata=SHOWN)
     """Who labels: `simulated` (the domain's true labeller), `terminal` (you, at a prompt)
     or `web` (you, in a browser). Not part of the fingerprint, so a run can be resumed by
     another kind."""
-    hints: bool = True
+    hints: bool = field(default=True, metadata=SHOWN)
     """Labelling by hand: show what the task knows beside each query (nav: the goal and
     trap); `--no-hints` shows the state alone. Not part of the fingerprint."""
-    port: int = 0
+    port: int = field(default=0, metadata=SHOWN)
     """`--user web`: the port of the labelling app (0: a free one)."""
-    host: str = "127.0.0.1"
+    host: str = field(default="127.0.0.1", metadata=SHOWN)
     """`--user web`: the address it listens on. Anything but this machine's loopback lets
     others reach it (with the token) and prints a warning."""
-    browser: bool = True
+    browser: bool = field(default=True, metadata=SHOWN)
     """`--user web`: open the page in a browser (`--no-browser`: only print its URL)."""
 
     def __post_init__(self) -> None:
@@ -87,6 +102,10 @@ class RunConfig:
         # λ per AF is made explicit so config.json records the λ actually used.
         method = self.method_class.coerce(self.method).resolve(self.default_lams)
         object.__setattr__(self, "method", method)
+
+
+NOT_FINGERPRINTED = not_fingerprinted(RunConfig)
+"""The shared run-config fields outside the fingerprint (a domain may declare more)."""
 
 
 def run_config_class(name: str) -> Any:
@@ -196,7 +215,7 @@ def fingerprint(config: Any) -> str:
     """A short hash of everything in a run config that changes results, and of the
     algorithm's version (:data:`RESULTS_VERSION`)."""
     data = config_to_dict(config)
-    for key in NOT_FINGERPRINTED:
+    for key in not_fingerprinted(type(config)):
         data.pop(key, None)
     text = json.dumps({"results_version": RESULTS_VERSION, **data}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -30,6 +30,7 @@ from jaxtyping import PRNGKeyArray
 from rqst._tracing import note_trace
 from rqst.acquisition import Acquisition, parse_acquisition
 from rqst.domain import Domain
+from rqst.progress import Bar
 from rqst.results import read_metrics
 from rqst.reward.ensemble import (
     EnsembleConfig,
@@ -385,47 +386,6 @@ def make_source(
     return BaselineSource(domain, method.name, method.queries_per_iter or 4)
 
 
-class Progress:
-    """One live status line on stderr: queries labelled, latest metrics, ETA.
-
-    `stored` is the labelled query transitions already in the run's store when it starts
-    (a resumed run): they count from the first line on (`3/8 queries`), while the loop
-    replays them, and the ETA is reckoned from the labels given since.
-    """
-
-    def __init__(
-        self, label: str, budget: int, enabled: bool, keys: Sequence[str], stored: int = 0
-    ) -> None:
-        self.label, self.budget, self.enabled, self.keys = label, budget, enabled, keys
-        self.stored = stored
-        self.start = time.perf_counter()
-        self.tty = sys.stderr.isatty()
-
-    def __call__(self, n: int, metrics: dict[str, float] | None = None) -> None:
-        if not self.enabled:
-            return
-        elapsed = time.perf_counter() - self.start
-        n = max(n, self.stored)
-        parts = [f"[{self.label}] {n}/{self.budget} queries"]
-        if metrics:
-            for k in self.keys:
-                if k in metrics:
-                    parts.append(f"{k.split('/')[-1]} {metrics[k]:.2f}")
-        timing = f"{elapsed:.0f}s elapsed"
-        if n - self.stored > 0 and n < self.budget:
-            timing += f", ETA {elapsed / (n - self.stored) * (self.budget - n):.0f}s"
-        parts.append(timing)
-        line = " | ".join(parts)
-        if self.tty:
-            print("\r" + line.ljust(110), end="", file=sys.stderr, flush=True)
-        elif metrics is not None:
-            print(line, file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        if self.enabled and self.tty:
-            print(file=sys.stderr)
-
-
 @dataclass
 class RunResult:
     """The records written to metrics.jsonl, and the final ensemble."""
@@ -534,17 +494,25 @@ def _run(
             compiling_refit = ahead.submit(refit_ahead, ens0, opt0, padded)
     ens, opt_state, loss = fit_first(ens0, init_optimizer(ens0, loop.ensemble), padded, key=k_fit0)
     _check_loss(loss, "the fit on the initial data", store)
-    bar = Progress(
+    bar = Bar(
         f"{domain.name} {method.label} seed {loop.seed}",
         loop.budget,
-        progress,
-        (domain.headline_metric, *domain.progress_metrics),
-        stored=store.count(),
+        "queries",
+        enabled=progress,
+        start=store.count(),  # a resumed run's labels count from its first line on
+        every_s=math.inf,  # off a terminal: a line per evaluation
     )
+    shown = (domain.headline_metric, *domain.progress_metrics)
+
+    def show(n: int, metrics: Mapping[str, Any] | None = None) -> None:
+        figures = None
+        if metrics is not None:
+            figures = {k.split("/")[-1]: f"{metrics[k]:.2f}" for k in shown if k in metrics}
+        bar.update(n, figures, force=metrics is not None)
 
     def evaluate(n: int, iteration: int, key: PRNGKeyArray) -> None:
         if n in done_evals:
-            bar(n, done_evals[n])
+            show(n, done_evals[n])
             return
         t0 = time.perf_counter()
         metrics = domain.evaluate(ens, key=key)
@@ -563,7 +531,7 @@ def _run(
                 f.write(json.dumps(record) + "\n")
         if on_record is not None:
             on_record(record)
-        bar(n, record)
+        show(n, record)
 
     def ask(query: Query, iteration: int, slot: int, last: int | None) -> np.ndarray:
         """The user's labels of a new query, stored before they are used: an interrupted
@@ -643,7 +611,7 @@ def _run(
         if n // loop.eval_every > previous // loop.eval_every or n >= loop.budget:
             evaluate(n, iteration, k_eval)
         else:
-            bar(n)
+            show(n)
         user.refitted(ens, data, list(records))
         iteration += 1
     bar.close()

@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 
 from rqst.configs import (
-    NOT_FINGERPRINTED,
     ConfigError,
     config_to_dict,
     fingerprint,
     load_config_file,
+    not_fingerprinted,
 )
 from rqst.domain import Domain
 from rqst.loop import RunResult, SimulatedUser, User, run_loop
@@ -162,7 +162,7 @@ def resume(
     """
     config = load_config_file(Path(run_dir) / "config.json")
     changes: dict[str, Any] = dict(options or {})
-    allowed = [k for k in NOT_FINGERPRINTED if k != "run_dir"]
+    allowed = [k for k in not_fingerprinted(type(config)) if k != "run_dir"]
     bad = sorted(set(changes) - set(allowed))
     if bad:
         raise ConfigError(
@@ -180,8 +180,9 @@ def config_diff(old: Any, new: Any) -> list[str]:
     a = _flatten(config_to_dict(old))
     b = _flatten(config_to_dict(new))
     out = []
+    shown = not_fingerprinted(type(new))
     for key in sorted(set(a) | set(b)):
-        if key.split(".")[0] in NOT_FINGERPRINTED or a.get(key) == b.get(key):
+        if key.split(".")[0] in shown or a.get(key) == b.get(key):
             continue
         out.append(f"{key}: {a.get(key, '-')} → {b.get(key, '-')}")
     return out

@@ -20,15 +20,16 @@ import contextlib
 import dataclasses
 import io
 import itertools
+import math
 import re
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from rqst.backends import Backend, Workers
-from rqst.configs import NOT_FINGERPRINTED, config_to_dict
+from rqst.backends import Backend, Workers, worker_count
+from rqst.configs import config_to_dict, not_fingerprinted
+from rqst.progress import Bar
 from rqst.results import write_sweep_results
 
 _RANGE = re.compile(r"^(-?\d+)\.\.(-?\d+)$")
@@ -85,7 +86,7 @@ def parse_grid(specs: Sequence[str]) -> list[Axis]:
 
 def check_keys(cls: type, axes: Sequence[Axis]) -> None:
     """Every grid key must name a field of the run config (dotted into nested ones) that
-    changes results: one of the fingerprint's (`rqst.configs.NOT_FINGERPRINTED` are not).
+    changes results: one of the fingerprint's (fields declared with `rqst.configs.shown` are not).
 
     Raises:
         SweepError: naming the unknown part and the fields there are at that level, or a
@@ -103,10 +104,10 @@ def check_keys(cls: type, axes: Sequence[Axis]) -> None:
                     f"Unknown grid key {axis.key!r}: {where} has no field {part!r}"
                     + (f"; it has {', '.join(names)}." if names else ".")
                 )
-            if depth == 0 and name in NOT_FINGERPRINTED:
+            if depth == 0 and name in not_fingerprinted(cls):
                 raise SweepError(
                     f"Grid key {axis.key!r} cannot vary: it does not change results "
-                    f"({', '.join(NOT_FINGERPRINTED)} only change how a run is shown or "
+                    f"({', '.join(not_fingerprinted(cls))} only change how a run is shown or "
                     "labelled, or where it is written; a sweep puts each run in "
                     "OUT/runs/<point>), so every point would be the same run. A grid varies "
                     f"options that change results: {results_keys(cls)}."
@@ -126,7 +127,7 @@ def results_keys(cls: type) -> str:
     keys = [
         f.name + (".*" if _is_config(getattr(config, f.name)) else "")
         for f in dataclasses.fields(config)
-        if f.name not in NOT_FINGERPRINTED
+        if f.name not in not_fingerprinted(cls)
     ]
     return (
         ", ".join(keys) + f" (a field of each group; `rqst run {domain_of(cls)} --help` lists them)"
@@ -214,7 +215,7 @@ def run_sweep(
     out: Path,
     *,
     base_args: Sequence[str] = (),
-    workers: int = 1,
+    workers: int = 0,
     backend: Backend = "local",
     ray_address: str | None = None,
 ) -> list[dict[str, Any]]:
@@ -222,7 +223,7 @@ def run_sweep(
 
     Args:
         workers: local processes, or the CPUs of the local Ray started when
-            `ray_address` is None.
+            `ray_address` is None (0: one per core; never more than the points).
         backend: `local` (this machine's processes) or `ray` (one Ray task per run;
             `ray_address` joins a running cluster: `auto`, `HOST:PORT` or `ray://...`).
             A cluster's workers must see `out` (a shared filesystem).
@@ -249,6 +250,7 @@ def run_sweep(
         for p, name in zip(grid_points, names, strict=True)
     ]
     check_existing_runs(configs, out / "runs", "pass a new --out for this sweep")
+    workers = worker_count(workers, len(configs))
     with Workers(backend, workers, ray_address, cache=out / "runs" / ".xla-cache") as pool:
         out.mkdir(parents=True, exist_ok=True)
         records, failed = run_points(grid_points, configs, pool, out / "sweep.log", domain)
@@ -367,14 +369,14 @@ def slug(text: str) -> str:
 
 
 class SweepProgress:
-    """The whole sweep on one line (runs done / running / failed, and the latest run's
-    headline metric), and a line per run in the log as it ends."""
+    """The whole sweep on the one progress line (runs done, running and failed, and the
+    latest run's headline metric), and a line per run in the log as it ends."""
 
     def __init__(self, total: int, workers: int, metric: str | None, log: Any) -> None:
         self.total, self.workers, self.metric, self.log = total, max(1, workers), metric, log
         self.done = self.failures = 0
         self.latest = ""
-        self.t0 = time.perf_counter()
+        self.bar = Bar("sweep", total, "runs finished", every_s=math.inf)
         self._show()
 
     def finished(self, point: dict[str, str], records: list[dict[str, Any]]) -> None:
@@ -395,19 +397,13 @@ class SweepProgress:
 
     def _show(self) -> None:
         left = self.total - self.done - self.failures
-        line = (
-            f"sweep: {self.done}/{self.total} done, {min(left, self.workers)} running, "
-            f"{self.failures} failed, {time.perf_counter() - self.t0:.0f}s"
-            + (f" | latest: {self.latest}" if self.latest else "")
-        )
-        if sys.stderr.isatty():
-            print("\r" + line.ljust(110), end="", file=sys.stderr, flush=True)
-        else:
-            print(line, file=sys.stderr, flush=True)
+        figures = {"running": str(min(left, self.workers)), "failed": str(self.failures)}
+        if self.latest:
+            figures["latest:"] = self.latest
+        self.bar.update(self.done + self.failures, figures, force=True)
 
     def close(self) -> None:
-        if sys.stderr.isatty():
-            print(file=sys.stderr)
+        self.bar.close()
 
 
 def _point_text(point: dict[str, str]) -> str:

@@ -12,14 +12,13 @@ full base config of the runs), `sweep.log` and one PNG per figure.
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from rqst.backends import Backend, Workers
+from rqst.backends import Backend, Workers, worker_count
 from rqst.configs import config_to_dict, fingerprint, run_config_class
 from rqst.experiments.registry import get_experiment
 from rqst.experiments.spec import Experiment
@@ -76,7 +75,7 @@ def run_experiment(
     *,
     seeds: int = 3,
     out: Path | None = None,
-    workers: int | None = None,
+    workers: int = 0,
     budget: int | None = None,
     eval_every: int | None = None,
     base: Any = None,
@@ -90,8 +89,8 @@ def run_experiment(
         name: e.g. `nav-q1`.
         seeds: seeds per method: base.loop.seed, ..., base.loop.seed + seeds - 1.
         out: output directory (default `runs/experiments/<name>`).
-        workers: parallel processes, or the CPUs of a local Ray (default: the number
-            of CPU cores, at most 4).
+        workers: parallel processes, or the CPUs of a local Ray (0: one per core; never
+            more than the runs).
         budget: override the loop budget.
         eval_every: override the evaluation interval.
         base: the run config the methods and seeds are applied to (default: the domain's).
@@ -111,7 +110,7 @@ def run_experiment(
         [c for _, c in configs], where, "pass a new --out for this config, or --runs DIR to "
         "keep its runs elsewhere"
     )  # fmt: skip
-    workers = workers or min(os.cpu_count() or 1, 4)
+    workers = worker_count(workers, len(configs))
     labels = [{"method": label, "seed": str(c.loop.seed)} for label, c in configs]
     t0 = time.perf_counter()
     with Workers(backend, workers, ray_address, cache=where / ".xla-cache") as pool:

@@ -15,18 +15,16 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import tyro
 
-from rqst.backends import BackendOptions
+from rqst.backends import ExecutionOptions, WorkerOptions
 from rqst.domains.carracing.collect import EVAL_TRACK_SEEDS, CollectConfig
 from rqst.domains.carracing.drivers import PolicyName
 from rqst.domains.carracing.env import EnvConfig
 from rqst.domains.carracing.prepare import PRESETS, PrepareConfig
-
-PresetName = Literal["smoke", "fast", "paper"]
 
 USAGE = """usage: rqst carracing STEP [options]   (`rqst carracing STEP --help` lists them)
 
@@ -48,7 +46,7 @@ steps:
 
 
 @dataclass(frozen=True)
-class CollectArgs(BackendOptions):
+class CollectArgs(ExecutionOptions):
     """Collect labelled episodes under OUT (cached by their config: a finished collection
     is reused, a killed one is finished, never repeated)."""
 
@@ -56,14 +54,12 @@ class CollectArgs(BackendOptions):
     """The preparation directory; episodes go to OUT/collect-<hash>/."""
     collect: CollectConfig = field(default_factory=lambda: PRESETS["fast"].collect)
     """Which episodes (the preset's, unless set here)."""
-    workers: int = 0
-    """Processes, one env each (0: one per core), or the CPUs of a local Ray."""
     progress: bool = True
     """Show the progress bar."""
 
 
 @dataclass(frozen=True)
-class PrepareArgs(BackendOptions):
+class PrepareArgs(ExecutionOptions):
     """One step of preparing the world model under OUT (each step is cached by its config
     and its inputs, and resumes after a kill)."""
 
@@ -71,8 +67,6 @@ class PrepareArgs(BackendOptions):
     """The preparation directory."""
     prepare: PrepareConfig = field(default_factory=lambda: PRESETS["fast"])
     """Data, models and their training (the preset's, unless set here)."""
-    workers: int = 0
-    """Collection processes, one env each (0: one per core)."""
     progress: bool = True
     """Show progress bars."""
 
@@ -91,7 +85,7 @@ class ShowArgs(PrepareArgs):
 
 
 @dataclass(frozen=True)
-class DriveArgs:
+class DriveArgs(WorkerOptions):
     """Score a scripted driver on the evaluation tracks by the true reward Σ R(label)."""
 
     policy: PolicyName = "competent"
@@ -104,8 +98,6 @@ class DriveArgs:
     """Where the first episode's GIF goes (none with --gif None)."""
     seed: int = 0
     """The driver's noise (random and noisy drivers)."""
-    workers: int = 0
-    """Processes (0: one per core)."""
 
 
 def _preset(args: list[str]) -> tuple[str, list[str]]:

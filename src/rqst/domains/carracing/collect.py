@@ -270,7 +270,7 @@ def collect(
     """
     import time
 
-    from rqst.backends import Workers, available_cores
+    from rqst.backends import Workers, worker_count
     from rqst.progress import Bar
 
     directory = collection_dir(root, config)
@@ -290,7 +290,7 @@ def collect(
     t0 = time.perf_counter()
     bar = Bar("collect", len(specs), "episodes", enabled=progress, start=len(counts))
     if todo:
-        n_workers = max(1, min(workers or len(available_cores()), len(todo)))
+        n_workers = worker_count(workers, len(todo))
         done_frames = 0
         with Workers(backend, n_workers, ray_address) as pool:
             for _, result in pool.each(_worker_episode, todo, name="rqst-episode"):
@@ -355,11 +355,11 @@ def score_driver(
 ) -> DriverScore:
     """Drives `policy` once on each track (in parallel processes) and scores it by the
     true reward."""
-    from rqst.backends import available_cores, worker_pool
+    from rqst.backends import worker_count, worker_pool
 
     tracks = list(track_seeds)
     jobs = [(policy, t, seed * 1_000_003 + t, env_config) for t in tracks]
-    n_workers = max(1, min(workers or len(available_cores()), len(jobs)))
+    n_workers = worker_count(workers, len(jobs))
     with worker_pool(n_workers) as pool:
         episodes = list(pool.map(_worker_drive, jobs))
     labels = np.concatenate([ep.labels for ep in episodes])

@@ -18,7 +18,7 @@ import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal, cast
+from typing import Annotated, Any, cast
 
 import equinox as eqx
 import jax
@@ -44,6 +44,7 @@ from rqst.domains.carracing.prepare import (
     PRESETS,
     Latents,
     PrepareConfig,
+    PresetName,
     collected,
     encode_episodes,
     fit_rnn_step,
@@ -66,8 +67,6 @@ from rqst.reward.ensemble import (
     make_fitter,
 )
 from rqst.types import LabelledSet, Query
-
-PresetName = Literal["smoke", "fast", "paper"]
 
 CAR_LAMS = {"u": math.inf, "pos": math.inf, "neg": math.inf, "n": math.inf}
 """λ per AF here: ∞ for every AF (only actions free), the paper's best on Car Racing."""

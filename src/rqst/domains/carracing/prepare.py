@@ -20,7 +20,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, Literal, TypeVar
 
 import equinox as eqx
 import jax
@@ -104,6 +104,9 @@ EXPLORER_HEAVY: tuple[PolicyName, ...] = (*POLICIES, "explorer", "explorer")
 """The drivers of `fast` and `paper`, in turn: every driver, the explorer three times in
 eight episodes (a car standing still, creeping and turning the wheel at a standstill is
 rare otherwise, and without it the MDN-RNN dreams a standing car into motion)."""
+
+PresetName = Literal["smoke", "fast", "paper"]
+"""The named preparations (:data:`PRESETS`)."""
 
 PRESETS: dict[str, PrepareConfig] = {
     "smoke": PrepareConfig(
