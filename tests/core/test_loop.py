@@ -231,10 +231,11 @@ def test_each_af_is_synthesised_against_the_iterations_earlier_labels(
 ):
     # Algorithm 1, lines 4-9: J_u's query is labelled and joins D before J_n's query is
     # synthesised, so J_n's reference set holds it.
-    import rqst.loop
+    import rqst.loop.run
+    import rqst.loop.sources
 
     seen: list[tuple[str, int]] = []
-    make = rqst.loop.make_synthesiser
+    make = rqst.loop.sources.make_synthesiser
 
     def spying(model, acq, lam, config):
         synth = make(model, acq, lam, config)
@@ -245,7 +246,7 @@ def test_each_af_is_synthesised_against_the_iterations_earlier_labels(
 
         return call
 
-    monkeypatch.setattr(rqst.loop, "make_synthesiser", spying)
+    monkeypatch.setattr(rqst.loop.sources, "make_synthesiser", spying)
     loop = dataclasses.replace(LOOP, budget=4, eval_every=4)
     result = run_loop(domain, METHOD, loop, store=LabelStore(tmp_path / "l.db", FP), progress=False)
     n0 = result.data.n_labelled - loop.budget
@@ -253,10 +254,11 @@ def test_each_af_is_synthesised_against_the_iterations_earlier_labels(
 
 
 def test_warm_refits_carry_the_optimiser_state_on(domain, tmp_path, monkeypatch):
-    import rqst.loop
+    import rqst.loop.run
+    import rqst.loop.sources
 
     counts: list[int] = []
-    make = rqst.loop.make_trainer
+    make = rqst.loop.run.make_trainer
 
     def spying(n_classes, config, n_steps):
         train = make(n_classes, config, n_steps)
@@ -267,8 +269,8 @@ def test_warm_refits_carry_the_optimiser_state_on(domain, tmp_path, monkeypatch)
 
         return call
 
-    monkeypatch.setattr(rqst.loop, "make_trainer", spying)
-    monkeypatch.setattr(rqst.loop, "_traced", lambda train, name: train)  # spy outside jit
+    monkeypatch.setattr(rqst.loop.run, "make_trainer", spying)
+    monkeypatch.setattr(rqst.loop.run, "_traced", lambda train, name: train)  # spy outside jit
     run_loop(domain, METHOD, LOOP, store=LabelStore(tmp_path / "l.db", FP), progress=False)
     first, refit = LOOP.ensemble.n_steps, LOOP.ensemble.refit_steps
     assert counts == [0] + [first + i * refit for i in range(len(counts) - 1)]

@@ -1,0 +1,35 @@
+"""The learning loop (Algorithm 1) and what it plugs together: `config` (method and loop
+settings), `user` (who labels), `sources` (where queries come from), `ahead` (work sent
+ahead while a person answers) and `run` (the loop itself, as a state and its steps)."""
+
+from rqst.loop.ahead import settle, take
+from rqst.loop.config import METHOD_NAMES, LoopConfig, MethodConfig, MethodName
+from rqst.loop.run import RunResult, run_loop
+from rqst.loop.sources import (
+    BaselineSource,
+    LearnerState,
+    QuerySource,
+    SynthesisSource,
+    make_source,
+)
+from rqst.loop.user import SimulatedUser, Undo, User, answerer
+
+__all__ = [
+    "METHOD_NAMES",
+    "BaselineSource",
+    "LearnerState",
+    "LoopConfig",
+    "MethodConfig",
+    "MethodName",
+    "QuerySource",
+    "RunResult",
+    "SimulatedUser",
+    "SynthesisSource",
+    "Undo",
+    "User",
+    "answerer",
+    "make_source",
+    "run_loop",
+    "settle",
+    "take",
+]

@@ -1,0 +1,149 @@
+"""What a run asks of the loop: where queries come from (`MethodConfig`: ReQueST with its
+AFs and λs, or a baseline) and the loop's budget, schedule and components (`LoopConfig`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import ClassVar, Literal, get_args
+
+from rqst.acquisition import Acquisition, parse_acquisition
+from rqst.reward.ensemble import EnsembleConfig
+from rqst.synthesis import SynthesisConfig, check_lambda
+
+MethodName = Literal["rqst", "mpc-rollout", "random-rollout", "random-states"]
+METHOD_NAMES: tuple[str, ...] = get_args(MethodName)
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """Where queries come from: ReQueST with a set of AFs, or a baseline.
+
+    λ per AF is `af_lams` if given, else `lam` for every AF if given, else each AF's
+    default for the domain (`Domain.default_lams`; 0 where the domain names none). A run
+    config resolves this when it is built, so `config.json` records the λ actually used.
+    """
+
+    offered: ClassVar[tuple[str, ...]] = METHOD_NAMES
+    """The method names a domain offers (domains narrow this in a subclass)."""
+
+    name: MethodName = "rqst"
+    """`rqst` (synthesised queries) or a baseline: `mpc-rollout` (train-env rollouts of the
+    MPC agent on the current R̂), `random-rollout` (train-env rollouts of a uniform random
+    policy), `random-states` (random samples from the generative model)."""
+    afs: tuple[str, ...] = ("u", "pos", "neg", "n")
+    """ReQueST's AFs, one query each per iteration; hybrids like `pos+n` are allowed."""
+    lam: float | None = None
+    """λ for every AF (inf = shooting); None: each AF's default for the domain."""
+    af_lams: tuple[float, ...] = ()
+    """Per-AF λ overriding `lam`, one per entry of `afs` (empty: use `lam`)."""
+    queries_per_iter: int = 0
+    """Baselines: queries per iteration (0: as many as ReQueST's default AF count, 4)."""
+
+    def __post_init__(self) -> None:
+        if self.name not in self.offered:
+            raise ValueError(
+                f"Unknown method {self.name!r} for this domain; choose one of {list(self.offered)}."
+            )
+        if self.name == "rqst":
+            if not self.afs:
+                raise ValueError(
+                    "ReQueST needs at least one acquisition function; pass e.g. "
+                    "--method.afs u pos neg n."
+                )
+            for spec in self.afs:
+                parse_acquisition(spec)
+            if self.af_lams and len(self.af_lams) != len(self.afs):
+                raise ValueError(
+                    f"--method.af-lams has {len(self.af_lams)} values for "
+                    f"{len(self.afs)} AFs {list(self.afs)}; give one λ per AF, or none "
+                    "(then --method.lam, or each AF's default, applies)."
+                )
+            for lam in (*self.af_lams, *(() if self.lam is None else (self.lam,))):
+                check_lambda(lam)
+        if self.queries_per_iter < 0:
+            raise ValueError("MethodConfig.queries_per_iter must be >= 0.")
+
+    @classmethod
+    def coerce(cls, method: MethodConfig) -> MethodConfig:
+        """`method` as an instance of this class (validating its name against `offered`)."""
+        if type(method) is cls:
+            return method
+        return cls(**{f.name: getattr(method, f.name) for f in dataclasses.fields(MethodConfig)})
+
+    def resolve(self, defaults: Mapping[str, float]) -> MethodConfig:
+        """The same method with its λ per AF made explicit, in one canonical form.
+
+        Equal λs are written as `lam` alone (so `--method.af-lams 0 0` equals
+        `--method.lam 0`); unequal ones as `af_lams`, with `lam` left as given (it is
+        unused then; keeping it keeps the fingerprints of configs written before).
+        """
+        if self.af_lams:
+            lams = self.af_lams
+        elif self.lam is not None:
+            lams = (self.lam,) * len(self.afs)
+        else:
+            lams = tuple(float(defaults.get(af, 0.0)) for af in self.afs)
+        if len(set(lams)) <= 1:
+            return dataclasses.replace(self, lam=lams[0] if lams else 0.0, af_lams=())
+        return dataclasses.replace(self, af_lams=tuple(lams))
+
+    @property
+    def lambdas(self) -> tuple[float, ...]:
+        """λ per AF (raises if neither `lam` nor `af_lams` is set: see :meth:`resolve`)."""
+        if self.af_lams:
+            return self.af_lams
+        if self.lam is None:
+            raise ValueError(
+                "MethodConfig has no λ yet (lam=None means the domain's default per AF); "
+                "call method.resolve(domain.default_lams) first."
+            )
+        return (self.lam,) * len(self.afs)
+
+    @property
+    def acquisitions(self) -> tuple[Acquisition, ...]:
+        """The parsed AFs."""
+        return tuple(parse_acquisition(s) for s in self.afs)
+
+    @property
+    def label(self) -> str:
+        """A short name for tables, legends and run directories; λs keep the AF order."""
+        if self.name != "rqst":
+            return self.name
+
+        def fmt(v: float) -> str:
+            return "inf" if math.isinf(v) else f"{v:g}"
+
+        lams = self.lambdas
+        if len(set(lams)) == 1:
+            lam = f"λ={fmt(lams[0])}"
+        else:
+            lam = ", ".join(f"λ_{af}={fmt(v)}" for af, v in zip(self.afs, lams, strict=True))
+        return f"rqst[{','.join(self.afs)};{lam}]"
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The learning loop's budget, schedule and components."""
+
+    budget: int = 500
+    """Labelled query transitions to collect (the initial data D not counted)."""
+    eval_every: int = 20
+    """Evaluate whenever the number of labelled query transitions crosses a multiple of this."""
+    seed: int = 0
+    """Root seed: same seed, same results."""
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+    """The reward ensemble."""
+    synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)
+    """Query synthesis."""
+
+    def __post_init__(self) -> None:
+        if self.budget < 1 or self.eval_every < 1:
+            raise ValueError("LoopConfig.budget and eval_every must be >= 1.")
+        if self.budget % self.synthesis.length:
+            raise ValueError(
+                f"LoopConfig.budget ({self.budget}) must be a multiple of the query length "
+                f"({self.synthesis.length}): queries are labelled whole."
+            )

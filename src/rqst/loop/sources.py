@@ -1,0 +1,161 @@
+"""Where queries come from: the `QuerySource` interface, ReQueST's synthesis (one query per
+AF, with work sent ahead for a person), and a domain's baselines."""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import sys
+from collections.abc import Iterator
+from concurrent.futures import Executor, Future
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import PRNGKeyArray
+
+from rqst.domain import Domain
+from rqst.loop.ahead import settle, take
+from rqst.loop.config import LoopConfig, MethodConfig
+from rqst.reward.ensemble import RewardEnsemble
+from rqst.synthesis import SynthesisConfig, make_synthesiser, to_query
+from rqst.types import PaddedSet, Query
+
+
+@dataclass
+class LearnerState:
+    """What a QuerySource may look at when proposing.
+
+    The loop replaces `data` after each query is labelled, so a source that reads it
+    when proposing its next query sees every label given so far, this iteration's too.
+    """
+
+    ensemble: RewardEnsemble
+    data: PaddedSet
+    iteration: int
+
+
+class QuerySource(abc.ABC):
+    """Proposes the queries of one iteration, one at a time."""
+
+    @abc.abstractmethod
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
+        """Yields this iteration's queries; each is labelled and added to `state.data`
+        before the next is asked for."""
+
+    def warm_up(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """Compiles what the first proposal will need, while a person waits for the first
+        fit anyway (the loop calls it only for a user that asks to `work_ahead`); the
+        results are discarded. Default: nothing to compile ahead."""
+        del state, key
+
+
+class SynthesisSource(QuerySource):
+    """ReQueST: one synthesised query per acquisition function."""
+
+    def __init__(
+        self,
+        domain: Domain,
+        method: MethodConfig,
+        config: SynthesisConfig,
+        *,
+        ahead: Executor | None = None,
+    ) -> None:
+        self.names = method.afs
+        self.ahead = ahead
+        self._ahead_for: int | None = None  # the iteration work was last sent ahead for
+        self._prepared: dict[tuple[int, int], Future] = {}  # (iteration, slot) → synthesis
+        self._compiling: dict[int, Future] = {}  # slot → a compile-only synthesis
+        self.class_rewards = jnp.asarray(domain.class_rewards)
+        if not np.any(domain.class_rewards):
+            useless = [a.name for a in method.acquisitions if a.uses_reward]
+            if useless:
+                raise ValueError(
+                    f"{useless} use predicted reward, but {domain.name!r} has no class "
+                    "rewards (R_c are all zero), so J_+ and J_- mean nothing there; use "
+                    "u and n."
+                )
+        self.synths = [
+            make_synthesiser(domain.model, acq, lam, config)
+            for acq, lam in zip(method.acquisitions, method.lambdas, strict=True)
+        ]
+        self.use_data = [acq.uses_data for acq in method.acquisitions]
+
+    def _synthesise(self, i: int, state: LearnerState, key: PRNGKeyArray) -> Any:
+        synth = self.synths[i]
+        out = synth(state.ensemble, state.data, self.class_rewards, key=jax.random.fold_in(key, i))
+        return jax.block_until_ready(out)
+
+    def warm_up(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """Compiles every AF's synthesiser on `self.ahead`'s thread (one run each, results
+        discarded), from the start of a run, while the loop fits R̂ on D."""
+        assert self.ahead is not None
+        for i in range(len(self.synths)):
+            self._compiling[i] = self.ahead.submit(self._synthesise, i, state, key)
+
+    def _work_ahead(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """On `self.ahead`'s thread, while the person answers: this iteration's queries
+        whose AF reads only R̂ (not the labels, which the pending answer changes) are
+        synthesised now. Synthesisers are pure functions of their arguments, so a query
+        prepared ahead equals one made in turn."""
+        assert self.ahead is not None
+        state = dataclasses.replace(state)  # the loop moves `state.data` on as labels come
+        self._prepared = {k: v for k, v in self._prepared.items() if k[0] == state.iteration}
+        for i in range(1, len(self.synths)):
+            if not self.use_data[i]:
+                self._prepared[(state.iteration, i)] = self.ahead.submit(
+                    self._synthesise, i, state, key
+                )
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
+        for i, name in enumerate(self.names):
+            settle(self._compiling.pop(i, None))
+            future = self._prepared.get((state.iteration, i))
+            if future is not None:
+                out = take(future, self._synthesise, i, state, key)
+                traj, value, steps, nonfinite = out
+            else:
+                traj, value, steps, nonfinite = self._synthesise(i, state, key)
+                if self.ahead is not None and not self.use_data[i]:
+                    done: Future = Future()
+                    done.set_result((traj, value, steps, nonfinite))
+                    self._prepared[(state.iteration, i)] = done  # an undo replays it
+            if i == 0 and self.ahead is not None and self._ahead_for != state.iteration:
+                self._ahead_for = state.iteration
+                self._work_ahead(state, key)
+            if bool(nonfinite):
+                print(
+                    f"warning: NaN/inf met while synthesising a {name!r} query at iteration "
+                    f"{state.iteration}; those steps were skipped.",
+                    file=sys.stderr,
+                )
+            yield to_query(traj, name, value=float(value), steps=int(steps))
+
+
+class BaselineSource(QuerySource):
+    """A baseline from the domain (train-env rollouts, random generative samples)."""
+
+    def __init__(self, domain: Domain, name: str, n: int) -> None:
+        if name not in domain.baseline_names:
+            raise ValueError(
+                f"Domain {domain.name!r} has no baseline {name!r}; "
+                f"choose one of {list(domain.baseline_names)}."
+            )
+        self.domain, self.name, self.n = domain, name, n
+        self.cache: dict[Any, Any] = {}  # this run's own (e.g. a rollout reused per window)
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
+        yield from self.domain.baseline_queries(
+            self.name, state.ensemble, self.n, state.iteration, key=key, cache=self.cache
+        )
+
+
+def make_source(
+    domain: Domain, method: MethodConfig, loop: LoopConfig, *, ahead: Executor | None = None
+) -> QuerySource:
+    """The QuerySource a MethodConfig names (`ahead`: see SynthesisSource)."""
+    if method.name == "rqst":
+        return SynthesisSource(domain, method, loop.synthesis, ahead=ahead)
+    return BaselineSource(domain, method.name, method.queries_per_iter or 4)
