@@ -55,12 +55,8 @@ def vae_rows(repeats: int) -> list[Row]:
     """Training frames/s of the default VAE and its step split into forward and backward,
     and the cost of loading frames from episode files."""
     from rqst.domains.carracing.collect import Episode, load_episode, save_episode
-    from rqst.generative.vae import (
-        ConvVaeConfig,
-        _batch_loss,
-        _init_train_state,
-        _run_chunk,
-    )
+    from rqst.generative.vae import ConvVaeConfig
+    from rqst.generative.vae_train import _batch_loss, _init_train_state, _run_chunk
 
     config = ConvVaeConfig()
     rng = np.random.default_rng(0)

@@ -9,15 +9,10 @@ import jax
 import numpy as np
 import pytest
 
-from rqst.generative.vae import (
-    CheckpointError,
-    ConvVaeConfig,
-    Vae,
-    evaluate_vae,
-    fit_vae,
-    load_vae,
-    save_vae,
-)
+from rqst.generative.checkpoint import CheckpointError
+from rqst.generative.vae import ConvVaeConfig, Vae
+from rqst.generative.vae_cache import load_vae, save_vae
+from rqst.generative.vae_train import evaluate_vae, fit_vae
 
 TINY = ConvVaeConfig(
     latent_dim=4,

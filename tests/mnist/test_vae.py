@@ -9,20 +9,17 @@ import numpy as np
 import pytest
 
 from rqst.domains.mnist.data import load_mnist, make_splits
+from rqst.generative.checkpoint import CheckpointError
 from rqst.generative.vae import (
-    CheckpointError,
     Vae,
     VaeConfig,
     bernoulli_log_likelihood,
     data_fingerprint,
-    evaluate_vae,
-    fit_or_load_vae,
-    fit_vae,
     gaussian_kl,
-    load_vae,
-    save_vae,
-    vae_figure,
 )
+from rqst.generative.vae_cache import fit_or_load_vae, load_vae, save_vae
+from rqst.generative.vae_figures import vae_figure
+from rqst.generative.vae_train import evaluate_vae, fit_vae
 
 SMALL = VaeConfig(
     encoder_hidden=(128,), decoder_hidden=(128,), batch_size=64, n_steps=400, steps_per_chunk=200

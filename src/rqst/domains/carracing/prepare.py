@@ -46,15 +46,9 @@ from rqst.domains.carracing.user import (
 from rqst.domains.carracing.user import report as user_report
 from rqst.generative.checkpoint import saved_step
 from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, evaluate_mdnrnn, fit_mdnrnn
-from rqst.generative.vae import (
-    ConvVaeConfig,
-    Vae,
-    evaluate_vae,
-    fit_vae,
-    load_vae,
-    map_batches,
-    save_vae,
-)
+from rqst.generative.vae import ConvVaeConfig, Vae
+from rqst.generative.vae_cache import load_vae, save_vae
+from rqst.generative.vae_train import evaluate_vae, fit_vae, map_batches
 
 
 @dataclass(frozen=True)

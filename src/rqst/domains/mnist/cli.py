@@ -35,7 +35,8 @@ def main(args: list[str]) -> int:
 
     from rqst.domains.mnist.data import load_mnist
     from rqst.domains.mnist.domain import MnistDomain
-    from rqst.generative.vae import evaluate_vae, vae_figure
+    from rqst.generative.vae_figures import vae_figure
+    from rqst.generative.vae_train import evaluate_vae
 
     opts = tyro.cli(VaeArgs, args=args, prog="rqst vae")
     domain = MnistDomain(opts.mnist)

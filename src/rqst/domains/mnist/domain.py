@@ -24,7 +24,7 @@ from rqst.domain import Domain
 from rqst.domains.mnist.config import MnistConfig
 from rqst.domains.mnist.data import N_DIGITS, load_mnist, make_splits
 from rqst.domains.mnist.model import MnistModel
-from rqst.generative.vae import fit_or_load_vae
+from rqst.generative.vae_cache import fit_or_load_vae
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.optimize import OptimConfig
 from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble, make_fitter

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rqst.domains.mnist.domain import MnistDomain, default_loop_config, default_method
-from rqst.generative.vae import plot_digits
+from rqst.generative.vae_figures import plot_digits
 from rqst.loop import LoopConfig, MethodConfig, run_loop
 from rqst.store import LabelStore
 from rqst.types import Query
