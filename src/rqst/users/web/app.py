@@ -1,0 +1,244 @@
+"""The page's app (Starlette): the routes over a desk, a view of the domain and of the
+model, guarded by the run's token and the Host header."""
+
+from __future__ import annotations
+
+import json
+import secrets
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any
+
+from rqst.types import ABSTAIN, LabelledSet, Query
+from rqst.users.web.desk import (
+    LOCAL_HOSTS,
+    MAX_BODY,
+    WILDCARDS,
+    LabelDesk,
+)
+
+
+@dataclass(frozen=True)
+class View:
+    """What the page needs from a domain: class names, keys, what each class means, and
+    how to draw a query."""
+
+    class_names: tuple[str, ...]
+    keys: dict[str, int]
+    """Keyboard key → class index (ABSTAIN for "can't tell")."""
+    render: Callable[[Query, int], bytes]
+    """PNG of transition t of a query."""
+    model: Callable[[Any, LabelledSet, list[dict[str, Any]]], bytes | None] = (
+        lambda ens, data, records: None
+    )
+    """PNG of the model's current view from (R̂, every label, the evaluations), or None."""
+    meanings: dict[str, str] = field(default_factory=dict)
+    """Class name → what it means in the domain, one line each (may be empty)."""
+
+    @classmethod
+    def of(cls, domain: Any, *, hints: bool = True) -> View:
+        """A domain's view: its classes, `label_keys()`, `render_transition`,
+        `render_model` and `class_meanings`."""
+        return cls(
+            tuple(domain.class_names),
+            domain.label_keys(),
+            lambda query, t: domain.render_transition(query, t, hints=hints),
+            lambda ens, data, records: domain.render_model(ens, data, records, hints=hints),
+            dict(domain.class_meanings),
+        )
+
+
+class ModelView:
+    """The latest refitted R̂ (with the labels and evaluations it came with), drawn by the
+    domain's view when a page asks, once per refit."""
+
+    def __init__(self, view: View) -> None:
+        self.view = view
+        self.version = 0
+        self._latest: tuple[Any, LabelledSet, list[dict[str, Any]]] | None = None
+        self._drawn: tuple[int, bytes | None] = (0, None)
+        self._lock = threading.Lock()
+
+    def update(self, ens: Any, data: LabelledSet, records: list[dict[str, Any]]) -> None:
+        with self._lock:
+            self._latest = (ens, data, records)
+            self.version += 1
+
+    def png(self) -> bytes | None:
+        """The current view (drawn at most once per refit), or None before the first fit."""
+        with self._lock:
+            version, latest = self.version, self._latest
+            if latest is None:
+                return None
+            if self._drawn[0] != version:
+                self._drawn = (version, self.view.model(*latest))
+            return self._drawn[1]
+
+
+def _host_name(host: str) -> str:
+    """`host` as a `Host` header names it: lower case, an IPv6 address in brackets."""
+    host = host.lower()
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
+
+
+def _split_host(header: str) -> tuple[str, str | None]:
+    """A `Host` header's name and port (None when it gives none)."""
+    header = header.strip().lower()
+    name, sep, port = header.rpartition(":")
+    if not sep or "]" in port or not name:
+        return header, None
+    return name, port
+
+
+def create_app(
+    desk: LabelDesk,
+    view: View,
+    token: str,
+    model: ModelView | None = None,
+    *,
+    hosts: Sequence[str] = (),
+) -> Any:
+    """The Starlette app over `desk` (and the model's current view, when given).
+
+    A request's `Host` header must name this machine (`localhost`, `127.0.0.1`, `[::1]`),
+    the address the request reached, or one of `hosts`, with the port it reached; any
+    other gets 403 (a page of another site cannot reach the app by rebinding its DNS name).
+    """
+    from starlette.applications import Starlette
+    from starlette.concurrency import run_in_threadpool
+    from starlette.requests import Request
+    from starlette.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
+    from starlette.routing import Route
+
+    page = resources.files("rqst.users").joinpath("web_page.html").read_text()
+    drawing = threading.Lock()  # pyplot's state is global: one figure at a time
+
+    def render(query: Query, t: int) -> bytes:
+        with drawing:
+            return view.render(query, t)
+
+    def authorised(request: Request) -> bool:
+        given = request.query_params.get("token") or request.headers.get("x-rqst-token", "")
+        return secrets.compare_digest(given.encode(), token.encode())
+
+    named = {*LOCAL_HOSTS, *(_host_name(h) for h in hosts if h not in WILDCARDS)}
+
+    def known_host(request: Request) -> bool:
+        reached = request.scope.get("server") or ("", None)
+        name, port = _split_host(request.headers.get("host", ""))
+        if name not in named and name != _host_name(str(reached[0])):
+            return False
+        return port == str(reached[1]) or (port is None and reached[1] == 80)
+
+    def guard(handler):
+        async def wrapped(request: Request) -> Response:
+            if not known_host(request):
+                return PlainTextResponse(
+                    "forbidden: the Host header names no address of this app; open the URL "
+                    "the run printed",
+                    status_code=403,
+                )
+            if not authorised(request):
+                return PlainTextResponse("forbidden", status_code=403)
+            return await handler(request)
+
+        return wrapped
+
+    async def index(request: Request) -> Response:
+        return HTMLResponse(page, headers={"Cache-Control": "no-store"})
+
+    async def state(request: Request) -> Response:
+        pending = desk.current()
+        query = None
+        if pending is not None:
+            query = {
+                "id": pending.id,
+                "source": pending.query.source,
+                "length": pending.query.length,
+            }
+        body = {
+            **desk.progress(),
+            "model": model.version if model is not None and model.version else None,
+            "query": query,
+            "classes": list(view.class_names),
+            "meanings": {name: view.meanings.get(name, "") for name in view.class_names},
+            "keys": view.keys,
+            "abstain": ABSTAIN,
+        }
+        return JSONResponse(body, headers={"Cache-Control": "no-store"})
+
+    async def image(request: Request) -> Response:
+        pending = desk.current()
+        qid, t = request.path_params["qid"], request.path_params["t"]
+        if pending is None or pending.id != qid:
+            return JSONResponse({"error": f"query {qid} is not the one being asked"}, 404)
+        if not 0 <= t < pending.query.length:
+            return JSONResponse({"error": f"transition {t} is out of range"}, 404)
+        png = await run_in_threadpool(render, pending.query, t)
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    async def model_png(request: Request) -> Response:
+        png = None if model is None else await run_in_threadpool(drawn, model)
+        if png is None:
+            return JSONResponse({"error": "no view of the model yet"}, 404)
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    def drawn(view_of_model: ModelView) -> bytes | None:
+        with drawing:
+            return view_of_model.png()
+
+    async def read_json(request: Request) -> tuple[Any, Response | None]:
+        kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if kind != "application/json":
+            return None, JSONResponse(
+                {
+                    "error": f"the body must be JSON sent as Content-Type: application/json, "
+                    f"not {kind or 'no type'}"
+                },
+                415,
+            )
+        size = request.headers.get("content-length")
+        if size is not None and (not size.isdigit() or int(size) > MAX_BODY):
+            return None, JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
+        raw = await request.body()
+        if len(raw) > MAX_BODY:
+            return None, JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
+        try:
+            return json.loads(raw), None
+        except RecursionError:
+            return None, JSONResponse(
+                {"error": 'the body is nested too deeply: send {"query": id, "labels": [...]}'},
+                400,
+            )
+        except ValueError as err:  # not JSON, or not UTF-8
+            return None, JSONResponse({"error": f"the body must be JSON ({err})"}, 400)
+
+    async def label(request: Request) -> Response:
+        body, error = await read_json(request)
+        if error is not None:
+            return error
+        if not isinstance(body, dict) or set(body) != {"query", "labels"}:
+            return JSONResponse({"error": 'the body must be {"query": id, "labels": [...]}'}, 400)
+        code, out = await run_in_threadpool(desk.answer, body["query"], body["labels"])
+        return JSONResponse(out, code)
+
+    async def undo(request: Request) -> Response:
+        body, error = await read_json(request)
+        if error is not None:
+            return error
+        if body != {}:
+            return JSONResponse({"error": "the body must be {}"}, 400)
+        code, out = await run_in_threadpool(desk.undo)
+        return JSONResponse(out, code)
+
+    routes = [
+        Route("/", guard(index)),
+        Route("/api/state", guard(state)),
+        Route("/api/query/{qid:int}/{t:int}.png", guard(image)),
+        Route("/api/label", guard(label), methods=["POST"]),
+        Route("/api/undo", guard(undo), methods=["POST"]),
+        Route("/api/model.png", guard(model_png)),
+    ]
+    return Starlette(routes=routes)
