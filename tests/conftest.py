@@ -28,6 +28,7 @@ from rqst.domains.nav.domain import NavEvalConfig
 from rqst.domains.nav.run import NavRunConfig
 from rqst.loop import LoopConfig, SimulatedUser
 from rqst.optimize import OptimConfig
+from tests.web_helpers import CHROMIUM
 
 _XLA_CACHE: list[str] = []
 
@@ -52,12 +53,42 @@ def pytest_unconfigure(config: pytest.Config) -> None:
 _SHARED_BY_DIRECTORY = ("carracing", "mnist")  # their conftest's session fixtures
 
 
+SECOND_TIER_FIXTURES = ("smoke_prepared",)
+"""Fixtures whose tests go to the second tier (`make test-slow`) by using them: Car Racing's
+prepared world model (a minute of both cores to make)."""
+
+
+@pytest.hookimpl(tryfirst=True)  # before `-m 'not slow'` deselects
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     del config
     for item in items:
+        fixtures = getattr(item, "fixturenames", ())
+        if item.get_closest_marker("browser") or any(f in fixtures for f in SECOND_TIER_FIXTURES):
+            item.add_marker(pytest.mark.slow)
+        if item.get_closest_marker("browser") and CHROMIUM is None:
+            if os.environ.get("CI"):  # there `.ci/run` installs it: its absence is a failure
+                item.add_marker(pytest.mark.usefixtures("_chromium_required"))
+            else:
+                item.add_marker(pytest.mark.skip(reason=_NO_CHROMIUM))
         group = _fixture_group(item)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
+
+
+_NO_CHROMIUM = "no chromium, which the browser tests drive (apt-get install chromium)"
+
+
+@pytest.fixture
+def _chromium_required() -> None:
+    pytest.fail(f"browser tests need Debian's chromium in CI: {_NO_CHROMIUM}")
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    """One line saying what the browser tests will do here."""
+    del config
+    if CHROMIUM is None:
+        return f"browser tests: skipped ({_NO_CHROMIUM})"
+    return f"browser tests: run with {CHROMIUM}, in `make test-slow`"
 
 
 def _fixture_group(item: pytest.Item) -> str | None:

@@ -230,6 +230,7 @@ def _labels_stored(store: Path) -> int:
     return 0
 
 
+@pytest.mark.slow  # a system test of several processes: `make test-slow`
 def test_a_killed_sweep_rerun_reuses_finished_runs_and_resumes_the_cut_one(local_sweep, tmp_path):
     done, argv, _ = local_sweep
     out = tmp_path / "sweep"

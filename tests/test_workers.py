@@ -94,6 +94,7 @@ _RQST = (
 )
 
 
+@pytest.mark.slow  # a system test of several processes: `make test-slow`
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
 @pytest.mark.parametrize(("how", "code"), [("ctrl-c", 130), ("sigterm", 143)])
 def test_stopping_a_collection_stops_its_workers_and_keeps_its_episodes(tmp_path, how, code):

@@ -4,7 +4,6 @@ query of a domain (no loop: a thread stands in for it)."""
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
 import time
 from collections.abc import Iterator
@@ -31,10 +30,10 @@ FLAGS = [
 
 
 def needs_chromium() -> pytest.MarkDecorator:
-    """Skips without chromium, except in CI (where `.ci/run` installs it): there, fails."""
-    if CHROMIUM is None and os.environ.get("CI"):
-        pytest.fail("browser tests need Debian's chromium: `apt-get install chromium`")
-    return pytest.mark.skipif(CHROMIUM is None, reason="no chromium (apt-get install chromium)")
+    """Marks a browser test: it runs in the second tier (`make test-slow`), and without
+    chromium it is skipped, except in CI (where `.ci/run` installs it): there, it fails
+    (tests/conftest.py)."""
+    return pytest.mark.browser
 
 
 @contextlib.contextmanager

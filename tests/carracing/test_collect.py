@@ -92,6 +92,7 @@ def test_ray_drives_the_same_episodes(reference, tmp_path, capsys):
             np.testing.assert_array_equal(arr, _arrays(again / a.name)[name], err_msg=name)
 
 
+@pytest.mark.slow  # a system test of several processes: `make test-slow`
 def test_a_killed_collection_keeps_its_episodes_and_resumes_without_repeats(reference, tmp_path):
     config = dataclasses.replace(TINY, steps=80)
     cmd = [

@@ -57,6 +57,7 @@ def _records(run_dir):
     return [{k: v for k, v in json.loads(x).items() if not k.startswith("time/")} for x in lines]
 
 
+@pytest.mark.slow  # a system test of several processes: `make test-slow`
 def test_resume_after_a_kill_in_a_fresh_process(domain, cache_dir, tmp_path):
     config = MnistRunConfig(
         run_dir=tmp_path / "full",
