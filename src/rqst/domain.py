@@ -4,8 +4,9 @@ domain declares about itself once (its name, classes, metrics), for every layer 
 from __future__ import annotations
 
 import abc
-from collections.abc import Mapping, Sequence
-from typing import Any, ClassVar
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar, cast
 
 import numpy as np
 from jaxtyping import PRNGKeyArray
@@ -13,7 +14,48 @@ from jaxtyping import PRNGKeyArray
 from rqst.figures import metric_curve_png, text_png
 from rqst.generative.base import GenerativeModel
 from rqst.reward.ensemble import RewardEnsemble
-from rqst.types import ABSTAIN, LabelledSet, Query
+from rqst.types import ABSTAIN, LabelledSet, PaddedSet, Query
+
+
+@dataclass
+class LearnerState:
+    """What a QuerySource may look at when proposing.
+
+    The loop replaces `data` after each query is labelled, so a source that reads it
+    when proposing its next query sees every label given so far, this iteration's too.
+    """
+
+    ensemble: RewardEnsemble
+    data: PaddedSet
+    iteration: int
+
+
+class QuerySource(abc.ABC):
+    """Proposes the queries of one iteration, one at a time."""
+
+    @abc.abstractmethod
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
+        """Yields this iteration's queries; each is labelled and added to `state.data`
+        before the next is asked for."""
+
+    def warm_up(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """Compiles what the first proposal will need, while a person waits for the first
+        fit anyway (the loop calls it only for a user that asks to `work_ahead`); the
+        results are discarded. Default: nothing to compile ahead."""
+        del state, key
+
+
+class Baseline(QuerySource):
+    """A baseline that keeps nothing between iterations: each iteration's queries are
+    `draw(ensemble, n, iteration, key)`."""
+
+    def __init__(
+        self, n: int, draw: Callable[[RewardEnsemble, int, int, PRNGKeyArray], list[Query]]
+    ) -> None:
+        self.n, self.draw = n, draw
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
+        yield from self.draw(state.ensemble, self.n, state.iteration, key)
 
 
 class Domain(abc.ABC):
@@ -66,22 +108,19 @@ class Domain(abc.ABC):
         """The simulated user's labels for a query ([T] class indices)."""
 
     @abc.abstractmethod
-    def baseline_queries(
-        self,
-        name: str,
-        ens: RewardEnsemble,
-        n: int,
-        iteration: int,
-        *,
-        key: PRNGKeyArray,
-        cache: dict[Any, Any] | None = None,
-    ) -> list[Query]:
-        """`n` single-transition queries from the named baseline (see `baseline_names`).
+    def baseline_source(self, name: str, n: int) -> QuerySource:
+        """A new source of the named baseline (see `baseline_names`), `n` queries an
+        iteration, for one run: what it keeps between iterations (e.g. a rollout reused
+        for several) is its own. :class:`Baseline` makes one of a function."""
 
-        Args:
-            cache: state the calling source keeps for its one run (e.g. a rollout reused
-                for several iterations); never shared between runs. None: keep nothing.
-        """
+    def baseline_queries(
+        self, name: str, ens: RewardEnsemble, n: int, iteration: int, *, key: PRNGKeyArray
+    ) -> list[Query]:
+        """The queries a fresh source of the named baseline proposes at `iteration` (for
+        looking at a baseline outside a run)."""
+        source = self.baseline_source(name, n)
+        no_labels = cast(PaddedSet, None)  # a baseline reads no labels
+        return list(source.propose(LearnerState(ens, no_labels, iteration), key=key))
 
     baseline_names: ClassVar[Sequence[str]]
 

@@ -2,21 +2,15 @@
 settings), `user` (who labels), `sources` (where queries come from), `ahead` (work sent
 ahead while a person answers) and `run` (the loop itself, as a state and its steps)."""
 
+from rqst.domain import LearnerState, QuerySource
 from rqst.loop.ahead import settle, take
 from rqst.loop.config import METHOD_NAMES, LoopConfig, MethodConfig, MethodName
 from rqst.loop.run import RunResult, run_loop
-from rqst.loop.sources import (
-    BaselineSource,
-    LearnerState,
-    QuerySource,
-    SynthesisSource,
-    make_source,
-)
+from rqst.loop.sources import SynthesisSource, make_source
 from rqst.loop.user import SimulatedUser, Undo, User, answerer
 
 __all__ = [
     "METHOD_NAMES",
-    "BaselineSource",
     "LearnerState",
     "LoopConfig",
     "MethodConfig",

@@ -1,14 +1,12 @@
-"""Where queries come from: the `QuerySource` interface, ReQueST's synthesis (one query per
-AF, with work sent ahead for a person), and a domain's baselines."""
+"""Where queries come from: ReQueST's synthesis (one query per AF, with work sent ahead
+for a person), or a domain's baseline (`Domain.baseline_source`)."""
 
 from __future__ import annotations
 
-import abc
 import dataclasses
 import sys
 from collections.abc import Iterator
 from concurrent.futures import Executor, Future
-from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -16,40 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
-from rqst.domain import Domain
+from rqst.domain import Domain, LearnerState, QuerySource
 from rqst.loop.ahead import settle, take
 from rqst.loop.config import LoopConfig, MethodConfig
-from rqst.reward.ensemble import RewardEnsemble
 from rqst.synthesis import SynthesisConfig, make_synthesiser, to_query
-from rqst.types import PaddedSet, Query
-
-
-@dataclass
-class LearnerState:
-    """What a QuerySource may look at when proposing.
-
-    The loop replaces `data` after each query is labelled, so a source that reads it
-    when proposing its next query sees every label given so far, this iteration's too.
-    """
-
-    ensemble: RewardEnsemble
-    data: PaddedSet
-    iteration: int
-
-
-class QuerySource(abc.ABC):
-    """Proposes the queries of one iteration, one at a time."""
-
-    @abc.abstractmethod
-    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
-        """Yields this iteration's queries; each is labelled and added to `state.data`
-        before the next is asked for."""
-
-    def warm_up(self, state: LearnerState, key: PRNGKeyArray) -> None:
-        """Compiles what the first proposal will need, while a person waits for the first
-        fit anyway (the loop calls it only for a user that asks to `work_ahead`); the
-        results are discarded. Default: nothing to compile ahead."""
-        del state, key
+from rqst.types import Query
 
 
 class SynthesisSource(QuerySource):
@@ -134,28 +103,15 @@ class SynthesisSource(QuerySource):
             yield to_query(traj, name, value=float(value), steps=int(steps))
 
 
-class BaselineSource(QuerySource):
-    """A baseline from the domain (train-env rollouts, random generative samples)."""
-
-    def __init__(self, domain: Domain, name: str, n: int) -> None:
-        if name not in domain.baseline_names:
-            raise ValueError(
-                f"Domain {domain.name!r} has no baseline {name!r}; "
-                f"choose one of {list(domain.baseline_names)}."
-            )
-        self.domain, self.name, self.n = domain, name, n
-        self.cache: dict[Any, Any] = {}  # this run's own (e.g. a rollout reused per window)
-
-    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
-        yield from self.domain.baseline_queries(
-            self.name, state.ensemble, self.n, state.iteration, key=key, cache=self.cache
-        )
-
-
 def make_source(
     domain: Domain, method: MethodConfig, loop: LoopConfig, *, ahead: Executor | None = None
 ) -> QuerySource:
     """The QuerySource a MethodConfig names (`ahead`: see SynthesisSource)."""
     if method.name == "rqst":
         return SynthesisSource(domain, method, loop.synthesis, ahead=ahead)
-    return BaselineSource(domain, method.name, method.queries_per_iter or 4)
+    if method.name not in domain.baseline_names:
+        raise ValueError(
+            f"Domain {domain.name!r} has no baseline {method.name!r}; "
+            f"choose one of {list(domain.baseline_names)}."
+        )
+    return domain.baseline_source(method.name, method.queries_per_iter or 4)

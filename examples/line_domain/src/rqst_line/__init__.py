@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Literal, get_args
+from typing import ClassVar, Literal, get_args
 
 import equinox as eqx
 import jax
@@ -18,7 +18,7 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from rqst.configs import RunConfig
-from rqst.domain import Domain
+from rqst.domain import Baseline, Domain, QuerySource
 from rqst.experiments.spec import Experiment
 from rqst.generative.base import MarkovModel
 from rqst.loop import LoopConfig, MethodConfig
@@ -140,19 +140,17 @@ class LineDomain(Domain):
     def true_labels(self, query: Query) -> np.ndarray:
         return self.label(query.features)
 
-    def baseline_queries(
-        self,
-        name: str,
-        ens: RewardEnsemble,
-        n: int,
-        iteration: int,
-        *,
-        key: PRNGKeyArray,
-        cache: dict[Any, Any] | None = None,
-    ) -> list[Query]:
-        del ens, iteration, cache
+    def baseline_source(self, name: str, n: int) -> QuerySource:
         if name != "random-states":
             raise ValueError(f"Unknown line baseline {name!r}; choose one of ['random-states'].")
+        return Baseline(n, self._random_states)
+
+    def _random_states(
+        self, ens: RewardEnsemble, n: int, iteration: int, key: PRNGKeyArray
+    ) -> list[Query]:
+        """`n` uniform random states, each one transition from the start."""
+        del ens, iteration
+        name = "random-states"
         xs = np.asarray(jax.random.uniform(key, (n, 1)), np.float32)
         start = np.full((1, 1), self.config.start, np.float32)
         return [

@@ -12,6 +12,7 @@ true reward on the fixed evaluation tracks.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import math
 import sys
@@ -28,7 +29,7 @@ import tyro
 from jaxtyping import PRNGKeyArray
 
 from rqst.configs import ConfigError
-from rqst.domain import Domain
+from rqst.domain import Baseline, Domain, QuerySource
 from rqst.domains.carracing.agent import DriverConfig, MpcDriver, Rollout
 from rqst.domains.carracing.collect import (
     EVAL_TRACK_SEEDS,
@@ -449,31 +450,27 @@ class CarRacingDomain(Domain):
         labels = self.world.user.label_sequence(jnp.asarray(z), key=jax.random.key(seed))
         return np.asarray(labels, np.int32)
 
-    def baseline_queries(
-        self,
-        name: str,
-        ens: RewardEnsemble,
-        n: int,
-        iteration: int,
-        *,
-        key: PRNGKeyArray,
-        cache: dict[Any, Any] | None = None,
-    ) -> list[Query]:
+    def baseline_source(self, name: str, n: int) -> QuerySource:
         """`n` queries of T steps: consecutive T-step segments of one real episode of
         n·T steps on a fresh training track (`mpc-rollout`: the MPC driver on the current
         R̂; `random-rollout`: the random policy), or `n` dreams of random actions from
         real start states (`random-states`)."""
-        del iteration, cache
+        if name not in self.baseline_names:
+            raise ValueError(
+                f"Unknown Car Racing baseline {name!r}; choose one of {list(self.baseline_names)}."
+            )
+        return Baseline(n, functools.partial(self._baseline, name))
+
+    def _baseline(
+        self, name: str, ens: RewardEnsemble, n: int, iteration: int, key: PRNGKeyArray
+    ) -> list[Query]:
+        del iteration
         if name == "random-states":
             features, embeds, states, _ = jax.tree.map(np.asarray, self._random_actions(key, n))
             return [
                 Query(features=features[i], embeds=embeds[i], states=states[i], source=name)
                 for i in range(n)
             ]
-        if name not in ("mpc-rollout", "random-rollout"):
-            raise ValueError(
-                f"Unknown Car Racing baseline {name!r}; choose one of {list(self.baseline_names)}."
-            )
         track = BASELINE_TRACK_BASE + int(jax.random.randint(key, (), 0, 2**30))
         steps = n * self.length
         if name == "mpc-rollout":

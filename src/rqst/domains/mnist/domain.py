@@ -9,6 +9,7 @@ labels taught it about digits the train env never shows.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
 import time
 from collections.abc import Mapping
@@ -20,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
-from rqst.domain import Domain
+from rqst.domain import Baseline, Domain, QuerySource
 from rqst.domains.mnist.config import MnistConfig
 from rqst.domains.mnist.data import N_DIGITS, load_mnist, make_splits
 from rqst.domains.mnist.model import MnistModel
@@ -188,17 +189,17 @@ class MnistDomain(Domain):
             np.int32,
         )
 
-    def baseline_queries(
-        self,
-        name: str,
-        ens: RewardEnsemble,
-        n: int,
-        iteration: int,
-        *,
-        key: PRNGKeyArray,
-        cache: dict[Any, Any] | None = None,
+    def baseline_source(self, name: str, n: int) -> QuerySource:
+        if name not in ("random-rollout", "random-states"):
+            raise ValueError(
+                f"Unknown MNIST baseline {name!r}; choose one of {list(self.baseline_names)}."
+            )
+        return Baseline(n, functools.partial(self._baseline, name))
+
+    def _baseline(
+        self, name: str, ens: RewardEnsemble, n: int, iteration: int, key: PRNGKeyArray
     ) -> list[Query]:
-        del ens, iteration, cache
+        del ens, iteration
         if name == "random-rollout":
             n_train = len(self.train_latents)
             idx = np.asarray(jax.random.choice(key, n_train, (n,), replace=n > n_train))
@@ -209,9 +210,7 @@ class MnistDomain(Domain):
             seen = np.asarray(_reencode(self._model, z_dev))
             z = np.asarray(z_dev)
             return [_image_query(seen[i], z[i], name) for i in range(n)]
-        raise ValueError(
-            f"Unknown MNIST baseline {name!r}; choose one of {list(self.baseline_names)}."
-        )
+        raise AssertionError(name)
 
     def describe_transition(self, query: Query, t: int, *, hints: bool = True) -> str:
         """The image shown for transition t (decoded from its latent), as text art."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -13,7 +14,7 @@ import numpy as np
 from jaxtyping import Array, PRNGKeyArray
 
 from rqst.agent import Episode, MpcConfig, mpc_episode
-from rqst.domain import Domain
+from rqst.domain import Baseline, Domain, LearnerState, QuerySource
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.env import (
     CLASS_NAMES,
@@ -178,45 +179,47 @@ class NavDomain(Domain):
     def true_labels(self, query: Query) -> np.ndarray:
         return np.asarray(label_state(self.config, query.features), np.int32)
 
-    def baseline_queries(
-        self,
-        name: str,
-        ens: RewardEnsemble,
-        n: int,
-        iteration: int,
-        *,
-        key: PRNGKeyArray,
-        cache: dict[Any, Any] | None = None,
-    ) -> list[Query]:
-        k_roll, k_pick = jax.random.split(key)
+    def baseline_source(self, name: str, n: int) -> QuerySource:
         if name == "random-states":
-            nexts = np.asarray(jax.random.uniform(k_pick, (n, 2)), np.float32)
-            start = np.broadcast_to(np.asarray(self.config.train_start, np.float32), (n, 2))
-            paths = np.stack([start, nexts], axis=1)
-            return [transition_queries(p, np.array([0]), name)[0] for p in paths]
+            return Baseline(n, self._random_states)
         if name == "random-rollout":
-            path = self._random_path(k_roll)
-        elif name == "mpc-rollout":
-            # One train-env episode per window of iterations, rolled out on the R̂ of the
-            # window's first iteration and kept in the calling run's own cache.
-            window = iteration // self.evaluation.rollout_every
-            cache = {} if cache is None else cache
-            if cache.get("window") != window:
-                cache["window"], cache["path"] = window, self._mpc_path(ens, k_roll)
-            path = cache["path"]
-        else:
-            raise ValueError(
-                f"Unknown nav baseline {name!r}; choose one of {list(self.baseline_names)}."
-            )
+            return Baseline(n, self._random_rollout_queries)
+        if name == "mpc-rollout":
+            return MpcRollouts(self, n)
+        raise ValueError(
+            f"Unknown nav baseline {name!r}; choose one of {list(self.baseline_names)}."
+        )
+
+    def _random_states(
+        self, ens: RewardEnsemble, n: int, iteration: int, key: PRNGKeyArray
+    ) -> list[Query]:
+        """`n` uniform random next states from the train start."""
+        del ens, iteration
+        _, k_pick = jax.random.split(key)
+        nexts = np.asarray(jax.random.uniform(k_pick, (n, 2)), np.float32)
+        start = np.broadcast_to(np.asarray(self.config.train_start, np.float32), (n, 2))
+        paths = np.stack([start, nexts], axis=1)
+        return [transition_queries(p, np.array([0]), "random-states")[0] for p in paths]
+
+    def _random_rollout_queries(
+        self, ens: RewardEnsemble, n: int, iteration: int, key: PRNGKeyArray
+    ) -> list[Query]:
+        """`n` transitions of one train-env episode of the random policy."""
+        del ens, iteration
+        k_roll, k_pick = jax.random.split(key)
+        return self.path_queries(self._random_path(k_roll), n, k_pick, "random-rollout")
+
+    def path_queries(self, path: np.ndarray, n: int, key: PRNGKeyArray, name: str) -> list[Query]:
+        """`n` transitions drawn from an episode's path."""
         n_trans = len(path) - 1
-        idx = np.asarray(jax.random.choice(k_pick, n_trans, (n,), replace=n > n_trans))
+        idx = np.asarray(jax.random.choice(key, n_trans, (n,), replace=n > n_trans))
         return transition_queries(path, idx, name)
 
     def _random_path(self, key: PRNGKeyArray) -> np.ndarray:
         positions, t = self._random_episode(jnp.asarray(self.config.train_start), key)
         return np.asarray(positions)[: int(t) + 1]
 
-    def _mpc_path(self, ens: RewardEnsemble, key: PRNGKeyArray) -> np.ndarray:
+    def mpc_path(self, ens: RewardEnsemble, key: PRNGKeyArray) -> np.ndarray:
         ep = self._episodes(ens, jnp.asarray([self.config.train_start]), key[None])
         return np.asarray(ep.positions[0])[: int(ep.final.t[0]) + 1]
 
@@ -403,3 +406,21 @@ def _reward_grid(ens: RewardEnsemble, class_rewards: Array) -> Array:
     points = jnp.stack([xs.ravel(), ys.ravel()], axis=-1)
     reward = jax.vmap(lambda x: ens.reward(x, class_rewards))(points)
     return reward.reshape(REWARD_GRID, REWARD_GRID)
+
+
+class MpcRollouts(QuerySource):
+    """Nav's `mpc-rollout` baseline: one train-env episode of the MPC agent per window of
+    `rollout_every` iterations, rolled out on the R̂ of the window's first iteration and
+    kept for the window; each iteration labels `n` of its transitions."""
+
+    def __init__(self, domain: NavDomain, n: int) -> None:
+        self.domain, self.n = domain, n
+        self.window: int | None = None
+        self.path: np.ndarray | None = None
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
+        k_roll, k_pick = jax.random.split(key)
+        window = state.iteration // self.domain.evaluation.rollout_every
+        if self.path is None or self.window != window:
+            self.window, self.path = window, self.domain.mpc_path(state.ensemble, k_roll)
+        yield from self.domain.path_queries(self.path, self.n, k_pick, "mpc-rollout")
