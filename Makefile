@@ -27,8 +27,9 @@ lint: $(STAMP)
 test: lint
 	$(BIN)/pytest
 
-# The system tests of several processes (Ray clusters, killed workers, a browser killed
-# and resumed): .ci/run runs them after `make test`.
+# The second tier: system tests of several processes (Ray clusters, killed workers and
+# runs), the browser tests, and the tests of Car Racing's prepared world model; .ci/run
+# runs them after `make test`.
 test-slow: $(STAMP)
 	$(BIN)/pytest -m slow
 
