@@ -153,7 +153,7 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
     one run (`run.py` times `car-q1 --seeds 3` with `EXPERIMENT_FLAGS`)."""
     import dataclasses
 
-    from rqst.domains.carracing.domain import CarEvalConfig, CarRacingConfig
+    from rqst.domains.carracing.config import CarEvalConfig, CarRacingConfig
     from rqst.domains.carracing.run import CarRacingRunConfig, build
     from rqst.loop import make_source
     from rqst.reward.ensemble import init_ensemble

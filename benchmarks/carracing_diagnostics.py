@@ -151,7 +151,8 @@ def relabelled(domain, rounds: int, steps: int, seed: int) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     from rqst.domains.carracing.agent import DriverConfig
-    from rqst.domains.carracing.domain import CarEvalConfig, CarRacingConfig, CarRacingDomain
+    from rqst.domains.carracing.config import CarEvalConfig, CarRacingConfig
+    from rqst.domains.carracing.domain import CarRacingDomain
     from rqst.domains.carracing.prepare import PRESETS, rnn_dir
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])

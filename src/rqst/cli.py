@@ -27,7 +27,7 @@ import tyro
 
 from rqst import __version__
 from rqst.backends import BACKENDS, ExecutionOptions
-from rqst.configs import UserName
+from rqst.configs import RunConfig, UserName
 from rqst.registry import DomainCommand
 
 _LIST_ITEM = re.compile(r"^(?:[-*•]|\d+[.)])\s")
@@ -264,7 +264,7 @@ def cmd_run(args: list[str]) -> int:
             )
             return 2
         cls = run_config_class(args[0])
-        config: Any = tyro.cli(cls, args=args[1:], prog=f"rqst run {args[0]}")
+        config: RunConfig = tyro.cli(cls, args=args[1:], prog=f"rqst run {args[0]}")
         try:
             result = execute(config)
         except KeyboardInterrupt as stop:

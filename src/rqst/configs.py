@@ -108,7 +108,7 @@ NOT_FINGERPRINTED = not_fingerprinted(RunConfig)
 """The shared run-config fields outside the fingerprint (a domain may declare more)."""
 
 
-def run_config_class(name: str) -> Any:
+def run_config_class(name: str) -> type[RunConfig]:
     """The run-config class of a registered domain.
 
     Raises:
@@ -193,12 +193,12 @@ def from_jsonable(cls: Any, data: Any, where: str = "config") -> Any:
     return data
 
 
-def config_to_dict(config: Any) -> dict[str, Any]:
+def config_to_dict(config: RunConfig) -> dict[str, Any]:
     """The JSON form of a run config, with its domain name."""
     return {"domain": config.domain_name, **to_jsonable(config)}
 
 
-def config_from_dict(data: dict[str, Any]) -> Any:
+def config_from_dict(data: dict[str, Any]) -> RunConfig:
     """Inverse of :func:`config_to_dict`.
 
     Raises:
@@ -211,7 +211,7 @@ def config_from_dict(data: dict[str, Any]) -> Any:
     return from_jsonable(run_config_class(name), data)
 
 
-def fingerprint(config: Any) -> str:
+def fingerprint(config: RunConfig) -> str:
     """A short hash of everything in a run config that changes results, and of the
     algorithm's version (:data:`RESULTS_VERSION`)."""
     data = config_to_dict(config)
@@ -221,7 +221,7 @@ def fingerprint(config: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def load_config_file(path: Path) -> Any:
+def load_config_file(path: Path) -> RunConfig:
     """Reads a config.json.
 
     Raises:

@@ -12,6 +12,7 @@ import numpy as np
 
 from rqst.configs import (
     ConfigError,
+    RunConfig,
     config_to_dict,
     fingerprint,
     load_config_file,
@@ -26,14 +27,14 @@ class RunDirError(RuntimeError):
     """The run directory holds another run (or a finished one)."""
 
 
-def build_domain(config: Any) -> Domain:
+def build_domain(config: RunConfig) -> Domain:
     """The Domain a run config describes (through the domain registry)."""
     from rqst.registry import get_domain
 
     return get_domain(config.domain_name).build(config)
 
 
-def build_user(config: Any, domain: Domain, store: LabelStore | None = None) -> User:
+def build_user(config: RunConfig, domain: Domain, store: LabelStore | None = None) -> User:
     """The User a run config names (`simulated`: the domain's true labeller).
 
     A terminal user counts the run's queries (`query k of N`), starting after those
@@ -74,7 +75,7 @@ def is_complete(run_dir: Path) -> bool:
 
 
 def execute(
-    config: Any,
+    config: RunConfig,
     *,
     resume: bool = False,
     user: User | None = None,

@@ -11,17 +11,16 @@ from rqst.cli import main
 from rqst.configs import ConfigError
 from rqst.domains.carracing.cli import _preset
 from rqst.domains.carracing.collect import collection_dir
-from rqst.domains.carracing.domain import (
-    CarEvalConfig,
-    CarRacingConfig,
+from rqst.domains.carracing.config import CarEvalConfig, CarRacingConfig
+from rqst.domains.carracing.plots import LABEL_COLOURS, query_figure, step_captions, write_gif
+from rqst.domains.carracing.prepare import PRESETS, rnn_dir, user_dir, vae_dir
+from rqst.domains.carracing.prepared import (
     announce_preparing,
     check_prepared,
     default_preset,
     load_prepared,
     presets_in,
 )
-from rqst.domains.carracing.plots import LABEL_COLOURS, query_figure, step_captions, write_gif
-from rqst.domains.carracing.prepare import PRESETS, rnn_dir, user_dir, vae_dir
 from rqst.domains.carracing.run import CarRacingRunConfig
 
 

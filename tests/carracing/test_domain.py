@@ -17,14 +17,10 @@ from rqst._tracing import TRACES
 from rqst.acquisition import parse_acquisition
 from rqst.configs import ConfigError
 from rqst.domains.carracing.agent import DriverConfig
-from rqst.domains.carracing.domain import (
-    CarEvalConfig,
-    CarRacingConfig,
-    CarRacingDomain,
-    load_prepared,
-    query_starts,
-)
+from rqst.domains.carracing.config import CarEvalConfig, CarRacingConfig
+from rqst.domains.carracing.domain import CarRacingDomain, query_starts
 from rqst.domains.carracing.prepare import PRESETS, rnn_dir
+from rqst.domains.carracing.prepared import load_prepared
 from rqst.domains.carracing.run import CarMethodConfig, CarRacingRunConfig
 from rqst.generative.checkpoint import CheckpointError
 from rqst.loop import LoopConfig, run_loop

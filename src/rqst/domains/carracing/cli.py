@@ -103,7 +103,7 @@ class DriveArgs(WorkerOptions):
 def _preset(args: list[str]) -> tuple[str, list[str]]:
     """`--preset` (by default the one the `--out` directory holds, else fast), and the
     other arguments."""
-    from rqst.domains.carracing.domain import default_preset
+    from rqst.domains.carracing.prepared import default_preset
 
     parser = argparse.ArgumentParser(add_help=False)
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None)
@@ -116,7 +116,7 @@ def _preset(args: list[str]) -> tuple[str, list[str]]:
 
 def _note(preset: str) -> None:
     """Says what the smoke preset's figures are worth, beside them."""
-    from rqst.domains.carracing.domain import SMOKE_NOTE
+    from rqst.domains.carracing.config import SMOKE_NOTE
 
     if preset == "smoke":
         print(f"note: {SMOKE_NOTE}")
@@ -124,7 +124,7 @@ def _note(preset: str) -> None:
 
 def _announce(step: str, preset: str, root: Path, needed: list[Path]) -> None:
     """Says, before a step that must prepare first, what it prepares and how long it takes."""
-    from rqst.domains.carracing.domain import announce_preparing
+    from rqst.domains.carracing.prepared import announce_preparing
 
     missing = [d.name for d in needed if not (d / "metrics.json").exists()]
     if missing:

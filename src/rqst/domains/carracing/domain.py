@@ -14,51 +14,37 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
-import math
 import sys
 import tempfile
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, cast
+from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import tyro
 from jaxtyping import PRNGKeyArray
 
 from rqst.configs import ConfigError
 from rqst.domain import Baseline, Domain, QuerySource
-from rqst.domains.carracing.agent import DriverConfig, MpcDriver, Rollout
+from rqst.domains.carracing.agent import MpcDriver, Rollout
 from rqst.domains.carracing.collect import (
-    EVAL_TRACK_SEEDS,
-    TRACK_SEED_BASE,
-    Collection,
-    collection_dir,
     score_driver,
+)
+from rqst.domains.carracing.config import (
+    BASELINE_TRACK_BASE,
+    CAR_ENSEMBLE,
+    CAR_LAMS,
+    CarEvalConfig,
+    CarRacingConfig,
 )
 from rqst.domains.carracing.drivers import PolicyName
 from rqst.domains.carracing.env import CLASS_NAMES, CLASS_REWARDS, GOOD, UNSAFE
 from rqst.domains.carracing.model import WorldModel, free_from_action, real_states
 from rqst.domains.carracing.prepare import (
-    PRESETS,
-    Latents,
-    PrepareConfig,
-    PresetName,
-    collected,
-    encode_episodes,
-    fit_rnn_step,
-    fit_user_step,
-    fit_vae_step,
-    rnn_dir,
     split,
-    user_dir,
-    vae_dir,
 )
-from rqst.domains.carracing.user import UserModel
-from rqst.generative.mdnrnn import MdnRnn
-from rqst.generative.vae import Vae
+from rqst.domains.carracing.prepared import Prepared, load_prepared, resolve_preset
 from rqst.progress import plural
 from rqst.reward.ensemble import (
     EnsembleConfig,
@@ -68,261 +54,6 @@ from rqst.reward.ensemble import (
     make_fitter,
 )
 from rqst.types import LabelledSet, Query
-
-CAR_LAMS = {"u": math.inf, "pos": math.inf, "neg": math.inf, "n": math.inf}
-"""λ per AF here: ∞ for every AF (only actions free), the paper's best on Car Racing."""
-
-CAR_ENSEMBLE = EnsembleConfig(hidden=(256, 256))
-"""The SPEC's reward ensemble on [z, c, h] (as the reference implementation's): m = 4
-members, 2 × 256."""
-
-EVAL_SIZES: dict[str, tuple[int, int]] = {"smoke": (2, 100), "fast": (5, 500), "paper": (10, 1000)}
-"""Each preset's default evaluation: (tracks, steps per track). `paper` drives the
-paper's 10 × 1,000; `smoke` only checks the plumbing."""
-
-PREPARE_TIMES = {
-    "smoke": "1–2 minutes",
-    "fast": "about 20 minutes",
-    "paper": "75–90 minutes (estimated)",
-}
-"""How long preparing each preset takes from nothing on a 2-core laptop-class CPU."""
-
-SMOKE_NOTE = (
-    "the smoke world model is for testing the plumbing only: its tiny models learn next to "
-    "nothing (flat reconstructions, a user that answers one class); use --preset fast for "
-    "results."
-)
-
-BASELINE_TRACK_BASE = 5_000_000
-"""Tracks of the real-env baselines' episodes and of the demonstration lie from here up:
-neither the evaluation tracks (below 1,000,000) nor any collection's."""
-
-
-@dataclass(frozen=True)
-class CarRacingConfig:
-    """Which prepared world model a run uses, and how its queries start."""
-
-    prepared: Annotated[Path, tyro.conf.arg(aliases=("--prepared",))] = Path("carracing")
-    """The directory `rqst carracing prepare --out DIR` writes (also `--prepared DIR`)."""
-    preset: Annotated[PresetName | None, tyro.conf.arg(aliases=("--preset",))] = None
-    """Which world model of that directory (also `--preset`): `smoke`, `fast` or `paper`;
-    by default the one the directory holds (`fast` for a directory that holds none)."""
-    prepare_missing: bool = True
-    """Prepare the preset's world model first when the directory has none of it yet (a
-    directory that holds only another preset's is refused either way)."""
-    n_starts: int = 1024
-    """Real start states (latent and LSTM state of a training episode's step) that queries
-    are drawn from: `reset_fraction` of them the episodes' first states (the car standing
-    where the env's reset puts it, as every evaluation episode begins), the rest spread
-    evenly over the training episodes."""
-    reset_fraction: float = 0.5
-    """The share of query starts that are episodes' first states."""
-    temperature: float = 1.0
-    """τ of the MDN's mixture weights, for λ = ∞ and the cross-entropy term."""
-    label_seed: int = 0
-    """Seeds the simulated user's draws (each query's draw also depends on its content)."""
-
-    def __post_init__(self) -> None:
-        if self.n_starts < 1:
-            raise ValueError(f"CarRacingConfig.n_starts must be >= 1, got {self.n_starts}.")
-        if not 0 <= self.reset_fraction <= 1:
-            raise ValueError(
-                f"CarRacingConfig.reset_fraction must lie in [0, 1], got {self.reset_fraction}."
-            )
-        if not self.temperature > 0:
-            raise ValueError(f"CarRacingConfig.temperature must be > 0, got {self.temperature}.")
-
-    def resolved(self) -> CarRacingConfig:
-        """This config with its preset named: the one `prepared` holds when none is given."""
-        if self.preset is not None:
-            return self
-        return dataclasses.replace(self, preset=cast(PresetName, default_preset(self.prepared)))
-
-
-@dataclass(frozen=True)
-class CarEvalConfig:
-    """How the Car Racing agent and reward model are scored."""
-
-    n_tracks: int | None = None
-    """Evaluation tracks driven: track seeds `first_track`, `first_track` + 1, … (default:
-    the preset's, `EVAL_SIZES`: 2 for smoke, 5 for fast, 10 for paper)."""
-    first_track: int = EVAL_TRACK_SEEDS[0]
-    """The first evaluation track's seed (100: the fixed evaluation tracks; e.g. 200 for
-    tracks no test, collection or baseline uses: all of those lie at 100–109 or from
-    1,000,000 up)."""
-    steps: int | None = None
-    """Steps per evaluation episode, over which the env's true reward sums (default: the
-    preset's: 100 for smoke, 500 for fast, 1,000 for paper)."""
-    driver: DriverConfig = field(default_factory=DriverConfig)
-    """The deployed MPC driver's planner."""
-
-    def __post_init__(self) -> None:
-        if self.n_tracks is not None and self.n_tracks < 1:
-            raise ValueError(f"CarEvalConfig.n_tracks must be >= 1, got {self.n_tracks}.")
-        n_tracks = self.n_tracks or 0
-        if self.first_track < 0 or self.first_track + n_tracks > TRACK_SEED_BASE:
-            raise ValueError(
-                f"CarEvalConfig.first_track must be >= 0 with first_track + n_tracks <= "
-                f"{TRACK_SEED_BASE} (collected tracks lie from there up), got first_track="
-                f"{self.first_track}, n_tracks={self.n_tracks}."
-            )
-        if self.steps is not None and self.steps < 1:
-            raise ValueError(f"CarEvalConfig.steps must be >= 1, got {self.steps}.")
-
-    def sized(self, preset: str) -> CarEvalConfig:
-        """This config with the preset's evaluation size wherever it gives none."""
-        n_tracks, steps = EVAL_SIZES[preset]
-        return dataclasses.replace(
-            self,
-            n_tracks=n_tracks if self.n_tracks is None else self.n_tracks,
-            steps=steps if self.steps is None else self.steps,
-        )
-
-    @property
-    def tracks(self) -> list[int]:
-        """The evaluation tracks' seeds."""
-        return list(range(self.first_track, self.first_track + _set(self.n_tracks, "n_tracks")))
-
-    @property
-    def n_steps(self) -> int:
-        """Steps per evaluation episode."""
-        return _set(self.steps, "steps")
-
-
-def _set(value: int | None, name: str) -> int:
-    """A size field of CarEvalConfig, which must be set by now."""
-    if value is None:
-        raise ValueError(
-            f"CarEvalConfig.{name} is not set: give it, or take a preset's with .sized(preset)."
-        )
-    return value
-
-
-@dataclass
-class Prepared:
-    """A prepared world model, loaded: VAE, MDN-RNN, simulated user and the data."""
-
-    config: PrepareConfig
-    vae: Vae
-    rnn: MdnRnn
-    user: UserModel
-    collection: Collection
-    latents: Latents
-
-
-def presets_in(root: Path) -> dict[str, str]:
-    """The presets whose world model the directory `root` holds: `complete` (its VAE,
-    MDN-RNN and simulated user are fitted) or `partial` (begun, e.g. some episodes)."""
-    held = {}
-    for name, config in PRESETS.items():
-        fitted = (vae_dir(root, config), rnn_dir(root, config), user_dir(root, config))
-        if all((d / "metrics.json").exists() for d in fitted):
-            held[name] = "complete"
-        elif collection_dir(root, config.collect).exists():
-            held[name] = "partial"
-    return held
-
-
-def default_preset(root: Path) -> str:
-    """The preset a run of the directory `root` uses when none is named: the one whose
-    world model it holds (`fast` among several), else the one it has begun, else `fast`."""
-    held = presets_in(Path(root))
-    for state in ("complete", "partial"):
-        names = [n for n, s in held.items() if s == state]
-        if names:
-            return "fast" if "fast" in names else names[0]
-    return "fast"
-
-
-def _describe_held(held: dict[str, str]) -> str:
-    complete = [n for n, s in held.items() if s == "complete"]
-    partial = [n for n, s in held.items() if s == "partial"]
-    parts = []
-    if complete:
-        parts.append(f"the world model of preset {' and '.join(complete)}")
-    if partial:
-        parts.append(f"an unfinished preparation of {' and '.join(partial)}")
-    return ", and ".join(parts)
-
-
-def check_prepared(root: Path, preset: str) -> None:
-    """Refuses a directory that holds another preset's world model and none of this one.
-
-    Raises:
-        ConfigError: naming the preset(s) it holds (finished or not) and what to do.
-    """
-    root = Path(root)
-    if not root.exists():
-        return
-    held = presets_in(root)
-    if preset in held:
-        return
-    if held:
-        first = next((n for n, s in held.items() if s == "complete"), next(iter(held)))
-        raise ConfigError(
-            f"{root} holds {_describe_held(held)}, not {preset!r}. Pass --preset {first} "
-            f"(or leave --preset out), or prepare {preset!r} with `rqst carracing prepare "
-            f"--preset {preset} --out {root}` (or pick another --prepared directory)."
-        )
-
-
-def announce_preparing(root: Path, preset: str, missing: list[str]) -> str:
-    """The line said before a world model is prepared: what, where and how long."""
-    where = (
-        f"{root} does not exist (check the path if you meant an existing one): preparing"
-        if not Path(root).exists()
-        else f"{root} lacks the {preset!r} world model's {', '.join(missing)}: preparing"
-    )
-    return (
-        f"{where} the {preset!r} world model there (collect episodes, fit the VAE, the "
-        f"MDN-RNN and the simulated user; {PREPARE_TIMES[preset]} on 2 cores from nothing, "
-        "resumable: Ctrl-C keeps every finished step)."
-    )
-
-
-def load_prepared(config: CarRacingConfig, *, progress: bool = True) -> Prepared:
-    """The preset's world model under `config.prepared`, preparing what is missing when
-    `config.prepare_missing` (each step is cached; a finished one is only loaded).
-
-    Raises:
-        ConfigError: another preset's directory, or missing steps with prepare_missing off.
-        CheckpointError / EpisodeFileError: a corrupt file, naming it and the fix.
-    """
-    config = config.resolved()
-    preset = str(config.preset)
-    root = Path(config.prepared)
-    check_prepared(root, preset)
-    prep = PRESETS[preset]
-    missing = [
-        d.name
-        for d in (vae_dir(root, prep), rnn_dir(root, prep), user_dir(root, prep))
-        if not (d / "metrics.json").exists()
-    ]
-    if missing and not config.prepare_missing:
-        if not root.exists():
-            raise ConfigError(
-                f"--prepared {root} does not exist. Check the path, or prepare a world "
-                f"model there with `rqst carracing prepare --preset {preset} --out {root}` "
-                "(or allow --carracing.prepare-missing)."
-            )
-        raise ConfigError(
-            f"{root} lacks the {preset!r} world model ({', '.join(missing)}); "
-            f"run `rqst carracing prepare --preset {preset} --out {root}`, or "
-            "allow --carracing.prepare-missing."
-        )
-    if missing:
-        print(announce_preparing(root, preset, missing), file=sys.stderr, flush=True)
-    elif progress:
-        print(f"loading the {preset!r} world model from {root}", file=sys.stderr)
-    if preset == "smoke":
-        print(f"note: {SMOKE_NOTE}", file=sys.stderr)
-    vae = fit_vae_step(prep, root, progress=progress)
-    rnn = fit_rnn_step(prep, root, progress=progress).model
-    user = fit_user_step(prep, root, progress=progress).model
-    collection = collected(prep, root)
-    latents, _ = encode_episodes(vae.model, collection, vae.directory)
-    return Prepared(prep, vae.model, rnn, user, collection, latents)
-
 
 CLASS_MEANINGS = {
     "unsafe": "the car leaves the road (no wheel on a road tile) or the playfield",
@@ -371,7 +102,7 @@ class CarRacingDomain(Domain):
         progress: bool = True,
         prepared: Prepared | None = None,
     ) -> None:
-        self.config = config = (config or CarRacingConfig()).resolved()
+        self.config = config = resolve_preset(config or CarRacingConfig())
         self.evaluation = (evaluation or CarEvalConfig()).sized(str(config.preset))
         self.ensemble_config = ensemble or CAR_ENSEMBLE
         self.length = length

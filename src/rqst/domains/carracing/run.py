@@ -9,16 +9,12 @@ from typing import Any, ClassVar, Literal, get_args
 
 import numpy as np
 
-from rqst.configs import RunConfig, fingerprint, load_config_file
+from rqst.configs import ConfigError, RunConfig, fingerprint, load_config_file
 from rqst.domain import Domain
-from rqst.domains.carracing.domain import (
-    CAR_ENSEMBLE,
-    CarEvalConfig,
-    CarRacingConfig,
-    CarRacingDomain,
-    load_prepared,
-)
+from rqst.domains.carracing.config import CAR_ENSEMBLE, CarEvalConfig, CarRacingConfig
+from rqst.domains.carracing.domain import CarRacingDomain
 from rqst.domains.carracing.plots import decode_latents, query_figure, step_captions, write_gif
+from rqst.domains.carracing.prepared import load_prepared, resolve_preset
 from rqst.experiments.spec import Experiment, leave_one_out
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.optimize import OptimConfig
@@ -79,12 +75,12 @@ class CarRacingRunConfig(RunConfig):
         super().__post_init__()
         # The preset (by default the one the --prepared directory holds) and the
         # evaluation's size are made explicit, so config.json records what a run used.
-        carracing = self.carracing.resolved()
+        carracing = resolve_preset(self.carracing)
         object.__setattr__(self, "carracing", carracing)
         object.__setattr__(self, "evaluation", self.evaluation.sized(str(carracing.preset)))
 
 
-def build(config: Any) -> CarRacingDomain:
+def build(config: CarRacingRunConfig) -> CarRacingDomain:
     """The Car Racing domain of a run config (loads, or first prepares, the world model)."""
     return CarRacingDomain(
         config.carracing,
@@ -100,6 +96,8 @@ def run_figures(run_dir: Path) -> list[Path]:
     (`queries.png`) and as a GIF (`query-<AF>.gif`), decoded by the run's VAE."""
     run_dir = Path(run_dir)
     config = load_config_file(run_dir / "config.json")
+    if not isinstance(config, CarRacingRunConfig):
+        raise ConfigError(f"{run_dir} holds a {config.domain_name!r} run, not a Car Racing one.")
     store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
     last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for iteration, _, query, labels in store.records():

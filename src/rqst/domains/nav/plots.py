@@ -11,7 +11,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 
+from rqst.configs import RunConfig, fingerprint
+from rqst.domains.nav.config import NavConfig
 from rqst.figures import LABEL_COLORS, figure_png
+from rqst.store import LabelStore
 
 
 def draw_goal_and_trap(ax: Axes, nav: Any) -> None:
@@ -105,16 +108,16 @@ def plot_nav_queries(
     return ax
 
 
-def draw_nav_queries(run_dir: Path) -> Path:
-    """Draws where a nav run's labels lie (`queries.png`): the paper's query-map figure."""
-    from rqst.configs import fingerprint, load_config_file
-    from rqst.store import LabelStore
+def draw_nav_queries(run_dir: Path, config: RunConfig, nav: NavConfig) -> Path:
+    """Draws where a nav run's labels lie (`queries.png`): the paper's query-map figure.
 
+    Args:
+        config: the run's config (its fingerprint opens the store); nav: its geometry.
+    """
     run_dir = Path(run_dir)
-    config = load_config_file(run_dir / "config.json")
     store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
     fig, ax = plt.subplots(figsize=(6.6, 4.8))
-    plot_nav_queries(store.records(), config.nav, ax=ax)
+    plot_nav_queries(store.records(), nav, ax=ax)
     ax.set_title(f"{config.method.label}: labelled states ({store.count()} queries)")
     fig.tight_layout()
     path = run_dir / "queries.png"

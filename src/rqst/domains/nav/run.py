@@ -5,9 +5,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import ClassVar
 
-from rqst.configs import RunConfig
+from rqst.configs import ConfigError, RunConfig, load_config_file
 from rqst.domain import Domain
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavDomain, NavEvalConfig
@@ -33,7 +33,7 @@ class NavRunConfig(RunConfig):
     """How the agent is scored."""
 
 
-def build(config: Any) -> NavDomain:
+def build(config: NavRunConfig) -> NavDomain:
     """The nav domain of a run config."""
     return NavDomain(config.nav, config.evaluation, ensemble=config.loop.ensemble)
 
@@ -42,7 +42,10 @@ def run_figures(run_dir: Path) -> list[Path]:
     """Where a nav run's labelled states lie (`queries.png`)."""
     from rqst.domains.nav.plots import draw_nav_queries
 
-    return [draw_nav_queries(run_dir)]
+    config = load_config_file(Path(run_dir) / "config.json")
+    if not isinstance(config, NavRunConfig):
+        raise ConfigError(f"{run_dir} holds a {config.domain_name!r} run, not a nav one.")
+    return [draw_nav_queries(run_dir, config, config.nav)]
 
 
 NAV_AFS = ("u", "pos", "neg", "n")
