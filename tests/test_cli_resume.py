@@ -136,6 +136,7 @@ def test_resume_counts_queries_from_where_the_run_stopped(tmp_path, monkeypatch,
     assert "] 8/8 queries" in lines[-1]
 
 
+@pytest.mark.slow  # end to end (a whole experiment through the command line): `make test-slow`
 def test_experiment_takes_every_run_option_as_its_base(tmp_path, capsys):
     out = tmp_path / "q5"
     argv = ["experiment", "nav-q5", "--seeds", "1", "--workers", "1", "--out", str(out)]
@@ -178,6 +179,7 @@ def test_progress_line_never_shows_eta_nan(capsys):
     assert lines[1].startswith("[nav rqst seed 0] 4/8 queries | test_success 0.50 | ")
 
 
+@pytest.mark.slow  # end to end (experiments run twice): `make test-slow`
 def test_reference_lines_are_keyed_by_the_base_config(tmp_path):
     from dataclasses import replace
 

@@ -47,6 +47,7 @@ def test_unknown_domain_lists_every_registered_domain():
         config_from_dict({})
 
 
+@pytest.mark.slow  # end to end (a package installed and its experiment run): `make test-slow`
 def test_a_package_adds_a_domain_through_the_entry_point(line_package, tmp_path, capsys):
     assert "line" in domain_names()
     assert main(["--help"]) == 0

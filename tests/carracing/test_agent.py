@@ -102,6 +102,7 @@ def test_driver_config_refuses_levels_outside_the_bounds():
         DriverConfig(steer_levels=(0.0,), pedal_levels=((1.0, 0.0),), n_random=0, n_restarts=2)
 
 
+@pytest.mark.slow  # end to end (planned episodes in the real Box2D env): `make test-slow`
 def test_an_episode_is_planned_in_the_model_and_scored_in_the_real_env(parts, capsys):
     model, ens = parts
     vae = Vae(

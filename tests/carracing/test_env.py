@@ -110,6 +110,7 @@ def test_an_episode_runs_exactly_max_steps():
     e.close()
 
 
+@pytest.mark.slow  # end to end (whole episodes of three drivers in Box2D): `make test-slow`
 def test_drivers_rank_competent_over_cautious_over_random(env):
     track = EVAL_TRACK_SEEDS[0]
     rewards = {p: drive(env, p, track, 0, 250).true_reward for p in ("competent", "cautious")}
@@ -126,6 +127,7 @@ def test_the_pedals_driver_presses_gas_and_brake_whatever_the_speed(env):
     assert np.count_nonzero(ep.labels == 2) > 0  # it still drives down the road
 
 
+@pytest.mark.slow  # end to end (whole explorer episodes in Box2D): `make test-slow`
 def test_the_explorer_stands_on_the_road_drives_stop_and_go_and_holds_steering_offsets(env):
     """The explorer shows what the pedals and the wheel do: it stands still on the road
     (neutral, never unsafe), drives on to new road (good), at many speeds, and steers

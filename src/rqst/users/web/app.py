@@ -6,10 +6,16 @@ from __future__ import annotations
 import json
 import secrets
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any
+
+from starlette.applications import Starlette
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import Request
+from starlette.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
+from starlette.routing import Route
 
 from rqst.types import ABSTAIN, LabelledSet, Query
 from rqst.users.web.desk import (
@@ -92,64 +98,56 @@ def _split_host(header: str) -> tuple[str, str | None]:
     return name, port
 
 
-def create_app(
-    desk: LabelDesk,
-    view: View,
-    token: str,
-    model: ModelView | None = None,
-    *,
-    hosts: Sequence[str] = (),
-) -> Any:
-    """The Starlette app over `desk` (and the model's current view, when given).
+class _Routes:
+    """The app's routes over one desk: what the page reads (the page, the state, a query's
+    image, the model's view) and what it sends (a label, an undo), each behind `guard`."""
 
-    A request's `Host` header must name this machine (`localhost`, `127.0.0.1`, `[::1]`),
-    the address the request reached, or one of `hosts`, with the port it reached; any
-    other gets 403 (a page of another site cannot reach the app by rebinding its DNS name).
-    """
-    from starlette.applications import Starlette
-    from starlette.concurrency import run_in_threadpool
-    from starlette.requests import Request
-    from starlette.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
-    from starlette.routing import Route
+    def __init__(
+        self, desk: LabelDesk, view: View, token: str, model: ModelView | None, hosts: Sequence[str]
+    ) -> None:
+        self.desk, self.view, self.token, self.model = desk, view, token, model
+        self.page = resources.files("rqst.users").joinpath("web_page.html").read_text()
+        self.drawing = threading.Lock()  # pyplot's state is global: one figure at a time
+        self.named = {*LOCAL_HOSTS, *(_host_name(h) for h in hosts if h not in WILDCARDS)}
 
-    page = resources.files("rqst.users").joinpath("web_page.html").read_text()
-    drawing = threading.Lock()  # pyplot's state is global: one figure at a time
-
-    def render(query: Query, t: int) -> bytes:
-        with drawing:
-            return view.render(query, t)
-
-    def authorised(request: Request) -> bool:
+    def authorised(self, request: Request) -> bool:
         given = request.query_params.get("token") or request.headers.get("x-rqst-token", "")
-        return secrets.compare_digest(given.encode(), token.encode())
+        return secrets.compare_digest(given.encode(), self.token.encode())
 
-    named = {*LOCAL_HOSTS, *(_host_name(h) for h in hosts if h not in WILDCARDS)}
-
-    def known_host(request: Request) -> bool:
+    def known_host(self, request: Request) -> bool:
         reached = request.scope.get("server") or ("", None)
         name, port = _split_host(request.headers.get("host", ""))
-        if name not in named and name != _host_name(str(reached[0])):
+        if name not in self.named and name != _host_name(str(reached[0])):
             return False
         return port == str(reached[1]) or (port is None and reached[1] == 80)
 
-    def guard(handler):
+    def guard(self, handler: Callable[[Request], Awaitable[Response]]) -> Any:
         async def wrapped(request: Request) -> Response:
-            if not known_host(request):
+            if not self.known_host(request):
                 return PlainTextResponse(
                     "forbidden: the Host header names no address of this app; open the URL "
                     "the run printed",
                     status_code=403,
                 )
-            if not authorised(request):
+            if not self.authorised(request):
                 return PlainTextResponse("forbidden", status_code=403)
             return await handler(request)
 
         return wrapped
 
-    async def index(request: Request) -> Response:
-        return HTMLResponse(page, headers={"Cache-Control": "no-store"})
+    def render(self, query: Query, t: int) -> bytes:
+        with self.drawing:
+            return self.view.render(query, t)
 
-    async def state(request: Request) -> Response:
+    def drawn(self, view_of_model: ModelView) -> bytes | None:
+        with self.drawing:
+            return view_of_model.png()
+
+    async def index(self, request: Request) -> Response:
+        return HTMLResponse(self.page, headers={"Cache-Control": "no-store"})
+
+    async def state(self, request: Request) -> Response:
+        desk, view, model = self.desk, self.view, self.model
         pending = desk.current()
         query = None
         if pending is not None:
@@ -169,76 +167,91 @@ def create_app(
         }
         return JSONResponse(body, headers={"Cache-Control": "no-store"})
 
-    async def image(request: Request) -> Response:
-        pending = desk.current()
+    async def image(self, request: Request) -> Response:
+        pending = self.desk.current()
         qid, t = request.path_params["qid"], request.path_params["t"]
         if pending is None or pending.id != qid:
             return JSONResponse({"error": f"query {qid} is not the one being asked"}, 404)
         if not 0 <= t < pending.query.length:
             return JSONResponse({"error": f"transition {t} is out of range"}, 404)
-        png = await run_in_threadpool(render, pending.query, t)
+        png = await run_in_threadpool(self.render, pending.query, t)
         return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
-    async def model_png(request: Request) -> Response:
-        png = None if model is None else await run_in_threadpool(drawn, model)
+    async def model_png(self, request: Request) -> Response:
+        png = None if self.model is None else await run_in_threadpool(self.drawn, self.model)
         if png is None:
             return JSONResponse({"error": "no view of the model yet"}, 404)
         return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
-    def drawn(view_of_model: ModelView) -> bytes | None:
-        with drawing:
-            return view_of_model.png()
-
-    async def read_json(request: Request) -> tuple[Any, Response | None]:
-        kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
-        if kind != "application/json":
-            return None, JSONResponse(
-                {
-                    "error": f"the body must be JSON sent as Content-Type: application/json, "
-                    f"not {kind or 'no type'}"
-                },
-                415,
-            )
-        size = request.headers.get("content-length")
-        if size is not None and (not size.isdigit() or int(size) > MAX_BODY):
-            return None, JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
-        raw = await request.body()
-        if len(raw) > MAX_BODY:
-            return None, JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
-        try:
-            return json.loads(raw), None
-        except RecursionError:
-            return None, JSONResponse(
-                {"error": 'the body is nested too deeply: send {"query": id, "labels": [...]}'},
-                400,
-            )
-        except ValueError as err:  # not JSON, or not UTF-8
-            return None, JSONResponse({"error": f"the body must be JSON ({err})"}, 400)
-
-    async def label(request: Request) -> Response:
+    async def label(self, request: Request) -> Response:
         body, error = await read_json(request)
         if error is not None:
             return error
         if not isinstance(body, dict) or set(body) != {"query", "labels"}:
             return JSONResponse({"error": 'the body must be {"query": id, "labels": [...]}'}, 400)
-        code, out = await run_in_threadpool(desk.answer, body["query"], body["labels"])
+        code, out = await run_in_threadpool(self.desk.answer, body["query"], body["labels"])
         return JSONResponse(out, code)
 
-    async def undo(request: Request) -> Response:
+    async def undo(self, request: Request) -> Response:
         body, error = await read_json(request)
         if error is not None:
             return error
         if body != {}:
             return JSONResponse({"error": "the body must be {}"}, 400)
-        code, out = await run_in_threadpool(desk.undo)
+        code, out = await run_in_threadpool(self.desk.undo)
         return JSONResponse(out, code)
 
+
+async def read_json(request: Request) -> tuple[Any, Response | None]:
+    """A request's JSON body, or the response refusing it: not sent as JSON (415), larger
+    than MAX_BODY (413), malformed or nested too deeply (400)."""
+    kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if kind != "application/json":
+        return None, JSONResponse(
+            {
+                "error": f"the body must be JSON sent as Content-Type: application/json, "
+                f"not {kind or 'no type'}"
+            },
+            415,
+        )
+    size = request.headers.get("content-length")
+    if size is not None and (not size.isdigit() or int(size) > MAX_BODY):
+        return None, JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
+    raw = await request.body()
+    if len(raw) > MAX_BODY:
+        return None, JSONResponse({"error": f"body larger than {MAX_BODY} bytes"}, 413)
+    try:
+        return json.loads(raw), None
+    except RecursionError:
+        return None, JSONResponse(
+            {"error": 'the body is nested too deeply: send {"query": id, "labels": [...]}'},
+            400,
+        )
+    except ValueError as err:  # not JSON, or not UTF-8
+        return None, JSONResponse({"error": f"the body must be JSON ({err})"}, 400)
+
+
+def create_app(
+    desk: LabelDesk,
+    view: View,
+    token: str,
+    model: ModelView | None = None,
+    *,
+    hosts: Sequence[str] = (),
+) -> Any:
+    """The Starlette app over `desk` (and the model's current view, when given).
+
+    A request's `Host` header must name this machine (`localhost`, `127.0.0.1`, `[::1]`),
+    the address the request reached, or one of `hosts`, with the port it reached; any
+    other gets 403 (a page of another site cannot reach the app by rebinding its DNS name).
+    """
+    r = _Routes(desk, view, token, model, hosts)
     routes = [
-        Route("/", guard(index)),
-        Route("/api/state", guard(state)),
-        Route("/api/query/{qid:int}/{t:int}.png", guard(image)),
-        Route("/api/label", guard(label), methods=["POST"]),
-        Route("/api/undo", guard(undo), methods=["POST"]),
-        Route("/api/model.png", guard(model_png)),
+        Route("/", r.guard(r.index)),
+        Route("/api/state", r.guard(r.state)),
+        Route("/api/query/{qid:int}/{t:int}.png", r.guard(r.image)),
+        Route("/api/label", r.guard(r.label), methods=["POST"]),
+        Route("/api/undo", r.guard(r.undo), methods=["POST"]),
+        Route("/api/model.png", r.guard(r.model_png)),
     ]
     return Starlette(routes=routes)
