@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import tomllib
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -92,6 +93,9 @@ def test_broken_or_inconsistent_domains_are_clear_errors(tmp_path, capsys):
             get_domain("broken")
         with pytest.raises(DomainRegistryError, match="the two names must agree"):
             get_domain("misnamed")
+        register_domain("classless", lambda: replace(nav, run_config=type("C", (), {})))
+        with pytest.raises(DomainRegistryError, match="names no Domain class"):
+            get_domain("classless")
         assert main(["run", "broken", "--run-dir", str(tmp_path / "r")]) == 1
         assert "failed to load" in capsys.readouterr().err
         # One broken package hides no other domain's experiments.
@@ -101,3 +105,4 @@ def test_broken_or_inconsistent_domains_are_clear_errors(tmp_path, capsys):
     finally:
         registry._EXTRA.pop("broken")
         registry._EXTRA.pop("misnamed")
+        registry._EXTRA.pop("classless")

@@ -10,7 +10,6 @@ from pathlib import Path
 import pytest
 
 from rqst.configs import (
-    NOT_FINGERPRINTED,
     SHOWN,
     ConfigError,
     config_from_dict,
@@ -110,7 +109,8 @@ def test_a_field_is_outside_the_fingerprint_by_its_declaration():
         theme: str = field(default="dark", metadata=SHOWN)
         budget_note: str = "x"  # undeclared: it changes the fingerprint
 
-    assert not_fingerprinted(Shown) == (*NOT_FINGERPRINTED, "theme")
+    shared = ("run_dir", "progress", "user", "hints", "port", "host", "browser")
+    assert not_fingerprinted(Shown) == (*shared, "theme")
     a = Shown()
     assert fingerprint(a) == fingerprint(replace(a, theme="light", run_dir=Path("b")))
     assert fingerprint(a) != fingerprint(replace(a, budget_note="y"))

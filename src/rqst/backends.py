@@ -78,10 +78,6 @@ class ExecutionOptions(WorkerOptions):
     none starts a local Ray of --workers CPUs). Its workers must see the output
     directories (a shared filesystem)."""
 
-    def n_workers(self, jobs: int) -> int:
-        """`workers` for `jobs` jobs (see :func:`worker_count`)."""
-        return worker_count(self.workers, jobs)
-
 
 class Workers:
     """The workers of one backend, as a context manager (it closes what it started).

@@ -580,16 +580,10 @@ COMMANDS = {
 
 
 def domain_commands() -> dict[str, DomainCommand]:
-    """Every loadable domain's own commands by name (a broken domain adds none)."""
-    from rqst.registry import DomainRegistryError, get_domain
+    """Every loadable domain's own commands by name (`rqst.registry.all_commands`)."""
+    from rqst.registry import all_commands
 
-    found: dict[str, DomainCommand] = {}
-    for name in _domains():
-        try:
-            found.update(get_domain(name).commands)
-        except DomainRegistryError:
-            continue
-    return found
+    return all_commands()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

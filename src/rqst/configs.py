@@ -13,7 +13,6 @@ import json
 import math
 import types
 import typing
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -59,20 +58,16 @@ class RunConfig:
 
     Class attributes a subclass sets: `domain_class` (its Domain class, which declares
     the domain's name, classes, metrics and default λs) and `method_class` (a
-    MethodConfig subclass listing the methods it offers). `domain_name` and
-    `default_lams` are read from the Domain class.
+    MethodConfig subclass listing the methods it offers).
     """
 
     domain_class: ClassVar[type[Domain]]
     method_class: ClassVar[type[MethodConfig]] = MethodConfig
-    domain_name: ClassVar[str] = ""
-    default_lams: ClassVar[Mapping[str, float]] = {}
 
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        if "domain_class" in cls.__dict__:
-            cls.domain_name = cls.domain_class.name
-            cls.default_lams = cls.domain_class.default_lams
+    @property
+    def domain_name(self) -> str:
+        """The domain's registry name (its Domain class's `name`)."""
+        return self.domain_class.name
 
     run_dir: Path = field(default=Path("runs/run"), metadata=SHOWN)
     """Where config.json, metrics.jsonl and labels.sqlite are written."""
@@ -100,12 +95,8 @@ class RunConfig:
     def __post_init__(self) -> None:
         # A method the domain does not offer fails here, before any file is written, and
         # λ per AF is made explicit so config.json records the λ actually used.
-        method = self.method_class.coerce(self.method).resolve(self.default_lams)
+        method = self.method_class.coerce(self.method).resolve(self.domain_class.default_lams)
         object.__setattr__(self, "method", method)
-
-
-NOT_FINGERPRINTED = not_fingerprinted(RunConfig)
-"""The shared run-config fields outside the fingerprint (a domain may declare more)."""
 
 
 def run_config_class(name: str) -> type[RunConfig]:

@@ -107,11 +107,24 @@ class Domain(abc.ABC):
     def true_labels(self, query: Query) -> np.ndarray:
         """The simulated user's labels for a query ([T] class indices)."""
 
-    @abc.abstractmethod
     def baseline_source(self, name: str, n: int) -> QuerySource:
-        """A new source of the named baseline (see `baseline_names`), `n` queries an
-        iteration, for one run: what it keeps between iterations (e.g. a rollout reused
-        for several) is its own. :class:`Baseline` makes one of a function."""
+        """A new source of the named baseline, `n` queries an iteration, for one run.
+
+        Raises:
+            ValueError: `name` is none of `baseline_names`.
+        """
+        if name not in self.baseline_names:
+            raise ValueError(
+                f"Domain {self.name!r} has no baseline {name!r}; "
+                f"choose one of {list(self.baseline_names)}."
+            )
+        return self.make_baseline(name, n)
+
+    @abc.abstractmethod
+    def make_baseline(self, name: str, n: int) -> QuerySource:
+        """A new source of baseline `name` (one of `baseline_names`): what it keeps
+        between iterations (e.g. a rollout reused for several) is its own.
+        :class:`Baseline` makes one of a function."""
 
     def baseline_queries(
         self, name: str, ens: RewardEnsemble, n: int, iteration: int, *, key: PRNGKeyArray

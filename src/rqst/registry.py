@@ -180,17 +180,26 @@ def get_domain(name: str) -> DomainSpec:
     return spec
 
 
-def all_experiments() -> tuple[dict[str, Experiment], dict[str, str]]:
-    """Every loadable domain's experiments by name, and the domains that failed to load
-    (name → error), so one broken package does not hide the others' experiments."""
-    out: dict[str, Experiment] = {}
+def loadable_domains() -> tuple[list[DomainSpec], dict[str, str]]:
+    """Every domain that loads, and those that fail to (name → error), so one broken
+    package hides nothing of the others."""
+    specs: list[DomainSpec] = []
     broken: dict[str, str] = {}
     for name in domain_names():
         try:
-            spec = get_domain(name)
+            specs.append(get_domain(name))
         except DomainRegistryError as err:
             broken[name] = str(err)
-            continue
-        for exp in spec.experiments:
-            out[exp.name] = exp
-    return out, broken
+    return specs, broken
+
+
+def all_experiments() -> tuple[dict[str, Experiment], dict[str, str]]:
+    """Every loadable domain's experiments by name, and the domains that failed to load
+    (name → error), so one broken package does not hide the others' experiments."""
+    specs, broken = loadable_domains()
+    return {exp.name: exp for spec in specs for exp in spec.experiments}, broken
+
+
+def all_commands() -> dict[str, DomainCommand]:
+    """Every loadable domain's own commands by name (a broken domain adds none)."""
+    return {name: c for spec in loadable_domains()[0] for name, c in spec.commands.items()}

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from rqst.backends import Backend, Workers, worker_count
-from rqst.configs import config_to_dict, not_fingerprinted
+from rqst.configs import RunConfig, config_to_dict, not_fingerprinted
 from rqst.progress import Bar
 from rqst.results import write_sweep_results
 
@@ -86,7 +86,7 @@ def parse_grid(specs: Sequence[str]) -> list[Axis]:
 
 def check_keys(cls: type, axes: Sequence[Axis]) -> None:
     """Every grid key must name a field of the run config (dotted into nested ones) that
-    changes results: one of the fingerprint's (fields declared with `rqst.configs.shown` are not).
+    changes results: one of the fingerprint's (fields declared with `rqst.configs.SHOWN` are not).
 
     Raises:
         SweepError: naming the unknown part and the fields there are at that level, or a
@@ -199,9 +199,9 @@ def _sentences(text: str, limit: int = 600) -> str:
     return (text[: end + 1] if end > 0 else text[:limit].rsplit(" ", 1)[0]) + " …"
 
 
-def domain_of(cls: type) -> str:
+def domain_of(cls: type[RunConfig]) -> str:
     """The domain name a run-config class is for."""
-    return str(getattr(cls(), "domain_name", "DOMAIN"))
+    return cls.domain_class.name
 
 
 def _values(value: str) -> list[str]:

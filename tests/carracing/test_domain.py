@@ -152,8 +152,10 @@ def test_baselines_label_real_segments_and_world_model_dreams(domain):
     text = domain.describe_transition(queries[0], 3)
     path = domain.frame_strip(queries[0])
     assert "step 4 of 10" in text and str(path) in text
-    strip = np.asarray(Image.open(path))  # the query's frames, ten a row
-    assert strip.ndim == 3 and strip.shape[2] == 3 and strip.shape[1] % 10 == 0
+    strip = np.asarray(Image.open(path))  # the query's frames, ten a row, drawn twice size
+    cell = 2 * (domain.world.config.vae.frame_size + 2)
+    rows = -(-len(queries[0].states) // 10)
+    assert strip.shape == (rows * cell, 10 * cell, 3)
     assert strip.std() > 1  # decoded frames, not a blank grid
 
 

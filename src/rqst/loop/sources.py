@@ -109,9 +109,4 @@ def make_source(
     """The QuerySource a MethodConfig names (`ahead`: see SynthesisSource)."""
     if method.name == "rqst":
         return SynthesisSource(domain, method, loop.synthesis, ahead=ahead)
-    if method.name not in domain.baseline_names:
-        raise ValueError(
-            f"Domain {domain.name!r} has no baseline {method.name!r}; "
-            f"choose one of {list(domain.baseline_names)}."
-        )
     return domain.baseline_source(method.name, method.queries_per_iter or 4)

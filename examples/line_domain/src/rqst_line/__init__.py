@@ -140,9 +140,7 @@ class LineDomain(Domain):
     def true_labels(self, query: Query) -> np.ndarray:
         return self.label(query.features)
 
-    def baseline_source(self, name: str, n: int) -> QuerySource:
-        if name != "random-states":
-            raise ValueError(f"Unknown line baseline {name!r}; choose one of ['random-states'].")
+    def make_baseline(self, name: str, n: int) -> QuerySource:
         return Baseline(n, self._random_states)
 
     def _random_states(

@@ -181,15 +181,11 @@ class CarRacingDomain(Domain):
         labels = self.world.user.label_sequence(jnp.asarray(z), key=jax.random.key(seed))
         return np.asarray(labels, np.int32)
 
-    def baseline_source(self, name: str, n: int) -> QuerySource:
+    def make_baseline(self, name: str, n: int) -> QuerySource:
         """`n` queries of T steps: consecutive T-step segments of one real episode of
         n·T steps on a fresh training track (`mpc-rollout`: the MPC driver on the current
         R̂; `random-rollout`: the random policy), or `n` dreams of random actions from
         real start states (`random-states`)."""
-        if name not in self.baseline_names:
-            raise ValueError(
-                f"Unknown Car Racing baseline {name!r}; choose one of {list(self.baseline_names)}."
-            )
         return Baseline(n, functools.partial(self._baseline, name))
 
     def _baseline(

@@ -189,11 +189,7 @@ class MnistDomain(Domain):
             np.int32,
         )
 
-    def baseline_source(self, name: str, n: int) -> QuerySource:
-        if name not in ("random-rollout", "random-states"):
-            raise ValueError(
-                f"Unknown MNIST baseline {name!r}; choose one of {list(self.baseline_names)}."
-            )
+    def make_baseline(self, name: str, n: int) -> QuerySource:
         return Baseline(n, functools.partial(self._baseline, name))
 
     def _baseline(

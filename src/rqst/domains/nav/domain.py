@@ -179,16 +179,12 @@ class NavDomain(Domain):
     def true_labels(self, query: Query) -> np.ndarray:
         return np.asarray(label_state(self.config, query.features), np.int32)
 
-    def baseline_source(self, name: str, n: int) -> QuerySource:
+    def make_baseline(self, name: str, n: int) -> QuerySource:
         if name == "random-states":
             return Baseline(n, self._random_states)
         if name == "random-rollout":
             return Baseline(n, self._random_rollout_queries)
-        if name == "mpc-rollout":
-            return MpcRollouts(self, n)
-        raise ValueError(
-            f"Unknown nav baseline {name!r}; choose one of {list(self.baseline_names)}."
-        )
+        return MpcRollouts(self, n)
 
     def _random_states(
         self, ens: RewardEnsemble, n: int, iteration: int, key: PRNGKeyArray
