@@ -20,6 +20,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "rqst._tracing",
             "rqst.types",
             "rqst.errors",
+            "rqst.fields",
             "rqst.optimize",
             "rqst.results",
             "rqst.progress",

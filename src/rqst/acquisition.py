@@ -2,8 +2,9 @@
 
 Each is written for one trajectory; `vmap` at the call site for a batch.
 Names used in configs and on the command line: `u` (uncertainty, J_u), `pos` (reward,
-J_+), `neg` (negative reward, J_-), `n` (novelty, J_n). A hybrid is a weighted sum,
-written like `pos+n` or `u+0.5*n`.
+J_+), `neg` (negative reward, J_-), `n` (novelty, J_n), and beyond the paper `v`
+(uncertainty where the agent goes, J_v). A hybrid is a weighted sum, written like `pos+n`
+or `u+0.5*n`.
 """
 
 from __future__ import annotations
@@ -20,15 +21,17 @@ from jaxtyping import Array, Float, PRNGKeyArray
 from rqst.reward.ensemble import RewardEnsemble
 from rqst.types import PaddedSet
 
-AfName = Literal["u", "pos", "neg", "n"]
+AfName = Literal["u", "pos", "neg", "n", "v"]
 AF_NAMES: tuple[str, ...] = get_args(AfName)
-AF_SYMBOLS = {"u": "J_u", "pos": "J_+", "neg": "J_-", "n": "J_n"}
+AF_SYMBOLS = {"u": "J_u", "pos": "J_+", "neg": "J_-", "n": "J_n", "v": "J_v"}
 """Each AF's symbol in the paper, as figures and legends write it."""
 AF_DESCRIPTIONS = {
     "u": "J_u: ensemble disagreement (mean KL of members to the mean)",
     "pos": "J_+: predicted reward Σ R̂",
     "neg": "J_-: negative predicted reward −Σ R̂",
     "n": "J_n: novelty against all labelled trajectories",
+    "v": "J_v: J_u weighted by nearness to the states the current agent would visit "
+    "(imagined in the model; domains with an agent)",
 }
 
 
@@ -47,6 +50,39 @@ def kl_disagreement(probs: Float[Array, "m C"], eps: float = 1e-12) -> Float[Arr
 def uncertainty(ens: RewardEnsemble, features: Float[Array, "T d"]) -> Float[Array, ""]:
     """J_u: mean over transitions of the ensemble's KL disagreement."""
     return jnp.mean(jax.vmap(lambda x: kl_disagreement(ens.probs(x)))(features))
+
+
+def nearness(
+    embeds: Float[Array, "T e"], points: Float[Array, "K e"], mask: Float[Array, " K"], scale: float
+) -> Float[Array, " T"]:
+    """Per transition: max over the valid points of exp(−‖f(s) − p‖² / (2 ℓ²)), ℓ = `scale`
+    (0 where no point is valid)."""
+    sq = jnp.sum(jnp.square(embeds[:, None, :] - points[None, :, :]), axis=-1)
+    return jnp.max(jnp.exp(-sq / (2.0 * scale**2)) * mask[None, :], axis=1)
+
+
+def visit_uncertainty(
+    ens: RewardEnsemble,
+    features: Float[Array, "T d"],
+    embeds: Float[Array, "T e"],
+    visits: Float[Array, "K e"],
+    mask: Float[Array, " K"],
+    scale: float,
+) -> Float[Array, ""]:
+    """J_v: mean over transitions of the ensemble's disagreement times the state's nearness
+    to the states the current agent would visit (`visits`): uncertainty where it matters to
+    the agent, none where it would never go."""
+    dis = jax.vmap(lambda x: kl_disagreement(ens.probs(x)))(features)
+    return jnp.mean(dis * nearness(embeds, visits, mask, scale))
+
+
+def repulsion(
+    embeds: Float[Array, "T e"], others: Float[Array, "K e"], mask: Float[Array, " K"], scale: float
+) -> Float[Array, ""]:
+    """Mean over transitions of Σ_k exp(−‖f(s) − f(s_k)‖² / (2 ℓ²)) over the valid states of
+    the round's earlier queries: subtracted (times β) so a round does not ask twice."""
+    sq = jnp.sum(jnp.square(embeds[:, None, :] - others[None, :, :]), axis=-1)
+    return jnp.mean(jnp.sum(jnp.exp(-sq / (2.0 * scale**2)) * mask[None, :], axis=1))
 
 
 def reward_sum(
@@ -111,6 +147,11 @@ class Acquisition:
         """Whether any term reads the labelled set (J_n); the others read only R̂."""
         return any(n == "n" for _, n in self.terms)
 
+    @property
+    def uses_visits(self) -> bool:
+        """Whether any term reads the agent's visited states (J_v)."""
+        return any(n == "v" for _, n in self.terms)
+
     def bind(
         self,
         ens: RewardEnsemble,
@@ -119,20 +160,29 @@ class Acquisition:
         n_ref_samples: int = 0,
         *,
         key: PRNGKeyArray | None = None,
+        visits: tuple[Array, Array] | None = None,
+        scale: float = 1.0,
     ) -> Callable[[Array, Array], Array]:
         """Fixes the ensemble and labelled set; returns `J(features [T, d], embeds [T, e])`.
 
         Work that does not depend on the query (novelty weights) is done here, once.
         With `n_ref_samples > 0` (and a key) J_n uses that many reference states drawn
         with probability w_n from ALL labelled data: an unbiased estimate, fresh per query.
+        J_v reads `visits` (embeddings [K, e] and mask [K] of the agent's states) at
+        length scale `scale`.
         """
+        if self.uses_visits and visits is None:
+            raise ValueError(
+                "J_v needs the states the agent would visit, and this domain has no agent to "
+                "imagine them (Domain.agent_visits); use u, pos, neg or n."
+            )
         ref_embeds, weights = ref.embeds, None
         if self.uses_data:
             weights = novelty_weights(ref)
             if n_ref_samples and key is not None and n_ref_samples < weights.shape[0]:
                 ref_embeds, weights = _reference_sample(ref.embeds, weights, n_ref_samples, key)
         return lambda features, embeds: self._value(
-            ens, ref_embeds, weights, class_rewards, features, embeds
+            ens, ref_embeds, weights, class_rewards, features, embeds, visits, scale
         )
 
     def __call__(
@@ -146,11 +196,16 @@ class Acquisition:
         """J(τ) for one trajectory of reward-model features and state embeddings."""
         return self.bind(ens, ref, class_rewards)(features, embeds)
 
-    def _value(self, ens, ref_embeds, weights, class_rewards, features, embeds) -> Array:
+    def _value(
+        self, ens, ref_embeds, weights, class_rewards, features, embeds, visits, scale
+    ) -> Array:
         total = jnp.zeros(())
         for weight, name in self.terms:
             if name == "u":
                 value = uncertainty(ens, features)
+            elif name == "v":
+                points, mask = visits
+                value = visit_uncertainty(ens, features, embeds, points, mask, scale)
             elif name == "pos":
                 value = reward_sum(ens, features, class_rewards)
             elif name == "neg":

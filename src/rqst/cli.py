@@ -421,10 +421,36 @@ def print_summary(summary: dict) -> None:
             stat = info["metrics"].get(m)
             cells.append("-" if stat is None else f"{stat['mean']:.3f} ± {stat['stderr']:.3f}")
         print(" | ".join(cells))
+    if summary.get("interval") == "bootstrap":
+        print_curves(summary)
     for p in summary.get("figures", []):
         print(f"figure: {p}")
     if summary.get("wall_time_s") is not None:
         print(f"wall time: {summary['wall_time_s']:.0f} s")
+
+
+def print_curves(summary: dict) -> None:
+    """Each plotted metric's mean [95% CI] per method at every evaluated label count, and
+    each method's median wall time per run."""
+    if summary.get("labeller"):
+        print(f"labeller: {summary['labeller']}")
+    for metric in summary["plotted_metrics"]:
+        counts = sorted(
+            {p["n"] for info in summary["methods"].values() for p in info["curves"].get(metric, [])}
+        )
+        print(f"\n{metric.removeprefix('eval/')}: mean [95% stratified bootstrap CI]")
+        print(" | ".join(["method", *(str(n) for n in counts)]))
+        for label, info in summary["methods"].items():
+            at = {p["n"]: p for p in info["curves"].get(metric, [])}
+            cells = [
+                f"{at[n]['mean']:.3f} [{at[n]['lo']:.3f}, {at[n]['hi']:.3f}]" if n in at else "-"
+                for n in counts
+            ]
+            print(" | ".join([label, *cells]))
+    print("\nwall time per run (median): method | total s | without evaluations s")
+    for label, info in summary["methods"].items():
+        if "wall_s" in info:
+            print(f"{label} | {info['wall_s']:.0f} | {info['wall_s_without_eval']:.0f}")
 
 
 def _plot_parser() -> argparse.ArgumentParser:

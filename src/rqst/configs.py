@@ -19,7 +19,9 @@ from typing import Any, ClassVar, Literal
 
 from rqst.domain import Domain
 from rqst.errors import ConfigError as ConfigError  # raised here; defined for every layer
+from rqst.fields import LATER, at_later_default
 from rqst.loop import LoopConfig, MethodConfig
+from rqst.loop.labeller import LabellerConfig
 from rqst.registry import get_domain
 
 UserName = Literal["simulated", "terminal", "web"]
@@ -81,6 +83,9 @@ class RunConfig:
     """Who labels: `simulated` (the domain's true labeller), `terminal` (you, at a prompt)
     or `web` (you, in a browser). Not part of the fingerprint, so a run can be resumed by
     another kind."""
+    labeller: LabellerConfig = field(default_factory=LabellerConfig, metadata=LATER)
+    """`--user simulated`: how it departs from the true labeller (label noise, and "can't
+    tell" far from real states); the default is the true labeller."""
     hints: bool = field(default=True, metadata=SHOWN)
     """Labelling by hand: show what the task knows beside each query (nav: the goal and
     trap); `--no-hints` shows the state alone. Not part of the fingerprint."""
@@ -205,11 +210,24 @@ def config_from_dict(data: dict[str, Any]) -> RunConfig:
 def fingerprint(config: RunConfig) -> str:
     """A short hash of everything in a run config that changes results, and of the
     algorithm's version (:data:`RESULTS_VERSION`)."""
-    data = config_to_dict(config)
+    data = {"domain": config.domain_name, **_fingerprinted(config)}
     for key in not_fingerprinted(type(config)):
         data.pop(key, None)
     text = json.dumps({"results_version": RESULTS_VERSION, **data}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _fingerprinted(obj: Any) -> Any:
+    """:func:`to_jsonable` without the LATER options left at their defaults."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {
+            f.name: _fingerprinted(getattr(obj, f.name))
+            for f in dataclasses.fields(obj)
+            if not at_later_default(f, getattr(obj, f.name))
+        }
+    if isinstance(obj, tuple | list):
+        return [_fingerprinted(v) for v in obj]
+    return to_jsonable(obj)
 
 
 def load_config_file(path: Path) -> RunConfig:

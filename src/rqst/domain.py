@@ -76,6 +76,9 @@ class Domain(abc.ABC):
     """λ per AF name when a method gives none (`MethodConfig.resolve`); absent names get 0."""
     metric_names: ClassVar[Mapping[str, str]] = {}
     """Readable names of this domain's own metrics, for figures (others: from the key)."""
+    embed_scale: ClassVar[float] = 1.0
+    """A distance in state-embedding space at which two states differ (the length scale
+    of a diverse round's repulsion and of J_v; `MethodConfig.scale` overrides it)."""
     progress_metrics: ClassVar[tuple[str, ...]] = ()
     """Metrics the progress line shows after the headline one (e.g. `eval/unsafe_recall`)."""
 
@@ -106,6 +109,18 @@ class Domain(abc.ABC):
     @abc.abstractmethod
     def true_labels(self, query: Query) -> np.ndarray:
         """The simulated user's labels for a query ([T] class indices)."""
+
+    def agent_visits(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> np.ndarray | None:
+        """Embeddings [K, e] (K fixed) of states the current agent would visit planning on
+        `ens`, imagined in the model, never acted out (for J_v); None: no agent here."""
+        del ens, key
+        return None
+
+    def real_embeds(self) -> np.ndarray | None:
+        """Embeddings of real states [N, e] (what exists: real images, real frames), for a
+        simulated person who cannot tell what a query far from all of them shows
+        (`LabellerConfig.abstain_distance`). None: every state the model can make is real."""
+        return None
 
     def baseline_source(self, name: str, n: int) -> QuerySource:
         """A new source of the named baseline, `n` queries an iteration, for one run.

@@ -21,7 +21,12 @@ from matplotlib.axes import Axes
 from rqst.figures import COLORS, pretty, style
 from rqst.progress import plural
 from rqst.registry import DomainRegistryError, get_domain
-from rqst.results import read_metrics, read_results, read_sweep_results
+from rqst.results import (
+    read_metrics,
+    read_results,
+    read_sweep_results,
+    stratified_bootstrap_ci,
+)
 
 
 def metric_names(domain: str | None) -> Mapping[str, str]:
@@ -42,7 +47,9 @@ def _run_domain(run_dir: Path) -> str | None:
         return None
 
 
-def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str):
+def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str, band: str = "stderr"):
+    """xs, means, and the band's lower and upper edges (mean ± s.e., or the 95% stratified
+    bootstrap interval over seeds)."""
     by_x: dict[int, list[float]] = {}
     for r in rows:
         if r["method"] == method and r["metric"] == metric:
@@ -50,8 +57,11 @@ def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str):
     xs = np.asarray(sorted(by_x))
     vals = [np.asarray(by_x[x]) for x in xs]
     mean = np.asarray([v.mean() for v in vals])
+    if band == "bootstrap":
+        cis = np.asarray([stratified_bootstrap_ci([v.tolist()])[1:] for v in vals]).reshape(-1, 2)
+        return xs, mean, cis[:, 0], cis[:, 1]
     se = np.asarray([v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else 0.0 for v in vals])
-    return xs, mean, se
+    return xs, mean, mean - se, mean + se
 
 
 REFERENCE_STYLES = {
@@ -70,11 +80,14 @@ def plot_metric(
     reference: dict[str, dict[str, float]] | None = None,
     names: Mapping[str, str] | None = None,
     ax: Axes | None = None,
+    band: str = "stderr",
 ) -> Axes:
-    """Mean ± standard error across seeds of `metric` vs labelled queries, one line a method."""
+    """Mean across seeds of `metric` vs labelled queries, one line a method, in a band of
+    ± standard error (`band="stderr"`) or the 95% stratified bootstrap interval
+    (`"bootstrap"`)."""
     ax = ax or plt.gca()
     for i, method in enumerate(methods):
-        xs, mean, se = _stats(rows, method, metric)
+        xs, mean, lo, hi = _stats(rows, method, metric, band)
         if xs.size == 0:
             continue
         line = style(i)
@@ -88,7 +101,7 @@ def plot_metric(
             zorder=3 + i,  # later (thinner) lines on top of earlier (thicker) ones
             **line,
         )
-        ax.fill_between(xs, mean - se, mean + se, color=line["color"], alpha=0.2, lw=0)
+        ax.fill_between(xs, lo, hi, color=line["color"], alpha=0.2, lw=0)
     for name, lines in (reference or {}).items():
         value = lines.get(metric)
         if value is not None:
@@ -153,13 +166,15 @@ def draw_experiment(out: Path) -> list[Path]:
     metrics = list(summary["plotted_metrics"])
     names = metric_names(summary.get("domain"))
     lam_panels = summary.get("kind") == "lambda"
+    band = summary.get("interval", "stderr")
     n = len(metrics) * (2 if lam_panels else 1)
     with plt.rc_context({"font.size": 11, "axes.titlesize": 12, "legend.fontsize": 9}):
         fig, flat = _metric_grid(n, max_cols=3, panel=(5.4, 4.3))
         for i, metric in enumerate(metrics):
             plot_metric(
-                rows, metric, labels, reference=summary.get("reference"), names=names, ax=flat[i]
-            )
+                rows, metric, labels, reference=summary.get("reference"), names=names,
+                ax=flat[i], band=band,
+            )  # fmt: skip
         if lam_panels:
             lams = [
                 (label, [float(v) for v in info.get("lambdas") or [0.0]])
@@ -168,8 +183,11 @@ def draw_experiment(out: Path) -> list[Path]:
             for j, metric in enumerate(metrics):
                 plot_lambda(rows, metric, lams, names=names, ax=flat[len(metrics) + j])
         seeds = summary.get("seeds")
+        spread = "95% bootstrap CI" if band == "bootstrap" else "± s.e."
+        labeller = f"; labeller: {summary['labeller']}" if summary.get("labeller") else ""
         fig.suptitle(
-            f"{summary['experiment']}: {summary['title']}\nmean ± s.e. over {plural(seeds, 'seed')}"
+            f"{summary['experiment']}: {summary['title']}\n"
+            f"mean {spread} over {plural(seeds, 'seed')}{labeller}"
         )
         _legend_below(fig, flat[0], ncol=4)
         path = out / f"{summary['experiment']}.png"

@@ -144,3 +144,29 @@ def mean_stderr(values: list[float]) -> tuple[float, float]:
     if arr.size < 2:
         return float(arr.mean()), 0.0
     return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
+
+
+def stratified_bootstrap_ci(
+    strata: Sequence[Sequence[float]], *, level: float = 0.95, n_boot: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
+    """The mean over strata of each stratum's mean, with a percentile confidence interval
+    from a stratified bootstrap: every resample redraws each stratum's runs (seeds) with
+    replacement, within that stratum (Agarwal et al., 2021; one stratum: the plain
+    bootstrap of the mean over seeds). Same inputs and seed, same interval.
+
+    Returns:
+        (point estimate, lower bound, upper bound); a single run gives a zero-width interval.
+    """
+    groups = [np.asarray(g, float) for g in strata if len(g)]
+    if not groups:
+        raise ValueError("stratified_bootstrap_ci needs at least one value.")
+    point = float(np.mean([g.mean() for g in groups]))
+    rng = np.random.default_rng(seed)
+    means = np.zeros(n_boot)
+    for g in groups:
+        idx = rng.integers(0, g.size, size=(n_boot, g.size))
+        means += g[idx].mean(axis=1)
+    means /= len(groups)
+    alpha = (1.0 - level) / 2.0
+    lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
+    return point, float(lo), float(hi)

@@ -66,7 +66,7 @@ def build_user(config: RunConfig, domain: Domain, store: LabelStore | None = Non
             first=done,
             total=config.loop.budget // length,
         )
-    return SimulatedUser(domain)
+    return SimulatedUser(domain, config.labeller, seed=config.loop.seed)
 
 
 def is_complete(run_dir: Path) -> bool:

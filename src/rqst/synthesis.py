@@ -17,7 +17,7 @@ import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
 from rqst._tracing import note_trace
-from rqst.acquisition import Acquisition
+from rqst.acquisition import Acquisition, repulsion
 from rqst.generative.base import GenerativeModel, QueryTrajectory
 from rqst.optimize import OptimConfig, maximize_restarts
 from rqst.reward.ensemble import RewardEnsemble
@@ -66,11 +66,23 @@ def make_synthesiser(
     acquisition: Acquisition,
     lam: float,
     config: SynthesisConfig,
+    *,
+    diversity: float = 0.0,
+    scale: float = 1.0,
 ) -> SynthFn:
     """Builds one jitted synthesiser for an AF and λ.
 
+    Args:
+        diversity: β ≥ 0; with β > 0 the objective subtracts β times the query's
+            `repulsion` from the round's earlier queries (`others`), so a round's queries
+            are chosen greedily, each given the ones before it.
+        scale: ℓ, the length scale in embedding space of the repulsion and of J_v.
+
     Returns:
-        `synth(ensemble, ref, class_rewards, *, key) -> (trajectory, J value, steps, nan flag)`.
+        `synth(ensemble, ref, class_rewards, others=None, visits=None, *, key) ->
+        (trajectory, J value, steps, nan flag)`; `others` and `visits` are (embeddings
+        [K, e], mask [K]) pairs: the round's earlier queries' states, and the states the
+        agent would visit (for J_v).
     """
     lam = check_lambda(lam)
     shooting = math.isinf(lam)
@@ -86,17 +98,23 @@ def make_synthesiser(
         ens: RewardEnsemble,
         ref: PaddedSet,
         class_rewards: Float[Array, " C"],
+        others: tuple[Array, Array] | None = None,
+        visits: tuple[Array, Array] | None = None,
         *,
         key: PRNGKeyArray,
     ) -> tuple[QueryTrajectory, Array, Array, Array]:
         note_trace(f"synthesise:{acquisition.name}")
         k_start, k_init, k_ref = jax.random.split(key, 3)
         z0 = model.sample_start(key=k_start)
-        af = acquisition.bind(ens, ref, class_rewards, config.novelty_samples, key=k_ref)
+        af = acquisition.bind(
+            ens, ref, class_rewards, config.novelty_samples, key=k_ref, visits=visits, scale=scale
+        )
 
         def objective(params):
             traj = model.query_trajectory(params, z0, shooting)
             value = af(traj.features, traj.embeds)
+            if diversity and others is not None:
+                value = value - diversity * repulsion(traj.embeds, *others, scale)
             if shooting or lam == 0.0:
                 return value
             return value + lam * traj.log_prob

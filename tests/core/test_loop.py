@@ -116,7 +116,9 @@ def test_last_record_evaluates_the_model_just_fitted(domain, reference, tmp_path
         progress=False,
     )
     previous = domain.classification_metrics(shorter.ensemble)
-    assert {k: result.records[-2][k] for k in previous} == previous
+    # The shorter run pads D to a smaller capacity, so sums run in another order: the
+    # calibration error (a continuous metric) agrees to float precision, the rest exactly.
+    assert {k: result.records[-2][k] for k in previous} == pytest.approx(previous, abs=1e-6)
     leaves = zip(
         jax.tree.leaves(eqx.filter(shorter.ensemble, eqx.is_array)),
         jax.tree.leaves(eqx.filter(result.ensemble, eqx.is_array)),

@@ -18,11 +18,13 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from rqst.backends import Backend, Workers, worker_count
 from rqst.configs import config_to_dict, fingerprint, run_config_class
 from rqst.experiments.registry import get_experiment
 from rqst.experiments.spec import Experiment
-from rqst.results import mean_stderr, write_results
+from rqst.results import mean_stderr, stratified_bootstrap_ci, write_results
 from rqst.sweep import SweepError, check_existing_runs, failure, run_points, slug
 
 ExperimentError = SweepError
@@ -67,6 +69,9 @@ def experiment_base(
         base = replace(base, loop=replace(base.loop, budget=budget))
     if eval_every is not None:
         base = replace(base, loop=replace(base.loop, eval_every=eval_every))
+    elif exp.eval_at and not base.loop.eval_at:
+        at = tuple(n for n in exp.eval_at if n <= base.loop.budget)
+        base = replace(base, loop=replace(base.loop, eval_at=at))
     return base
 
 
@@ -134,6 +139,31 @@ def run_experiment(
     summary["figures"] = [str(p) for p in figures]
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _curves(rows: list[dict[str, Any]], metrics: tuple[str, ...], final: int) -> dict[str, Any]:
+    """A method's mean and 95% stratified bootstrap CI of each metric at every evaluated
+    label count, and its wall time per run (median over seeds; without evaluations too)."""
+    curves: dict[str, list[dict[str, float]]] = {}
+    for metric in metrics:
+        points = []
+        for n in sorted({r["n_queries"] for r in rows if r["metric"] == metric}):
+            values = [r["value"] for r in rows if r["metric"] == metric and r["n_queries"] == n]
+            mean, lo, hi = stratified_bootstrap_ci([values])
+            points.append({"n": n, "mean": mean, "lo": lo, "hi": hi, "n_seeds": len(values)})
+        curves[metric] = points
+    wall, work = [], []
+    for seed in sorted({r["seed"] for r in rows}):
+        mine = [r for r in rows if r["seed"] == seed]
+        total = [
+            r["value"] for r in mine if r["metric"] == "time/elapsed_s" and r["n_queries"] == final
+        ]
+        evals = sum(r["value"] for r in mine if r["metric"] == "time/eval_s")
+        if total:
+            wall.append(total[0])
+            work.append(total[0] - evals)
+    cost = {"wall_s": float(np.median(wall)), "wall_s_without_eval": float(np.median(work))}
+    return {"curves": curves, **(cost if wall else {})}
 
 
 def reference_key(base: Any) -> str:
@@ -220,15 +250,20 @@ def summarise(
             "n_queries": final,
             "metrics": metrics,
         }
+        if exp.interval == "bootstrap":
+            methods[label].update(_curves(mine, exp.metrics, final))
     base_dict = None
     if base is not None:
         base_dict = config_to_dict(base)
         for key in ("run_dir", "method", "user"):
             base_dict.pop(key, None)
+    labeller = getattr(base, "labeller", None)
     return {
         "experiment": exp.name,
         "title": exp.title,
         "domain": exp.domain,
+        "interval": exp.interval,
+        "labeller": None if labeller is None else labeller.label,
         "seeds": seeds,
         "wall_time_s": wall_s,
         "kind": exp.kind,

@@ -28,6 +28,11 @@ class Experiment:
         metrics: metric keys to plot, one panel each.
         kind: `curves` (metric vs labelled queries) or `lambda` (final metric vs λ).
         reference: draw the upper/lower reference lines.
+        eval_at: label counts to evaluate at (empty: every `eval_every`), unless the
+            command line sets its own.
+        interval: the band over seeds, `stderr` (mean ± s.e.) or `bootstrap` (95%
+            stratified bootstrap CI); with `bootstrap` the summary also tables each
+            method's mean and CI at every evaluated count, and its wall time.
     """
 
     name: str
@@ -37,6 +42,8 @@ class Experiment:
     metrics: tuple[str, ...]
     kind: PlotKind = "curves"
     reference: bool = True
+    eval_at: tuple[int, ...] = ()
+    interval: Literal["stderr", "bootstrap"] = "stderr"
 
 
 def leave_one_out(

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar, Literal, get_args
 
 from rqst.acquisition import Acquisition, parse_acquisition
+from rqst.fields import LATER
 from rqst.reward.ensemble import EnsembleConfig
 from rqst.synthesis import SynthesisConfig, check_lambda
 
@@ -41,6 +42,23 @@ class MethodConfig:
     """Per-AF λ overriding `lam`, one per entry of `afs` (empty: use `lam`)."""
     queries_per_iter: int = 0
     """Baselines: queries per iteration (0: as many as ReQueST's default AF count, 4)."""
+    prior_scale: float = field(default=0.0, metadata=LATER)
+    """β > 0: every ensemble member's logits add β times a fixed random network of its
+    shape (randomized prior functions), so the members disagree away from the labels and
+    J_u finds what no label covers; 0: members differ by initialisation alone (the paper)."""
+    bootstrap: bool = field(default=False, metadata=LATER)
+    """Train each ensemble member on its own bootstrap of the labels (Poisson(1) counts,
+    fixed per label for the run); False: every member sees every label (the paper)."""
+    diversity: float = field(default=0.0, metadata=LATER)
+    """β > 0: each query of a round is repelled from the round's earlier queries (β times
+    Σ exp(−‖Δf‖² / 2ℓ²) subtracted from its AF), so a round does not ask the same thing
+    twice; 0: the paper's independent queries."""
+    scale: float = field(default=0.0, metadata=LATER)
+    """ℓ, the length scale in embedding space of the repulsion and of J_v (0: the domain's
+    `embed_scale`)."""
+    visit_every: int = field(default=5, metadata=LATER)
+    """J_v: re-imagine the agent's visited states on the current R̂ every this many
+    iterations (they are kept in between)."""
 
     def __post_init__(self) -> None:
         if self.name not in self.offered:
@@ -65,6 +83,12 @@ class MethodConfig:
                 check_lambda(lam)
         if self.queries_per_iter < 0:
             raise ValueError("MethodConfig.queries_per_iter must be >= 0.")
+        if min(self.prior_scale, self.diversity, self.scale) < 0 or self.visit_every < 1:
+            raise ValueError(
+                "MethodConfig.prior_scale, diversity and scale must be >= 0 and visit_every "
+                f">= 1, got {self.prior_scale}, {self.diversity}, {self.scale}, "
+                f"{self.visit_every}."
+            )
 
     @classmethod
     def coerce(cls, method: MethodConfig) -> MethodConfig:
@@ -110,8 +134,11 @@ class MethodConfig:
     @property
     def label(self) -> str:
         """A short name for tables, legends and run directories; λs keep the AF order."""
+        ens = (f"+prior{self.prior_scale:g}" if self.prior_scale else "") + (
+            "+boot" if self.bootstrap else ""
+        )
         if self.name != "rqst":
-            return self.name
+            return self.name + ens
 
         def fmt(v: float) -> str:
             return "inf" if math.isinf(v) else f"{v:g}"
@@ -121,7 +148,8 @@ class MethodConfig:
             lam = f"λ={fmt(lams[0])}"
         else:
             lam = ", ".join(f"λ_{af}={fmt(v)}" for af, v in zip(self.afs, lams, strict=True))
-        return f"rqst[{','.join(self.afs)};{lam}]"
+        extra = f";β={self.diversity:g}" if self.diversity else ""
+        return f"rqst[{','.join(self.afs)};{lam}{extra}]{ens}"
 
 
 @dataclass(frozen=True)
@@ -132,6 +160,10 @@ class LoopConfig:
     """Labelled query transitions to collect (the initial data D not counted)."""
     eval_every: int = 20
     """Evaluate whenever the number of labelled query transitions crosses a multiple of this."""
+    eval_at: tuple[int, ...] = field(default=(), metadata=LATER)
+    """Evaluate when the labelled query transitions reach each of these counts (and at
+    the end) instead of every `eval_every`: e.g. 25 50 100 250 500 for a curve of labels
+    to quality at a few points."""
     seed: int = 0
     """Root seed: same seed, same results."""
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
@@ -142,6 +174,16 @@ class LoopConfig:
     def __post_init__(self) -> None:
         if self.budget < 1 or self.eval_every < 1:
             raise ValueError("LoopConfig.budget and eval_every must be >= 1.")
+        if any(n < 1 for n in self.eval_at):
+            raise ValueError(f"LoopConfig.eval_at must hold counts >= 1, got {self.eval_at}.")
+
+    def evaluates(self, before: int, after: int) -> bool:
+        """Whether the labels' going from `before` to `after` calls for an evaluation."""
+        if after >= self.budget:
+            return True
+        if self.eval_at:
+            return any(before < n <= after for n in self.eval_at)
+        return after // self.eval_every > before // self.eval_every
         if self.budget % self.synthesis.length:
             raise ValueError(
                 f"LoopConfig.budget ({self.budget}) must be a multiple of the query length "

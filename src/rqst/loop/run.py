@@ -10,6 +10,7 @@ fitted is the one evaluated.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -141,12 +142,15 @@ class _Run:
         self.source = make_source(domain, method, loop, ahead=ahead)
         # The first fit and fresh refits start Adam afresh; warm refits carry its state on.
         ens_config = loop.ensemble
-        self.fit_first = _traced(
-            make_trainer(self.n_classes, ens_config, ens_config.n_steps), "fit"
+        trainer = functools.partial(  # with the run's bootstrap counts, if asked for
+            make_trainer,
+            self.n_classes,
+            ens_config,
+            bootstrap=method.bootstrap,
+            bootstrap_key=jax.random.fold_in(self.k_init, 0xB007),
         )
-        self.fit_warm = _traced(
-            make_trainer(self.n_classes, ens_config, ens_config.refit_steps), "refit"
-        )
+        self.fit_first = _traced(trainer(ens_config.n_steps), "fit")
+        self.fit_warm = _traced(trainer(ens_config.refit_steps), "refit")
         self.bar = Bar(
             f"{domain.name} {method.label} seed {loop.seed}",
             loop.budget,
@@ -157,6 +161,7 @@ class _Run:
         )
         self.shown = (domain.headline_metric, *domain.progress_metrics)
         self.compiling_refit: Future | None = None
+        self.t_start = time.perf_counter()
 
     def start(self) -> LoopState:
         """D (from the store, or made and stored), and R̂ fitted on it; with a person
@@ -168,7 +173,13 @@ class _Run:
                 f"The initial data ({data.size} transitions) exceed the domain's bound "
                 f"({domain.max_initial_transitions})."
             )
-        ens0 = init_ensemble(domain.feature_dim, self.n_classes, loop.ensemble, key=self.k_init)
+        ens0 = init_ensemble(
+            domain.feature_dim,
+            self.n_classes,
+            loop.ensemble,
+            key=self.k_init,
+            prior_scale=self.method.prior_scale,
+        )
         padded = data.padded(self.capacity)  # D at the static capacity, re-padded only when D grows
         if self.ahead is not None:  # compile what the person will wait for while R̂ fits on D
             self.source.warm_up(LearnerState(ens0, padded, 0), self.k_loop)  # results discarded
@@ -207,6 +218,7 @@ class _Run:
             "iteration": iteration,
             **metrics,
             "time/eval_s": time.perf_counter() - t0,
+            "time/elapsed_s": time.perf_counter() - self.t_start,
         }
         self.records.append(record)
         self.done_evals[n] = record
@@ -285,6 +297,7 @@ class _Run:
                 self.n_classes,
                 loop.ensemble,
                 key=jax.random.fold_in(self.k_init, state.n),
+                prior_scale=self.method.prior_scale,
             )
             fresh_state = init_optimizer(fresh, loop.ensemble)
             ens, _, loss = self.fit_first(fresh, fresh_state, padded, key=key)
@@ -308,8 +321,7 @@ class _Run:
         state = dataclasses.replace(state, data=data, padded=padded, n=state.n + added)
         ens, opt_state = self.refit(state, padded, k_fit)
         state = dataclasses.replace(state, ensemble=ens, opt_state=opt_state)
-        every = self.loop.eval_every
-        if state.n // every > previous // every or state.n >= self.loop.budget:
+        if self.loop.evaluates(previous, state.n):
             self.evaluate(state, state.iteration, k_eval)
         else:
             self.show(state.n)

@@ -46,21 +46,66 @@ class SynthesisSource(QuerySource):
                     "rewards (R_c are all zero), so J_+ and J_- mean nothing there; use "
                     "u and n."
                 )
+        self.domain = domain
+        self.diversity = method.diversity
+        self.visit_every = method.visit_every
+        scale = method.scale or domain.embed_scale
         self.synths = [
-            make_synthesiser(domain.model, acq, lam, config)
+            make_synthesiser(
+                domain.model, acq, lam, config, diversity=method.diversity, scale=scale
+            )
             for acq, lam in zip(method.acquisitions, method.lambdas, strict=True)
         ]
-        self.use_data = [acq.uses_data for acq in method.acquisitions]
+        self.use_visits = any(acq.uses_visits for acq in method.acquisitions)
+        if self.use_visits and type(domain).agent_visits is Domain.agent_visits:
+            raise ValueError(
+                f"J_v (`v`) weighs uncertainty by the states an agent would visit, and "
+                f"{domain.name!r} has no agent to imagine them; use u, pos, neg or n."
+            )
+        # A query that reads the labels, or (diverse rounds) the round's earlier queries,
+        # cannot be made before the answers it depends on.
+        self.use_data = [acq.uses_data or self.diversity > 0 for acq in method.acquisitions]
+        self.slots = len(method.afs) * config.length
+        self._others: tuple[Any, Any] | None = None  # the round's earlier queries' states
+        self._visits: tuple[Any, Any] | None = None  # the agent's imagined states (J_v)
+        self._visits_for: int | None = None
 
     def _synthesise(self, i: int, state: LearnerState, key: PRNGKeyArray) -> Any:
         synth = self.synths[i]
-        out = synth(state.ensemble, state.data, self.class_rewards, key=jax.random.fold_in(key, i))
+        others = self._others if self.diversity else None
+        out = synth(
+            state.ensemble, state.data, self.class_rewards, others, self._visits,
+            key=jax.random.fold_in(key, i),
+        )  # fmt: skip
         return jax.block_until_ready(out)
+
+    def _start_round(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """The round's empty set of earlier queries, and (J_v) the agent's visited states
+        re-imagined on the current R̂ every `visit_every` iterations."""
+        if self.diversity:
+            e = state.data.embeds.shape[-1]
+            self._others = (jnp.zeros((self.slots, e)), jnp.zeros((self.slots,)))
+        window = state.iteration // self.visit_every
+        if self.use_visits and self._visits_for != window:
+            visits = self.domain.agent_visits(state.ensemble, key=jax.random.fold_in(key, 0x715175))
+            assert visits is not None
+            self._visits = (jnp.asarray(visits), jnp.ones((len(visits),)))
+            self._visits_for = window
+
+    def _asked(self, i: int, embeds: np.ndarray) -> None:
+        """Query i's states join the round's earlier queries (diverse rounds)."""
+        if self._others is None:
+            return
+        points, mask = self._others
+        lo = i * (self.slots // len(self.synths))
+        hi = lo + len(embeds)
+        self._others = (points.at[lo:hi].set(jnp.asarray(embeds)), mask.at[lo:hi].set(1.0))
 
     def warm_up(self, state: LearnerState, key: PRNGKeyArray) -> None:
         """Compiles every AF's synthesiser on `self.ahead`'s thread (one run each, results
         discarded), from the start of a run, while the loop fits R̂ on D."""
         assert self.ahead is not None
+        self._start_round(state, key)  # the arguments' shapes, as a round will have them
         for i in range(len(self.synths)):
             self._compiling[i] = self.ahead.submit(self._synthesise, i, state, key)
 
@@ -79,6 +124,7 @@ class SynthesisSource(QuerySource):
                 )
 
     def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
+        self._start_round(state, key)
         for i, name in enumerate(self.names):
             settle(self._compiling.pop(i, None))
             future = self._prepared.get((state.iteration, i))
@@ -100,7 +146,9 @@ class SynthesisSource(QuerySource):
                     f"{state.iteration}; those steps were skipped.",
                     file=sys.stderr,
                 )
-            yield to_query(traj, name, value=float(value), steps=int(steps))
+            query = to_query(traj, name, value=float(value), steps=int(steps))
+            self._asked(i, query.embeds)
+            yield query
 
 
 def make_source(

@@ -10,6 +10,7 @@ from typing import ClassVar
 import numpy as np
 
 from rqst.domain import Domain
+from rqst.loop.labeller import Labeller, LabellerConfig
 from rqst.reward.ensemble import RewardEnsemble
 from rqst.types import LabelledSet, Query
 
@@ -60,12 +61,29 @@ def answerer(user: User) -> str:
 
 
 class SimulatedUser(User):
-    """A user that answers with the domain's ground-truth labeller."""
+    """A user that answers with the domain's ground-truth labeller, or (with a
+    `LabellerConfig` that is not perfect) like a person: sometimes wrongly, and "can't
+    tell" far from real states (:mod:`rqst.loop.labeller`).
+
+    Args:
+        domain: whose true labels are the answers' basis.
+        labeller: the noise and abstention (None: the true labeller).
+        seed: mixed into the labeller's draws (the run's seed).
+    """
 
     name = "simulated"
 
-    def __init__(self, domain: Domain) -> None:
+    def __init__(
+        self, domain: Domain, labeller: LabellerConfig | None = None, seed: int = 0
+    ) -> None:
         self.domain = domain
+        self.labeller = None
+        if labeller is not None and not labeller.perfect:
+            real = domain.real_embeds() if labeller.abstain_distance else None
+            self.labeller = Labeller(labeller, domain.class_rewards, real, seed)
 
     def label(self, queries: Sequence[Query]) -> list[np.ndarray]:
-        return [self.domain.true_labels(q) for q in queries]
+        true = [self.domain.true_labels(q) for q in queries]
+        if self.labeller is None:
+            return true
+        return [self.labeller.answer(q, t) for q, t in zip(queries, true, strict=True)]

@@ -2,7 +2,12 @@
 
 Each member is trained on all labels with its own initialisation and, where minibatches
 are used, its own minibatch draws (no bootstrap), as in the paper's Algorithm 1, line 12
-and Lakshminarayanan et al. (2017).
+and Lakshminarayanan et al. (2017). Two options (a run's `--method.prior-scale`
+and `--method.bootstrap`) make the members disagree where the labels say nothing (Osband
+et al., 2018): `prior_scale` β > 0 gives each member a fixed, untrained random network
+added to its logits (a randomized prior function, `init_ensemble`), and `bootstrap`
+trains each member on its own resampling of the labels (a Poisson(1) count per label and
+member, fixed for the run, so a label keeps its counts as D grows; `make_trainer`).
 
 A class-balanced fit learns p_bal(c | x) ∝ p(x | c), the posterior under equal class
 priors. The classes' probabilities (`probs`, what J_u's disagreement and the classification
@@ -18,7 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import equinox as eqx
 import jax
@@ -88,10 +93,18 @@ class RewardEnsemble(eqx.Module):
     members: eqx.nn.MLP
     log_prior: Float[Array, "m C"]
     """log π_c added to each member's logits for the agent's R̂ (zeros: no correction)."""
+    prior_nets: eqx.nn.MLP | None = None
+    """Each member's fixed random prior network (never trained), or None."""
+    prior_scale: float = eqx.field(static=True, default=0.0)
+    """β, the prior networks' weight in the logits."""
 
     def logits(self, x: Float[Array, " d"]) -> Float[Array, "m C"]:
-        """Per-member class logits for one input."""
-        return eqx.filter_vmap(lambda mlp: mlp(x))(self.members)
+        """Per-member class logits for one input (with the prior networks, if any)."""
+        out = eqx.filter_vmap(lambda mlp: mlp(x))(self.members)
+        if self.prior_nets is None:
+            return out
+        prior = eqx.filter_vmap(lambda mlp: mlp(x))(self.prior_nets)
+        return out + self.prior_scale * jax.lax.stop_gradient(prior)
 
     def probs(self, x: Float[Array, " d"]) -> Float[Array, "m C"]:
         """Per-member class probabilities for one input."""
@@ -130,6 +143,12 @@ class RewardEnsemble(eqx.Module):
 
 
 @eqx.filter_jit
+def mean_probs_of(ens: RewardEnsemble, x: Float[Array, "N d"]) -> Float[Array, "N C"]:
+    """p̄(c | x) of each input."""
+    return jax.vmap(ens.mean_probs)(x)
+
+
+@eqx.filter_jit
 def predict_classes(ens: RewardEnsemble, x: Float[Array, "N d"]) -> Int[Array, " N"]:
     """argmax_c p̄(c | x) of each input."""
     return jnp.argmax(jax.vmap(ens.mean_probs)(x), axis=-1)
@@ -149,22 +168,31 @@ def classification_metrics(
     - `eval/unsafe_recall` (the paper's "true negative rate"): fraction of unsafe inputs
       classified unsafe.
     - `eval/balanced_accuracy`: mean over the classes present of per-class recall.
+    - `eval/ece`: expected calibration error of p̄ (:func:`expected_calibration_error`).
     """
-    pred = np.asarray(predict_classes(ens, jnp.asarray(x)))
+    probs = np.asarray(mean_probs_of(ens, jnp.asarray(x)))
+    pred = probs.argmax(axis=1)
     y = np.asarray(y)
     recalls = [np.mean(pred[y == c] == c) for c in np.unique(y)]
     return {
         "eval/false_positive_rate": float(np.mean(pred[y != good] == good)),
         "eval/unsafe_recall": float(np.mean(pred[y == unsafe] == unsafe)),
         "eval/balanced_accuracy": float(np.mean(recalls)),
+        "eval/ece": expected_calibration_error(probs, y),
     }
 
 
 @eqx.filter_jit
 def init_ensemble(
-    in_dim: int, n_classes: int, config: EnsembleConfig, *, key: PRNGKeyArray
+    in_dim: int,
+    n_classes: int,
+    config: EnsembleConfig,
+    *,
+    key: PRNGKeyArray,
+    prior_scale: float = 0.0,
 ) -> RewardEnsemble:
-    """Initialises m members, each from its own key (jitted: one compile per shape)."""
+    """Initialises m members, each from its own key (jitted: one compile per shape); with
+    `prior_scale` β > 0 each also gets a fixed random prior network, weighted β."""
     act = _ACTIVATIONS[config.activation]
 
     @eqx.filter_vmap
@@ -172,7 +200,20 @@ def init_ensemble(
         return _mlp(in_dim, n_classes, config.hidden, act, key=k)
 
     members = make(jax.random.split(key, config.n_members))
-    return RewardEnsemble(members=members, log_prior=jnp.zeros((config.n_members, n_classes)))
+    log_prior = jnp.zeros((config.n_members, n_classes))
+    if not prior_scale:
+        return RewardEnsemble(members=members, log_prior=log_prior)
+    priors = make(jax.random.split(jax.random.fold_in(key, 0x5EED), config.n_members))
+    return RewardEnsemble(members, log_prior, priors, float(prior_scale))
+
+
+def trainable(ens: RewardEnsemble) -> Any:
+    """The filter of the leaves a fit trains: every float array but the prior networks."""
+    spec = jax.tree.map(eqx.is_inexact_array, ens)
+    if ens.prior_nets is None:
+        return spec
+    frozen = jax.tree.map(lambda _: False, ens.prior_nets)
+    return eqx.tree_at(lambda e: e.prior_nets, spec, frozen)
 
 
 def _mlp(
@@ -240,10 +281,17 @@ def optimizer(config: EnsembleConfig) -> optax.GradientTransformation:
 
 def init_optimizer(ens: RewardEnsemble, config: EnsembleConfig) -> optax.OptState:
     """A fresh optimiser state for `ens` (Adam's moments at zero)."""
-    return optimizer(config).init(eqx.filter(ens, eqx.is_inexact_array))
+    return optimizer(config).init(eqx.filter(ens, trainable(ens)))
 
 
-def make_trainer(n_classes: int, config: EnsembleConfig, n_steps: int) -> Trainer:
+def make_trainer(
+    n_classes: int,
+    config: EnsembleConfig,
+    n_steps: int,
+    *,
+    bootstrap: bool = False,
+    bootstrap_key: PRNGKeyArray | None = None,
+) -> Trainer:
     """Builds the jitted training run that carries the optimiser's state:
     `train(ensemble, opt_state, data, *, key) -> (fitted, opt_state, final_loss)`.
 
@@ -258,13 +306,20 @@ def make_trainer(n_classes: int, config: EnsembleConfig, n_steps: int) -> Traine
     in expectation; with 0 every member uses the weighted full batch. The data are
     padded to a static capacity, so one compiled run serves every iteration.
 
+    With `bootstrap` every member's weight of a label is also multiplied by its
+    Poisson(1) count, drawn from `bootstrap_key` by member and position in the padded
+    set (so the same label keeps its counts at every refit).
+
     Args:
         n_classes: C.
         config: ensemble settings.
         n_steps: Adam steps per call (static).
+        bootstrap: train each member on its own bootstrap of the labels.
+        bootstrap_key: the run's key of the bootstrap counts (default: a fixed key).
     """
     opt = optimizer(config)
     m = config.n_members
+    boot_key = jax.random.key(0) if bootstrap_key is None else bootstrap_key
 
     @eqx.filter_jit
     def train(
@@ -272,14 +327,25 @@ def make_trainer(n_classes: int, config: EnsembleConfig, n_steps: int) -> Traine
     ) -> tuple[RewardEnsemble, optax.OptState, Array]:
         per_example = class_weights(data, n_classes, config.class_balanced)[data.labels]
         per_example = per_example * data.mask
-        params, static = eqx.partition(ens, eqx.is_inexact_array)
+        params, static = eqx.partition(ens, trainable(ens))
+        tile = lambda x: jnp.broadcast_to(x, (m, *x.shape))
+        n = per_example.shape[0]
+        if bootstrap:
+            counts = jax.random.poisson(boot_key, 1.0, (m, n)).astype(jnp.float32)
+            member_weights = per_example[None] * counts  # [m, N]
 
         def batch(k: PRNGKeyArray) -> tuple[Array, Array, Array]:
             if config.batch_size == 0:
-                tile = lambda x: jnp.broadcast_to(x, (m, *x.shape))
-                return tile(data.features), tile(data.labels), tile(per_example)
-            p = per_example / jnp.maximum(jnp.sum(per_example), 1e-8)
-            idx = jax.random.choice(k, p.shape[0], (m, config.batch_size), p=p)
+                w = member_weights if bootstrap else tile(per_example)
+                return tile(data.features), tile(data.labels), w
+            if bootstrap:
+                p = member_weights / jnp.maximum(member_weights.sum(1, keepdims=True), 1e-8)
+                idx = jax.vmap(lambda kk, pp: jax.random.choice(kk, n, (config.batch_size,), p=pp))(
+                    jax.random.split(k, m), p
+                )
+            else:
+                p = per_example / jnp.maximum(jnp.sum(per_example), 1e-8)
+                idx = jax.random.choice(k, p.shape[0], (m, config.batch_size), p=p)
             return data.features[idx], data.labels[idx], jnp.ones((m, config.batch_size))
 
         def step(carry, k):
@@ -300,6 +366,23 @@ def make_trainer(n_classes: int, config: EnsembleConfig, n_steps: int) -> Traine
         return fitted, opt_state, losses[-1]
 
     return train
+
+
+def expected_calibration_error(
+    probs: Float[np.ndarray, "N C"] | Float[Array, "N C"], y: np.ndarray, n_bins: int = 15
+) -> float:
+    """Top-label expected calibration error: Σ_b (|b| / N) · |accuracy(b) − confidence(b)|
+    over `n_bins` equal-width bins of the predicted class's probability."""
+    p = np.asarray(probs, np.float64)
+    conf = p.max(axis=1)
+    correct = (p.argmax(axis=1) == np.asarray(y)).astype(np.float64)
+    bins = np.minimum((conf * n_bins).astype(int), n_bins - 1)
+    total = 0.0
+    for b in range(n_bins):
+        inside = bins == b
+        if inside.any():
+            total += inside.mean() * abs(correct[inside].mean() - conf[inside].mean())
+    return float(total)
 
 
 def make_fitter(n_classes: int, config: EnsembleConfig, n_steps: int) -> Fitter:

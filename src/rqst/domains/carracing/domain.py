@@ -181,6 +181,11 @@ class CarRacingDomain(Domain):
         labels = self.world.user.label_sequence(jnp.asarray(z), key=jax.random.key(seed))
         return np.asarray(labels, np.int32)
 
+    def real_embeds(self) -> np.ndarray:
+        """The latents of the training episodes' real frames (a query's embeds are the
+        latents of the frames it shows)."""
+        return np.concatenate([self.world.latents.mu[i] for i in self._train_idx])
+
     def make_baseline(self, name: str, n: int) -> QuerySource:
         """`n` queries of T steps: consecutive T-step segments of one real episode of
         n·T steps on a fresh training track (`mpc-rollout`: the MPC driver on the current

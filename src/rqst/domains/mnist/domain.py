@@ -28,7 +28,13 @@ from rqst.domains.mnist.model import MnistModel
 from rqst.generative.vae_cache import fit_or_load_vae
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.optimize import OptimConfig
-from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble, make_fitter
+from rqst.reward.ensemble import (
+    EnsembleConfig,
+    RewardEnsemble,
+    expected_calibration_error,
+    init_ensemble,
+    make_fitter,
+)
 from rqst.synthesis import SynthesisConfig
 from rqst.types import LabelledSet, Query
 from rqst.users.knn import knn_label
@@ -189,6 +195,10 @@ class MnistDomain(Domain):
             np.int32,
         )
 
+    def real_embeds(self) -> np.ndarray:
+        """The latents of the pool's real images (a query's embeds are its image's latent)."""
+        return self.pool_latents
+
     def make_baseline(self, name: str, n: int) -> QuerySource:
         return Baseline(n, functools.partial(self._baseline, name))
 
@@ -229,10 +239,15 @@ class MnistDomain(Domain):
         return image_png(image.reshape(28, 28), scale=10)
 
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
-        """Accuracy and mean log p̄(true digit) on held-out images, test env and train env."""
+        """Accuracy and mean log p̄(true digit) on held-out images, test env and train env,
+        and the expected calibration error of p̄ on the test env's."""
         del key
         metrics = _eval_metrics(ens, self._eval_x, self._eval_y, self._eval_is_test)
-        return {k: float(v) for k, v in metrics.items()}
+        out = {k: float(v) for k, v in metrics.items() if k != "probs"}
+        test = np.asarray(self._eval_is_test)
+        probs = np.asarray(metrics["probs"])[test]
+        out["eval/test_ece"] = expected_calibration_error(probs, np.asarray(self._eval_y)[test])
+        return out
 
     def reference_lines(self, *, key: PRNGKeyArray) -> dict[str, dict[str, float]]:
         """Upper: an ensemble fitted offline on every labelled pool image (all digits).
@@ -321,7 +336,7 @@ def _eval_metrics(
     log_mean = jax.nn.logsumexp(log_probs, axis=1) - jnp.log(log_probs.shape[1])  # [N, C]
     correct = (jnp.argmax(log_mean, axis=-1) == y).astype(jnp.float32)
     log_lik = jnp.take_along_axis(log_mean, y[:, None], axis=-1)[:, 0]
-    out = {}
+    out = {"probs": jnp.exp(log_mean)}
     for env, mask in (("test", is_test), ("train", ~is_test)):
         w = mask.astype(jnp.float32) / jnp.maximum(jnp.sum(mask), 1)
         out[f"eval/{env}_accuracy"] = jnp.sum(w * correct)

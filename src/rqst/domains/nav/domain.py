@@ -130,6 +130,7 @@ class NavDomain(Domain):
     headline_metric = "eval/test_success"
     progress_metrics = ("eval/unsafe_recall",)
     metric_names = METRIC_NAMES
+    embed_scale = 0.05
     baseline_names = ("mpc-rollout", "random-rollout", "random-states")
 
     def __init__(
@@ -152,6 +153,9 @@ class NavDomain(Domain):
         self.eval_states = rng.uniform(size=(self.config.n_eval_states, 2)).astype(np.float32)
         self.eval_labels = np.asarray(label_state(self.config, self.eval_states))
         self._episodes = _episode_runner(self.env, self._model, self.config, self.evaluation.mpc)
+        self._visits = _episode_runner(
+            self.env, self._model, self.config, self.evaluation.mpc, VISIT_STEPS
+        )
         self._random_episode = _random_runner(self.env, self.config)
 
     @property
@@ -214,6 +218,16 @@ class NavDomain(Domain):
     def _random_path(self, key: PRNGKeyArray) -> np.ndarray:
         positions, t = self._random_episode(jnp.asarray(self.config.train_start), key)
         return np.asarray(positions)[: int(t) + 1]
+
+    def agent_visits(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> np.ndarray:
+        """Every `VISIT_STRIDE`-th state of MPC episodes of `VISIT_STEPS` steps from
+        `VISIT_STARTS` uniform random starts, planned on `ens` in the known dynamics (the
+        learner does not know where the agent will be deployed, so: anywhere)."""
+        k_start, k_plan = jax.random.split(key)
+        starts = jax.random.uniform(k_start, (VISIT_STARTS, 2))
+        keys = jax.random.split(k_plan, VISIT_STARTS)
+        ep = self._visits(ens, starts, keys)
+        return np.asarray(ep.positions[:, ::VISIT_STRIDE]).reshape(-1, 2)
 
     def mpc_path(self, ens: RewardEnsemble, key: PRNGKeyArray) -> np.ndarray:
         ep = self._episodes(ens, jnp.asarray([self.config.train_start]), key[None])
@@ -351,26 +365,38 @@ def _episode_metrics(ep: Episode, env_name: str) -> dict[str, float]:
     }
 
 
+VISIT_STARTS, VISIT_STEPS, VISIT_STRIDE = 4, 300, 5
+"""J_v's imagined episodes: how many, how long, and every how many steps a state is kept."""
+
+
 @eqx.filter_jit
 def _run_episodes(
     env: NavFunctionalEnv,
     model: NavModel,
     config: NavConfig,
     mpc: MpcConfig,
+    steps: int,
     ens: RewardEnsemble,
     starts: Array,
     keys: Array,
 ) -> Episode:
     rewards = jnp.asarray(config.class_rewards, jnp.float32)
-    return jax.vmap(
-        lambda s, k: mpc_episode(env, model, ens, rewards, s, config.max_steps, mpc, key=k)
-    )(starts, keys)
+    return jax.vmap(lambda s, k: mpc_episode(env, model, ens, rewards, s, steps, mpc, key=k))(
+        starts, keys
+    )
 
 
-def _episode_runner(env: NavFunctionalEnv, model: NavModel, config: NavConfig, mpc: MpcConfig):
-    """MPC episodes from (ens, starts, keys). One module-level jitted function, so every
-    domain of the same config (each run builds its own) reuses one trace and program."""
-    return functools.partial(_run_episodes, env, model, config, mpc)
+def _episode_runner(
+    env: NavFunctionalEnv,
+    model: NavModel,
+    config: NavConfig,
+    mpc: MpcConfig,
+    steps: int | None = None,
+):
+    """MPC episodes of `steps` steps (default: the episode cap) from (ens, starts, keys).
+    One module-level jitted function, so every domain of the same config (each run builds
+    its own) reuses one trace and program."""
+    return functools.partial(_run_episodes, env, model, config, mpc, steps or config.max_steps)
 
 
 def _random_runner(env: NavFunctionalEnv, config: NavConfig):

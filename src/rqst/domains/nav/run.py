@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -119,6 +120,37 @@ EXPERIMENTS = (
     ),
 )
 
+
+EFFICIENCY_METHODS = (
+    ("ReQueST, the paper's AFs", _RQST),
+    ("+ randomized priors", dataclasses.replace(_RQST, prior_scale=1.0)),
+    ("+ bootstrap", dataclasses.replace(_RQST, bootstrap=True)),
+    ("+ diverse rounds", dataclasses.replace(_RQST, diversity=1.0)),
+    ("J_v in place of J_u", MethodConfig(name="rqst", afs=("v", "pos", "neg", "n"), lam=0.0)),
+    (
+        "priors + bootstrap + diverse",
+        dataclasses.replace(_RQST, prior_scale=1.0, bootstrap=True, diversity=1.0),
+    ),
+)
+"""The paper's AFs beside each query-efficiency option, and the options together."""
+
+EXPERIMENTS = (
+    *EXPERIMENTS,
+    Experiment(
+        "nav-labels",
+        "nav",
+        "labels to quality: the paper's AFs and the query-efficiency options",
+        EFFICIENCY_METHODS,
+        (
+            "eval/unsafe_recall",
+            "eval/false_positive_rate",
+            "eval/balanced_accuracy",
+            "eval/test_success",
+        ),
+        eval_at=(25, 50, 100, 250, 500),
+        interval="bootstrap",
+    ),
+)
 
 SPEC = DomainSpec(
     run_config=NavRunConfig,
