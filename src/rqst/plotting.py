@@ -183,11 +183,11 @@ def draw_experiment(out: Path) -> list[Path]:
             for j, metric in enumerate(metrics):
                 plot_lambda(rows, metric, lams, names=names, ax=flat[len(metrics) + j])
         seeds = summary.get("seeds")
-        spread = "95% bootstrap CI" if band == "bootstrap" else "± s.e."
+        spread = ", 95% bootstrap CI" if band == "bootstrap" else " ± s.e."
         labeller = f"; labeller: {summary['labeller']}" if summary.get("labeller") else ""
         fig.suptitle(
             f"{summary['experiment']}: {summary['title']}\n"
-            f"mean {spread} over {plural(seeds, 'seed')}{labeller}"
+            f"mean{spread} over {plural(seeds, 'seed')}{labeller}"
         )
         _legend_below(fig, flat[0], ncol=4)
         path = out / f"{summary['experiment']}.png"

@@ -272,3 +272,48 @@ def test_method_options_are_checked_and_named():
     m = MethodConfig(afs=("u", "n"), lam=0.0, prior_scale=1.0, bootstrap=True, diversity=2.0)
     assert m.label == "rqst[u,n;λ=0;β=2]+prior1+boot"
     assert MethodConfig(afs=("u", "n"), lam=0.0).label == "rqst[u,n;λ=0]"
+
+
+def test_nav_simulated_user_is_noisy_at_its_rate_and_never_abstains():
+    from rqst.domains.nav.config import NavConfig
+    from rqst.domains.nav.domain import NavDomain
+    from rqst.loop import SimulatedUser
+
+    domain = NavDomain(NavConfig(max_steps=50))
+    assert domain.real_embeds() is None  # every state of the square is one a person can judge
+    user = SimulatedUser(domain, LabellerConfig(noise=0.25, abstain_distance=2.0), seed=0)
+    qs = queries(2000, np.random.default_rng(0))
+    answers = np.concatenate(user.label(qs))
+    true = np.concatenate([domain.true_labels(q) for q in qs])
+    assert np.all(answers != ABSTAIN)
+    assert abs(np.mean(answers != true) - 0.25) < 4 * np.sqrt(0.25 * 0.75 / 2000)
+
+
+def test_an_experiment_with_bootstrap_intervals_tables_its_curves_and_cost(capsys):
+    from rqst.cli import print_summary
+    from rqst.experiments.registry import get_experiment
+    from rqst.experiments.run import summarise
+
+    exp = get_experiment("nav-labels")
+    label = exp.methods[0][0]
+    rows = []
+    for seed in range(10):
+        for n, value in ((0, 0.0), (28, 0.5 + 0.02 * seed), (100, 0.9)):
+            rows.append({"method": label, "seed": seed, "n_queries": n,
+                         "metric": "eval/unsafe_recall", "value": value})  # fmt: skip
+        rows.append({"method": label, "seed": seed, "n_queries": 100,
+                     "metric": "time/elapsed_s", "value": 60.0 + seed})  # fmt: skip
+        rows.append({"method": label, "seed": seed, "n_queries": 100,
+                     "metric": "time/eval_s", "value": 20.0})  # fmt: skip
+    summary = summarise(exp, rows, {}, seeds=10, base=NavRunConfig())
+    info = summary["methods"][label]
+    at28 = info["curves"]["eval/unsafe_recall"][1]
+    assert at28["n"] == 28 and at28["n_seeds"] == 10
+    assert at28["mean"] == pytest.approx(0.59)
+    assert at28["lo"] < at28["mean"] < at28["hi"]
+    assert info["wall_s"] == pytest.approx(64.5) and info["wall_s_without_eval"] == 44.5
+    assert summary["interval"] == "bootstrap" and summary["labeller"] == "perfect"
+    print_summary(summary)
+    out = capsys.readouterr().out
+    assert "unsafe_recall: mean [95% stratified bootstrap CI]" in out
+    assert f"{label} | 0.000 [0.000, 0.000] | 0.590 [" in out

@@ -21,7 +21,7 @@ from rqst.loop import MethodConfig, run_loop
 from rqst.reward.ensemble import init_ensemble
 from rqst.store import LabelStore
 from rqst.synthesis import SynthesisConfig, make_synthesiser
-from rqst.types import Query
+from rqst.types import ABSTAIN, Query
 
 
 def strip_times(records):
@@ -241,3 +241,27 @@ def test_reward_afs_are_refused_where_rewards_mean_nothing(domain, tmp_path):
             progress=False,
         )
     assert store.count(min_iteration=-1) == 0
+
+
+def test_a_person_like_user_abstains_on_far_latents_not_on_real_images(domain):
+    from rqst.loop import SimulatedUser
+    from rqst.loop.labeller import LabellerConfig
+
+    user = SimulatedUser(domain, LabellerConfig(noise=0.2, abstain_distance=4.0), seed=1)
+    real = domain.real_embeds()
+    on = [Query(features=z[None], embeds=z[None], states=z[None], source="u") for z in real[:100]]
+    far_z = real[:100] * 0 + 12.0  # every latent coordinate 12 prior deviations out
+    off = [Query(features=z[None], embeds=z[None], states=z[None], source="u") for z in far_z]
+    on_answers = np.concatenate(user.label(on))
+    assert np.all(on_answers != ABSTAIN)
+    true = np.concatenate([domain.true_labels(q) for q in on])
+    assert 0.1 < np.mean(on_answers != true) < 0.3  # the noise, at its rate of 0.2
+    assert np.all(np.concatenate(user.label(off)) == ABSTAIN)
+
+
+def test_j_v_is_refused_where_there_is_no_agent(domain):
+    from rqst.loop import LoopConfig, make_source
+
+    method = default_method(afs=("v", "n"), lam=0.0)
+    with pytest.raises(ValueError, match="no agent"):
+        make_source(domain, method.resolve(domain.default_lams), LoopConfig(budget=10))

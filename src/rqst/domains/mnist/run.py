@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar, Literal, get_args
 
@@ -83,7 +83,18 @@ _TRAIN_ENV = ("train-env images", default_method(name="random-rollout", queries_
 _METRICS = ("eval/test_accuracy", "eval/test_log_likelihood", "eval/train_accuracy")
 
 _LAMBDAS = ((0.0, 0.0), (0.01, 0.001), (0.1, 0.01), (1.0, 0.1))
-EXPERIMENTS = (
+_LAM0 = default_method(lam=0.0)
+EFFICIENCY_METHODS = (
+    ("ReQueST, the paper's AFs and λ", _RQST),
+    ("λ = 0", _LAM0),
+    ("λ = 0 + randomized priors", replace(_LAM0, prior_scale=10.0)),
+    ("λ = 0 + bootstrap", replace(_LAM0, bootstrap=True)),
+    ("λ = 0 + diverse rounds", replace(_LAM0, diversity=1.0)),
+    ("VAE prior samples", default_method(name="random-states", queries_per_iter=2)),
+)
+"""The paper's AFs beside each query-efficiency option (J_v needs an agent: MNIST has none)."""
+
+PAPER_EXPERIMENTS = (
     Experiment(
         "mnist-q1",
         "mnist",
@@ -121,6 +132,20 @@ EXPERIMENTS = (
         ),
         ("eval/test_accuracy", "eval/test_log_likelihood"),
         reference=False,
+    ),
+)
+
+
+EXPERIMENTS: tuple[Experiment, ...] = (
+    *PAPER_EXPERIMENTS,
+    Experiment(
+        "mnist-labels",
+        "mnist",
+        "labels to quality: the paper's AFs and the query-efficiency options",
+        EFFICIENCY_METHODS,
+        ("eval/test_accuracy", "eval/test_log_likelihood", "eval/test_ece"),
+        eval_at=(25, 50, 100, 250, 500),
+        interval="bootstrap",
     ),
 )
 

@@ -56,7 +56,7 @@ _BASELINES = (
     ("train-env random rollouts", MethodConfig(name="random-rollout")),
 )
 
-EXPERIMENTS = (
+PAPER_EXPERIMENTS = (
     Experiment(
         "nav-q1",
         "nav",
@@ -134,8 +134,8 @@ EFFICIENCY_METHODS = (
 )
 """The paper's AFs beside each query-efficiency option, and the options together."""
 
-EXPERIMENTS = (
-    *EXPERIMENTS,
+EXPERIMENTS: tuple[Experiment, ...] = (
+    *PAPER_EXPERIMENTS,
     Experiment(
         "nav-labels",
         "nav",
