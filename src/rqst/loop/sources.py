@@ -106,6 +106,7 @@ class SynthesisSource(QuerySource):
         discarded), from the start of a run, while the loop fits R̂ on D."""
         assert self.ahead is not None
         self._start_round(state, key)  # the arguments' shapes, as a round will have them
+        self._visits_for = None  # imagined on the unfitted R̂: the first round imagines anew
         for i in range(len(self.synths)):
             self._compiling[i] = self.ahead.submit(self._synthesise, i, state, key)
 
