@@ -85,7 +85,8 @@ def test_a_grid_key_that_does_not_change_results_is_refused(key):
         check_keys(NavRunConfig, [Axis("loop.seed", ("0",)), Axis(key, ("a", "b"))])
     message = str(refused.value)
     assert f"Grid key {key!r} cannot vary: it does not change results" in message
-    assert "A grid varies options that change results: method.*, loop.*, nav.*, " in message
+    changes = "method.*, loop.*, labeller.*, nav.*, "
+    assert f"A grid varies options that change results: {changes}" in message
 
 
 @pytest.mark.parametrize("grid", [["run-dir=a,b"], ["progress=true,false", "loop.seed=0..1"]])

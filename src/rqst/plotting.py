@@ -264,9 +264,9 @@ def plot_final(
     ax = ax or plt.gca()
     means, ses = [], []
     for method in methods:
-        xs, mean, se = _stats(rows, method, metric)
+        xs, mean, _lo, hi = _stats(rows, method, metric)
         means.append(mean[-1] if xs.size else np.nan)
-        ses.append(se[-1] if xs.size else 0.0)
+        ses.append(hi[-1] - mean[-1] if xs.size else 0.0)  # the standard error
     x = np.arange(len(means))
     numbers = all(_is_number(t) for t in ticks)  # names (method.name) are not joined up
     ax.errorbar(

@@ -239,12 +239,12 @@ def test_each_af_is_synthesised_against_the_iterations_earlier_labels(
     seen: list[tuple[str, int]] = []
     make = rqst.loop.sources.make_synthesiser
 
-    def spying(model, acq, lam, config):
-        synth = make(model, acq, lam, config)
+    def spying(model, acq, lam, config, **options):
+        synth = make(model, acq, lam, config, **options)
 
-        def call(ens, ref, rewards, *, key):
+        def call(ens, ref, rewards, *extra, key):
             seen.append((acq.name, int(np.asarray(ref.mask).sum())))
-            return synth(ens, ref, rewards, key=key)
+            return synth(ens, ref, rewards, *extra, key=key)
 
         return call
 
@@ -262,8 +262,8 @@ def test_warm_refits_carry_the_optimiser_state_on(domain, tmp_path, monkeypatch)
     counts: list[int] = []
     make = rqst.loop.run.make_trainer
 
-    def spying(n_classes, config, n_steps):
-        train = make(n_classes, config, n_steps)
+    def spying(n_classes, config, n_steps, **options):
+        train = make(n_classes, config, n_steps, **options)
 
         def call(ens, opt_state, data, *, key):
             counts.append(int(opt_state[0].count))  # Adam's step count

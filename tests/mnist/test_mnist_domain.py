@@ -166,7 +166,9 @@ def test_evaluate_and_reference_lines(domain):
         "eval/test_log_likelihood",
         "eval/train_accuracy",
         "eval/train_log_likelihood",
+        "eval/test_ece",
     }
+    assert 0.0 <= metrics["eval/test_ece"] <= 1.0
     lines = domain.reference_lines(key=jax.random.key(0))
     assert lines["lower"]["eval/test_accuracy"] == pytest.approx(0.1)
     assert lines["lower"]["eval/test_log_likelihood"] == pytest.approx(np.log(0.1))
