@@ -123,6 +123,9 @@ class ExperimentOptions(ExecutionOptions):
     runs: Path | None = None
     """Run directories (default OUT/runs); share one between experiments with the same
     methods (nav-q1, q2, q3) and finished runs are reused, not repeated."""
+    methods: tuple[str, ...] = ()
+    """Run only these of the experiment's methods, by number (1 = the first in
+    `--help`'s list) or legend label; empty: all of them."""
 
 
 DEMO_EXPERIMENT = "nav-demo"
@@ -386,7 +389,10 @@ def cmd_experiment(args: list[str]) -> int:
         args=args[1:],
         prog=f"rqst experiment {name}",
         description=f"{exp.name}: {exp.title}. "
-        + join_wrapped_lines(ExperimentOptions.__doc__ or ""),
+        + join_wrapped_lines(ExperimentOptions.__doc__ or "")
+        + " Methods: "
+        + "; ".join(f"{i} {label}" for i, (label, _) in enumerate(exp.methods, 1))
+        + ".",
     )
     base = cls(**{f.name: getattr(opts.base, f.name) for f in dataclasses.fields(cls)})
     try:
@@ -399,6 +405,7 @@ def cmd_experiment(args: list[str]) -> int:
             runs=opts.runs,
             backend=opts.backend,
             ray_address=opts.ray_address,
+            methods=opts.methods,
         )
     except KeyboardInterrupt:
         raise _Interrupted(

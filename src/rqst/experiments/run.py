@@ -32,6 +32,30 @@ ExperimentError = SweepError
 config's runs, or some of its runs failed)."""
 
 
+def select_methods(exp: Experiment, picks: tuple[str, ...]) -> Experiment:
+    """`exp` with only the methods `picks` names (1-based numbers or legend labels), in
+    the experiment's order; all of them for none.
+
+    Raises:
+        ExperimentError: a pick that names none of the methods.
+    """
+    if not picks:
+        return exp
+    labels = [label for label, _ in exp.methods]
+    chosen = set()
+    for pick in picks:
+        if pick.isdigit() and 1 <= int(pick) <= len(labels):
+            chosen.add(labels[int(pick) - 1])
+        elif pick in labels:
+            chosen.add(pick)
+        else:
+            listed = "; ".join(f"{i} {label}" for i, label in enumerate(labels, 1))
+            raise ExperimentError(
+                f"{exp.name} has no method {pick!r}; give a number or a label: {listed}."
+            )
+    return replace(exp, methods=tuple(m for m in exp.methods if m[0] in chosen))
+
+
 def run_configs(
     exp: Experiment, seeds: int, out: Path, base: Any, *, runs: Path | None = None
 ) -> list[tuple[str, Any]]:
@@ -87,6 +111,7 @@ def run_experiment(
     runs: Path | None = None,
     backend: Backend = "local",
     ray_address: str | None = None,
+    methods: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """Runs a named experiment end to end and writes its results and figures.
 
@@ -102,11 +127,12 @@ def run_experiment(
         runs: where the run directories go (default `out/runs`); experiments that share
             methods (nav-q1/q2/q3) can share it, and finished runs are reused.
         backend, ray_address: where the runs run (`rqst.backends.Workers`).
+        methods: run only these methods, by 1-based number or legend label (empty: all).
 
     Returns:
         The summary (also written to summary.json).
     """
-    exp = get_experiment(name)
+    exp = select_methods(get_experiment(name), methods)
     out = Path(out or Path("runs/experiments") / name)
     base = experiment_base(exp, base, budget=budget, eval_every=eval_every)
     configs = run_configs(exp, seeds, out, base, runs=runs)
