@@ -317,3 +317,16 @@ def test_an_experiment_with_bootstrap_intervals_tables_its_curves_and_cost(capsy
     out = capsys.readouterr().out
     assert "unsafe_recall: mean [95% stratified bootstrap CI]" in out
     assert f"{label} | 0.000 [0.000, 0.000] | 0.590 [" in out
+
+
+def test_an_experiment_runs_a_chosen_subset_of_its_methods():
+    from rqst.experiments.registry import get_experiment
+    from rqst.experiments.run import ExperimentError, select_methods
+
+    exp = get_experiment("nav-labels")
+    labels = [label for label, _ in exp.methods]
+    assert select_methods(exp, ()) is exp
+    picked = select_methods(exp, ("5", labels[0]))
+    assert [label for label, _ in picked.methods] == [labels[0], labels[4]]  # in order
+    with pytest.raises(ExperimentError, match=r"no method '7'.*1 ReQueST"):
+        select_methods(exp, ("7",))
