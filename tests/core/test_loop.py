@@ -476,3 +476,26 @@ def test_work_sent_ahead_is_done_in_turn_unless_it_has_started():
         started.result()
         assert take(started, lambda: "here") == "ahead"
     assert ran == []
+
+
+class AheadUser(SimulatedUser):
+    """The simulated user, asking the loop to work ahead as a person's browser does."""
+
+    work_ahead = True
+
+
+@pytest.mark.parametrize(
+    "method",
+    [
+        MethodConfig(afs=("u", "v"), lam=0.0),  # J_v prepared ahead, on the round's visits
+        MethodConfig(afs=("u", "n"), lam=0.0, diversity=1.0),  # nothing ahead: reads the round
+    ],
+    ids=["j_v", "diverse"],
+)
+def test_the_new_options_give_the_same_run_when_work_is_sent_ahead(domain, tmp_path, method):
+    runs = []
+    for i, user in enumerate((SimulatedUser(domain), AheadUser(domain))):
+        store = LabelStore(tmp_path / f"labels{i}.db", FP)
+        runs.append(run_loop(domain, method, LOOP, store=store, user=user, progress=False))
+    assert strip_time(runs[0].records) == strip_time(runs[1].records)
+    np.testing.assert_array_equal(runs[0].data.features, runs[1].data.features)
