@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -42,6 +43,12 @@ def build_user(config: RunConfig, domain: Domain, store: LabelStore | None = Non
     """
     rqst = config.method.name == "rqst"
     length = config.loop.synthesis.length if rqst else domain.baseline_length
+    if config.user != "simulated" and not config.labeller.perfect:
+        print(
+            f"note: --labeller ({config.labeller.label}) shapes the simulated user's answers; "
+            f"a person labelling (--user {config.user}) answers as they see fit.",
+            file=sys.stderr,
+        )
     done = store.count() // length if store is not None else 0
     if config.user == "web":
         from rqst.users.web import HISTORY, View, WebUser
