@@ -126,7 +126,9 @@ def test_label_by_keyboard_undo_abstain_kill_resume_in_a_browser(tmp_path):
         assert history.startswith("query 3: unsafe") and "query 2: can't tell" in history
         answer("n", 4)  # labelling goes on where it stopped
         run.proc.send_signal(signal.SIGINT)  # Ctrl-C
-        assert run.wait(60) == 130, "".join(run.lines)
+        # The process exits once the thread working ahead finishes the compile it is in
+        # (its results are dropped): on a loaded machine that took over a minute.
+        assert run.wait(180) == 130, "".join(run.lines)
     got = [labels.tolist() for it, _, _, labels in store.records() if it >= 0]
     assert got == [[2], [ABSTAIN], [0], [1]]
     from rqst.cli import main
