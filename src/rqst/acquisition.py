@@ -47,18 +47,29 @@ def kl_disagreement(probs: Float[Array, "m C"], eps: float = 1e-12) -> Float[Arr
     return jnp.mean(kl)
 
 
+def disagreements(ens: RewardEnsemble, features: Float[Array, "T d"]) -> Float[Array, " T"]:
+    """The ensemble's KL disagreement at each transition."""
+    return jax.vmap(lambda x: kl_disagreement(ens.probs(x)))(features)
+
+
 def uncertainty(ens: RewardEnsemble, features: Float[Array, "T d"]) -> Float[Array, ""]:
     """J_u: mean over transitions of the ensemble's KL disagreement."""
-    return jnp.mean(jax.vmap(lambda x: kl_disagreement(ens.probs(x)))(features))
+    return jnp.mean(disagreements(ens, features))
+
+
+def rbf(
+    embeds: Float[Array, "T e"], points: Float[Array, "K e"], mask: Float[Array, " K"], scale: float
+) -> Float[Array, "T K"]:
+    """exp(−‖f(s) − p‖² / (2 ℓ²)) of every transition and valid point (0 for the others)."""
+    sq = jnp.sum(jnp.square(embeds[:, None, :] - points[None, :, :]), axis=-1)
+    return jnp.exp(-sq / (2.0 * scale**2)) * mask[None, :]
 
 
 def nearness(
     embeds: Float[Array, "T e"], points: Float[Array, "K e"], mask: Float[Array, " K"], scale: float
 ) -> Float[Array, " T"]:
-    """Per transition: max over the valid points of exp(−‖f(s) − p‖² / (2 ℓ²)), ℓ = `scale`
-    (0 where no point is valid)."""
-    sq = jnp.sum(jnp.square(embeds[:, None, :] - points[None, :, :]), axis=-1)
-    return jnp.max(jnp.exp(-sq / (2.0 * scale**2)) * mask[None, :], axis=1)
+    """Per transition: the largest :func:`rbf` to a valid point (0 where none is valid)."""
+    return jnp.max(rbf(embeds, points, mask, scale), axis=1)
 
 
 def visit_uncertainty(
@@ -72,17 +83,15 @@ def visit_uncertainty(
     """J_v: mean over transitions of the ensemble's disagreement times the state's nearness
     to the states the current agent would visit (`visits`): uncertainty where it matters to
     the agent, none where it would never go."""
-    dis = jax.vmap(lambda x: kl_disagreement(ens.probs(x)))(features)
-    return jnp.mean(dis * nearness(embeds, visits, mask, scale))
+    return jnp.mean(disagreements(ens, features) * nearness(embeds, visits, mask, scale))
 
 
 def repulsion(
     embeds: Float[Array, "T e"], others: Float[Array, "K e"], mask: Float[Array, " K"], scale: float
 ) -> Float[Array, ""]:
-    """Mean over transitions of Σ_k exp(−‖f(s) − f(s_k)‖² / (2 ℓ²)) over the valid states of
-    the round's earlier queries: subtracted (times β) so a round does not ask twice."""
-    sq = jnp.sum(jnp.square(embeds[:, None, :] - others[None, :, :]), axis=-1)
-    return jnp.mean(jnp.sum(jnp.exp(-sq / (2.0 * scale**2)) * mask[None, :], axis=1))
+    """Mean over transitions of Σ_k :func:`rbf` to the valid states of the round's earlier
+    queries: subtracted (times β) so a round does not ask twice."""
+    return jnp.mean(jnp.sum(rbf(embeds, others, mask, scale), axis=1))
 
 
 def reward_sum(

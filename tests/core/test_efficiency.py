@@ -111,9 +111,16 @@ def test_bad_labeller_settings_are_clear_errors():
 
 
 def test_new_options_at_their_defaults_keep_fingerprints_and_count_when_set():
+    from rqst.configs import _fingerprinted
+
     base = NavRunConfig()
-    same = dataclasses.replace(base, method=dataclasses.replace(base.method, diversity=0.0))
-    assert fingerprint(same) == fingerprint(base)
+    # At their defaults the options added later are not part of what is hashed (the
+    # fingerprints of configs written before them: test_runner's golden test).
+    hashed = _fingerprinted(base)
+    assert "labeller" not in hashed and "eval_at" not in hashed["loop"]
+    assert not {"prior_scale", "bootstrap", "diversity", "scale", "visit_every"} & set(
+        hashed["method"]
+    )
     for changed in (
         dataclasses.replace(base, labeller=LabellerConfig(noise=0.1)),
         dataclasses.replace(base, method=dataclasses.replace(base.method, prior_scale=1.0)),
@@ -255,6 +262,12 @@ def test_stratified_bootstrap_interval():
     # Two strata: each resampled within itself, the point is the mean of their means.
     two = stratified_bootstrap_ci([[0.0, 0.0, 0.0], [1.0, 1.0]])
     assert two == (0.5, 0.5, 0.5)
+
+
+def test_a_budget_that_would_cut_a_query_is_refused():
+    with pytest.raises(ValueError, match="multiple of the query length"):
+        LoopConfig(budget=5, synthesis=SynthesisConfig(length=2))
+    assert LoopConfig(budget=6, synthesis=SynthesisConfig(length=2)).budget == 6
 
 
 def test_evaluations_at_chosen_label_counts():

@@ -176,6 +176,11 @@ class LoopConfig:
             raise ValueError("LoopConfig.budget and eval_every must be >= 1.")
         if any(n < 1 for n in self.eval_at):
             raise ValueError(f"LoopConfig.eval_at must hold counts >= 1, got {self.eval_at}.")
+        if self.budget % self.synthesis.length:
+            raise ValueError(
+                f"LoopConfig.budget ({self.budget}) must be a multiple of the query length "
+                f"({self.synthesis.length}): queries are labelled whole."
+            )
 
     def evaluates(self, before: int, after: int) -> bool:
         """Whether the labels' going from `before` to `after` calls for an evaluation."""
@@ -184,8 +189,3 @@ class LoopConfig:
         if self.eval_at:
             return any(before < n <= after for n in self.eval_at)
         return after // self.eval_every > before // self.eval_every
-        if self.budget % self.synthesis.length:
-            raise ValueError(
-                f"LoopConfig.budget ({self.budget}) must be a multiple of the query length "
-                f"({self.synthesis.length}): queries are labelled whole."
-            )

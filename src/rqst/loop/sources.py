@@ -65,6 +65,7 @@ class SynthesisSource(QuerySource):
         # A query that reads the labels, or (diverse rounds) the round's earlier queries,
         # cannot be made before the answers it depends on.
         self.use_data = [acq.uses_data or self.diversity > 0 for acq in method.acquisitions]
+        self.length = config.length
         self.slots = len(method.afs) * config.length
         self._others: tuple[Any, Any] | None = None  # the round's earlier queries' states
         self._visits: tuple[Any, Any] | None = None  # the agent's imagined states (J_v)
@@ -97,7 +98,7 @@ class SynthesisSource(QuerySource):
         if self._others is None:
             return
         points, mask = self._others
-        lo = i * (self.slots // len(self.synths))
+        lo = i * self.length
         hi = lo + len(embeds)
         self._others = (points.at[lo:hi].set(jnp.asarray(embeds)), mask.at[lo:hi].set(1.0))
 

@@ -148,12 +148,6 @@ def mean_probs_of(ens: RewardEnsemble, x: Float[Array, "N d"]) -> Float[Array, "
     return jax.vmap(ens.mean_probs)(x)
 
 
-@eqx.filter_jit
-def predict_classes(ens: RewardEnsemble, x: Float[Array, "N d"]) -> Int[Array, " N"]:
-    """argmax_c p̄(c | x) of each input."""
-    return jnp.argmax(jax.vmap(ens.mean_probs)(x), axis=-1)
-
-
 def classification_metrics(
     ens: RewardEnsemble,
     x: Float[np.ndarray, "N d"] | Float[Array, "N d"],
