@@ -137,6 +137,15 @@ TINY_MPC = MpcConfig(
 )
 
 
+RQST_AS_FROM_A_TERMINAL = (
+    "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+    "from rqst.cli import main; sys.exit(main(sys.argv[1:]))"
+)
+"""`python -c` code running `rqst ARGS` with Ctrl-C handled as in a terminal, even where
+the test runner was started in the background (a shell starts a background job with
+SIGINT ignored, and a child inherits that)."""
+
+
 def tiny_nav_config(run_dir: Path, **loop_overrides) -> NavRunConfig:
     """A nav run of a few iterations with a cheap agent evaluation."""
     loop = replace(LoopConfig(budget=8, eval_every=4), **loop_overrides)

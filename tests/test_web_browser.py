@@ -25,7 +25,7 @@ from rqst.domain import default_keys
 from rqst.store import LabelStore
 from rqst.types import ABSTAIN, Query
 from rqst.users.web import DeskClosed, LabelDesk, View, WebServer, WebUser, create_app
-from tests.conftest import tiny_nav_config
+from tests.conftest import RQST_AS_FROM_A_TERMINAL, tiny_nav_config
 from tests.threads import Helper
 from tests.web_helpers import ARTIFACTS, browser_page, needs_chromium, wait_for_image
 
@@ -37,7 +37,10 @@ class Run:
     it; `url` is the address it prints."""
 
     def __init__(self, run_dir) -> None:
-        argv = [sys.executable, "-m", "rqst.cli", "run", "--resume", str(run_dir)]
+        # Ctrl-C handled as in a terminal; a process that does not end in time dumps
+        # every thread's stack (faulthandler).
+        code = RQST_AS_FROM_A_TERMINAL
+        argv = [sys.executable, "-X", "faulthandler", "-c", code, "run", "--resume", str(run_dir)]
         self.proc = subprocess.Popen(
             [*argv, "--user", "web", "--no-browser", "--no-progress"],
             stdin=subprocess.DEVNULL,
@@ -60,8 +63,18 @@ class Run:
         self.url = line.split("label in your browser: ")[1].strip()
 
     def wait(self, timeout: float) -> int:
-        """The process's exit status, once it has ended."""
-        code = self.proc.wait(timeout)
+        """The process's exit status, once it has ended; one still running after `timeout`
+        fails the test with every thread's stack."""
+        try:
+            code = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.send_signal(signal.SIGABRT)
+            self.proc.wait(30)
+            self.reader.join(10)
+            self.proc.stderr.close()
+            raise AssertionError(
+                f"the run had not ended {timeout} s on:\n" + "".join(self.lines)
+            ) from None
         self.reader.join(10)
         self.proc.stderr.close()
         return code
@@ -126,9 +139,7 @@ def test_label_by_keyboard_undo_abstain_kill_resume_in_a_browser(tmp_path):
         assert history.startswith("query 3: unsafe") and "query 2: can't tell" in history
         answer("n", 4)  # labelling goes on where it stopped
         run.proc.send_signal(signal.SIGINT)  # Ctrl-C
-        # The process exits once the thread working ahead finishes the compile it is in
-        # (its results are dropped): on a loaded machine that took over a minute.
-        assert run.wait(180) == 130, "".join(run.lines)
+        assert run.wait(60) == 130, "".join(run.lines)
     got = [labels.tolist() for it, _, _, labels in store.records() if it >= 0]
     assert got == [[2], [ABSTAIN], [0], [1]]
     from rqst.cli import main

@@ -16,6 +16,7 @@ import pytest
 from rqst.backends import WORKER_XLA_FLAGS, worker_core_sets, worker_pool, worker_report
 from rqst.experiments.run import run_experiment
 from rqst.results import read_results
+from tests.conftest import RQST_AS_FROM_A_TERMINAL
 
 
 def test_core_sets_are_disjoint_shares():
@@ -86,12 +87,8 @@ def _wait_until(condition, timeout_s: float) -> bool:
 
 
 # A terminal's Ctrl-C reaches the whole process group; SIGTERM (a scheduler, `kill`) the
-# command alone. SIGINT is handled as in a terminal even where the test runner was
-# started in the background (which would have it ignored).
-_RQST = (
-    "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-    "from rqst.cli import main; sys.exit(main(sys.argv[1:]))"
-)
+# command alone.
+_RQST = RQST_AS_FROM_A_TERMINAL
 
 
 @pytest.mark.slow  # a system test of several processes: `make test-slow`
