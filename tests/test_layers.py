@@ -35,6 +35,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "rqst.reward",
             "rqst.store",
             "rqst.acquisition",
+            "rqst.planner",
             "rqst.agent",
             "rqst.synthesis",
             "rqst.domain",

@@ -1,8 +1,9 @@
 """Model-predictive control on the learned reward (Eq. 6), through the dynamics model.
 
-The planner maximises Σ_t R̂ over a horizon of H steps, scoring every step the agent will
-visit, by Adam on free action variables (shooting through the model's mean dynamics). It
-starts from the best few of many candidate plans, scored before any gradient step: the
+The planner (a configuration of :mod:`rqst.planner`: candidate proposals, Adam refinement,
+the best iterate) maximises Σ_t R̂ over a horizon of H steps, scoring every step the agent
+will visit, by Adam on free action variables (shooting through the model's mean dynamics).
+It starts from the best few of many candidate plans, scored before any gradient step: the
 previous plan, shifted (warm start), straight-line headings spread over all directions,
 and two-leg detours (one heading, then another). A flat learned reward far from anything
 labelled cannot leave it standing still, a wall or corner that passes no gradient cannot
@@ -21,13 +22,16 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from rqst.generative.base import MarkovModel
-from rqst.optimize import OptimConfig, refine_best
+from rqst.optimize import OptimConfig
+from rqst.planner import PlannerConfig
+from rqst.planner import plan as plan_core
 from rqst.reward.ensemble import RewardEnsemble
 
 
 @dataclass(frozen=True)
-class MpcConfig:
-    """The MPC agent's planner."""
+class MpcConfig(PlannerConfig):
+    """The MPC agent's planner: candidate plans (straight headings and two-leg detours)
+    refined by Adam (:mod:`rqst.planner`)."""
 
     horizon: int = 500
     """H, planning horizon in env steps."""
@@ -52,19 +56,18 @@ class MpcConfig:
     """Magnitude of the free variables of the straight-line starts (near full speed)."""
 
     def __post_init__(self) -> None:
-        if self.horizon < 1 or self.replan_every < 1 or self.action_repeat < 1:
-            raise ValueError("MpcConfig.horizon, replan_every and action_repeat must be >= 1.")
+        if self.action_repeat < 1:
+            raise ValueError(f"MpcConfig.action_repeat must be >= 1, got {self.action_repeat}.")
+        super().__post_init__()
         if self.horizon % self.action_repeat or self.replan_every % self.action_repeat:
             raise ValueError(
                 f"MpcConfig.horizon ({self.horizon}) and replan_every ({self.replan_every}) "
                 f"must be multiples of action_repeat ({self.action_repeat})."
             )
-        if self.replan_every > self.horizon:
-            raise ValueError("MpcConfig.replan_every cannot exceed the horizon.")
-        if self.n_restarts < 1 or self.n_candidates < self.n_restarts:
+        if self.n_candidates < self.n_restarts:
             raise ValueError(
-                f"MpcConfig needs n_restarts >= 1 and n_candidates >= n_restarts, got "
-                f"n_restarts={self.n_restarts}, n_candidates={self.n_candidates}."
+                f"MpcConfig needs n_candidates >= n_restarts, got n_restarts="
+                f"{self.n_restarts}, n_candidates={self.n_candidates}."
             )
 
     @property
@@ -148,7 +151,7 @@ def plan(
         return plan_return(model, ens, class_rewards, z0, free, config.action_repeat)
 
     optim = config.first if warm is None else config.replan
-    result = refine_best(score, candidates, config.n_restarts, warm, optim)
+    result = plan_core(score, candidates, warm=warm, refine=optim, n_refine=config.n_restarts)
     return result.params, result.value
 
 
