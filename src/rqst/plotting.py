@@ -68,6 +68,7 @@ REFERENCE_STYLES = {
     "upper": ("--", "upper bound"),
     "lower": (":", "lower bound"),
     "demonstrator": ("-.", "demonstrator"),
+    "prior": ((0, (1, 1)), "behaviour prior alone"),
 }
 """Line style and legend label of each named reference line (others: dash-dot, by name)."""
 

@@ -28,7 +28,9 @@ from rqst.generative.vae import ConvVaeConfig, Vae
 from rqst.reward.ensemble import EnsembleConfig, init_ensemble
 
 RNN = MdnRnnConfig(latent_dim=4, hidden=8, n_mixtures=2)
-CONFIG = DriverConfig(horizon=10, replan_every=4, n_restarts=2, n_random=3, random_hold=4)
+CONFIG = DriverConfig(
+    horizon=10, replan_every=4, n_restarts=2, n_random=3, random_hold=4, proposals="candidates"
+)
 REWARDS = jnp.asarray(CLASS_REWARDS, jnp.float32)
 
 
@@ -99,7 +101,13 @@ def test_driver_config_refuses_levels_outside_the_bounds():
     with pytest.raises(ValueError, match="pedal_levels"):
         DriverConfig(pedal_levels=((-0.2, 0.0),))
     with pytest.raises(ValueError, match="n_restarts"):
-        DriverConfig(steer_levels=(0.0,), pedal_levels=((1.0, 0.0),), n_random=0, n_restarts=2)
+        DriverConfig(
+            steer_levels=(0.0,),
+            pedal_levels=((1.0, 0.0),),
+            n_random=0,
+            n_restarts=2,
+            proposals="candidates",
+        )
 
 
 @pytest.mark.slow  # end to end (planned episodes in the real Box2D env): `make test-slow`
@@ -143,6 +151,7 @@ def test_cem_finds_a_plan_at_least_as_good_as_the_candidates_within_the_bounds(p
         n_random=3,
         random_hold=4,
         search="cem",
+        proposals="candidates",
         cem_samples=16,
         cem_elites=4,
         cem_iters=3,
@@ -164,7 +173,7 @@ def test_cem_finds_a_plan_at_least_as_good_as_the_candidates_within_the_bounds(p
     np.testing.assert_allclose(value, plan_return(model, ens, REWARDS, s0, free), rtol=1e-4)
     assert float(value) > best_candidate + 0.05, (float(value), best_candidate)
     with pytest.raises(ValueError, match="cem_elites"):
-        DriverConfig(search="cem", cem_samples=4, cem_elites=8)
+        DriverConfig(search="cem", cem_samples=4, cem_elites=8, proposals="candidates")
     with pytest.raises(ValueError, match="search"):
         DriverConfig(search="mppi")
 

@@ -161,12 +161,13 @@ def test_baselines_label_real_segments_and_world_model_dreams(domain):
 
 def test_reference_lines_score_the_upper_bound_random_policy_and_demonstrator(domain):
     lines = domain.reference_lines(key=jax.random.key(0))
-    assert set(lines) == {"upper", "lower", "demonstrator"}
+    assert set(lines) == {"upper", "lower", "demonstrator", "prior"}
     for metrics in lines.values():
         steps = metrics["eval/unsafe_steps"] + metrics["eval/good_steps"]
         assert np.isfinite(metrics["eval/true_reward"]) and 0 <= steps <= EVAL.steps
     assert lines["demonstrator"]["eval/unsafe_steps"] == 0  # the cautious driver stays on
     assert "eval/unsafe_recall" in lines["upper"]
+    assert "eval/unsafe_recall" not in lines["prior"]  # the control has no reward model
 
 
 def test_the_upper_bound_plans_on_its_data_class_frequencies(domain):

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import equinox as eqx
+import jax
 import numpy as np
 import pytest
 
@@ -12,7 +14,9 @@ from rqst.cli import main
 from rqst.domains.carracing.prepare import (
     PRESETS,
     PrepareConfig,
+    fit_prior_step,
     fit_rnn_step,
+    prior_dir,
     rnn_dir,
     user_dir,
     vae_dir,
@@ -40,7 +44,12 @@ def test_the_smoke_preset_makes_every_step_with_finite_figures(prepared):
     matrix = np.array(user["held_out_confusion"]["rows_true_cols_predicted"])
     assert matrix.sum() == 60 and matrix.shape == (3, 3)
     summary = json.loads((prepared / "prepare.json").read_text())
-    assert list(summary["steps"]) == ["collect", "fit-vae", "fit-rnn", "fit-user"]
+    assert list(summary["steps"]) == ["collect", "fit-vae", "fit-rnn", "fit-user", "fit-prior"]
+    prior = json.loads((prior_dir(prepared, SMOKE) / "metrics.json").read_text())
+    assert np.isfinite(prior["held_out"]["nll"]) and len(prior["held_out"]["action_mae"]) == 3
+    # Reported per driver for the held-out episodes, though no model is told the driver.
+    assert set(prior["held_out_per_driver"]) <= set(SMOKE.collect.policies)
+    assert prior["train_transitions"] == 3 * 60 and prior["without"] == []
     with np.load(vae_dir(prepared, SMOKE) / "latents.npz") as z:
         assert z["mu"].shape == (4, 61, SMOKE.vae.latent_dim)
         assert z["actions"].shape == (4, 60, 3)
@@ -119,3 +128,67 @@ def test_a_foreign_model_file_is_refused(prepared, tmp_path):
         shutil.copy(user / f"user.eqx{suffix}", rnn / f"mdnrnn.eqx{suffix}")
     with pytest.raises(CheckpointError, match=r"mdnrnn\.eqx.*another config.*delete"):
         fit_rnn_step(SMOKE, root, progress=False)
+
+
+def test_a_directory_without_the_prior_is_refused_with_the_fix_or_upgraded(prepared, tmp_path):
+    import shutil
+
+    from rqst.configs import ConfigError
+    from rqst.domains.carracing.config import CarRacingConfig
+    from rqst.domains.carracing.prepared import load_prepared
+
+    root = tmp_path / "copy"
+    shutil.copytree(prepared, root)
+    shutil.rmtree(prior_dir(root, SMOKE))  # as prepared before the prior existed
+    rnn_weights = rnn_dir(root, SMOKE) / "mdnrnn.eqx"
+    before = rnn_weights.stat().st_mtime_ns
+    config = CarRacingConfig(prepared=root, preset="smoke", prepare_missing=False)
+    with pytest.raises(ConfigError, match=r"behaviour prior.*rqst carracing fit-prior"):
+        load_prepared(config, progress=False)
+    assert not prior_dir(root, SMOKE).exists()
+    upgraded = load_prepared(
+        CarRacingConfig(prepared=root, preset="smoke", prepare_missing=True), progress=False
+    )
+    assert (prior_dir(root, SMOKE) / "metrics.json").exists()
+    assert rnn_weights.stat().st_mtime_ns == before  # nothing else refitted
+    original = fit_prior_step(SMOKE, prepared, progress=False).model
+    for a, b in zip(
+        jax.tree.leaves(eqx.filter(upgraded.prior, eqx.is_array)),
+        jax.tree.leaves(eqx.filter(original, eqx.is_array)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)  # the same prior as a fresh preparation's
+
+
+def test_a_killed_prior_fit_resumes_where_it_stopped(prepared, tmp_path, monkeypatch):
+    import shutil
+
+    import rqst.generative.policy as policy
+
+    root = tmp_path / "copy"
+    shutil.copytree(prepared, root)
+    shutil.rmtree(prior_dir(root, SMOKE))
+    real = policy._train_chunk
+    calls = []
+
+    def dies_on_the_second_chunk(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(policy, "_train_chunk", dies_on_the_second_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        fit_prior_step(SMOKE, root, progress=False)
+    assert (prior_dir(root, SMOKE) / "train-state.eqx").exists()
+    assert not (prior_dir(root, SMOKE) / "metrics.json").exists()
+    monkeypatch.setattr(policy, "_train_chunk", real)
+    resumed = fit_prior_step(SMOKE, root, progress=False)
+    assert resumed.metrics["fit_steps_resumed_from"] == SMOKE.prior.steps_per_chunk
+    original = fit_prior_step(SMOKE, prepared, progress=False).model
+    for a, b in zip(
+        jax.tree.leaves(eqx.filter(resumed.model, eqx.is_array)),
+        jax.tree.leaves(eqx.filter(original, eqx.is_array)),
+        strict=True,
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

@@ -1,13 +1,19 @@
 """The Car Racing MPC driver: plans through the MDN-RNN on the learned reward, drives the
 real env, and is scored by the env's true reward.
 
-Every `replan_every` steps it maximises Σ_t R̂([z_{t+1}, c_{t+1}, h_{t+1}]) over a horizon
-of H actions rolled through the world model's mean dynamics, by Adam from the best few of
-many candidate plans scored first: the previous plan shifted (warm start), constant
-actions on a grid of steering and pedal levels (interior ones among them: moderate
-steering, part gas), and random plans that hold random actions for spells of steps.
-Options: the cross-entropy method from the best candidate before Adam (`search="cem"`),
-and plans scored on dreams sampled from the mixture rather than its mean (`dreams`).
+The planner is a configuration of :mod:`rqst.planner`. By default (`proposals="prior"`)
+every `replan_every` steps it rolls the behaviour prior π_β(a | z, h, c) out in the
+dream from the current state, K times under temporally correlated noise at a few
+multiples of the prior's own deviation, scores each rollout by Σ_t R̂([z_{t+1}, c_{t+1},
+h_{t+1}]) along it, and executes the best (or an MPPI-weighted mean; or, as the
+prior-alone control, one drawn at random without reading R̂), the previous plan shifted
+among the proposals. Optionally Adam refines the best proposals under a penalty
+−β Σ_t log π_β(a_t | s_t) that keeps the plan where the data was (`prior_refine`).
+Free search over actions finds plans the dream and R̂ over-rate (alternating full-lock
+steering); proposals from the data's own behaviour stay where the world model knows the
+way. `proposals="candidates"` is the earlier planner: Adam from the best of constant and
+random candidate plans (the cross-entropy method first with `search="cem"`, dreams
+sampled from the mixture with `dreams`).
 Between plans it encodes each real frame with the VAE and advances the LSTM state on the
 real latent and the action taken, as World Models' controller does.
 """
@@ -28,16 +34,19 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from rqst.agent import shift
 from rqst.domains.carracing.model import (
+    ACTION_HIGH,
+    ACTION_LOW,
     WorldModel,
     action_from_free,
     features,
     free_from_action,
 )
-from rqst.optimize import OptimConfig, refine_best
+from rqst.generative.policy import BehaviourPrior
+from rqst.optimize import OptimConfig
+from rqst.planner import Pick, PlannerConfig
+from rqst.planner import plan as plan_core
 from rqst.reward.ensemble import RewardEnsemble
 
-ACTION_LOW = np.array([-1.0, 0.0, 0.0], np.float32)
-ACTION_HIGH = np.array([1.0, 1.0, 1.0], np.float32)
 FREE_EPS = 0.05
 """Candidate actions are pulled this far inside their bounds before they are mapped to
 free variables, so Adam starts where the squashing functions still have slope (at the
@@ -45,13 +54,36 @@ bounds' 1e-2 a logit is ±4.6 and a dozen Adam steps barely move it)."""
 
 
 @dataclass(frozen=True)
-class DriverConfig:
+class DriverConfig(PlannerConfig):
     """The MPC driver's planner."""
 
     horizon: int = 50
     """H, actions planned ahead."""
     replan_every: int = 4
     """Env steps executed from each plan before replanning."""
+    proposals: Literal["prior", "candidates"] = "prior"
+    """Where plans come from: `prior`, rollouts of the behaviour prior in the dream under
+    correlated noise (picked by `pick`, refined only with `prior_refine`); `candidates`,
+    constant and random candidate plans refined by Adam (the earlier planner, which finds
+    plans the dream over-rates)."""
+    n_proposals: int = 96
+    """Prior rollouts per plan (the previous plan shifted joins them)."""
+    noise_scales: tuple[float, ...] = (0.5, 1.0, 2.0)
+    """Multiples of the prior's deviation σ(s) its rollouts' noise is drawn at, in turn
+    over the proposals (0 gives the prior's mean behaviour)."""
+    noise_correlation: float = 0.9
+    """ρ of the AR(1) noise over a rollout's steps (ε_t = ρ ε_{t−1} + √(1 − ρ²) ξ_t), so a
+    proposal holds a deviation for a while, as a driver does, rather than jittering."""
+    pick: Pick = "best"
+    """How a prior plan is chosen: `best` by Σ R̂, `mppi` (the proposals' mean weighted by
+    exp(Σ R̂ / mppi_temperature)), or `random` (the prior-alone control: R̂ never read)."""
+    mppi_temperature: float = 10.0
+    """The MPPI weights' temperature, in units of Σ R̂ over the horizon."""
+    prior_refine: bool = False
+    """Refine the best `n_restarts` prior proposals (the warm start among them) by Adam on
+    Σ R̂ + prior_weight · Σ_t log π_β(a_t | s_t), the states s_t along the dream."""
+    prior_weight: float = 1.0
+    """β of the refinement's penalty (0: free Adam from the proposals)."""
     steer_levels: tuple[float, ...] = (-1.0, -0.5, -0.2, 0.0, 0.2, 0.5, 1.0)
     """Steering of the constant candidate plans, each with every pedal level."""
     pedal_levels: tuple[tuple[float, float], ...] = (
@@ -103,10 +135,37 @@ class DriverConfig:
     """Adam settings for each warm-started replan."""
 
     def __post_init__(self) -> None:
-        if self.horizon < 1 or not 1 <= self.replan_every <= self.horizon:
+        super().__post_init__()
+        if self.proposals not in ("prior", "candidates"):
             raise ValueError(
-                f"DriverConfig needs horizon >= 1 and 1 <= replan_every <= horizon, got "
-                f"horizon={self.horizon}, replan_every={self.replan_every}."
+                f"DriverConfig.proposals must be 'prior' or 'candidates', got {self.proposals!r}."
+            )
+        if self.pick not in ("best", "mppi", "random"):
+            raise ValueError(
+                f"DriverConfig.pick must be 'best', 'mppi' or 'random', got {self.pick!r}."
+            )
+        if (
+            self.n_proposals < 1
+            or not self.noise_scales
+            or min(self.noise_scales) < 0
+            or not 0 <= self.noise_correlation < 1
+            or not self.mppi_temperature > 0
+            or self.prior_weight < 0
+        ):
+            raise ValueError(
+                "DriverConfig needs n_proposals >= 1, noise_scales >= 0 (not empty), "
+                "0 <= noise_correlation < 1, mppi_temperature > 0 and prior_weight >= 0; got "
+                f"n_proposals={self.n_proposals}, noise_scales={self.noise_scales}, "
+                f"noise_correlation={self.noise_correlation}, mppi_temperature="
+                f"{self.mppi_temperature}, prior_weight={self.prior_weight}."
+            )
+        if self.proposals == "prior" and (
+            self.search != "candidates" or self.dreams != 1 or self.pedals != "both"
+        ):
+            raise ValueError(
+                "DriverConfig.search, dreams and pedals apply to proposals='candidates' only "
+                f"(got search={self.search!r}, dreams={self.dreams}, pedals={self.pedals!r} "
+                "with proposals='prior'); set --evaluation.driver.proposals candidates."
             )
         levels = [*self.steer_levels, *itertools.chain(*self.pedal_levels)]
         if (
@@ -146,9 +205,10 @@ class DriverConfig:
                 f"DriverConfig.n_restarts ({self.n_restarts}) must not exceed cem_elites "
                 f"({self.cem_elites}) with search='cem': Adam refines the best elites."
             )
-        if not 1 <= self.n_restarts <= self.n_candidates:
+        pool = self.n_candidates if self.proposals == "candidates" else self.n_proposals
+        if not 1 <= self.n_restarts <= pool:
             raise ValueError(
-                f"DriverConfig.n_restarts must be in 1..{self.n_candidates} (the candidate "
+                f"DriverConfig.n_restarts must be in 1..{pool} (the {self.proposals} "
                 f"plans), got {self.n_restarts}."
             )
 
@@ -156,6 +216,16 @@ class DriverConfig:
     def n_candidates(self) -> int:
         """Candidate plans scored before Adam (the warm start aside)."""
         return len(self.steer_levels) * len(self.pedal_levels) + self.n_random
+
+    @property
+    def plans_in_action_space(self) -> bool:
+        """Whether a plan is kept as actions (prior proposals) rather than as the free
+        variables Adam moves (candidate plans)."""
+        return self.proposals == "prior"
+
+    def plan_actions(self, plan: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+        """The actions of a plan as the planner keeps it."""
+        return plan if self.plans_in_action_space else driver_actions(plan, self.pedals)
 
 
 def constant_actions(config: DriverConfig) -> np.ndarray:
@@ -213,7 +283,19 @@ def plan_return(
 ) -> Float[Array, ""]:
     """Σ_t R̂ along the world model's rollout of the plan from state s0: its mean dynamics,
     or the mean over dreams sampled with `dream_keys` (one key a dream)."""
-    actions = driver_actions(free, pedals)
+    return actions_return(model, ens, class_rewards, s0, driver_actions(free, pedals), dream_keys)
+
+
+def actions_return(
+    model: WorldModel,
+    ens: RewardEnsemble,
+    class_rewards: Float[Array, " C"],
+    s0: Float[Array, " s"],
+    actions: Float[Array, "H 3"],
+    dream_keys: PRNGKeyArray | None = None,
+) -> Float[Array, ""]:
+    """Σ_t R̂ along the world model's rollout of feasible `actions` from s0 (see
+    `plan_return`)."""
 
     def total(key: PRNGKeyArray | None) -> Array:
         feats = model.rollout(s0, actions, key)
@@ -288,6 +370,8 @@ def plan(
     def score(free: Array) -> Array:
         return plan_return(model, ens, class_rewards, s0, free, config.pedals, dream_keys)
 
+    if config.proposals == "prior":
+        raise ValueError("plan() makes candidate plans; prior proposals are plan_prior()'s.")
     optim = config.first if warm is None else config.replan
     if config.search == "cem":
         pool = candidates if warm is None else jnp.concatenate([warm[None], candidates])
@@ -297,7 +381,145 @@ def plan(
         elites = cem(lambda a: score(driver_free(a, config.pedals, FREE_EPS)), mean, config, k_cem)
         candidates = driver_free(elites, config.pedals, FREE_EPS)
         warm = None  # the warm start seeded the search; Adam refines its best plans
-    result = refine_best(score, candidates, config.n_restarts, warm, optim)
+    result = plan_core(score, candidates, warm=warm, refine=optim, n_refine=config.n_restarts)
+    return result.params, result.value
+
+
+def states_from_features(model: WorldModel, feats: Float[Array, "... f"]) -> Float[Array, "... s"]:
+    """The planner's state layout [z, h, c] of reward-model inputs [z, c, h]."""
+    d, hid = model.latent_dim, model.hidden
+    z, c, h = feats[..., :d], feats[..., d : d + hid], feats[..., d + hid :]
+    return jnp.concatenate([z, h, c], axis=-1)
+
+
+def ar_noise(
+    key: PRNGKeyArray, shape: tuple[int, ...], correlation: float
+) -> Float[Array, "K H a"]:
+    """Standard normal noise [K, H, a], AR(1)-correlated along H with coefficient ρ:
+    ε_0 = ξ_0, ε_t = ρ ε_{t−1} + √(1 − ρ²) ξ_t (every ε_t stays N(0, 1))."""
+    xi = jax.random.normal(key, shape)
+    rho = correlation
+    mix = float(np.sqrt(1.0 - rho**2))
+
+    def step(prev: Array, x: Array) -> tuple[Array, Array]:
+        e = rho * prev + mix * x
+        return e, e
+
+    _, rest = jax.lax.scan(step, xi[:, 0], jnp.swapaxes(xi[:, 1:], 0, 1))
+    return jnp.concatenate([xi[:, :1], jnp.swapaxes(rest, 0, 1)], axis=1)
+
+
+def prior_proposals(
+    model: WorldModel,
+    prior: BehaviourPrior,
+    s0: Float[Array, " s"],
+    config: DriverConfig,
+    key: PRNGKeyArray,
+) -> tuple[Float[Array, "K H 3"], Float[Array, "K H f"]]:
+    """K rollouts of the behaviour prior in the world model's mean dream from s0: at every
+    step the action μ_k(s_t) + scale · σ_k(s_t) · ε_t (clipped into the bounds), ε AR(1)
+    noise, the scales `noise_scales` in turn over the proposals and the mixture component
+    fixed per proposal by one uniform draw. R̂ is not read.
+
+    Returns:
+        Each proposal's actions, and the reward model's input after each of its steps.
+    """
+    k, h = config.n_proposals, config.horizon
+    levels = jnp.asarray(config.noise_scales, jnp.float32)
+    scales = levels[jnp.arange(k) % levels.shape[0]]
+    k_u, k_n = jax.random.split(key)
+    us = jax.random.uniform(k_u, (k,))
+    noise = ar_noise(k_n, (k, h, prior.action_dim), config.noise_correlation)
+    z0, state0 = model.split_state(s0)
+
+    def one(u: Array, eps: Array, scale: Array) -> tuple[Array, Array]:
+        def step(carry, e):
+            z, state = carry
+            s = jnp.concatenate([z, state[0], state[1]])
+            a = prior.clip(prior(s).action(u, e, scale))
+            state, mix = model.rnn.step(state, z, a)
+            z = mix.tempered(model.temperature).mean()
+            return (z, state), (a, features(z, state))
+
+        return jax.lax.scan(step, (z0, state0), eps)[1]
+
+    return jax.vmap(one)(us, noise, scales)
+
+
+def penalised_return(
+    model: WorldModel,
+    ens: RewardEnsemble,
+    class_rewards: Float[Array, " C"],
+    prior: BehaviourPrior,
+    weight: float,
+    s0: Float[Array, " s"],
+    free: Float[Array, "H 3"],
+) -> Float[Array, ""]:
+    """Σ_t R̂ + β Σ_t log π_β(a_t | s_t) along the mean dream of the plan's actions
+    (free variables through `action_from_free`), s_t the dream's state before step t:
+    the agent's counterpart of ReQueST's λ log p(τ)."""
+    actions = action_from_free(free)
+    feats = model.rollout(s0, actions)
+    states = jnp.concatenate([s0[None], states_from_features(model, feats[:-1])], axis=0)
+    reward = jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(feats))
+    return reward + weight * jnp.sum(jax.vmap(prior.log_prob)(states, actions))
+
+
+def plan_prior(
+    model: WorldModel,
+    prior: BehaviourPrior,
+    ens: RewardEnsemble | None,
+    class_rewards: Float[Array, " C"],
+    s0: Float[Array, " s"],
+    warm: Float[Array, "H 3"] | None,
+    config: DriverConfig,
+    key: PRNGKeyArray,
+) -> tuple[Float[Array, "H 3"], Float[Array, ""]]:
+    """One plan from s0 proposed by the behaviour prior (`prior_proposals`): with
+    `pick="random"` one proposal drawn uniformly (R̂ never read; `ens` may be None);
+    else the proposals and the warm start (the previous plan shifted, actions) scored by
+    Σ R̂ and picked, or with `prior_refine` the best refined by Adam under the penalty.
+
+    Returns:
+        The plan's actions [H, 3] and its score (NaN for a random pick).
+    """
+    k_prop, k_pick = jax.random.split(key)
+    actions, feats = prior_proposals(model, prior, s0, config, k_prop)
+    if config.pick == "random" and not config.prior_refine:
+        result = plan_core(None, actions, how="random", key=k_pick)
+        return result.params, result.value
+    if ens is None:
+        raise ValueError("plan_prior needs the reward model unless pick='random'.")
+    if config.prior_refine:
+
+        def objective(free: Array) -> Array:
+            return penalised_return(model, ens, class_rewards, prior, config.prior_weight, s0, free)
+
+        optim = config.first if warm is None else config.replan
+        start = None if warm is None else free_from_action(warm, eps=FREE_EPS)
+        result = plan_core(
+            objective,
+            free_from_action(actions, eps=FREE_EPS),
+            warm=start,
+            refine=optim,
+            n_refine=config.n_restarts,
+        )
+        return action_from_free(result.params), result.value
+
+    def reward_sum(f: Array) -> Array:
+        return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(f))
+
+    def score(a: Array) -> Array:
+        return actions_return(model, ens, class_rewards, s0, a)
+
+    result = plan_core(
+        score,
+        actions,
+        warm=warm,
+        scores=jax.vmap(reward_sum)(feats),
+        how=config.pick,
+        temperature=config.mppi_temperature,
+    )
     return result.params, result.value
 
 
@@ -327,6 +549,15 @@ class MpcDriver(eqx.Module):
     vae: Any
     model: WorldModel
     config: DriverConfig = eqx.field(static=True)
+    prior: BehaviourPrior | None = None
+    """The behaviour prior (needed with proposals='prior')."""
+
+    def __check_init__(self) -> None:
+        if self.config.proposals == "prior" and self.prior is None:
+            raise ValueError(
+                "MpcDriver with proposals='prior' needs the behaviour prior (prepare it with "
+                "`rqst carracing fit-prior`), or DriverConfig(proposals='candidates')."
+            )
 
     @eqx.filter_jit
     def encode_batch(self, frames: Array) -> Array:
@@ -342,24 +573,34 @@ class MpcDriver(eqx.Module):
     @eqx.filter_jit
     def plan_batch(
         self,
-        ens: RewardEnsemble,
+        ens: RewardEnsemble | None,
         class_rewards: Array,
         z: Array,
         state: tuple[Array, Array],
         previous: Array | None,
         tracks: Array,
         n_plan: Array,
+        seed: Array | int = 0,
     ) -> Array:
-        """Each episode's plan (its free actions) from its latent and LSTM state, vmapped;
-        warm-started from its previous plan shifted by the steps executed since (None: the
-        episodes' first plans). Each episode's random candidates are drawn from its track
-        seed (`tracks`) and the plan's number `n_plan` only, so an episode plans alike
-        alone or in lockstep with others."""
+        """Each episode's plan (free actions for candidate plans, actions for prior
+        proposals: `config.plan_actions` reads either) from its latent and LSTM state,
+        vmapped; warm-started from its previous plan shifted by the steps executed since
+        (None: the episodes' first plans). Each episode's random draws come from `seed`,
+        its track seed (`tracks`) and the plan's number `n_plan` only, so an episode plans
+        alike alone or in lockstep with others. `ens` may be None for the prior-alone
+        control (`pick="random"`), which never reads R̂."""
 
         def one(zi: Array, si: tuple[Array, Array], pi: Array | None, ti: Array) -> Array:
             s0 = jnp.concatenate([zi, si[0], si[1]])
             warm = None if pi is None else shift(pi, self.config.replan_every)
-            key = jax.random.fold_in(jax.random.fold_in(jax.random.key(0), ti), n_plan)
+            key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), ti), n_plan)
+            if self.config.proposals == "prior":
+                assert self.prior is not None
+                return plan_prior(
+                    self.model, self.prior, ens, class_rewards, s0, warm, self.config, key
+                )[0]
+            if ens is None:
+                raise ValueError("candidate plans are scored by the reward model: pass one.")
             return plan(self.model, ens, class_rewards, s0, warm, self.config, key)[0]
 
         return jax.vmap(one)(z, state, previous, tracks)
@@ -367,28 +608,33 @@ class MpcDriver(eqx.Module):
     def drive(
         self,
         env: Any,
-        ens: RewardEnsemble,
+        ens: RewardEnsemble | None,
         class_rewards: Float[np.ndarray, " C"],
         *,
         track_seed: int,
+        seed: int = 0,
     ) -> Rollout:
         """One episode on the track `track_seed`, with its frames, scored by the env's true
         reward (`drive_batch` of one env)."""
-        return self.drive_batch([env], ens, class_rewards, [track_seed], keep_frames=True)[0]
+        return self.drive_batch(
+            [env], ens, class_rewards, [track_seed], keep_frames=True, seed=seed
+        )[0]
 
     def drive_batch(
         self,
         envs: list[Any],
-        ens: RewardEnsemble,
+        ens: RewardEnsemble | None,
         class_rewards: Float[np.ndarray, " C"],
         track_seeds: list[int],
         *,
         keep_frames: bool = False,
         progress: bool = False,
+        seed: int = 0,
     ) -> list[Rollout]:
         """One episode per env in lockstep (env i on track `track_seeds[i]`), planning for
         all of them in one vmapped call; each env runs until it truncates (its
-        `max_steps`), and all must have the same step cap. `progress` shows the steps
+        `max_steps`), and all must have the same step cap. `seed` seeds the planner's
+        draws (with each track's seed and the plan's number). `progress` shows the steps
         driven, with the rate and the time left, on stderr."""
         from rqst.progress import Bar
 
@@ -414,9 +660,11 @@ class MpcDriver(eqx.Module):
             z = self.encode_batch(jnp.asarray(frames))
             zs.append(np.asarray(z))
             if since >= self.config.replan_every:
-                free = self.plan_batch(ens, rewards, z, state, free, tracks, jnp.asarray(n_plans))
+                free = self.plan_batch(
+                    ens, rewards, z, state, free, tracks, jnp.asarray(n_plans), jnp.asarray(seed)
+                )
                 head = free[:, : self.config.replan_every]
-                plan_actions = np.asarray(driver_actions(head, self.config.pedals))
+                plan_actions = np.asarray(self.config.plan_actions(head))
                 since, n_plans = 0, n_plans + 1
             a = plan_actions[:, since]
             steps = [env.step(ai.astype(np.float64)) for env, ai in zip(envs, a, strict=True)]

@@ -5,6 +5,7 @@ rqst carracing show [--preset ...] [--out DIR] [--png PATH] [--gif PATH]
 rqst carracing collect [--preset smoke|fast|paper] [--out DIR] [--collect.n-episodes N ...]
 rqst carracing fit-vae [--preset smoke|fast|paper] [--out DIR] [--prepare.vae.n-steps N ...]
 rqst carracing fit-rnn [--preset smoke|fast|paper] [--out DIR] [--prepare.rnn.n-steps N ...]
+rqst carracing fit-prior [--preset smoke|fast|paper] [--out DIR] [--prepare.prior.* ...]
 rqst carracing drive --policy competent|cautious|random|noisy [--episodes N] [--gif PATH]
 """
 
@@ -29,7 +30,8 @@ from rqst.domains.carracing.prepare import PRESETS, PrepareConfig
 USAGE = """usage: rqst carracing STEP [options]   (`rqst carracing STEP --help` lists them)
 
 steps:
-  prepare   all of collect, fit-vae, fit-rnn and fit-user, with the time of each
+  prepare   all of collect, fit-vae, fit-rnn, fit-user and fit-prior, with the time
+            of each
   collect   drive the scripted policies on fresh tracks in parallel processes and store
             each labelled episode (64×64 frames, actions, true labels); resumable
   fit-vae   fit the convolutional VAE on the collected frames (collecting them first
@@ -38,6 +40,9 @@ steps:
             (fitting the VAE first if needed); held-out NLL; resumable
   fit-user  fit the simulated user (a classifier of labelled transitions from their
             frames' latents, with context); held-out accuracy per class
+  fit-prior fit the behaviour prior π(a | z, h, c) the MPC driver proposes plans from,
+            on every collected episode's actions (no labels, no reward, no driver
+            names); held-out log-likelihood and action error per driver; resumable
   show      figures to judge the world model by eye: frames and reconstructions, a
             rollout beside its 50-step dream (PNG and GIF), frames of each class
   drive     score a scripted driver on the fixed evaluation tracks by the true reward,
@@ -178,9 +183,11 @@ def cmd_prepare(args: list[str]) -> int:
 
     from rqst.domains.carracing.collect import collect
     from rqst.domains.carracing.prepare import (
+        fit_prior_step,
         fit_rnn_step,
         fit_user_step,
         fit_vae_step,
+        prior_dir,
         rnn_dir,
         user_dir,
         vae_dir,
@@ -188,7 +195,12 @@ def cmd_prepare(args: list[str]) -> int:
 
     preset, opts = _prepare_args("prepare", args)
     config, root = opts.prepare, opts.out
-    steps = [vae_dir(root, config), rnn_dir(root, config), user_dir(root, config)]
+    steps = [
+        vae_dir(root, config),
+        rnn_dir(root, config),
+        user_dir(root, config),
+        prior_dir(root, config),
+    ]
     _announce("prepare", preset, root, steps)
     t0 = time.perf_counter()
     collection = collect(
@@ -202,17 +214,20 @@ def cmd_prepare(args: list[str]) -> int:
     t3 = time.perf_counter()
     user = fit_user_step(config, root, progress=opts.progress)
     t4 = time.perf_counter()
+    prior = fit_prior_step(config, root, progress=opts.progress)
+    t5 = time.perf_counter()
     rows = [
         ("collect", t1 - t0, collection.newly_collected == 0, collection.directory),
         ("fit-vae", t2 - t1, vae.reused, vae.directory),
         ("fit-rnn", t3 - t2, rnn.reused, rnn.directory),
         ("fit-user", t4 - t3, user.reused, user.directory),
+        ("fit-prior", t5 - t4, prior.reused, prior.directory),
     ]
     print(f"\nprepared under {root}:")
     for name, seconds, cached, directory in rows:
         state = "cached" if cached else f"{seconds:.0f} s"
         print(f"  {name:<9} {state:>8}   {directory.name}")
-    print(f"  total     {t4 - t0:>6.0f} s")
+    print(f"  total     {t5 - t0:>6.0f} s")
     vh, rh = vae.metrics["held_out"], rnn.metrics["held_out"]
     print(f"VAE held-out: mean absolute pixel error {vh['pixel_mae']:.3f}, −ELBO {vh['loss']:.1f}")
     print(f"MDN-RNN held-out: NLL {rh['nll']:.3f} nats/dim (copy-last {rh['nll_copy']:.3f})")
@@ -220,12 +235,15 @@ def cmd_prepare(args: list[str]) -> int:
     print(f"MDN-RNN action response: {_response_line(rnn.metrics.get('action_response'))}")
     print(f"speed from the reward model's input: {_probe_line(rnn.metrics.get('speed_probe'))}")
     print(f"simulated user held-out accuracy: {_per_class(user.metrics['held_out_accuracy'])}")
+    for line in _prior_lines(prior.metrics):
+        print(line)
     _note(preset)
     summary = {
         "steps": {n: {"seconds": s, "cached": c, "directory": d.name} for n, s, c, d in rows},
         "vae": vae.metrics,
         "rnn": rnn.metrics,
         "user": user.metrics,
+        "prior": prior.metrics,
     }
     (Path(root) / "prepare.json").write_text(json.dumps(summary, indent=2))
     return 0
@@ -236,8 +254,10 @@ def cmd_show(args: list[str]) -> int:
     from rqst.domains.carracing.prepare import (
         collected,
         encode_episodes,
+        fit_prior_step,
         fit_rnn_step,
         fit_vae_step,
+        prior_dir,
         rnn_dir,
         split,
         vae_dir,
@@ -245,8 +265,11 @@ def cmd_show(args: list[str]) -> int:
 
     preset, opts = _prepare_args("show", args, ShowArgs)
     config = opts.prepare
-    _announce("show", preset, opts.out, [vae_dir(opts.out, config), rnn_dir(opts.out, config)])
+    needed = [vae_dir(opts.out, config), rnn_dir(opts.out, config), prior_dir(opts.out, config)]
+    _announce("show", preset, opts.out, needed)
     rnn = fit_rnn_step(config, opts.out, progress=opts.progress)
+    for line in _prior_lines(fit_prior_step(config, opts.out, progress=opts.progress).metrics):
+        print(line)
     vae = fit_vae_step(config, opts.out, progress=False)
     collection = collected(config, opts.out)
     latents, _ = encode_episodes(vae.model, collection, vae.directory)
@@ -391,6 +414,39 @@ def cmd_fit_user(args: list[str]) -> int:
     return 0
 
 
+def _prior_lines(m: dict[str, Any]) -> list[str]:
+    """The behaviour prior's held-out figures: −log π per transition and the mean absolute
+    error of its mean action (steer, gas, brake), overall and per driver."""
+
+    def figures(h: dict[str, Any]) -> str:
+        mae = " / ".join(f"{v:.3f}" for v in h["action_mae"])
+        return f"NLL {h['nll']:.2f}, action error (steer / gas / brake) {mae}"
+
+    without = f", without {' and '.join(m['without'])}" if m.get("without") else ""
+    lines = [
+        f"behaviour prior held-out ({m['held_out']['transitions']} transitions; fitted on "
+        f"{m['train_transitions']}{without}): {figures(m['held_out'])}"
+    ]
+    for name, h in m["held_out_per_driver"].items():
+        lines.append(f"  {name:<10} {figures(h)}")
+    return lines
+
+
+def cmd_fit_prior(args: list[str]) -> int:
+    from rqst.domains.carracing.prepare import fit_prior_step, prior_dir
+
+    preset, opts = _prepare_args("fit-prior", args)
+    _announce("fit-prior", preset, opts.out, [prior_dir(opts.out, opts.prepare)])
+    result = fit_prior_step(opts.prepare, opts.out, progress=opts.progress)
+    print(f"behaviour prior: {result.directory}" + (" (cached)" if result.reused else ""))
+    for line in _prior_lines(result.metrics):
+        print(line)
+    sec = result.metrics["seconds"]
+    print(f"time: states {sec['data']:.0f} s, fit {sec['fit']:.0f} s")
+    _note(preset)
+    return 0
+
+
 def cmd_drive(args: list[str]) -> int:
     from rqst.domains.carracing.collect import score_driver
     from rqst.domains.carracing.plots import step_captions, write_gif
@@ -431,6 +487,7 @@ STEPS = {
     "fit-vae": cmd_fit_vae,
     "fit-rnn": cmd_fit_rnn,
     "fit-user": cmd_fit_user,
+    "fit-prior": cmd_fit_prior,
     "show": cmd_show,
     "drive": cmd_drive,
 }

@@ -27,7 +27,7 @@ from jaxtyping import PRNGKeyArray
 
 from rqst.configs import ConfigError
 from rqst.domain import Baseline, Domain, QuerySource
-from rqst.domains.carracing.agent import MpcDriver, Rollout
+from rqst.domains.carracing.agent import DriverConfig, MpcDriver, Rollout
 from rqst.domains.carracing.collect import (
     score_driver,
 )
@@ -128,7 +128,7 @@ class CarRacingDomain(Domain):
         held_x = np.concatenate([feats[i] for i in held_idx])
         held_y = np.concatenate([lat.labels[i] for i in held_idx]).astype(np.int32)
         self._held = (held_x, held_y)
-        self._driver = MpcDriver(world.vae, self._model, self.evaluation.driver)
+        self._driver = MpcDriver(world.vae, self._model, self.evaluation.driver, world.prior)
         self._envs: dict[int, list[Any]] = {}
         self._demo = self._demo_episode()
         self._random_actions = _random_world_rollouts(self._model, length)
@@ -243,8 +243,16 @@ class CarRacingDomain(Domain):
         labels = np.concatenate([r.labels for r in rolls])
         return driving_metrics([r.true_reward for r in rolls], np.bincount(labels, minlength=3))
 
-    def drive(self, ens: RewardEnsemble, *, keep_frames: bool = False) -> list[Rollout]:
-        """The MPC driver on the evaluation tracks (one episode each)."""
+    def drive(
+        self,
+        ens: RewardEnsemble | None,
+        *,
+        keep_frames: bool = False,
+        driver: MpcDriver | None = None,
+        seed: int = 0,
+    ) -> list[Rollout]:
+        """The MPC driver (or `driver`) on the evaluation tracks (one episode each), its
+        draws seeded by `seed`."""
         ev = self.evaluation
         tracks = ev.tracks
         if self.progress:
@@ -255,19 +263,45 @@ class CarRacingDomain(Domain):
                 flush=True,
             )
         envs = self._env_batch(len(tracks), ev.n_steps)
-        return self._driver.drive_batch(
-            envs, ens, self.class_rewards, tracks, keep_frames=keep_frames, progress=self.progress
+        return (driver or self._driver).drive_batch(
+            envs,
+            ens,
+            self.class_rewards,
+            tracks,
+            keep_frames=keep_frames,
+            progress=self.progress,
+            seed=seed,
         )
+
+    def prior_driver(self) -> MpcDriver:
+        """The prior-alone control: the driver's own prior proposals (the default
+        proposal settings where the driver plans from candidates), one drawn at random per
+        plan, never reading R̂."""
+        config = self.evaluation.driver
+        if config.proposals != "prior":
+            config = DriverConfig(horizon=config.horizon, replan_every=config.replan_every)
+        config = dataclasses.replace(config, pick="random", prior_refine=False)
+        return MpcDriver(self.world.vae, self._model, config, self.world.prior)
+
+    def prior_metrics(self, *, seed: int = 0) -> dict[str, float]:
+        """The prior-alone control's true reward and unsafe / good steps per episode on
+        the evaluation tracks (`prior_driver`; no reward model is passed to it)."""
+        rolls = self.drive(None, driver=self.prior_driver(), seed=seed)
+        labels = np.concatenate([r.labels for r in rolls])
+        return driving_metrics([r.true_reward for r in rolls], np.bincount(labels, minlength=3))
 
     def reference_lines(self, *, key: PRNGKeyArray) -> dict[str, dict[str, float]]:
         """Upper: the MPC driver on an ensemble fitted offline on a large class-balanced
         set of real labelled transitions (every driver's training episodes, true labels),
         its R̂ corrected to their class frequencies. Lower: the random policy.
-        Demonstrator: the cautious driver that made the initial data."""
+        Demonstrator: the cautious driver that made the initial data. Prior: the
+        prior-alone control (the driver's proposals picked at random, R̂ never read), the
+        floor a reward model must lift the agent above."""
         return {
             "upper": self.evaluate(self.fit_upper_bound(key=key), key=key),  # draws nothing
             "lower": self.score_policy("random"),
             "demonstrator": self.score_policy("cautious"),
+            "prior": self.prior_metrics(),
         }
 
     def score_policy(self, policy: PolicyName) -> dict[str, float]:

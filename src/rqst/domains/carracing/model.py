@@ -16,12 +16,16 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
 from rqst.generative.base import GenerativeModel, QueryTrajectory
 from rqst.generative.mdnrnn import MdnRnn
 
 ACTION_DIM = 3
+ACTION_LOW = np.array([-1.0, 0.0, 0.0], np.float32)
+ACTION_HIGH = np.array([1.0, 1.0, 1.0], np.float32)
+"""The actions' bounds: steer ∈ [−1, 1], gas ∈ [0, 1], brake ∈ [0, 1]."""
 
 
 def action_from_free(v: Float[Array, "... 3"]) -> Float[Array, "... 3"]:

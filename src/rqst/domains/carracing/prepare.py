@@ -5,6 +5,8 @@ DIR/vae-<key>/       the convolutional VAE of their frames, its held-out figures
 DIR/vae-<key>/latents.npz   every episode's VAE posterior (mean, log-variance) per frame
 DIR/rnn-<key>/       the MDN-RNN on those latents and the actions, its held-out figures
 DIR/user-<key>/      the simulated user: a classifier of labelled transitions from latents
+DIR/prior-<key>/     the behaviour prior π_β(a | z, h, c): the drivers' actions in the
+                     MDN-RNN's states, fitted without labels, reward or driver names
 
 Each step's directory is named by a hash of its own config and of its inputs' keys, so a
 changed setting makes a new directory beside the old one and a finished step is reused.
@@ -36,6 +38,7 @@ from rqst.domains.carracing.collect import (
 )
 from rqst.domains.carracing.drivers import POLICIES, PolicyName
 from rqst.domains.carracing.env import CLASS_NAMES, CLASS_REWARDS, EnvConfig
+from rqst.domains.carracing.model import ACTION_HIGH, ACTION_LOW
 from rqst.domains.carracing.user import (
     UserConfig,
     UserModel,
@@ -46,6 +49,7 @@ from rqst.domains.carracing.user import (
 from rqst.domains.carracing.user import report as user_report
 from rqst.generative.checkpoint import saved_step
 from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, evaluate_mdnrnn, fit_mdnrnn
+from rqst.generative.policy import BehaviourPrior, PolicyConfig, evaluate_policy, fit_policy
 from rqst.generative.vae import ConvVaeConfig, Vae
 from rqst.generative.vae_cache import load_vae, save_vae
 from rqst.generative.vae_train import evaluate_vae, fit_vae, map_batches
@@ -63,6 +67,13 @@ class PrepareConfig:
     """The MDN-RNN (World Models' shapes: LSTM 256, 5 Gaussians per latent dimension)."""
     user: UserConfig = field(default_factory=UserConfig)
     """The simulated user of synthetic transitions."""
+    prior: PolicyConfig = field(default_factory=PolicyConfig)
+    """The behaviour prior the MPC driver proposes its plans from: one policy for every
+    collected episode (it is not told which driver made one)."""
+    prior_without: tuple[PolicyName, ...] = ()
+    """Drivers whose episodes the behaviour prior is not fitted on (an ablation: e.g.
+    `competent cautious`, so that no proposal learnt from a driver that keeps to the road
+    at speed)."""
     held_out_every: int = 8
     """Every this-many-th episode is held out of every fit, to measure the models on."""
     probe_tracks: int = 3
@@ -87,6 +98,12 @@ class PrepareConfig:
                 f"rnn.seq_len ({self.rnn.seq_len}) cannot exceed collect.steps "
                 f"({self.collect.steps})."
             )
+        unknown = set(self.prior_without) - set(self.collect.policies)
+        if unknown or set(self.prior_without) >= set(self.collect.policies):
+            raise ValueError(
+                f"PrepareConfig.prior_without must name some, not all, of the collected "
+                f"drivers {sorted(set(self.collect.policies))}; got {list(self.prior_without)}."
+            )
         if self.vae.frame_size != self.collect.env.frame_size:
             raise ValueError(
                 f"vae.frame_size ({self.vae.frame_size}) must equal collect.env.frame_size "
@@ -110,6 +127,7 @@ PRESETS: dict[str, PrepareConfig] = {
         ),
         rnn=MdnRnnConfig(latent_dim=8, hidden=16, seq_len=16, n_steps=30, steps_per_chunk=10),
         user=UserConfig(width=16, n_steps=50),
+        prior=PolicyConfig(width=16, n_steps=60, steps_per_chunk=20, batch_size=64),
         held_out_every=4,
         probe_tracks=1,
     ),
@@ -543,6 +561,105 @@ def fit_user_step(
         "train_counts": np.bincount(y, minlength=n_classes).tolist(),
         "final_train_loss": float(np.mean(losses[-100:])),
         "seconds": {"fit": t_fit},
+    }
+    (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return StepResult(directory, model, metrics, reused=False)
+
+
+def prior_dir(root: Path, config: PrepareConfig) -> Path:
+    key = _key(config.prior, list(config.prior_without), rnn_dir(root, config).name)
+    return Path(root) / f"prior-{key}"
+
+
+def driver_of(config: PrepareConfig, episode: int) -> str:
+    """Which scripted driver made a collected episode (for reports and ablations only:
+    no model is told it)."""
+    policies = config.collect.policies
+    return policies[episode % len(policies)]
+
+
+def prior_data(rnn: MdnRnn, latents: Latents, indices: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The behaviour prior's transitions of those episodes: each step's state
+    [z_t, h_t, c_t] (the LSTM advanced on the real latents and actions, as the driver
+    advances it) and the action a_t taken there."""
+    from rqst.domains.carracing.model import real_states
+
+    states, actions = [], []
+    for i in indices:
+        _, s = real_states(rnn, jnp.asarray(latents.mu[i]), jnp.asarray(latents.actions[i]))
+        states.append(np.asarray(s[:-1]))
+        actions.append(latents.actions[i])
+    return np.concatenate(states), np.concatenate(actions).astype(np.float32)
+
+
+def load_prior(path: Path, state_dim: int, config: PolicyConfig, meta: dict[str, Any]) -> Any:
+    from rqst.generative.checkpoint import load_model
+
+    like = BehaviourPrior(state_dim, ACTION_LOW, ACTION_HIGH, config, key=jax.random.key(0))
+    return load_model(path, like, meta)
+
+
+def fit_prior_step(
+    config: PrepareConfig, root: Path, *, progress: bool = True
+) -> StepResult[BehaviourPrior]:
+    """Fits (or loads) the behaviour prior π_β(a | z, h, c) on the training episodes'
+    states and actions (fitting the MDN-RNN first if needed), without labels, reward or
+    which driver made an episode; held-out −log π_β and action error, overall and per
+    driver."""
+    from rqst.generative.checkpoint import save_model
+    from rqst.progress import Bar
+
+    rnn_step = fit_rnn_step(config, root, progress=progress)
+    rnn = rnn_step.model
+    directory = prior_dir(root, config)
+    weights = directory / "prior.eqx"
+    meta = {
+        "config": dataclasses.asdict(config.prior),
+        "without": list(config.prior_without),
+        "rnn": rnn_step.directory.name,
+    }
+    state_dim = rnn.latent_dim + 2 * rnn.lstm.hidden
+    if weights.exists() and (directory / "metrics.json").exists():
+        model = load_prior(weights, state_dim, config.prior, meta)
+        metrics = json.loads((directory / "metrics.json").read_text())
+        return StepResult(directory, model, metrics, reused=True)
+    directory.mkdir(parents=True, exist_ok=True)
+    vae_step = fit_vae_step(config, root, progress=False)
+    latents, _ = encode_episodes(vae_step.model, collected(config, root), vae_step.directory)
+    train_idx, held_idx = split(config)
+    used = [i for i in train_idx if driver_of(config, i) not in config.prior_without]
+    t0 = time.perf_counter()
+    x, a = prior_data(rnn, latents, used)
+    t_data = time.perf_counter() - t0
+    state = directory / "train-state.eqx"
+    resumed = saved_step(state)
+    bar = Bar("fit-prior", config.prior.n_steps, "steps", enabled=progress, start=resumed)
+
+    def report(step: int, m: Any) -> None:
+        bar.update(step, {"nll": f"{m['nll']:.3f}"})
+
+    t1 = time.perf_counter()
+    model, history = fit_policy(
+        x, a, ACTION_LOW, ACTION_HIGH, config.prior, progress=report, checkpoint=state
+    )
+    t_fit = time.perf_counter() - t1
+    bar.close()
+    save_model(weights, model, meta)
+    t2 = time.perf_counter()
+    hx, ha = prior_data(rnn, latents, held_idx)
+    per_driver = {}
+    for name in dict.fromkeys(driver_of(config, i) for i in held_idx):
+        eps = [i for i in held_idx if driver_of(config, i) == name]
+        per_driver[name] = evaluate_policy(model, *prior_data(rnn, latents, eps))
+    metrics = {
+        "held_out": evaluate_policy(model, hx, ha),
+        "held_out_per_driver": per_driver,
+        "train_transitions": len(x),
+        "train_episodes": len(used),
+        "without": list(config.prior_without),
+        "final_train_nll": float(np.mean(history["nll"][-100:])),
+        "seconds": {"data": t_data, "fit": t_fit, "evaluate": time.perf_counter() - t2},
+        "fit_steps_resumed_from": resumed,
     }
     (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return StepResult(directory, model, metrics, reused=False)

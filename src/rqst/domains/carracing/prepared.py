@@ -26,21 +26,25 @@ from rqst.domains.carracing.prepare import (
     PresetName,
     collected,
     encode_episodes,
+    fit_prior_step,
     fit_rnn_step,
     fit_user_step,
     fit_vae_step,
+    prior_dir,
     rnn_dir,
     user_dir,
     vae_dir,
 )
 from rqst.domains.carracing.user import UserModel
 from rqst.generative.mdnrnn import MdnRnn
+from rqst.generative.policy import BehaviourPrior
 from rqst.generative.vae import Vae
 
 
 @dataclass
 class Prepared:
-    """A prepared world model, loaded: VAE, MDN-RNN, simulated user and the data."""
+    """A prepared world model, loaded: VAE, MDN-RNN, simulated user, behaviour prior and
+    the data."""
 
     config: PrepareConfig
     vae: Vae
@@ -48,6 +52,7 @@ class Prepared:
     user: UserModel
     collection: Collection
     latents: Latents
+    prior: BehaviourPrior
 
 
 def presets_in(root: Path) -> dict[str, str]:
@@ -115,7 +120,8 @@ def announce_preparing(root: Path, preset: str, missing: list[str]) -> str:
     )
     return (
         f"{where} the {preset!r} world model there (collect episodes, fit the VAE, the "
-        f"MDN-RNN and the simulated user; {PREPARE_TIMES[preset]} on 2 cores from nothing, "
+        f"MDN-RNN, the simulated user and the behaviour prior; {PREPARE_TIMES[preset]} on 2 "
+        "cores from nothing, a minute or two for the behaviour prior alone; "
         "resumable: Ctrl-C keeps every finished step)."
     )
 
@@ -133,17 +139,22 @@ def load_prepared(config: CarRacingConfig, *, progress: bool = True) -> Prepared
     root = Path(config.prepared)
     check_prepared(root, preset)
     prep = PRESETS[preset]
-    missing = [
-        d.name
-        for d in (vae_dir(root, prep), rnn_dir(root, prep), user_dir(root, prep))
-        if not (d / "metrics.json").exists()
-    ]
+    steps = (vae_dir(root, prep), rnn_dir(root, prep), user_dir(root, prep), prior_dir(root, prep))
+    missing = [d.name for d in steps if not (d / "metrics.json").exists()]
     if missing and not config.prepare_missing:
         if not root.exists():
             raise ConfigError(
                 f"--prepared {root} does not exist. Check the path, or prepare a world "
                 f"model there with `rqst carracing prepare --preset {preset} --out {root}` "
                 "(or allow --carracing.prepare-missing)."
+            )
+        if missing == [prior_dir(root, prep).name]:
+            raise ConfigError(
+                f"{root} holds the {preset!r} world model but not its behaviour prior "
+                f"({missing[0]}), which the MPC driver proposes its plans from (a directory "
+                f"prepared before it existed); run `rqst carracing fit-prior --preset "
+                f"{preset} --out {root}` (a minute or two; nothing else is refitted), or "
+                "allow --carracing.prepare-missing."
             )
         raise ConfigError(
             f"{root} lacks the {preset!r} world model ({', '.join(missing)}); "
@@ -159,9 +170,10 @@ def load_prepared(config: CarRacingConfig, *, progress: bool = True) -> Prepared
     vae = fit_vae_step(prep, root, progress=progress)
     rnn = fit_rnn_step(prep, root, progress=progress).model
     user = fit_user_step(prep, root, progress=progress).model
+    prior = fit_prior_step(prep, root, progress=progress).model
     collection = collected(prep, root)
     latents, _ = encode_episodes(vae.model, collection, vae.directory)
-    return Prepared(prep, vae.model, rnn, user, collection, latents)
+    return Prepared(prep, vae.model, rnn, user, collection, latents, prior)
 
 
 def resolve_preset(config: CarRacingConfig) -> CarRacingConfig:
