@@ -3,6 +3,7 @@ and of the upper bound's agent on it, as one table.
 
     python benchmarks/carracing_diagnostics.py --prepared DIR --preset fast \
         [--tracks 5] [--steps 500] [--first-track 100] [--horizon 50] [--replan-every 4]
+        [--proposals prior|candidates] [--search candidates|cem] [--dreams N]
 
 Prints, for the world model: the held-out R² of a linear probe of the car's speed from the
 reward model's input ([z, c, h], h alone, z alone); the action response from a standstill
@@ -69,7 +70,7 @@ def predicted_returns(domain, ens, tracks: list[int], steps: int = 50) -> dict[s
 def plan_against_world(domain, ens, tracks: list[int], horizon: int) -> list[dict]:
     """For each track from the reset: the driver's first plan and the competent driver's
     first `horizon` actions, scored in the dream, on the real frames, and by the env."""
-    from rqst.domains.carracing.agent import driver_actions, plan
+    from rqst.domains.carracing.agent import plan, plan_prior
     from rqst.domains.carracing.collect import drive
     from rqst.domains.carracing.model import real_states
 
@@ -82,7 +83,11 @@ def plan_against_world(domain, ens, tracks: list[int], horizon: int) -> list[dic
         )
     )
     speed = jax.jit(jax.vmap(lambda f: model.rnn.speed(f[-model.hidden :])))
-    first = jax.jit(lambda s, k: plan(model, ens, rewards, s, None, config, k)[0])
+    if config.proposals == "prior":
+        prior = domain.world.prior
+        first = jax.jit(lambda s, k: plan_prior(model, prior, ens, rewards, s, None, config, k)[0])
+    else:
+        first = jax.jit(lambda s, k: plan(model, ens, rewards, s, None, config, k)[0])
     env = domain._env_batch(1, horizon)[0]
     h0, c0 = model.rnn.initial_state()
     out = []
@@ -91,7 +96,7 @@ def plan_against_world(domain, ens, tracks: list[int], horizon: int) -> list[dic
         s0 = jnp.concatenate([domain._driver.encode_batch(jnp.asarray(frame[None]))[0], h0, c0])
         key = jax.random.fold_in(jax.random.fold_in(jax.random.key(0), track), 0)
         plans = {
-            "plan": np.asarray(driver_actions(first(s0, key), config.pedals)),
+            "plan": np.asarray(config.plan_actions(first(s0, key))),
             "competent": drive(env, "competent", track, track, horizon).actions,
         }
         for name, actions in plans.items():
@@ -163,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--first-track", type=int, default=100)
     parser.add_argument("--horizon", type=int, default=50)
     parser.add_argument("--replan-every", type=int, default=4)
+    parser.add_argument("--proposals", default="prior", choices=["prior", "candidates"])
     parser.add_argument("--search", default="candidates", choices=["candidates", "cem"])
     parser.add_argument("--dreams", type=int, default=1)
     parser.add_argument("--cem-samples", type=int, default=64)
@@ -174,13 +180,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
 
+    candidates = (
+        {
+            "search": args.search,
+            "dreams": args.dreams,
+            "cem_samples": args.cem_samples,
+            "cem_iters": args.cem_iters,
+        }
+        if args.proposals == "candidates"
+        else {}
+    )
     driver = DriverConfig(
         horizon=args.horizon,
         replan_every=args.replan_every,
-        search=args.search,
-        dreams=args.dreams,
-        cem_samples=args.cem_samples,
-        cem_iters=args.cem_iters,
+        proposals=args.proposals,
+        **candidates,
     )
     evaluation = CarEvalConfig(
         n_tracks=args.tracks, steps=args.steps, first_track=args.first_track, driver=driver
