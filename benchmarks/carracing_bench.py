@@ -194,7 +194,7 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
             (
                 f"carracing: MPC control, env steps/s ({n} track(s) in lockstep)",
                 rate,
-                "≥ 10 /s" if n == 1 else "rate",
+                "≥ 30 /s" if n == 1 else "rate",
             )
         )
     for tracks, steps in ((5, 500), (10, 1000)):
@@ -205,7 +205,7 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
             (
                 f"carracing: one evaluation ({tracks} tracks × {steps} steps), one run",
                 time.perf_counter() - t0,
-                "",
+                "≤ 60 s" if tracks == 5 else "",
             )
         )
     from rqst.runner import execute

@@ -3,7 +3,7 @@ against the prior-alone control, the part-3 planner and the prior's ablations, a
 
     python benchmarks/carracing_planner.py --prepared DIR [--preset fast] [--tracks 5]
         [--steps 500] [--first-track 100] [--fit-seeds 0 1 2] [--control-seeds 0 1 2]
-        [--only NAME ...] [--json FILE]
+        [--only NAME ...] [--driver FIELD=VALUE ...] [--json FILE]
 
 Every row drives the evaluation tracks (`--tracks` × `--steps` from `--first-track`, in
 lockstep) and reports the mean true reward ± its standard error over the episodes (over
@@ -89,11 +89,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fit-seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--control-seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--only", nargs="+", choices=ROWS, help="these rows alone")
+    parser.add_argument(
+        "--driver",
+        nargs="+",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="DriverConfig fields every row starts from, e.g. noise_scales='(0, 0.5)'",
+    )
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
     rows = args.only or list(ROWS)
+    import ast
 
-    evaluation = CarEvalConfig(n_tracks=args.tracks, steps=args.steps, first_track=args.first_track)
+    from rqst.domains.carracing.agent import DriverConfig
+
+    fields = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.driver)}
+    evaluation = CarEvalConfig(
+        n_tracks=args.tracks,
+        steps=args.steps,
+        first_track=args.first_track,
+        driver=DriverConfig(**{"proposals": "prior", **fields}),
+    )
     config = CarRacingConfig(prepared=args.prepared, preset=args.preset, prepare_missing=False)
     domain = CarRacingDomain(config, evaluation, progress=False)
     base = evaluation.driver

@@ -256,7 +256,7 @@ def main() -> None:
         rows.extend(carracing_rows(args.repeats, prepared))
         if prepared is not None and not args.skip_experiment:
             flags = ("--prepared", str(prepared), *EXPERIMENT_FLAGS)
-            rows.append(experiment("car-q1", "", *flags))
+            rows.append(experiment("car-q1", "≤ 1800 s", *flags))
     width = max(len(r[0]) for r in rows)
     print(f"\n{'benchmark':<{width}}  {'median':>10}  target")
     for name, seconds, target in rows:

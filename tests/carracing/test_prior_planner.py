@@ -4,6 +4,8 @@ prior-alone control that never reads R̂."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -30,7 +32,7 @@ from rqst.optimize import OptimConfig
 from rqst.reward.ensemble import EnsembleConfig, init_ensemble
 
 RNN = MdnRnnConfig(latent_dim=4, hidden=8, n_mixtures=2)
-CONFIG = DriverConfig(horizon=12, replan_every=4, n_proposals=24, n_restarts=2)
+CONFIG = DriverConfig(horizon=12, replan_every=4, n_proposals=24, n_restarts=2, proposals="prior")
 REWARDS = jnp.asarray(CLASS_REWARDS, jnp.float32)
 
 
@@ -118,7 +120,13 @@ def test_refinement_under_the_penalty_improves_the_penalised_return(parts):
     model, prior, ens, s0 = parts
     few = OptimConfig(lr=5e-2, max_steps=30)
     config = DriverConfig(
-        horizon=12, replan_every=4, n_proposals=24, n_restarts=2, prior_refine=True, first=few
+        horizon=12,
+        replan_every=4,
+        n_proposals=24,
+        n_restarts=2,
+        prior_refine=True,
+        first=few,
+        proposals="prior",
     )
     key = jax.random.key(6)
     actions, _ = prior_proposals(model, prior, s0, config, jax.random.split(key)[0])
@@ -141,7 +149,7 @@ def test_the_prior_alone_control_never_reads_the_reward_model(parts):
         ConvVaeConfig(latent_dim=4, channels=(4, 8, 8, 8), decoder_hidden=()),
         key=jax.random.key(2),
     )
-    control = DriverConfig(horizon=12, replan_every=4, n_proposals=24, pick="random")
+    control = dataclasses.replace(CONFIG, pick="random")
     driver = MpcDriver(vae=vae, model=model, config=control, prior=prior)
     other = jax.tree.map(lambda x: -3.0 * x if isinstance(x, jax.Array) else x, ens)
     poisoned = jax.tree.map(lambda x: x * jnp.nan if isinstance(x, jax.Array) else x, ens)
@@ -176,8 +184,26 @@ def test_prior_proposals_need_a_prior_and_refuse_the_candidate_options(parts):
         MpcDriver(vae=vae, model=model, config=CONFIG)
     MpcDriver(vae=vae, model=model, config=DriverConfig(proposals="candidates"))
     with pytest.raises(ValueError, match="proposals candidates"):
-        DriverConfig(search="cem")
+        DriverConfig(proposals="prior", search="cem")
     with pytest.raises(ValueError, match="pick"):
         DriverConfig(pick="worst")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="noise_correlation"):
         DriverConfig(noise_correlation=1.0)
+
+
+def test_a_pessimistic_pick_takes_the_best_mean_minus_kappa_spread(parts):
+    model, prior, ens, s0 = parts
+    config = dataclasses.replace(CONFIG, pessimism=3.0)
+    key = jax.random.key(7)
+    actions, feats = prior_proposals(model, prior, s0, config, jax.random.split(key)[0])
+
+    def members(f):
+        probs = jax.nn.softmax(jax.vmap(ens.logits)(f) + ens.log_prior, -1)
+        return jnp.sum(probs @ REWARDS, axis=0)
+
+    sums = np.asarray(jax.vmap(members)(feats))  # [K, m]
+    pessimistic = sums.mean(1) - 3.0 * sums.std(1)
+    chosen, value = plan_prior(model, prior, ens, REWARDS, s0, None, config, key)
+    np.testing.assert_array_equal(chosen, actions[int(np.argmax(pessimistic))])
+    np.testing.assert_allclose(value, pessimistic.max(), rtol=1e-4, atol=1e-4)
+    assert int(np.argmax(pessimistic)) != int(np.argmax(sums.mean(1)))  # it changes the pick

@@ -44,8 +44,10 @@ class PolicyConfig:
     """Units of each of the MLP's hidden layers."""
     depth: int = 2
     """Hidden layers of the MLP."""
-    n_components: int = 1
-    """Gaussians in the mixture (1: a Gaussian policy)."""
+    n_components: int = 3
+    """Gaussians in the mixture (1: a Gaussian policy). On `fast`'s collection, held-out
+    −log π_β per transition: 0.92 with one Gaussian at 3,000 steps (−1.24 at 1,000, over
+    fitted beyond), −3.76 with three at 1,000, −3.92 with five."""
     min_std: float = 0.02
     """Floor of every component's standard deviation, in action units (an action held at
     a bound, such as no brake, would otherwise shrink its σ without end)."""
@@ -53,9 +55,10 @@ class PolicyConfig:
     """Adam learning rate."""
     batch_size: int = 256
     """Transitions per Adam step."""
-    n_steps: int = 3000
-    """Adam steps."""
-    steps_per_chunk: int = 500
+    n_steps: int = 1000
+    """Adam steps (the collection's episodes are few and their steps alike: longer fits
+    over-fit, the held-out likelihood falling while the training one rises)."""
+    steps_per_chunk: int = 250
     """Steps between progress reports and saved training states."""
     seed: int = 0
     """Seed of the init and of the batches drawn."""

@@ -1,19 +1,20 @@
 """The Car Racing MPC driver: plans through the MDN-RNN on the learned reward, drives the
 real env, and is scored by the env's true reward.
 
-The planner is a configuration of :mod:`rqst.planner`. By default (`proposals="prior"`)
-every `replan_every` steps it rolls the behaviour prior π_β(a | z, h, c) out in the
-dream from the current state, K times under temporally correlated noise at a few
-multiples of the prior's own deviation, scores each rollout by Σ_t R̂([z_{t+1}, c_{t+1},
-h_{t+1}]) along it, and executes the best (or an MPPI-weighted mean; or, as the
-prior-alone control, one drawn at random without reading R̂), the previous plan shifted
-among the proposals. Optionally Adam refines the best proposals under a penalty
-−β Σ_t log π_β(a_t | s_t) that keeps the plan where the data was (`prior_refine`).
-Free search over actions finds plans the dream and R̂ over-rate (alternating full-lock
-steering); proposals from the data's own behaviour stay where the world model knows the
-way. `proposals="candidates"` is the earlier planner: Adam from the best of constant and
-random candidate plans (the cross-entropy method first with `search="cem"`, dreams
-sampled from the mixture with `dreams`).
+The planner is a configuration of :mod:`rqst.planner`. `proposals="candidates"` (the
+default) is Adam from the best of constant and random candidate plans (the cross-entropy
+method first with `search="cem"`, dreams sampled from the mixture with `dreams`); free
+search over actions finds plans the dream and R̂ over-rate (alternating full-lock
+steering). With `proposals="prior"` every `replan_every` steps it rolls the behaviour
+prior π_β(a | z, h, c) out in the dream from the current state, K times under temporally
+correlated noise at a few multiples of the prior's own deviation, scores each rollout by
+Σ_t R̂([z_{t+1}, c_{t+1}, h_{t+1}]) along it (optionally pessimistic over the ensemble's
+members, or plus β' Σ log π_β), and executes the best (or an MPPI-weighted mean; or, as
+the prior-alone control, one drawn at random without reading R̂), the previous plan
+shifted among the proposals; optionally Adam refines the best under a penalty −β Σ_t log
+π_β(a_t | s_t) that keeps the plan where the data was (`prior_refine`). Proposals from the
+data's own behaviour are meant to keep plans where the world model knows the way; on
+`fast` the dream still over-rates some of them (README, part 4).
 Between plans it encodes each real frame with the VAE and advances the LSTM state on the
 real latent and the action taken, as World Models' controller does.
 """
@@ -61,11 +62,12 @@ class DriverConfig(PlannerConfig):
     """H, actions planned ahead."""
     replan_every: int = 4
     """Env steps executed from each plan before replanning."""
-    proposals: Literal["prior", "candidates"] = "prior"
-    """Where plans come from: `prior`, rollouts of the behaviour prior in the dream under
-    correlated noise (picked by `pick`, refined only with `prior_refine`); `candidates`,
-    constant and random candidate plans refined by Adam (the earlier planner, which finds
-    plans the dream over-rates)."""
+    proposals: Literal["prior", "candidates"] = "candidates"
+    """Where plans come from: `candidates`, constant and random candidate plans refined
+    by Adam (which finds plans the dream over-rates); `prior`, rollouts of the behaviour
+    prior in the dream under correlated noise (picked by `pick`, refined only with
+    `prior_refine`). Neither drives on `fast` yet (README, Car Racing part 4), so the
+    default stays the planner the published Car Racing results were measured with."""
     n_proposals: int = 96
     """Prior rollouts per plan (the previous plan shifted joins them)."""
     noise_scales: tuple[float, ...] = (0.5, 1.0, 2.0)
@@ -84,6 +86,13 @@ class DriverConfig(PlannerConfig):
     Σ R̂ + prior_weight · Σ_t log π_β(a_t | s_t), the states s_t along the dream."""
     prior_weight: float = 1.0
     """β of the refinement's penalty (0: free Adam from the proposals)."""
+    pessimism: float = 0.0
+    """κ: prior proposals are scored by the ensemble members' mean Σ R̂ minus κ times
+    their standard deviation (0: the mean alone), so a plan the members disagree on,
+    where the reward model extrapolates, scores lower (MOPO's uncertainty penalty)."""
+    pick_prior_weight: float = 0.0
+    """β' of a pick's likelihood term: prior proposals are scored by Σ R̂ + β' Σ_t log
+    π_β(a_t | s_t) along their dream (0: Σ R̂ alone)."""
     steer_levels: tuple[float, ...] = (-1.0, -0.5, -0.2, 0.0, 0.2, 0.5, 1.0)
     """Steering of the constant candidate plans, each with every pedal level."""
     pedal_levels: tuple[tuple[float, float], ...] = (
@@ -151,13 +160,17 @@ class DriverConfig(PlannerConfig):
             or not 0 <= self.noise_correlation < 1
             or not self.mppi_temperature > 0
             or self.prior_weight < 0
+            or self.pessimism < 0
+            or self.pick_prior_weight < 0
         ):
             raise ValueError(
                 "DriverConfig needs n_proposals >= 1, noise_scales >= 0 (not empty), "
-                "0 <= noise_correlation < 1, mppi_temperature > 0 and prior_weight >= 0; got "
+                "0 <= noise_correlation < 1, mppi_temperature > 0, and prior_weight, "
+                "pessimism and pick_prior_weight >= 0; got "
                 f"n_proposals={self.n_proposals}, noise_scales={self.noise_scales}, "
                 f"noise_correlation={self.noise_correlation}, mppi_temperature="
-                f"{self.mppi_temperature}, prior_weight={self.prior_weight}."
+                f"{self.mppi_temperature}, prior_weight={self.prior_weight}, pessimism="
+                f"{self.pessimism}, pick_prior_weight={self.pick_prior_weight}."
             )
         if self.proposals == "prior" and (
             self.search != "candidates" or self.dreams != 1 or self.pedals != "both"
@@ -506,17 +519,31 @@ def plan_prior(
         )
         return action_from_free(result.params), result.value
 
+    def member_sums(f: Array) -> Array:
+        probs = jax.vmap(lambda x: jax.nn.softmax(ens.logits(x) + ens.log_prior, -1))(f)
+        return jnp.sum(probs @ class_rewards, axis=0)  # [m]: each member's Σ R̂
+
     def reward_sum(f: Array) -> Array:
-        return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(f))
+        if config.pessimism == 0:
+            return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(f))
+        sums = member_sums(f)
+        return jnp.mean(sums) - config.pessimism * jnp.std(sums)
+
+    def proposal_score(a: Array, f: Array) -> Array:
+        value = reward_sum(f)
+        if config.pick_prior_weight == 0:
+            return value
+        states = jnp.concatenate([s0[None], states_from_features(model, f[:-1])], axis=0)
+        return value + config.pick_prior_weight * jnp.sum(jax.vmap(prior.log_prob)(states, a))
 
     def score(a: Array) -> Array:
-        return actions_return(model, ens, class_rewards, s0, a)
+        return proposal_score(a, model.rollout(s0, a))
 
     result = plan_core(
         score,
         actions,
         warm=warm,
-        scores=jax.vmap(reward_sum)(feats),
+        scores=jax.vmap(proposal_score)(actions, feats),
         how=config.pick,
         temperature=config.mppi_temperature,
     )

@@ -279,7 +279,9 @@ class CarRacingDomain(Domain):
         plan, never reading R̂."""
         config = self.evaluation.driver
         if config.proposals != "prior":
-            config = DriverConfig(horizon=config.horizon, replan_every=config.replan_every)
+            config = DriverConfig(
+                horizon=config.horizon, replan_every=config.replan_every, proposals="prior"
+            )
         config = dataclasses.replace(config, pick="random", prior_refine=False)
         return MpcDriver(self.world.vae, self._model, config, self.world.prior)
 
