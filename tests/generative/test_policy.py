@@ -25,7 +25,7 @@ def linear_gaussian(n: int, seed: int = 0):
 
 def test_a_fit_on_a_linear_gaussian_policy_recovers_it():
     x, a, w, sigma = linear_gaussian(3000)
-    prior, history = fit_policy(x, a, LOW, HIGH, PolicyConfig(width=32, n_steps=1500))
+    prior, history = fit_policy(x, a, LOW, HIGH, PolicyConfig(width=32, n_steps=1500, n_components=1))
     assert history["nll"][-100:].mean() < history["nll"][:10].mean() - 1.0
     tx, ta, _, _ = linear_gaussian(500, seed=1)
     dists = jax.vmap(prior)(jnp.asarray(tx))
@@ -47,7 +47,7 @@ def test_a_mixture_policy_finds_two_modes():
     side = np.where(rng.uniform(size=2000) < 0.5, -1.0, 1.0)
     a = (side[:, None] * 0.8 + 0.05 * rng.normal(size=(2000, 1))).astype(np.float32)
     lo, hi = np.array([-1.0]), np.array([1.0])
-    one, _ = fit_policy(x, a, lo, hi, PolicyConfig(width=32, n_steps=800))
+    one, _ = fit_policy(x, a, lo, hi, PolicyConfig(width=32, n_steps=800, n_components=1))
     two, _ = fit_policy(x, a, lo, hi, PolicyConfig(width=32, n_steps=800, n_components=2))
     assert evaluate_policy(two, x, a)["nll"] < evaluate_policy(one, x, a)["nll"] - 1.0
     modes = np.sort(np.asarray(two(jnp.asarray(x[0])).mean[:, 0]))
@@ -81,7 +81,7 @@ def test_a_killed_fit_resumes_to_the_same_prior(tmp_path, monkeypatch):
 
 def test_sampled_actions_follow_the_component_and_scale():
     x, a, _, _ = linear_gaussian(500)
-    prior, _ = fit_policy(x, a, LOW, HIGH, PolicyConfig(width=16, n_steps=50))
+    prior, _ = fit_policy(x, a, LOW, HIGH, PolicyConfig(width=16, n_steps=50, n_components=1))
     d = prior(jnp.asarray(x[0]))
     np.testing.assert_allclose(d.action(0.3, jnp.zeros(2), 1.0), d.mean[0])
     step = d.action(0.3, jnp.ones(2), 2.0) - d.mean[0]
