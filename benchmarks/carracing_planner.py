@@ -19,7 +19,8 @@ episode and the wall time. The rows:
 - `candidates`: the earlier planner (constant and random candidate plans + Adam);
 - `no-competent`, `no-competent-cautious`: the default planner with the prior fitted
   without the competent driver's episodes (and without the cautious demonstrator's too),
-  each ablated prior fitted here once and cached beside the preset's;
+  each ablated prior fitted here once and cached beside the preset's, one run per fit
+  seed;
 - `demo-only`: the default planner on a deliberately poor reward model, fitted on the
   demonstration episode alone (the 0-query model's data), which should fall towards the
   control.
@@ -174,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
                 dataclasses.replace(prep, prior_without=without), args.prepared, progress=True
             )
             report.setdefault("ablated_priors", {})[name] = ablated.metrics["held_out"]
-            measure(name, [(driver(prior=ablated.model), upper(0), 0)])
+            measure(name, [(driver(prior=ablated.model), upper(s), 0) for s in args.fit_seeds])
     if "demo-only" in rows:
         query, labels = domain.initial_data(key=jax.random.key(0))[0]
         poor = domain.fit_offline(np.asarray(query.features), labels, key=jax.random.key(0))
