@@ -25,7 +25,8 @@ def linear_gaussian(n: int, seed: int = 0):
 
 def test_a_fit_on_a_linear_gaussian_policy_recovers_it():
     x, a, w, sigma = linear_gaussian(3000)
-    prior, history = fit_policy(x, a, LOW, HIGH, PolicyConfig(width=32, n_steps=1500, n_components=1))
+    config = PolicyConfig(width=32, n_steps=1500, n_components=1)
+    prior, history = fit_policy(x, a, LOW, HIGH, config)
     assert history["nll"][-100:].mean() < history["nll"][:10].mean() - 1.0
     tx, ta, _, _ = linear_gaussian(500, seed=1)
     dists = jax.vmap(prior)(jnp.asarray(tx))
