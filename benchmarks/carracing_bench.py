@@ -182,21 +182,27 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
                 "≤ 2 s",
             )
         )
-    for n in (1, 5):
-        envs = domain._env_batch(n, 100)
-        tracks = [100 + i for i in range(n)]
+    from rqst.domains.carracing.agent import DriverConfig, MpcDriver
 
-        def episode(envs=envs, tracks=tracks) -> None:
-            domain._driver.drive_batch(envs, ens, domain.class_rewards, tracks)
+    prior_driver = MpcDriver(
+        domain.world.vae, domain.model, DriverConfig(proposals="prior"), domain.world.prior
+    )
+    for label, driver in (("candidate plans", domain._driver), ("prior proposals", prior_driver)):
+        for n in (1, 5):
+            envs = domain._env_batch(n, 100)
+            tracks = [100 + i for i in range(n)]
 
-        rate = n * 100 / _median(episode, repeats)
-        out.append(
-            (
-                f"carracing: MPC control, env steps/s ({n} track(s) in lockstep)",
-                rate,
-                "≥ 30 /s" if n == 1 else "rate",
+            def episode(envs=envs, tracks=tracks, driver=driver) -> None:
+                driver.drive_batch(envs, ens, domain.class_rewards, tracks)
+
+            rate = n * 100 / _median(episode, repeats)
+            out.append(
+                (
+                    f"carracing: MPC control ({label}), env steps/s ({n} track(s) in lockstep)",
+                    rate,
+                    "≥ 30 /s" if n == 1 else "rate",
+                )
             )
-        )
     for tracks, steps in ((5, 500), (10, 1000)):
         domain.evaluation = CarEvalConfig(n_tracks=tracks, steps=steps)
         t0 = time.perf_counter()
