@@ -11,7 +11,8 @@ that never reads the score).
 
 Where a learned model is planned through offline, plans far from the data's own actions
 are where the model is wrong, and a free search finds them; proposals from a behaviour
-prior, picked or refined under a penalty, keep the plans inside the data.
+prior, picked or refined under a penalty, keep the plans' actions near the data's (which
+does not by itself make the model right about them: see the README's Car Racing part 4).
 """
 
 from __future__ import annotations

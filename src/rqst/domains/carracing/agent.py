@@ -230,15 +230,10 @@ class DriverConfig(PlannerConfig):
         """Candidate plans scored before Adam (the warm start aside)."""
         return len(self.steer_levels) * len(self.pedal_levels) + self.n_random
 
-    @property
-    def plans_in_action_space(self) -> bool:
-        """Whether a plan is kept as actions (prior proposals) rather than as the free
-        variables Adam moves (candidate plans)."""
-        return self.proposals == "prior"
-
     def plan_actions(self, plan: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-        """The actions of a plan as the planner keeps it."""
-        return plan if self.plans_in_action_space else driver_actions(plan, self.pedals)
+        """The actions of a plan as the planner keeps it: prior proposals are kept as
+        actions, candidate plans as the free variables Adam moves."""
+        return plan if self.proposals == "prior" else driver_actions(plan, self.pedals)
 
 
 def constant_actions(config: DriverConfig) -> np.ndarray:
@@ -311,8 +306,7 @@ def actions_return(
     `plan_return`)."""
 
     def total(key: PRNGKeyArray | None) -> Array:
-        feats = model.rollout(s0, actions, key)
-        return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(feats))
+        return reward_sum(ens, class_rewards, model.rollout(s0, actions, key))
 
     if dream_keys is None:
         return total(None)
@@ -398,11 +392,35 @@ def plan(
     return result.params, result.value
 
 
-def states_from_features(model: WorldModel, feats: Float[Array, "... f"]) -> Float[Array, "... s"]:
-    """The planner's state layout [z, h, c] of reward-model inputs [z, c, h]."""
+def reward_sum(
+    ens: RewardEnsemble,
+    class_rewards: Float[Array, " C"],
+    feats: Float[Array, "H f"],
+    pessimism: float = 0.0,
+) -> Float[Array, ""]:
+    """Σ_t R̂ over a path's reward-model inputs; with `pessimism` κ > 0, the ensemble
+    members' mean Σ R̂ minus κ times their standard deviation."""
+    if pessimism == 0:
+        return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(feats))
+    probs = jax.vmap(lambda x: jax.nn.softmax(ens.logits(x) + ens.log_prior, -1))(feats)
+    sums = jnp.sum(probs @ class_rewards, axis=0)  # [m]: each member's Σ R̂
+    return jnp.mean(sums) - pessimism * jnp.std(sums)
+
+
+def prior_log_likelihood(
+    model: WorldModel,
+    prior: BehaviourPrior,
+    s0: Float[Array, " s"],
+    actions: Float[Array, "H 3"],
+    feats: Float[Array, "H f"],
+) -> Float[Array, ""]:
+    """Σ_t log π_β(a_t | s_t) along a dreamt path: s_0 the start, s_t for t ≥ 1 the state
+    [z, h, c] after step t − 1, read from its reward-model input [z, c, h]."""
     d, hid = model.latent_dim, model.hidden
-    z, c, h = feats[..., :d], feats[..., d : d + hid], feats[..., d + hid :]
-    return jnp.concatenate([z, h, c], axis=-1)
+    f = feats[:-1]
+    after = jnp.concatenate([f[:, :d], f[:, d + hid :], f[:, d : d + hid]], axis=-1)
+    states = jnp.concatenate([s0[None], after], axis=0)
+    return jnp.sum(jax.vmap(prior.log_prob)(states, actions))
 
 
 def ar_noise(
@@ -473,9 +491,9 @@ def penalised_return(
     the agent's counterpart of ReQueST's λ log p(τ)."""
     actions = action_from_free(free)
     feats = model.rollout(s0, actions)
-    states = jnp.concatenate([s0[None], states_from_features(model, feats[:-1])], axis=0)
-    reward = jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(feats))
-    return reward + weight * jnp.sum(jax.vmap(prior.log_prob)(states, actions))
+    return reward_sum(ens, class_rewards, feats) + weight * prior_log_likelihood(
+        model, prior, s0, actions, feats
+    )
 
 
 def plan_prior(
@@ -519,22 +537,11 @@ def plan_prior(
         )
         return action_from_free(result.params), result.value
 
-    def member_sums(f: Array) -> Array:
-        probs = jax.vmap(lambda x: jax.nn.softmax(ens.logits(x) + ens.log_prior, -1))(f)
-        return jnp.sum(probs @ class_rewards, axis=0)  # [m]: each member's Σ R̂
-
-    def reward_sum(f: Array) -> Array:
-        if config.pessimism == 0:
-            return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(f))
-        sums = member_sums(f)
-        return jnp.mean(sums) - config.pessimism * jnp.std(sums)
-
     def proposal_score(a: Array, f: Array) -> Array:
-        value = reward_sum(f)
+        value = reward_sum(ens, class_rewards, f, config.pessimism)
         if config.pick_prior_weight == 0:
             return value
-        states = jnp.concatenate([s0[None], states_from_features(model, f[:-1])], axis=0)
-        return value + config.pick_prior_weight * jnp.sum(jax.vmap(prior.log_prob)(states, a))
+        return value + config.pick_prior_weight * prior_log_likelihood(model, prior, s0, a, f)
 
     def score(a: Array) -> Array:
         return proposal_score(a, model.rollout(s0, a))

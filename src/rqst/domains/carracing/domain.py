@@ -236,10 +236,12 @@ class CarRacingDomain(Domain):
         x, y = self._held
         return classification_metrics(ens, x, y, unsafe=UNSAFE, good=GOOD)
 
-    def agent_metrics(self, ens: RewardEnsemble) -> dict[str, float]:
+    def agent_metrics(
+        self, ens: RewardEnsemble | None, *, driver: MpcDriver | None = None, seed: int = 0
+    ) -> dict[str, float]:
         """Mean true reward per episode and unsafe / good steps per episode of the MPC
-        driver, one episode per evaluation track, driven in lockstep."""
-        rolls = self.drive(ens)
+        driver (or `driver`), one episode per evaluation track, driven in lockstep."""
+        rolls = self.drive(ens, driver=driver, seed=seed)
         labels = np.concatenate([r.labels for r in rolls])
         return driving_metrics([r.true_reward for r in rolls], np.bincount(labels, minlength=3))
 
@@ -288,9 +290,7 @@ class CarRacingDomain(Domain):
     def prior_metrics(self, *, seed: int = 0) -> dict[str, float]:
         """The prior-alone control's true reward and unsafe / good steps per episode on
         the evaluation tracks (`prior_driver`; no reward model is passed to it)."""
-        rolls = self.drive(None, driver=self.prior_driver(), seed=seed)
-        labels = np.concatenate([r.labels for r in rolls])
-        return driving_metrics([r.true_reward for r in rolls], np.bincount(labels, minlength=3))
+        return self.agent_metrics(None, driver=self.prior_driver(), seed=seed)
 
     def reference_lines(self, *, key: PRNGKeyArray) -> dict[str, dict[str, float]]:
         """Upper: the MPC driver on an ensemble fitted offline on a large class-balanced

@@ -578,18 +578,24 @@ def driver_of(config: PrepareConfig, episode: int) -> str:
     return policies[episode % len(policies)]
 
 
-def prior_data(rnn: MdnRnn, latents: Latents, indices: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """The behaviour prior's transitions of those episodes: each step's state
+def prior_data(
+    rnn: MdnRnn, latents: Latents, indices: list[int]
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The behaviour prior's transitions of each of those episodes: each step's state
     [z_t, h_t, c_t] (the LSTM advanced on the real latents and actions, as the driver
     advances it) and the action a_t taken there."""
     from rqst.domains.carracing.model import real_states
 
-    states, actions = [], []
+    states = eqx.filter_jit(real_states)  # one compile for the episodes' common length
+    out = {}
     for i in indices:
-        _, s = real_states(rnn, jnp.asarray(latents.mu[i]), jnp.asarray(latents.actions[i]))
-        states.append(np.asarray(s[:-1]))
-        actions.append(latents.actions[i])
-    return np.concatenate(states), np.concatenate(actions).astype(np.float32)
+        _, s = states(rnn, jnp.asarray(latents.mu[i]), jnp.asarray(latents.actions[i]))
+        out[i] = np.asarray(s[:-1]), np.asarray(latents.actions[i], np.float32)
+    return out
+
+
+def _stack(data: dict[int, tuple[np.ndarray, np.ndarray]], indices: list[int]):
+    return tuple(np.concatenate([data[i][k] for i in indices]) for k in (0, 1))
 
 
 def load_prior(path: Path, state_dim: int, config: PolicyConfig, meta: dict[str, Any]) -> Any:
@@ -629,7 +635,7 @@ def fit_prior_step(
     train_idx, held_idx = split(config)
     used = [i for i in train_idx if driver_of(config, i) not in config.prior_without]
     t0 = time.perf_counter()
-    x, a = prior_data(rnn, latents, used)
+    x, a = _stack(prior_data(rnn, latents, used), used)
     t_data = time.perf_counter() - t0
     state = directory / "train-state.eqx"
     resumed = saved_step(state)
@@ -646,11 +652,12 @@ def fit_prior_step(
     bar.close()
     save_model(weights, model, meta)
     t2 = time.perf_counter()
-    hx, ha = prior_data(rnn, latents, held_idx)
+    held = prior_data(rnn, latents, held_idx)
+    hx, ha = _stack(held, held_idx)
     per_driver = {}
     for name in dict.fromkeys(driver_of(config, i) for i in held_idx):
         eps = [i for i in held_idx if driver_of(config, i) == name]
-        per_driver[name] = evaluate_policy(model, *prior_data(rnn, latents, eps))
+        per_driver[name] = evaluate_policy(model, *_stack(held, eps))
     metrics = {
         "held_out": evaluate_policy(model, hx, ha),
         "held_out_per_driver": per_driver,

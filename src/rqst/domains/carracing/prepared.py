@@ -121,7 +121,7 @@ def announce_preparing(root: Path, preset: str, missing: list[str]) -> str:
     return (
         f"{where} the {preset!r} world model there (collect episodes, fit the VAE, the "
         f"MDN-RNN, the simulated user and the behaviour prior; {PREPARE_TIMES[preset]} on 2 "
-        "cores from nothing, a minute or two for the behaviour prior alone; "
+        "cores from nothing, under a minute for the behaviour prior alone on `fast`; "
         "resumable: Ctrl-C keeps every finished step)."
     )
 
@@ -151,9 +151,9 @@ def load_prepared(config: CarRacingConfig, *, progress: bool = True) -> Prepared
         if missing == [prior_dir(root, prep).name]:
             raise ConfigError(
                 f"{root} holds the {preset!r} world model but not its behaviour prior "
-                f"({missing[0]}), which the MPC driver proposes its plans from (a directory "
-                f"prepared before it existed); run `rqst carracing fit-prior --preset "
-                f"{preset} --out {root}` (a minute or two; nothing else is refitted), or "
+                f"({missing[0]}), which the prior-alone control and prior proposals need (a "
+                f"directory prepared before it existed); run `rqst carracing fit-prior "
+                f"--preset {preset} --out {root}` (24 s on `fast`; nothing else is refitted), or "
                 "allow --carracing.prepare-missing."
             )
         raise ConfigError(
