@@ -24,6 +24,16 @@ models shows a plan whose dream return is far above the competent driver's while
 reward is below it. `--relabel-rounds N` adds, N times, the agent's own real transitions
 (true labels; 4 tracks × `--steps` from track 400) to the upper bound's data and refits,
 reporting the agent after each round.
+
+The world models' disagreement against the dream's error (`--world-models N`, N ≥ 2: the
+preset's MDN-RNN and ones fitted at seeds 1, …, N − 1 on the same latents): on each of the
+first `--exploit-tracks` tracks, after `--lead` steps of the competent driver, the prior's
+`--probe-proposals` proposals are each scored in the dream (Σ R̂ and the models'
+disagreement Σ u_t) and executed open loop from that state in the real env (Σ R̂ on the
+real frames, and the true reward). It prints the rank correlations of the disagreement with
+the dream's over-rating (dream − real Σ R̂) and of each score with the true reward, and,
+for each κ_w of `--disagreement`, the true reward of the proposal the pick would take
+against the prior-alone draw (the proposals' mean) and the best proposal in hindsight.
 """
 
 from __future__ import annotations
@@ -128,6 +138,82 @@ def plan_against_world(domain, ens, tracks: list[int], horizon: int) -> list[dic
     return out
 
 
+def proposals_against_world(
+    domain, ens, others, tracks: list[int], lead: int, n: int, weights: list[float]
+) -> dict:
+    """Each track's proposals after `lead` competent steps, scored in the dream and in the
+    world (see the module's docstring)."""
+    import dataclasses
+
+    from scipy.stats import spearmanr
+
+    from rqst.domains.carracing.agent import prior_proposals, reward_sum, world_disagreement
+    from rqst.domains.carracing.collect import drive
+    from rqst.domains.carracing.model import real_states
+
+    model, prior = domain.model, domain.world.prior
+    config = dataclasses.replace(domain.evaluation.driver, proposals="prior", n_proposals=n)
+    h = config.horizon
+    rewards = jnp.asarray(domain.class_rewards)
+    env = domain._env_batch(1, lead + h)[0]
+    states = jax.jit(lambda rnn, z, a: real_states(rnn, z, a))
+    score = jax.jit(lambda f: reward_sum(ens, rewards, f))
+    spread = jax.jit(
+        jax.vmap(lambda a, f, o: world_disagreement(model, a, f, o), in_axes=(0, 0, None))
+    )
+    rows = []
+    for track in tracks:
+        lead_ep = drive(env, "competent", track, track, lead)
+        z = domain._driver.encode_batch(jnp.asarray(lead_ep.frames))
+        a = jnp.asarray(lead_ep.actions)
+        s0 = states(model.rnn, z, a)[1][-1]
+        starts = tuple((m, states(m.rnn, z, a)[1][-1]) for m in others)
+        key = jax.random.fold_in(jax.random.key(0), track)
+        actions, feats = prior_proposals(model, prior, s0, config, key)
+        dream = np.asarray(jax.vmap(score)(feats))
+        u = np.asarray(spread(actions, feats, starts))
+        real, true = [], []
+        for plan in np.asarray(actions):
+            env.reset(seed=track)
+            for act in lead_ep.actions:
+                env.step(act.astype(np.float64))
+            frames, total = [], 0.0
+            for act in plan:
+                frame, r, *_ = env.step(act.astype(np.float64))
+                frames.append(frame)
+                total += r
+            zp = domain._driver.encode_batch(jnp.asarray(np.stack([lead_ep.frames[-1], *frames])))
+            # The LSTM from the lead's end state, on the real latents and the plan's actions.
+            f, _ = states(model.rnn, jnp.concatenate([z[:-1], zp]), jnp.concatenate([a, plan]))
+            real.append(float(score(f[lead:])))
+            true.append(total)
+        rows.append(
+            {"track": track, "dream": dream, "u": u, "real": np.array(real), "true": np.array(true)}
+        )
+    dream = np.concatenate([r["dream"] for r in rows])
+    u = np.concatenate([r["u"] for r in rows])
+    real = np.concatenate([r["real"] for r in rows])
+    true = np.concatenate([r["true"] for r in rows])
+    out = {
+        "proposals": len(dream),
+        "mean_dream": float(dream.mean()),
+        "mean_real": float(real.mean()),
+        "mean_u": float(u.mean()),
+        "rho_u_overrating": float(spearmanr(u, dream - real)[0]),
+        "rho_dream_true": float(spearmanr(dream, true)[0]),
+        "rho_real_true": float(spearmanr(real, true)[0]),
+        "rho_u_true": float(spearmanr(u, true)[0]),
+        "picks": {},
+    }
+    for w in [0.0, *weights]:
+        out["picks"][f"{w:g}"] = float(
+            np.mean([r["true"][np.argmax(r["dream"] - w * r["u"])] for r in rows])
+        )
+    out["random"] = float(np.mean([r["true"].mean() for r in rows]))
+    out["hindsight"] = float(np.mean([r["true"].max() for r in rows]))
+    return out
+
+
 def relabelled(domain, rounds: int, steps: int, seed: int) -> list[dict]:
     """The upper bound refitted after each of `rounds` rounds of adding its agent's own
     real transitions (true labels, 4 tracks from track 400) to its data; its agent on the
@@ -176,6 +262,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="the upper bound's fit")
     parser.add_argument("--exploit-tracks", type=int, default=3)
     parser.add_argument("--relabel-rounds", type=int, default=0)
+    parser.add_argument("--world-models", type=int, default=1)
+    parser.add_argument("--lead", type=int, default=60)
+    parser.add_argument("--probe-proposals", type=int, default=32)
+    parser.add_argument("--disagreement", type=float, nargs="+", default=[1.0, 3.0, 10.0])
     parser.add_argument("--no-drive", action="store_true")
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
@@ -250,6 +340,40 @@ def main(argv: list[str] | None = None) -> int:
                 f"{row['real_return']:6.1f}, true {row['true_reward']:5.1f}; |steer| "
                 f"{row['mean_abs_steer']:.2f}, speed {row['speed']:.1f}{head}"
             )
+    if args.world_models > 1:
+        import dataclasses
+
+        from rqst.domains.carracing.model import WorldModel
+        from rqst.domains.carracing.prepare import fit_rnn_step
+
+        prep, model = PRESETS[args.preset], domain.model
+        others = []
+        for k in range(1, args.world_models):
+            rnn = dataclasses.replace(prep.rnn, seed=k)
+            fitted = fit_rnn_step(dataclasses.replace(prep, rnn=rnn), args.prepared)
+            others.append(WorldModel(fitted.model, model.starts, model.temperature))
+        tracks_probed = tracks[: max(args.exploit_tracks, 1)]
+        probe = proposals_against_world(
+            domain, ens, others, tracks_probed, args.lead, args.probe_proposals, args.disagreement
+        )
+        report["proposals_against_world"] = probe
+        print(
+            f"{probe['proposals']} prior proposals after {args.lead} competent steps on "
+            f"{len(tracks_probed)} tracks, {args.world_models} world models: dream Σ R̂ "
+            f"{probe['mean_dream']:.1f}, on the real frames {probe['mean_real']:.1f}, "
+            f"disagreement Σ u {probe['mean_u']:.2f}"
+        )
+        print(
+            f"  rank correlations: disagreement ~ over-rating {probe['rho_u_overrating']:.2f}; "
+            f"with the true reward: dream {probe['rho_dream_true']:.2f}, real frames "
+            f"{probe['rho_real_true']:.2f}, disagreement {probe['rho_u_true']:.2f}"
+        )
+        print(
+            "  true reward of the pick by κ_w: "
+            + ", ".join(f"{k} → {v:.1f}" for k, v in probe["picks"].items())
+            + f"; a random proposal {probe['random']:.1f}, the best in hindsight "
+            f"{probe['hindsight']:.1f}"
+        )
     if args.relabel_rounds:
         print("upper bound with its agent's own transitions added, each round:")
         report["relabelled"] = relabelled(domain, args.relabel_rounds, args.steps, args.seed)

@@ -3,7 +3,8 @@ against the prior-alone control, the part-3 planner and the prior's ablations, a
 
     python benchmarks/carracing_planner.py --prepared DIR [--preset fast] [--tracks 5]
         [--steps 500] [--first-track 100] [--fit-seeds 0 1 2] [--control-seeds 0 1 2]
-        [--only NAME ...] [--driver FIELD=VALUE ...] [--json FILE]
+        [--only NAME ...] [--driver FIELD=VALUE ...] [--world-models 3]
+        [--disagreement 1 ...] [--json FILE]
 
 Every row drives the evaluation tracks (`--tracks` × `--steps` from `--first-track`, in
 lockstep) and reports the mean true reward ± its standard error over the episodes (over
@@ -23,7 +24,11 @@ episode and the wall time. The rows:
   seed;
 - `demo-only`: the default planner on a deliberately poor reward model, fitted on the
   demonstration episode alone (the 0-query model's data), which should fall towards the
-  control.
+  control;
+- `disagreement`: the default planner with the world models' disagreement penalty
+  (`DriverConfig.disagreement`, each κ_w of `--disagreement`) over `--world-models`
+  MDN-RNNs (the preset's and ones fitted here at seeds 1, 2, … on the same latents,
+  cached beside it), one run per fit seed: a step outside the one-world-model design.
 
 This is also the learning check the slow tier cannot afford (no world model that drives
 fits it): the upper bound's agent, on true labels, must beat the control by more than
@@ -53,6 +58,7 @@ ROWS = (
     "no-competent",
     "no-competent-cautious",
     "demo-only",
+    "disagreement",
 )
 
 
@@ -78,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     from rqst.domains.carracing.agent import MpcDriver
     from rqst.domains.carracing.config import CarEvalConfig, CarRacingConfig
     from rqst.domains.carracing.domain import CarRacingDomain
-    from rqst.domains.carracing.prepare import PRESETS, fit_prior_step
+    from rqst.domains.carracing.model import WorldModel
+    from rqst.domains.carracing.prepare import PRESETS, fit_prior_step, fit_rnn_step
     from rqst.optimize import OptimConfig
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -96,6 +103,12 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         metavar="FIELD=VALUE",
         help="DriverConfig fields every row starts from, e.g. noise_scales='(0, 0.5)'",
+    )
+    parser.add_argument(
+        "--world-models", type=int, default=3, help="MDN-RNNs of the disagreement row"
+    )
+    parser.add_argument(
+        "--disagreement", type=float, nargs="+", default=[1.0], help="its weights κ_w"
     )
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args(argv)
@@ -180,6 +193,25 @@ def main(argv: list[str] | None = None) -> int:
         query, labels = domain.initial_data(key=jax.random.key(0))[0]
         poor = domain.fit_offline(np.asarray(query.features), labels, key=jax.random.key(0))
         measure("demo-only", [(default, poor, 0)])
+    if "disagreement" in rows:
+        others = []
+        for k in range(1, args.world_models):
+            fitted = fit_rnn_step(
+                dataclasses.replace(prep, rnn=dataclasses.replace(prep.rnn, seed=k)),
+                args.prepared,
+                progress=True,
+            )
+            others.append(WorldModel(fitted.model, model.starts, model.temperature))
+            report.setdefault("world_models", {})[k] = fitted.metrics["held_out"]
+        for weight in args.disagreement:
+            wary = MpcDriver(
+                vae,
+                model,
+                dataclasses.replace(base, disagreement=weight),
+                domain.world.prior,
+                others=tuple(others),
+            )
+            measure(f"disagreement-k{weight:g}", [(wary, upper(s), 0) for s in args.fit_seeds])
     if "prior-best" in rows and "control" in rows:
         a, c = report["rows"]["prior-best"], report["rows"]["control"]
         margin = a["true_reward"] - c["true_reward"]

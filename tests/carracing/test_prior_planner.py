@@ -22,6 +22,7 @@ from rqst.domains.carracing.agent import (
     penalised_return,
     plan_prior,
     prior_proposals,
+    world_disagreement,
 )
 from rqst.domains.carracing.env import CLASS_REWARDS
 from rqst.domains.carracing.model import WorldModel, free_from_action
@@ -207,3 +208,52 @@ def test_a_pessimistic_pick_takes_the_best_mean_minus_kappa_spread(parts):
     np.testing.assert_array_equal(chosen, actions[int(np.argmax(pessimistic))])
     np.testing.assert_allclose(value, pessimistic.max(), rtol=1e-4, atol=1e-4)
     assert int(np.argmax(pessimistic)) != int(np.argmax(sums.mean(1)))  # it changes the pick
+
+
+def test_the_world_models_disagreement_is_their_spread_and_changes_the_pick(parts):
+    model, prior, ens, s0 = parts
+    other = WorldModel(rnn=MdnRnn(RNN, key=jax.random.key(11)), starts=model.starts)
+    s1 = s0.at[4:].set(0.1)  # the other model's own LSTM state
+    key = jax.random.key(7)
+    actions, feats = prior_proposals(model, prior, s0, CONFIG, jax.random.split(key)[0])
+    # One model, or a copy of itself, disagrees with nothing.
+    np.testing.assert_allclose(world_disagreement(model, actions[0], feats[0], ()), 0.0)
+    same = world_disagreement(model, actions[0], feats[0], ((model, s0),))
+    np.testing.assert_allclose(same, 0.0, atol=1e-6)
+    # Two models: Σ_t of the root mean over dimensions of the variance of z_{t+1}.
+    z0, z1 = np.asarray(feats[0, :, :4]), np.asarray(other.rollout(s1, actions[0])[:, :4])
+    expected = np.sum(np.sqrt(np.mean(np.var(np.stack([z0, z1]), axis=0), axis=-1)))
+    got = world_disagreement(model, actions[0], feats[0], ((other, s1),))
+    np.testing.assert_allclose(got, expected, rtol=1e-5)
+    # The pick maximises Σ R̂ − κ_w Σ u_t, and a large κ_w changes it.
+    config = dataclasses.replace(CONFIG, disagreement=100.0)
+    spread = jax.vmap(lambda a, f: world_disagreement(model, a, f, ((other, s1),)))
+    returns = jax.vmap(lambda a: actions_return(model, ens, REWARDS, s0, a))(actions)
+    score = np.asarray(returns - 100.0 * spread(actions, feats))
+    chosen, value = plan_prior(model, prior, ens, REWARDS, s0, None, config, key, ((other, s1),))
+    np.testing.assert_array_equal(chosen, actions[int(np.argmax(score))])
+    np.testing.assert_allclose(value, score.max(), rtol=1e-4, atol=1e-4)
+    assert int(np.argmax(score)) != int(np.argmax(np.asarray(returns)))
+    with pytest.raises(ValueError, match="disagreement"):
+        DriverConfig(proposals="candidates", disagreement=1.0)
+    vae = Vae(
+        ConvVaeConfig(latent_dim=4, channels=(4, 8, 8, 8), decoder_hidden=()),
+        key=jax.random.key(2),
+    )
+    with pytest.raises(ValueError, match="others"):
+        MpcDriver(vae=vae, model=model, config=config, prior=prior)
+    # The driver keeps the other model's LSTM state and plans with it.
+    driver = MpcDriver(vae=vae, model=model, config=config, prior=prior, others=(other,))
+    z = jnp.array([[0.5, -0.3, 0.2, 0.1]])
+    state = (jnp.zeros((1, 8)), jnp.zeros((1, 8)))
+    states = (state,)
+    moved = driver.advance_others(states, z, jnp.array([[0.3, 0.5, 0.0]]))
+    np.testing.assert_allclose(
+        moved[0][0][0],
+        other.rnn.step((state[0][0], state[1][0]), z[0], jnp.array([0.3, 0.5, 0.0]))[0][0],
+        rtol=1e-5,
+    )
+    planned = driver.plan_batch(
+        ens, REWARDS, z, state, None, jnp.array([100]), jnp.asarray(0), jnp.asarray(0), states
+    )
+    assert planned.shape == (1, CONFIG.horizon, 3) and np.all(np.isfinite(planned))

@@ -93,6 +93,12 @@ class DriverConfig(PlannerConfig):
     pick_prior_weight: float = 0.0
     """β' of a pick's likelihood term: prior proposals are scored by Σ R̂ + β' Σ_t log
     π_β(a_t | s_t) along their dream (0: Σ R̂ alone)."""
+    disagreement: float = 0.0
+    """κ_w of the world models' disagreement (MOPO's penalty on the dynamics, not on R̂):
+    with further MDN-RNNs fitted at other seeds (`MpcDriver.others`), a prior proposal
+    scores Σ R̂ − κ_w Σ_t u_t, u_t the models' standard deviation of the dreamt latent
+    z_{t+1} under its actions (the root mean over the latent's dimensions), so a plan the
+    world models dream apart, where they extrapolate, scores lower (0: one world model)."""
     steer_levels: tuple[float, ...] = (-1.0, -0.5, -0.2, 0.0, 0.2, 0.5, 1.0)
     """Steering of the constant candidate plans, each with every pedal level."""
     pedal_levels: tuple[tuple[float, float], ...] = (
@@ -162,15 +168,23 @@ class DriverConfig(PlannerConfig):
             or self.prior_weight < 0
             or self.pessimism < 0
             or self.pick_prior_weight < 0
+            or self.disagreement < 0
         ):
             raise ValueError(
                 "DriverConfig needs n_proposals >= 1, noise_scales >= 0 (not empty), "
                 "0 <= noise_correlation < 1, mppi_temperature > 0, and prior_weight, "
-                "pessimism and pick_prior_weight >= 0; got "
+                "pessimism, pick_prior_weight and disagreement >= 0; got "
                 f"n_proposals={self.n_proposals}, noise_scales={self.noise_scales}, "
                 f"noise_correlation={self.noise_correlation}, mppi_temperature="
                 f"{self.mppi_temperature}, prior_weight={self.prior_weight}, pessimism="
-                f"{self.pessimism}, pick_prior_weight={self.pick_prior_weight}."
+                f"{self.pessimism}, pick_prior_weight={self.pick_prior_weight}, "
+                f"disagreement={self.disagreement}."
+            )
+        if self.disagreement > 0 and (self.proposals != "prior" or self.prior_refine):
+            raise ValueError(
+                "DriverConfig.disagreement scores prior proposals picked without refinement: "
+                f"set proposals='prior' and prior_refine=False (got proposals="
+                f"{self.proposals!r}, prior_refine={self.prior_refine})."
             )
         if self.proposals == "prior" and (
             self.search != "candidates" or self.dreams != 1 or self.pedals != "both"
@@ -423,6 +437,21 @@ def prior_log_likelihood(
     return jnp.sum(jax.vmap(prior.log_prob)(states, actions))
 
 
+def world_disagreement(
+    model: WorldModel,
+    actions: Float[Array, "H 3"],
+    feats: Float[Array, "H f"],
+    others: tuple[tuple[WorldModel, Array], ...],
+) -> Float[Array, ""]:
+    """Σ_t u_t for feasible `actions`: u_t the standard deviation, over `model` (its dream
+    `feats`) and each further world model (its own mean dream from its own start state),
+    of the latent z_{t+1}, as the root mean over the latent's dimensions."""
+    d = model.latent_dim
+    zs = [feats[:, :d], *(m.rollout(s0, actions)[:, :d] for m, s0 in others)]
+    spread = jnp.var(jnp.stack(zs), axis=0)  # [H, d]
+    return jnp.sum(jnp.sqrt(jnp.mean(spread, axis=-1)))
+
+
 def ar_noise(
     key: PRNGKeyArray, shape: tuple[int, ...], correlation: float
 ) -> Float[Array, "K H a"]:
@@ -505,11 +534,14 @@ def plan_prior(
     warm: Float[Array, "H 3"] | None,
     config: DriverConfig,
     key: PRNGKeyArray,
+    others: tuple[tuple[WorldModel, Array], ...] = (),
 ) -> tuple[Float[Array, "H 3"], Float[Array, ""]]:
     """One plan from s0 proposed by the behaviour prior (`prior_proposals`): with
     `pick="random"` one proposal drawn uniformly (R̂ never read; `ens` may be None);
     else the proposals and the warm start (the previous plan shifted, actions) scored by
     Σ R̂ and picked, or with `prior_refine` the best refined by Adam under the penalty.
+    `others` are further world models, each with its own start state, for the
+    `disagreement` penalty.
 
     Returns:
         The plan's actions [H, 3] and its score (NaN for a random pick).
@@ -539,6 +571,8 @@ def plan_prior(
 
     def proposal_score(a: Array, f: Array) -> Array:
         value = reward_sum(ens, class_rewards, f, config.pessimism)
+        if config.disagreement > 0:
+            value = value - config.disagreement * world_disagreement(model, a, f, others)
         if config.pick_prior_weight == 0:
             return value
         return value + config.pick_prior_weight * prior_log_likelihood(model, prior, s0, a, f)
@@ -585,8 +619,16 @@ class MpcDriver(eqx.Module):
     config: DriverConfig = eqx.field(static=True)
     prior: BehaviourPrior | None = None
     """The behaviour prior (needed with proposals='prior')."""
+    others: tuple[WorldModel, ...] = ()
+    """Further world models (MDN-RNNs fitted at other seeds on the same latents), whose
+    LSTMs the driver advances on the real frames too, for `config.disagreement`."""
 
     def __check_init__(self) -> None:
+        if self.config.disagreement > 0 and not self.others:
+            raise ValueError(
+                "MpcDriver with disagreement > 0 needs further world models (others=...), "
+                "MDN-RNNs fitted at other seeds; or DriverConfig(disagreement=0)."
+            )
         if self.config.proposals == "prior" and self.prior is None:
             raise ValueError(
                 "MpcDriver with proposals='prior' needs the behaviour prior (prepare it with "
@@ -605,6 +647,16 @@ class MpcDriver(eqx.Module):
         return jax.vmap(lambda si, zi, ai: self.model.rnn.step(si, zi, ai)[0])(state, z, a)
 
     @eqx.filter_jit
+    def advance_others(
+        self, states: tuple[tuple[Array, Array], ...], z: Array, a: Array
+    ) -> tuple[tuple[Array, Array], ...]:
+        """Each further world model's LSTM states after consuming each episode's (z, a)."""
+        return tuple(
+            jax.vmap(lambda si, zi, ai, m=m: m.rnn.step(si, zi, ai)[0])(st, z, a)
+            for m, st in zip(self.others, states, strict=True)
+        )
+
+    @eqx.filter_jit
     def plan_batch(
         self,
         ens: RewardEnsemble | None,
@@ -615,6 +667,7 @@ class MpcDriver(eqx.Module):
         tracks: Array,
         n_plan: Array,
         seed: Array | int = 0,
+        other_states: tuple[tuple[Array, Array], ...] = (),
     ) -> Array:
         """Each episode's plan (free actions for candidate plans, actions for prior
         proposals: `config.plan_actions` reads either) from its latent and LSTM state,
@@ -622,22 +675,28 @@ class MpcDriver(eqx.Module):
         (None: the episodes' first plans). Each episode's random draws come from `seed`,
         its track seed (`tracks`) and the plan's number `n_plan` only, so an episode plans
         alike alone or in lockstep with others. `ens` may be None for the prior-alone
-        control (`pick="random"`), which never reads R̂."""
+        control (`pick="random"`), which never reads R̂. `other_states` are the further
+        world models' LSTM states (`others`), batched alike."""
 
-        def one(zi: Array, si: tuple[Array, Array], pi: Array | None, ti: Array) -> Array:
+        def one(
+            zi: Array, si: tuple[Array, Array], pi: Array | None, ti: Array, oi: tuple
+        ) -> Array:
             s0 = jnp.concatenate([zi, si[0], si[1]])
+            others = tuple(
+                (m, jnp.concatenate([zi, h, c])) for m, (h, c) in zip(self.others, oi, strict=True)
+            )
             warm = None if pi is None else shift(pi, self.config.replan_every)
             key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), ti), n_plan)
             if self.config.proposals == "prior":
                 assert self.prior is not None
                 return plan_prior(
-                    self.model, self.prior, ens, class_rewards, s0, warm, self.config, key
+                    self.model, self.prior, ens, class_rewards, s0, warm, self.config, key, others
                 )[0]
             if ens is None:
                 raise ValueError("candidate plans are scored by the reward model: pass one.")
             return plan(self.model, ens, class_rewards, s0, warm, self.config, key)[0]
 
-        return jax.vmap(one)(z, state, previous, tracks)
+        return jax.vmap(one)(z, state, previous, tracks, other_states)
 
     def drive(
         self,
@@ -684,6 +743,10 @@ class MpcDriver(eqx.Module):
         tracks = jnp.asarray(track_seeds, jnp.int32)
         h0, c0 = self.model.rnn.initial_state()
         state = (jnp.tile(h0, (b, 1)), jnp.tile(c0, (b, 1)))
+        other_states: tuple[tuple[Array, Array], ...] = tuple(
+            (jnp.tile(oh, (b, 1)), jnp.tile(oc, (b, 1)))
+            for oh, oc in (m.rnn.initial_state() for m in self.others)
+        )
         kept = [frames] if keep_frames else []
         zs, hs, cs, actions, labels = [], [], [], [], []
         totals = np.zeros(b)
@@ -695,7 +758,15 @@ class MpcDriver(eqx.Module):
             zs.append(np.asarray(z))
             if since >= self.config.replan_every:
                 free = self.plan_batch(
-                    ens, rewards, z, state, free, tracks, jnp.asarray(n_plans), jnp.asarray(seed)
+                    ens,
+                    rewards,
+                    z,
+                    state,
+                    free,
+                    tracks,
+                    jnp.asarray(n_plans),
+                    jnp.asarray(seed),
+                    other_states,
                 )
                 head = free[:, : self.config.replan_every]
                 plan_actions = np.asarray(self.config.plan_actions(head))
@@ -706,6 +777,8 @@ class MpcDriver(eqx.Module):
             totals += [s[1] for s in steps]
             labels.append([int(s[4]["label"]) for s in steps])
             state = self.advance_batch(state, z, jnp.asarray(a))
+            if self.others:
+                other_states = self.advance_others(other_states, z, jnp.asarray(a))
             hs.append(np.asarray(state[0]))
             cs.append(np.asarray(state[1]))
             actions.append(a)
