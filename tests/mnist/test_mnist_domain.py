@@ -267,3 +267,21 @@ def test_j_v_is_refused_where_there_is_no_agent(domain):
     method = default_method(afs=("v", "n"), lam=0.0)
     with pytest.raises(ValueError, match="no agent"):
         make_source(domain, method.resolve(domain.default_lams), LoopConfig(budget=10))
+
+
+def test_a_baseline_asks_as_many_queries_per_refit_as_the_domains_default_afs():
+    from rqst.domains.mnist.run import MnistMethodConfig
+    from rqst.loop import LoopConfig, MethodConfig, make_source
+
+    asked = []
+
+    class Recorder:
+        def baseline_source(self, name, n):
+            asked.append((name, n))
+
+    loop = LoopConfig(budget=10)
+    make_source(Recorder(), MnistMethodConfig(name="random-rollout"), loop)  # type: ignore[arg-type]
+    make_source(Recorder(), MethodConfig(name="random-rollout"), loop)  # type: ignore[arg-type]
+    told = MnistMethodConfig(name="random-states", queries_per_iter=3)
+    make_source(Recorder(), told, loop)  # type: ignore[arg-type]
+    assert asked == [("random-rollout", 2), ("random-rollout", 4), ("random-states", 3)]

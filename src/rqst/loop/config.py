@@ -41,7 +41,8 @@ class MethodConfig:
     af_lams: tuple[float, ...] = ()
     """Per-AF λ overriding `lam`, one per entry of `afs` (empty: use `lam`)."""
     queries_per_iter: int = 0
-    """Baselines: queries per iteration (0: as many as ReQueST's default AF count, 4)."""
+    """Baselines: queries per iteration (0: as many as the domain's default AFs, so as
+    many labels per refit as ReQueST: 2 on MNIST, 4 on nav and Car Racing)."""
     prior_scale: float = field(default=0.0, metadata=LATER)
     """β > 0: every ensemble member's logits add β times a fixed random network of its
     shape (randomized prior functions), so the members disagree away from the labels and

@@ -159,4 +159,12 @@ def make_source(
     """The QuerySource a MethodConfig names (`ahead`: see SynthesisSource)."""
     if method.name == "rqst":
         return SynthesisSource(domain, method, loop.synthesis, ahead=ahead)
-    return domain.baseline_source(method.name, method.queries_per_iter or 4)
+    return domain.baseline_source(method.name, method.queries_per_iter or default_af_count(method))
+
+
+def default_af_count(method: MethodConfig) -> int:
+    """How many queries ReQueST asks per refit by default in the method's domain: the
+    number of its default AFs (the `afs` default of the domain's method config), so a
+    baseline and ReQueST refit after the same number of labels unless told otherwise."""
+    (afs,) = (f for f in dataclasses.fields(method) if f.name == "afs")
+    return len(afs.default)  # type: ignore[arg-type]
