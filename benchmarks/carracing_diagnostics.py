@@ -26,14 +26,16 @@ reward is below it. `--relabel-rounds N` adds, N times, the agent's own real tra
 reporting the agent after each round.
 
 The world models' disagreement against the dream's error (`--world-models N`, N ≥ 2: the
-preset's MDN-RNN and ones fitted at seeds 1, …, N − 1 on the same latents): on each of the
-first `--exploit-tracks` tracks, after `--lead` steps of the competent driver, the prior's
-`--probe-proposals` proposals are each scored in the dream (Σ R̂ and the models'
+preset's MDN-RNN and ones fitted at seeds 1, …, N − 1 on the same latents): on each of
+`--probe-tracks` tracks from `--probe-first-track`, after `--lead` steps of the competent
+driver, the prior's `--probe-proposals` proposals are each scored in the dream (Σ R̂ and the models'
 disagreement Σ u_t) and executed open loop from that state in the real env (Σ R̂ on the
 real frames, and the true reward). It prints the rank correlations of the disagreement with
 the dream's over-rating (dream − real Σ R̂) and of each score with the true reward, and,
 for each κ_w of `--disagreement`, the true reward of the proposal the pick would take
-against the prior-alone draw (the proposals' mean) and the best proposal in hindsight.
+against the prior-alone draw (the proposals' mean), the pick by Σ R̂ on the real frames (what
+a faithful world model would pick) and the best proposal in hindsight; and each score's
+rank correlation with the true reward within a track.
 """
 
 from __future__ import annotations
@@ -204,13 +206,23 @@ def proposals_against_world(
         "rho_real_true": float(spearmanr(real, true)[0]),
         "rho_u_true": float(spearmanr(u, true)[0]),
         "picks": {},
+        "rho_within_track": {},
     }
+
+    def within(score) -> float:
+        """The rank correlation of a score with the true reward within each track, meaned."""
+        return float(np.mean([spearmanr(score(r), r["true"])[0] for r in rows]))
+
     for w in [0.0, *weights]:
         out["picks"][f"{w:g}"] = float(
             np.mean([r["true"][np.argmax(r["dream"] - w * r["u"])] for r in rows])
         )
+        out["rho_within_track"][f"{w:g}"] = within(lambda r, w=w: r["dream"] - w * r["u"])
+    out["rho_within_track"]["real"] = within(lambda r: r["real"])
+    out["faithful"] = float(np.mean([r["true"][np.argmax(r["real"])] for r in rows]))
     out["random"] = float(np.mean([r["true"].mean() for r in rows]))
     out["hindsight"] = float(np.mean([r["true"].max() for r in rows]))
+    out["per_track"] = [{k: np.asarray(v).tolist() for k, v in r.items()} for r in rows]
     return out
 
 
@@ -264,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--relabel-rounds", type=int, default=0)
     parser.add_argument("--world-models", type=int, default=1)
     parser.add_argument("--lead", type=int, default=60)
+    parser.add_argument("--probe-tracks", type=int, default=4)
+    parser.add_argument("--probe-first-track", type=int, default=100)
     parser.add_argument("--probe-proposals", type=int, default=32)
     parser.add_argument("--disagreement", type=float, nargs="+", default=[1.0, 3.0, 10.0])
     parser.add_argument("--no-drive", action="store_true")
@@ -352,7 +366,9 @@ def main(argv: list[str] | None = None) -> int:
             rnn = dataclasses.replace(prep.rnn, seed=k)
             fitted = fit_rnn_step(dataclasses.replace(prep, rnn=rnn), args.prepared)
             others.append(WorldModel(fitted.model, model.starts, model.temperature))
-        tracks_probed = tracks[: max(args.exploit_tracks, 1)]
+        tracks_probed = list(
+            range(args.probe_first_track, args.probe_first_track + args.probe_tracks)
+        )
         probe = proposals_against_world(
             domain, ens, others, tracks_probed, args.lead, args.probe_proposals, args.disagreement
         )
@@ -371,8 +387,13 @@ def main(argv: list[str] | None = None) -> int:
         print(
             "  true reward of the pick by κ_w: "
             + ", ".join(f"{k} → {v:.1f}" for k, v in probe["picks"].items())
-            + f"; a random proposal {probe['random']:.1f}, the best in hindsight "
+            + f"; by Σ R̂ on the real frames (a faithful world model) {probe['faithful']:.1f}; "
+            f"a random proposal {probe['random']:.1f}; the best in hindsight "
             f"{probe['hindsight']:.1f}"
+        )
+        print(
+            "  rank correlation with the true reward within a track, by κ_w: "
+            + ", ".join(f"{k} → {v:.2f}" for k, v in probe["rho_within_track"].items())
         )
     if args.relabel_rounds:
         print("upper bound with its agent's own transitions added, each round:")
