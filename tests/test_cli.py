@@ -148,3 +148,30 @@ def test_labels_export_says_which_answers_are_the_initial_data(tmp_path, capsys)
     )
     rows = list(csv.DictReader(out.read_text().splitlines()))
     assert [r["iteration"] for r in rows] == ["-1", "-1", "-1", "0", "0"]
+
+
+def test_the_demo_table_prints_without_figures_and_curves_need_no_timings(capsys, tmp_path):
+    import warnings
+
+    from rqst.cli import print_demo_table
+    from rqst.experiments.run import _curves
+
+    rows = [
+        {"method": "ReQueST", "metric": "eval/success", "n_queries": n, "seed": 0, "value": v}
+        for n, v in ((0, 0.0), (4, 0.5))
+    ]
+    summary = {
+        "plotted_metrics": ["eval/success"],
+        "experiment": "nav-q1",
+        "title": "t",
+        "methods": ["ReQueST"],
+        "wall_time_s": 1.0,
+    }
+    print_demo_table(rows, summary, tmp_path)  # an experiment that drew no figure
+    out = capsys.readouterr().out
+    assert f"results: {tmp_path / 'results.csv'}" in out and "figure:" not in out
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no median of an empty list
+        curves = _curves(rows, ("eval/success",), final=4)
+    assert "wall_s" not in curves
+    assert [p["mean"] for p in curves["curves"]["eval/success"]] == [0.0, 0.5]

@@ -545,12 +545,13 @@ def cmd_demo(args: list[str]) -> int:
             "again to reuse them and resume the rest."
         ) from None
     rows = read_results(opts.out / "results.csv")
-    print_demo_table(rows, summary)
+    print_demo_table(rows, summary, opts.out)
     return 0
 
 
-def print_demo_table(rows: list[dict], summary: dict) -> None:
-    """The demo's table: per method and query count, the experiment's plotted metrics."""
+def print_demo_table(rows: list[dict], summary: dict, out: Path) -> None:
+    """The demo's table: per method and query count, the experiment's plotted metrics;
+    then its figures (if it drew any) and where its results are (`out`)."""
     metrics = summary["plotted_metrics"]
     print(f"\n{summary['experiment']}: {summary['title']}: mean over seeds")
     print(f"{'method':<28}{'queries':>8}" + "".join(f"{m[5:]:>20}" for m in metrics))
@@ -566,9 +567,9 @@ def print_demo_table(rows: list[dict], summary: dict) -> None:
                 ]
                 vals.append(sum(v) / len(v) if v else float("nan"))
             print(f"{label:<28}{n:>8}" + "".join(f"{v:>20.2f}" for v in vals))
-    for p in summary.get("figures", []):
-        print(f"figure: {p}")
-    print(f"results: {Path(p).parent / 'results.csv'}, summary.json beside it")
+    for figure in summary.get("figures", []):
+        print(f"figure: {figure}")
+    print(f"results: {Path(out) / 'results.csv'}, summary.json beside it")
     print(f"wall time: {summary['wall_time_s']:.0f} s")
 
 

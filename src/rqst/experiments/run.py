@@ -188,8 +188,13 @@ def _curves(rows: list[dict[str, Any]], metrics: tuple[str, ...], final: int) ->
         if total:
             wall.append(total[0])
             work.append(total[0] - evals)
-    cost = {"wall_s": float(np.median(wall)), "wall_s_without_eval": float(np.median(work))}
-    return {"curves": curves, **(cost if wall else {})}
+    if not wall:
+        return {"curves": curves}
+    return {
+        "curves": curves,
+        "wall_s": float(np.median(wall)),
+        "wall_s_without_eval": float(np.median(work)),
+    }
 
 
 def reference_key(base: Any) -> str:
