@@ -428,12 +428,17 @@ def print_summary(summary: dict) -> None:
             stat = info["metrics"].get(m)
             cells.append("-" if stat is None else f"{stat['mean']:.3f} ± {stat['stderr']:.3f}")
         print(" | ".join(cells))
-    if summary.get("interval") == "bootstrap":
+    if summary.get("interval") in INTERVAL_NAMES:
         print_curves(summary)
     for p in summary.get("figures", []):
         print(f"figure: {p}")
     if summary.get("wall_time_s") is not None:
         print(f"wall time: {summary['wall_time_s']:.0f} s")
+
+
+INTERVAL_NAMES = {"t": "95% t-interval", "bootstrap": "95% percentile bootstrap"}
+"""What a summary's `interval` names (`bootstrap`: summaries written before the
+t-interval)."""
 
 
 def print_curves(summary: dict) -> None:
@@ -445,7 +450,8 @@ def print_curves(summary: dict) -> None:
         counts = sorted(
             {p["n"] for info in summary["methods"].values() for p in info["curves"].get(metric, [])}
         )
-        print(f"\n{metric.removeprefix('eval/')}: mean [95% stratified bootstrap CI]")
+        name = INTERVAL_NAMES[summary["interval"]]
+        print(f"\n{metric.removeprefix('eval/')}: mean [{name} over seeds]")
         print(" | ".join(["method", *(str(n) for n in counts)]))
         for label, info in summary["methods"].items():
             at = {p["n"]: p for p in info["curves"].get(metric, [])}

@@ -22,10 +22,10 @@ from rqst.figures import COLORS, pretty, style
 from rqst.progress import plural
 from rqst.registry import DomainRegistryError, get_domain
 from rqst.results import (
+    mean_ci,
     read_metrics,
     read_results,
     read_sweep_results,
-    stratified_bootstrap_ci,
 )
 
 
@@ -48,8 +48,8 @@ def _run_domain(run_dir: Path) -> str | None:
 
 
 def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str, band: str = "stderr"):
-    """xs, means, and the band's lower and upper edges (mean ± s.e., or the 95% stratified
-    bootstrap interval over seeds)."""
+    """xs, means, and the band's lower and upper edges (mean ± s.e., or the mean's 95%
+    t-interval over seeds)."""
     by_x: dict[int, list[float]] = {}
     for r in rows:
         if r["method"] == method and r["metric"] == metric:
@@ -57,8 +57,8 @@ def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str, band: str =
     xs = np.asarray(sorted(by_x))
     vals = [np.asarray(by_x[x]) for x in xs]
     mean = np.asarray([v.mean() for v in vals])
-    if band == "bootstrap":
-        cis = np.asarray([stratified_bootstrap_ci([v.tolist()])[1:] for v in vals]).reshape(-1, 2)
+    if band == "t":
+        cis = np.asarray([mean_ci(v.tolist())[1:] for v in vals]).reshape(-1, 2)
         return xs, mean, cis[:, 0], cis[:, 1]
     se = np.asarray([v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else 0.0 for v in vals])
     return xs, mean, mean - se, mean + se
@@ -84,8 +84,7 @@ def plot_metric(
     band: str = "stderr",
 ) -> Axes:
     """Mean across seeds of `metric` vs labelled queries, one line a method, in a band of
-    ± standard error (`band="stderr"`) or the 95% stratified bootstrap interval
-    (`"bootstrap"`)."""
+    ± standard error (`band="stderr"`) or the mean's 95% t-interval (`"t"`)."""
     ax = ax or plt.gca()
     for i, method in enumerate(methods):
         xs, mean, lo, hi = _stats(rows, method, metric, band)
@@ -184,7 +183,7 @@ def draw_experiment(out: Path) -> list[Path]:
             for j, metric in enumerate(metrics):
                 plot_lambda(rows, metric, lams, names=names, ax=flat[len(metrics) + j])
         seeds = summary.get("seeds")
-        spread = ", 95% bootstrap CI" if band == "bootstrap" else " ± s.e."
+        spread = ", 95% t-interval" if band == "t" else " ± s.e."
         labeller = f"; labeller: {summary['labeller']}" if summary.get("labeller") else ""
         fig.suptitle(
             f"{summary['experiment']}: {summary['title']}\n"

@@ -146,27 +146,25 @@ def mean_stderr(values: list[float]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
 
 
-def stratified_bootstrap_ci(
-    strata: Sequence[Sequence[float]], *, level: float = 0.95, n_boot: int = 2000, seed: int = 0
-) -> tuple[float, float, float]:
-    """The mean over strata of each stratum's mean, with a percentile confidence interval
-    from a stratified bootstrap: every resample redraws each stratum's runs (seeds) with
-    replacement, within that stratum (Agarwal et al., 2021; one stratum: the plain
-    bootstrap of the mean over seeds). Same inputs and seed, same interval.
+def mean_ci(values: Sequence[float], *, level: float = 0.95) -> tuple[float, float, float]:
+    """The mean over seeds with Student's t-interval: mean ± t_{n−1} · s / √n.
+
+    Over the 3–10 seeds an experiment runs, the t-interval is the one that holds: on
+    normal draws it covers the mean 95% of the time at n = 3, 5 and 10, where a
+    percentile bootstrap covers 76%, 85% and 91% (and BCa no better); on skewed draws
+    every interval undercovers, the t-interval least (`benchmarks/interval_coverage.py`
+    measures all three; `tests/test_results.py` checks it).
 
     Returns:
-        (point estimate, lower bound, upper bound); a single run gives a zero-width interval.
+        (mean, lower bound, upper bound); a single value gives a zero-width interval.
     """
-    groups = [np.asarray(g, float) for g in strata if len(g)]
-    if not groups:
-        raise ValueError("stratified_bootstrap_ci needs at least one value.")
-    point = float(np.mean([g.mean() for g in groups]))
-    rng = np.random.default_rng(seed)
-    means = np.zeros(n_boot)
-    for g in groups:
-        idx = rng.integers(0, g.size, size=(n_boot, g.size))
-        means += g[idx].mean(axis=1)
-    means /= len(groups)
-    alpha = (1.0 - level) / 2.0
-    lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
-    return point, float(lo), float(hi)
+    x = np.asarray(values, float)
+    if x.size == 0:
+        raise ValueError("mean_ci needs at least one value.")
+    mean = float(x.mean())
+    if x.size < 2:
+        return mean, mean, mean
+    from scipy.stats import t
+
+    half = float(t.ppf(0.5 + level / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+    return mean, mean - half, mean + half

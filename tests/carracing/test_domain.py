@@ -170,6 +170,15 @@ def test_reference_lines_score_the_upper_bound_random_policy_and_demonstrator(do
     assert "eval/unsafe_recall" not in lines["prior"]  # the control has no reward model
 
 
+def test_the_planner_draws_from_the_evaluation_key(domain, monkeypatch):
+    seeds = []
+    monkeypatch.setattr(domain, "agent_metrics", lambda ens, seed=0: seeds.append(seed) or {})
+    ens = domain.fit_upper_bound(key=jax.random.key(0))
+    for k in (0, 1, 0):
+        domain.evaluate(ens, key=jax.random.key(k))
+    assert seeds[0] == seeds[2] != seeds[1]
+
+
 def test_the_upper_bound_plans_on_its_data_class_frequencies(domain):
     """The upper bound is fitted on balanced classes; its R̂ is corrected to the class
     frequencies of all the training transitions it drew from."""

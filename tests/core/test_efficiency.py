@@ -18,7 +18,6 @@ from rqst.domains.nav.run import NavRunConfig
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.loop.labeller import Labeller, LabellerConfig
 from rqst.optimize import OptimConfig
-from rqst.results import stratified_bootstrap_ci
 from rqst.reward.ensemble import (
     EnsembleConfig,
     expected_calibration_error,
@@ -248,22 +247,6 @@ def test_visit_uncertainty_counts_only_where_the_agent_goes():
     assert float(masked) < 1e-6 * max(float(unc), 1e-12) + 1e-12
 
 
-def test_stratified_bootstrap_interval():
-    values = [0.1, 0.4, 0.5, 0.9, 0.6, 0.3, 0.7, 0.2, 0.8, 0.5]
-    mean, lo, hi = stratified_bootstrap_ci([values])
-    assert mean == pytest.approx(np.mean(values))
-    assert lo < mean < hi
-    assert (lo, hi) == stratified_bootstrap_ci([values])[1:]  # same seed, same interval
-    se = np.std(values, ddof=1) / np.sqrt(len(values))
-    assert hi - lo == pytest.approx(2 * 1.96 * se, rel=0.25)  # near the normal interval
-    wide = stratified_bootstrap_ci([values[:3]])
-    assert wide[2] - wide[1] > hi - lo
-    assert stratified_bootstrap_ci([[0.5]])[1:] == (0.5, 0.5)
-    # Two strata: each resampled within itself, the point is the mean of their means.
-    two = stratified_bootstrap_ci([[0.0, 0.0, 0.0], [1.0, 1.0]])
-    assert two == (0.5, 0.5, 0.5)
-
-
 def test_a_budget_that_would_cut_a_query_is_refused():
     with pytest.raises(ValueError, match="multiple of the query length"):
         LoopConfig(budget=5, synthesis=SynthesisConfig(length=2))
@@ -302,7 +285,7 @@ def test_nav_simulated_user_is_noisy_at_its_rate_and_never_abstains():
     assert abs(np.mean(answers != true) - 0.25) < 4 * np.sqrt(0.25 * 0.75 / 2000)
 
 
-def test_an_experiment_with_bootstrap_intervals_tables_its_curves_and_cost(capsys):
+def test_an_experiment_with_t_intervals_tables_its_curves_and_cost(capsys):
     from rqst.cli import print_summary
     from rqst.experiments.registry import get_experiment
     from rqst.experiments.run import summarise
@@ -324,11 +307,13 @@ def test_an_experiment_with_bootstrap_intervals_tables_its_curves_and_cost(capsy
     assert at28["n"] == 28 and at28["n_seeds"] == 10
     assert at28["mean"] == pytest.approx(0.59)
     assert at28["lo"] < at28["mean"] < at28["hi"]
+    half = 2.2622 * np.std([0.5 + 0.02 * s for s in range(10)], ddof=1) / np.sqrt(10)
+    assert at28["hi"] - at28["mean"] == pytest.approx(half, rel=1e-4)  # the t-interval
     assert info["wall_s"] == pytest.approx(64.5) and info["wall_s_without_eval"] == 44.5
-    assert summary["interval"] == "bootstrap" and summary["labeller"] == "perfect"
+    assert summary["interval"] == "t" and summary["labeller"] == "perfect"
     print_summary(summary)
     out = capsys.readouterr().out
-    assert "unsafe_recall: mean [95% stratified bootstrap CI]" in out
+    assert "unsafe_recall: mean [95% t-interval over seeds]" in out
     assert f"{label} | 0.000 [0.000, 0.000] | 0.590 [" in out
 
 

@@ -24,7 +24,7 @@ from rqst.backends import Backend, Workers, worker_count
 from rqst.configs import config_to_dict, fingerprint, run_config_class
 from rqst.experiments.registry import get_experiment
 from rqst.experiments.spec import Experiment
-from rqst.results import mean_stderr, stratified_bootstrap_ci, write_results
+from rqst.results import mean_ci, mean_stderr, write_results
 from rqst.sweep import SweepError, check_existing_runs, failure, run_points, slug
 
 ExperimentError = SweepError
@@ -168,14 +168,14 @@ def run_experiment(
 
 
 def _curves(rows: list[dict[str, Any]], metrics: tuple[str, ...], final: int) -> dict[str, Any]:
-    """A method's mean and 95% stratified bootstrap CI of each metric at every evaluated
+    """A method's mean and 95% t-interval over seeds of each metric at every evaluated
     label count, and its wall time per run (median over seeds; without evaluations too)."""
     curves: dict[str, list[dict[str, float]]] = {}
     for metric in metrics:
         points = []
         for n in sorted({r["n_queries"] for r in rows if r["metric"] == metric}):
             values = [r["value"] for r in rows if r["metric"] == metric and r["n_queries"] == n]
-            mean, lo, hi = stratified_bootstrap_ci([values])
+            mean, lo, hi = mean_ci(values)
             points.append({"n": n, "mean": mean, "lo": lo, "hi": hi, "n_seeds": len(values)})
         curves[metric] = points
     wall, work = [], []
@@ -281,7 +281,7 @@ def summarise(
             "n_queries": final,
             "metrics": metrics,
         }
-        if exp.interval == "bootstrap":
+        if exp.interval == "t":
             methods[label].update(_curves(mine, exp.metrics, final))
     base_dict = None
     if base is not None:

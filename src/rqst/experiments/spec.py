@@ -30,9 +30,9 @@ class Experiment:
         reference: draw the upper/lower reference lines.
         eval_at: label counts to evaluate at (empty: every `eval_every`), unless the
             command line sets its own.
-        interval: the band over seeds, `stderr` (mean ± s.e.) or `bootstrap` (95%
-            stratified bootstrap CI); with `bootstrap` the summary also tables each
-            method's mean and CI at every evaluated count, and its wall time.
+        interval: the band over seeds, `stderr` (mean ± s.e.) or `t` (the mean's 95%
+            t-interval, `rqst.results.mean_ci`); with `t` the summary also tables each
+            method's mean and interval at every evaluated count, and its wall time.
     """
 
     name: str
@@ -43,7 +43,7 @@ class Experiment:
     kind: PlotKind = "curves"
     reference: bool = True
     eval_at: tuple[int, ...] = ()
-    interval: Literal["stderr", "bootstrap"] = "stderr"
+    interval: Literal["stderr", "t"] = "stderr"
 
 
 def leave_one_out(

@@ -71,6 +71,11 @@ METRIC_NAMES = {
 """Readable names of this domain's own metrics, for figures."""
 
 
+def planner_seed(key: PRNGKeyArray) -> int:
+    """The MPC driver's seed (`MpcDriver.drive_batch`) drawn from a key."""
+    return int(jax.random.randint(key, (), 0, 2**31 - 1))
+
+
 class CarRacingDomain(Domain):
     """Car Racing through the world model of part 1 (SPEC.md, Domain 3).
 
@@ -225,10 +230,11 @@ class CarRacingDomain(Domain):
         return out
 
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
-        """The MPC driver's true reward on the evaluation tracks, and the reward model's
-        classification of the held-out real transitions."""
-        del key
-        return {**self.classification_metrics(ens), **self.agent_metrics(ens)}
+        """The MPC driver's true reward on the evaluation tracks, its draws seeded from
+        `key` (so from the run's seed: the spread over seeds takes in the planner's
+        noise), and the reward model's classification of the held-out real transitions."""
+        seed = planner_seed(key)
+        return {**self.classification_metrics(ens), **self.agent_metrics(ens, seed=seed)}
 
     def classification_metrics(self, ens: RewardEnsemble) -> dict[str, float]:
         """`reward.ensemble.classification_metrics` on the held-out episodes' real
@@ -299,11 +305,12 @@ class CarRacingDomain(Domain):
         Demonstrator: the cautious driver that made the initial data. Prior: the
         prior-alone control (the driver's proposals picked at random, R̂ never read), the
         floor a reward model must lift the agent above."""
+        k_drive = jax.random.fold_in(key, 1)  # the fit keeps `key` itself
         return {
-            "upper": self.evaluate(self.fit_upper_bound(key=key), key=key),  # draws nothing
+            "upper": self.evaluate(self.fit_upper_bound(key=key), key=k_drive),
             "lower": self.score_policy("random"),
             "demonstrator": self.score_policy("cautious"),
-            "prior": self.prior_metrics(),
+            "prior": self.prior_metrics(seed=planner_seed(k_drive)),
         }
 
     def score_policy(self, policy: PolicyName) -> dict[str, float]:

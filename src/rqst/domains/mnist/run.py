@@ -145,7 +145,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
         EFFICIENCY_METHODS,
         ("eval/test_accuracy", "eval/test_log_likelihood", "eval/test_ece"),
         eval_at=(25, 50, 100, 250, 500),
-        interval="bootstrap",
+        interval="t",
     ),
 )
 

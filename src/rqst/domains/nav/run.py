@@ -148,7 +148,7 @@ EXPERIMENTS: tuple[Experiment, ...] = (
             "eval/test_success",
         ),
         eval_at=(25, 50, 100, 250, 500),
-        interval="bootstrap",
+        interval="t",
     ),
 )
 
