@@ -83,6 +83,7 @@ def vae_rows(repeats: int) -> list[Row]:
         labels=np.ones(400, np.int8),
         track_seed=0,
         policy="competent",
+        speeds=np.zeros(401, np.float32),
     )
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "ep.npz"

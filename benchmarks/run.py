@@ -198,6 +198,29 @@ def mnist(repeats: int, run: bool) -> list[tuple[str, float, str]]:
     return rows
 
 
+def shown(seconds: float, target: str) -> tuple[str, str]:
+    """A row's figure as printed (a count, a rate or a time) and its target."""
+    if target == "count":
+        return f"{seconds:.0f}", ""
+    if target == "rate" or target.endswith("/s"):  # a rate, with or without a target
+        return f"{seconds:.1f} /s", "" if target == "rate" else target
+    return (f"{seconds * 1000:.1f} ms" if seconds < 1 else f"{seconds:.1f} s"), target
+
+
+class Rows(list):
+    """The table's rows, each printed as it is measured, so a benchmark that fails keeps
+    every figure measured before it on screen."""
+
+    def append(self, row: tuple[str, float, str]) -> None:
+        super().append(row)
+        figure, target = shown(row[1], row[2])
+        print(f"  {row[0]}: {figure}" + (f" (target {target})" if target else ""), flush=True)
+
+    def extend(self, rows) -> None:  # type: ignore[override]
+        for row in rows:
+            self.append(row)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5, help="timed repeats per micro-benchmark")
@@ -228,7 +251,8 @@ def main() -> None:
         f"jax {jax.__version__} on {jax.devices()[0].platform}",
         flush=True,
     )
-    rows = nav_micro(args.repeats)
+    rows = Rows()
+    rows.extend(nav_micro(args.repeats))
     if not args.skip_run:
         rows.append(nav_run())
     if not args.skip_experiment:
@@ -260,13 +284,8 @@ def main() -> None:
     width = max(len(r[0]) for r in rows)
     print(f"\n{'benchmark':<{width}}  {'median':>10}  target")
     for name, seconds, target in rows:
-        if target == "count":
-            shown, target = f"{seconds:.0f}", ""
-        elif target == "rate" or target.endswith("/s"):  # a rate, with or without a target
-            shown, target = f"{seconds:.1f} /s", "" if target == "rate" else target
-        else:
-            shown = f"{seconds * 1000:.1f} ms" if seconds < 1 else f"{seconds:.1f} s"
-        print(f"{name:<{width}}  {shown:>10}  {target}")
+        figure, target = shown(seconds, target)
+        print(f"{name:<{width}}  {figure:>10}  {target}")
 
 
 if __name__ == "__main__":
