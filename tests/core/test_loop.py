@@ -499,3 +499,49 @@ def test_the_new_options_give_the_same_run_when_work_is_sent_ahead(domain, tmp_p
         runs.append(run_loop(domain, method, LOOP, store=store, user=user, progress=False))
     assert strip_time(runs[0].records) == strip_time(runs[1].records)
     np.testing.assert_array_equal(runs[0].data.features, runs[1].data.features)
+
+
+def test_work_sent_ahead_takes_its_inputs_when_sent_not_when_it_runs(domain):
+    """The J_v query prepared ahead is made on the visits of the round it was sent in,
+    even when it runs after a later round has re-imagined them."""
+    from concurrent.futures import Executor, Future
+
+    from rqst.domain import LearnerState
+    from rqst.loop import SynthesisSource
+    from rqst.reward import init_ensemble
+
+    class Later(Executor):
+        """Runs what it is sent only when told to."""
+
+        def __init__(self) -> None:
+            self.jobs: list = []
+
+        def submit(self, fn, /, *args, **kwargs):  # type: ignore[override]
+            future: Future = Future()
+            self.jobs.append((future, fn, args))
+            return future
+
+        def run(self) -> None:
+            for future, fn, args in self.jobs:
+                future.set_result(fn(*args))
+
+    method = MethodConfig(afs=("u", "v"), lam=0.0).resolve(domain.default_lams)
+    later = Later()
+    source = SynthesisSource(domain, method, LOOP.synthesis, ahead=later)
+    query, labels = domain.initial_data(key=jax.random.key(0))[0]
+    from rqst.types import LabelledSet
+
+    data = LabelledSet(query.features, query.embeds, labels, np.zeros(len(labels), np.int32))
+    ens = init_ensemble(2, 3, LOOP.ensemble, key=jax.random.key(1))
+    state = LearnerState(ens, data.padded(domain.capacity(LOOP.budget)), iteration=0)
+    key = jax.random.key(2)
+    first = next(source.propose(state, key=key))  # J_u in turn; J_v sent ahead
+    assert first.source == "u" and len(later.jobs) == 1
+    visits = source._inputs()[1]
+    in_turn = source._synthesise(1, state, key, (None, visits))
+    source._visits = (visits[0] + 0.5, visits[1])  # a later round imagines anew
+    later.run()
+    ahead = later.jobs[0][0].result()
+    np.testing.assert_array_equal(ahead[1], in_turn[1])
+    for a, b in zip(jax.tree.leaves(ahead[0]), jax.tree.leaves(in_turn[0]), strict=True):
+        np.testing.assert_array_equal(a, b)

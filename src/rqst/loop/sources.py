@@ -71,11 +71,17 @@ class SynthesisSource(QuerySource):
         self._visits: tuple[Any, Any] | None = None  # the agent's imagined states (J_v)
         self._visits_for: int | None = None
 
-    def _synthesise(self, i: int, state: LearnerState, key: PRNGKeyArray) -> Any:
-        synth = self.synths[i]
-        others = self._others if self.diversity else None
-        out = synth(
-            state.ensemble, state.data, self.class_rewards, others, self._visits,
+    def _inputs(self) -> tuple[Any, Any]:
+        """What a synthesis reads besides the learner's state, as it stands now: the
+        round's earlier queries (diverse rounds) and the agent's imagined states (J_v)."""
+        return (self._others if self.diversity else None), self._visits
+
+    def _synthesise(
+        self, i: int, state: LearnerState, key: PRNGKeyArray, inputs: tuple[Any, Any]
+    ) -> Any:
+        others, visits = inputs
+        out = self.synths[i](
+            state.ensemble, state.data, self.class_rewards, others, visits,
             key=jax.random.fold_in(key, i),
         )  # fmt: skip
         return jax.block_until_ready(out)
@@ -109,20 +115,24 @@ class SynthesisSource(QuerySource):
         self._start_round(state, key)  # the arguments' shapes, as a round will have them
         self._visits_for = None  # imagined on the unfitted R̂: the first round imagines anew
         for i in range(len(self.synths)):
-            self._compiling[i] = self.ahead.submit(self._synthesise, i, state, key)
+            self._compiling[i] = self.ahead.submit(
+                self._synthesise, i, state, key, self._inputs()
+            )
 
     def _work_ahead(self, state: LearnerState, key: PRNGKeyArray) -> None:
         """On `self.ahead`'s thread, while the person answers: this iteration's queries
         whose AF reads only R̂ (not the labels, which the pending answer changes) are
-        synthesised now. Synthesisers are pure functions of their arguments, so a query
-        prepared ahead equals one made in turn."""
+        synthesised now. Synthesisers are pure functions of their arguments, and every
+        argument is taken here, when the work is sent (the loop moves `state.data` on as
+        labels come, and a later round its visits), so a query prepared ahead equals one
+        made in turn whenever the work runs."""
         assert self.ahead is not None
-        state = dataclasses.replace(state)  # the loop moves `state.data` on as labels come
+        state, inputs = dataclasses.replace(state), self._inputs()
         self._prepared = {k: v for k, v in self._prepared.items() if k[0] == state.iteration}
         for i in range(1, len(self.synths)):
             if not self.use_data[i]:
                 self._prepared[(state.iteration, i)] = self.ahead.submit(
-                    self._synthesise, i, state, key
+                    self._synthesise, i, state, key, inputs
                 )
 
     def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
@@ -131,10 +141,10 @@ class SynthesisSource(QuerySource):
             settle(self._compiling.pop(i, None))
             future = self._prepared.get((state.iteration, i))
             if future is not None:
-                out = take(future, self._synthesise, i, state, key)
+                out = take(future, self._synthesise, i, state, key, self._inputs())
                 traj, value, steps, nonfinite = out
             else:
-                traj, value, steps, nonfinite = self._synthesise(i, state, key)
+                traj, value, steps, nonfinite = self._synthesise(i, state, key, self._inputs())
                 if self.ahead is not None and not self.use_data[i]:
                     done: Future = Future()
                     done.set_result((traj, value, steps, nonfinite))
