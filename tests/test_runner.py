@@ -116,6 +116,22 @@ def test_a_field_is_outside_the_fingerprint_by_its_declaration():
     assert fingerprint(a) != fingerprint(replace(a, budget_note="y"))
 
 
+def test_a_nested_field_declared_shown_is_outside_the_fingerprint_too():
+    from rqst.domains.nav.domain import NavEvalConfig
+
+    @dataclass(frozen=True)
+    class Eval(NavEvalConfig):
+        colour: str = field(default="red", metadata=SHOWN)
+
+    @dataclass(frozen=True)
+    class Nested(NavRunConfig):
+        evaluation: Eval = field(default_factory=Eval)
+
+    a = Nested()
+    assert fingerprint(a) == fingerprint(replace(a, evaluation=replace(a.evaluation, colour="b")))
+    assert fingerprint(a) != fingerprint(replace(a, evaluation=replace(a.evaluation, n_episodes=2)))
+
+
 def test_every_registered_domain_config_round_trips(tmp_path):
     from rqst.registry import domain_names, get_domain
 

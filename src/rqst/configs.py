@@ -37,9 +37,9 @@ instead of replayed into a mismatch."""
 
 SHOWN = types.MappingProxyType({"fingerprint": False})
 """The metadata of a run-config field that changes where and how a run is shown or
-labelled, never its results (`field(default=..., metadata=SHOWN)`): it is left out of the
-fingerprint and may change on `rqst run --resume`, by its declaration rather than by a
-list of names."""
+labelled, never its results (`field(default=..., metadata=SHOWN)`): at any depth of a run
+config it is left out of the fingerprint, by its declaration rather than by a list of
+names, and a run config's own such fields may change on `rqst run --resume`."""
 
 
 def not_fingerprinted(cls: type) -> tuple[str, ...]:
@@ -218,12 +218,14 @@ def fingerprint(config: RunConfig) -> str:
 
 
 def _fingerprinted(obj: Any) -> Any:
-    """:func:`to_jsonable` without the LATER options left at their defaults."""
+    """:func:`to_jsonable` without the LATER options left at their defaults and without
+    the fields declared SHOWN, at every depth."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {
             f.name: _fingerprinted(getattr(obj, f.name))
             for f in dataclasses.fields(obj)
             if not at_later_default(f, getattr(obj, f.name))
+            and f.metadata.get("fingerprint") is not False
         }
     if isinstance(obj, tuple | list):
         return [_fingerprinted(v) for v in obj]
