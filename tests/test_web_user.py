@@ -31,7 +31,7 @@ from rqst.users.web import (
     create_app,
 )
 from tests.conftest import tiny_nav_config
-from tests.threads import Helper
+from tests.threads import Helper, wait_until
 
 PNG = b"\x89PNG\r\n\x1a\n"
 JSON = {"Content-Type": "application/json"}
@@ -53,9 +53,7 @@ class Loop:
     def __init__(self, desk: LabelDesk, q: Query) -> None:
         self.desk, self.got = desk, None
         self.thread = Helper(self.run, q)
-        while desk.current() is None:
-            self.thread.check()
-            time.sleep(0.005)
+        wait_until(lambda: desk.current() is not None, "the query to be asked", check=self.thread)
 
     def run(self, q: Query) -> None:
         try:
@@ -167,7 +165,9 @@ def person(
         with httpx.Client(base_url=base, params={"token": user.token}, timeout=90) as c:
             answered = 0
             undone = set()
+            deadline = time.monotonic() + 300  # the whole run's answers, never forever
             while True:
+                assert time.monotonic() < deadline, f"the run never finished: {answered} answers"
                 try:
                     s = c.get("/api/state").json()
                 except httpx.TransportError:
@@ -492,8 +492,10 @@ def test_a_finished_run_tells_the_page_where_its_results_are():
     with httpx.Client(base_url=user.url.split("/?")[0], params={"token": user.token}) as c:
         assert c.get("/api/state").json()["run_dir"] == "runs/by-hand"
         closing = Helper(user.close)  # the run's results written
-        while not (s := c.get("/api/state").json())["finished"]:
-            time.sleep(0.01)
+        s = wait_until(
+            lambda: (state := c.get("/api/state").json())["finished"] and state,
+            "the page to be told the run finished",
+        )
         closing.join(5)
     assert s["results"] == "runs/by-hand/done.json" and not s["can_undo"]
     assert "finished" in s["status"] and "runs/by-hand/done.json" in s["status"]

@@ -43,3 +43,22 @@ class Helper(threading.Thread):
         """Re-raises a failure so far, without waiting."""
         if self.error is not None:
             raise AssertionError(f"{self.name} failed: {self.error!r}") from self.error
+
+
+def wait_until(
+    condition: Callable[[], Any], what: str, *, timeout: float = 30, check: Helper | None = None
+) -> Any:
+    """Polls `condition` until it returns something true, and returns that; fails the test
+    naming `what` after `timeout` seconds (re-raising `check`'s failure first, if any)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while True:
+        if check is not None:
+            check.check()
+        got = condition()
+        if got:
+            return got
+        if time.monotonic() > deadline:
+            raise AssertionError(f"waited {timeout} s for {what}")
+        time.sleep(0.005)

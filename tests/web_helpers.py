@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import shutil
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,7 +12,7 @@ import pytest
 
 from rqst.types import Query
 from rqst.users.web import DeskClosed, LabelDesk, ModelView, View, WebServer, create_app
-from tests.threads import Helper
+from tests.threads import Helper, wait_until
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 ARTIFACTS = Path(__file__).parent / "artifacts"
@@ -66,9 +65,9 @@ class AskedQuery:
         self.url = f"http://127.0.0.1:{self.server.port}/?token=tok"
         self.got = None
         self.thread = Helper(self._ask, query)
-        while self.desk.current() is None:
-            self.thread.check()
-            time.sleep(0.005)
+        wait_until(
+            lambda: self.desk.current() is not None, "the query to be asked", check=self.thread
+        )
 
     def _ask(self, query: Query) -> None:
         with contextlib.suppress(DeskClosed):
