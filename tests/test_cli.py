@@ -175,3 +175,25 @@ def test_the_demo_table_prints_without_figures_and_curves_need_no_timings(capsys
         curves = _curves(rows, ("eval/success",), final=4)
     assert "wall_s" not in curves
     assert [p["mean"] for p in curves["curves"]["eval/success"]] == [0.0, 0.5]
+
+
+def test_the_command_line_prints_rqst_errors_and_keeps_other_tracebacks(monkeypatch, capsys):
+    from rqst import cli
+    from rqst.errors import ConfigError, NonFiniteError, RqstError
+    from rqst.store import StoreError
+
+    def fails(error):
+        def command(argv):
+            raise error
+
+        return command
+
+    for error in (ConfigError("bad option; use --x"), StoreError("damaged"), NonFiniteError("nan")):
+        assert isinstance(error, RqstError)
+        monkeypatch.setitem(cli.COMMANDS, "boom", fails(error))
+        assert cli.main(["boom"]) == 1
+        assert capsys.readouterr().err.strip() == f"rqst: error: {error}"
+    monkeypatch.setitem(cli.COMMANDS, "boom", fails(ValueError("a defect, not bad input")))
+    with pytest.raises(ValueError, match="a defect"):
+        cli.main(["boom"])
+    assert isinstance(ConfigError("x"), ValueError)  # `except ValueError` still catches it

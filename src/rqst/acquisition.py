@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from rqst.errors import ConfigError
 from rqst.reward.ensemble import RewardEnsemble
 from rqst.types import PaddedSet
 
@@ -181,7 +182,7 @@ class Acquisition:
         length scale `scale`.
         """
         if self.uses_visits and visits is None:
-            raise ValueError(
+            raise ConfigError(
                 "J_v needs the states the agent would visit, and this domain has no agent to "
                 "imagine them (Domain.agent_visits); use u, pos, neg or n."
             )
@@ -254,12 +255,12 @@ def parse_acquisition(spec: str) -> Acquisition:
         ValueError: naming the bad term and listing the valid AF names.
     """
     if not spec or not spec.strip():
-        raise ValueError(f"Empty acquisition function; use one of {list(AF_NAMES)} or a sum.")
+        raise ConfigError(f"Empty acquisition function; use one of {list(AF_NAMES)} or a sum.")
     terms = []
     for raw in spec.split("+"):
         match = _TERM.match(raw)
         if match is None or match["n"] not in AF_NAMES:
-            raise ValueError(
+            raise ConfigError(
                 f"Unknown acquisition function {raw.strip()!r} in {spec!r}. Valid names: "
                 + ", ".join(f"{k} ({v})" for k, v in AF_DESCRIPTIONS.items())
                 + "; combine them as e.g. 'pos+n' or 'u+0.5*n'."

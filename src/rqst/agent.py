@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from rqst.errors import ConfigError
 from rqst.generative.base import MarkovModel
 from rqst.optimize import OptimConfig
 from rqst.planner import PlannerConfig
@@ -57,15 +58,15 @@ class MpcConfig(PlannerConfig):
 
     def __post_init__(self) -> None:
         if self.action_repeat < 1:
-            raise ValueError(f"MpcConfig.action_repeat must be >= 1, got {self.action_repeat}.")
+            raise ConfigError(f"MpcConfig.action_repeat must be >= 1, got {self.action_repeat}.")
         super().__post_init__()
         if self.horizon % self.action_repeat or self.replan_every % self.action_repeat:
-            raise ValueError(
+            raise ConfigError(
                 f"MpcConfig.horizon ({self.horizon}) and replan_every ({self.replan_every}) "
                 f"must be multiples of action_repeat ({self.action_repeat})."
             )
         if self.n_candidates < self.n_restarts:
-            raise ValueError(
+            raise ConfigError(
                 f"MpcConfig needs n_candidates >= n_restarts, got n_restarts="
                 f"{self.n_restarts}, n_candidates={self.n_candidates}."
             )

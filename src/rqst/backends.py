@@ -35,6 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from rqst.errors import RqstError
+
 Backend = Literal["local", "ray"]
 BACKENDS: tuple[Backend, ...] = ("local", "ray")
 
@@ -45,7 +47,7 @@ WORKER_XLA_FLAGS = "--xla_cpu_multi_thread_eigen=false"
 """XLA flags of a parallel worker (XLA aborts on an unknown flag, so each is a real one)."""
 
 
-class BackendError(ValueError):
+class BackendError(RqstError, ValueError):
     """A backend that cannot be used as asked; names the problem and the fix."""
 
 

@@ -28,6 +28,7 @@ import tyro
 from rqst import __version__
 from rqst.backends import BACKENDS, ExecutionOptions
 from rqst.configs import RunConfig, UserName
+from rqst.errors import RqstError
 from rqst.registry import DomainCommand
 
 _LIST_ITEM = re.compile(r"^(?:[-*•]|\d+[.)])\s")
@@ -656,7 +657,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         what = "terminated" if isinstance(stop, _Terminated) else "interrupted"
         print(f"\n{what}: nothing is lost that was stored.", file=sys.stderr)
         return 143 if isinstance(stop, _Terminated) else 130
-    except (ValueError, RuntimeError, ArithmeticError) as err:
+    except RqstError as err:  # anything else is a defect: its traceback is kept
         print(f"rqst: error: {err}", file=sys.stderr)
         return 1
     finally:

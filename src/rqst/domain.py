@@ -11,6 +11,7 @@ from typing import Any, ClassVar, cast
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
+from rqst.errors import ConfigError
 from rqst.figures import metric_curve_png, text_png
 from rqst.generative.base import GenerativeModel
 from rqst.reward.ensemble import RewardEnsemble
@@ -129,7 +130,7 @@ class Domain(abc.ABC):
             ValueError: `name` is none of `baseline_names`.
         """
         if name not in self.baseline_names:
-            raise ValueError(
+            raise ConfigError(
                 f"Domain {self.name!r} has no baseline {name!r}; "
                 f"choose one of {list(self.baseline_names)}."
             )

@@ -20,6 +20,7 @@ from typing import Any, Literal, TextIO
 import numpy as np
 
 from rqst.configs import fingerprint, load_config_file
+from rqst.errors import ConfigError
 from rqst.progress import plural
 from rqst.store import LabelStore
 from rqst.types import ABSTAIN
@@ -134,5 +135,5 @@ def export_labels(run_dir: Path, fmt: ExportFormat, out: TextIO) -> Exported:
             out.write(json.dumps(row) + "\n")
             written.count(row)
     else:
-        raise ValueError(f"Unknown export format {fmt!r}; choose csv or jsonl.")
+        raise ConfigError(f"Unknown export format {fmt!r}; choose csv or jsonl.")
     return written

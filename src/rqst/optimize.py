@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import optax
 from jaxtyping import Array, Float, Int, PyTree
 
+from rqst.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class OptimConfig:
@@ -33,11 +35,11 @@ class OptimConfig:
 
     def __post_init__(self) -> None:
         if self.lr <= 0:
-            raise ValueError(f"OptimConfig.lr must be > 0, got {self.lr}.")
+            raise ConfigError(f"OptimConfig.lr must be > 0, got {self.lr}.")
         if self.max_steps < 1:
-            raise ValueError(f"OptimConfig.max_steps must be >= 1, got {self.max_steps}.")
+            raise ConfigError(f"OptimConfig.max_steps must be >= 1, got {self.max_steps}.")
         if self.patience < 1:
-            raise ValueError(f"OptimConfig.patience must be >= 1, got {self.patience}.")
+            raise ConfigError(f"OptimConfig.patience must be >= 1, got {self.patience}.")
 
 
 class OptimResult(NamedTuple):

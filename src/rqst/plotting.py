@@ -13,6 +13,8 @@ from typing import Any
 
 import matplotlib
 
+from rqst.errors import ConfigError
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
@@ -212,7 +214,7 @@ def draw_sweep(out: Path) -> Path:
     out = Path(out)
     keys, rows = read_sweep_results(out / "results.csv")
     if not rows:
-        raise ValueError(f"{out / 'results.csv'} holds no results yet; run the sweep first.")
+        raise ConfigError(f"{out / 'results.csv'} holds no results yet; run the sweep first.")
     group_keys, seed_keys = sweep_groups(keys)
     domains = (_run_domain(d) for d in sorted(out.glob("runs/*")))
     names = metric_names(next((d for d in domains if d), None))
@@ -332,7 +334,7 @@ def draw_run(run_dir: Path, metrics: Sequence[str] | None = None) -> Path:
     """Draws a single run's metrics.jsonl as curves into `metrics.png`."""
     records = read_metrics(Path(run_dir))
     if not records:
-        raise ValueError(f"{run_dir}/metrics.jsonl holds no records yet.")
+        raise ConfigError(f"{run_dir}/metrics.jsonl holds no records yet.")
     keys = list(metrics or _eval_keys(records))
     rows = _run_rows(records, "run", keys)
     names = metric_names(_run_domain(run_dir))
@@ -373,7 +375,7 @@ def draw_runs(run_dirs: Sequence[Path], out: Path | None = None) -> Path:
     for d in dirs:
         pretty_names.update(metric_names(_run_domain(d)))
     if not metric_list:
-        raise ValueError(f"None of {[str(d) for d in dirs]} has evaluation records yet.")
+        raise ConfigError(f"None of {[str(d) for d in dirs]} has evaluation records yet.")
     fig, axes = _metric_grid(len(metric_list))
     for ax, key in zip(axes, metric_list, strict=False):
         plot_metric(rows, key, labels, names=pretty_names, ax=ax)

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from rqst.errors import ConfigError, RqstError
+
 RESULT_FIELDS = ("experiment", "method", "config", "seed", "n_queries", "metric", "value")
 """The columns of an experiment's results.csv."""
 
@@ -21,7 +23,7 @@ SWEEP_FIELDS = ("run", "n_queries", "metric", "value")
 """The last columns of a sweep's results.csv; before them, one column per grid key."""
 
 
-class ResultsError(ValueError):
+class ResultsError(RqstError, ValueError):
     """A results file that cannot be read as written; the message names the file and fix."""
 
 
@@ -44,7 +46,7 @@ def read_metrics(path: Path) -> list[dict[str, Any]]:
         try:
             record = json.loads(line)
             if not isinstance(record, dict) or not isinstance(record.get("n_queries"), int):
-                raise ValueError("not a record with an integer n_queries")
+                raise ConfigError("not a record with an integer n_queries")
         except ValueError as err:
             last = number == len(lines)
             what = "is incomplete (the run was killed while writing it)" if last else "is bad"
@@ -160,7 +162,7 @@ def mean_ci(values: Sequence[float], *, level: float = 0.95) -> tuple[float, flo
     """
     x = np.asarray(values, float)
     if x.size == 0:
-        raise ValueError("mean_ci needs at least one value.")
+        raise ConfigError("mean_ci needs at least one value.")
     mean = float(x.mean())
     if x.size < 2:
         return mean, mean, mean

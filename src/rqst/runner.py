@@ -20,11 +20,12 @@ from rqst.configs import (
     not_fingerprinted,
 )
 from rqst.domain import Domain
+from rqst.errors import RqstError
 from rqst.loop import RunResult, SimulatedUser, User, run_loop
 from rqst.store import LabelStore
 
 
-class RunDirError(RuntimeError):
+class RunDirError(RqstError, RuntimeError):
     """The run directory holds another run (or a finished one)."""
 
 

@@ -29,13 +29,14 @@ from typing import Any
 
 from rqst.backends import Backend, Workers, worker_count
 from rqst.configs import RunConfig, config_to_dict, not_fingerprinted
+from rqst.errors import RqstError
 from rqst.progress import Bar
 from rqst.results import write_sweep_results
 
 _RANGE = re.compile(r"^(-?\d+)\.\.(-?\d+)$")
 
 
-class SweepError(ValueError):
+class SweepError(RqstError, ValueError):
     """A grid that cannot be run as given; names the problem and the fix."""
 
 

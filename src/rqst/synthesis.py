@@ -18,6 +18,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from rqst._tracing import note_trace
 from rqst.acquisition import Acquisition, repulsion
+from rqst.errors import ConfigError
 from rqst.generative.base import GenerativeModel, QueryTrajectory
 from rqst.optimize import OptimConfig, maximize_restarts
 from rqst.reward.ensemble import RewardEnsemble
@@ -43,15 +44,15 @@ class SynthesisConfig:
 
     def __post_init__(self) -> None:
         if self.length < 1:
-            raise ValueError(f"SynthesisConfig.length must be >= 1, got {self.length}.")
+            raise ConfigError(f"SynthesisConfig.length must be >= 1, got {self.length}.")
         if self.n_restarts < 1:
-            raise ValueError(f"SynthesisConfig.n_restarts must be >= 1, got {self.n_restarts}.")
+            raise ConfigError(f"SynthesisConfig.n_restarts must be >= 1, got {self.n_restarts}.")
 
 
 def check_lambda(lam: float) -> float:
     """Validates λ (a float ≥ 0 or inf)."""
     if math.isnan(lam) or lam < 0:
-        raise ValueError(
+        raise ConfigError(
             f"λ must be >= 0 (or inf for shooting), got {lam}. "
             "Use 0 for unconstrained collocation and inf for feasible shooting."
         )
@@ -87,7 +88,7 @@ def make_synthesiser(
     lam = check_lambda(lam)
     shooting = math.isinf(lam)
     if shooting and not model.supports_shooting:
-        raise ValueError(
+        raise ConfigError(
             f"{type(model).__name__} has no dynamics to shoot through, so λ = ∞ means "
             "nothing here; use a finite λ (random model samples are the `random-states` "
             "baseline)."

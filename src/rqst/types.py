@@ -14,6 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from rqst.errors import ConfigError
+
 ABSTAIN = -1
 """The label a user gives a transition they decline to judge; it is stored, never trained on."""
 
@@ -101,7 +103,7 @@ class LabelledSet:
         """
         n = self.size
         if n > capacity:
-            raise ValueError(
+            raise ConfigError(
                 f"The labelled set has {n} transitions but the compiled capacity is "
                 f"{capacity}; raise `capacity` (or the budget it is derived from)."
             )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from rqst.errors import ConfigError
 from rqst.experiments.spec import Experiment
 from rqst.registry import all_experiments
 
@@ -20,5 +21,5 @@ def get_experiment(name: str) -> Experiment:
     found, broken = all_experiments()
     if name not in found:
         extra = "".join(f"\n  (not searched: {err})" for err in broken.values())
-        raise ValueError(f"Unknown experiment {name!r}; choose one of {sorted(found)}.{extra}")
+        raise ConfigError(f"Unknown experiment {name!r}; choose one of {sorted(found)}.{extra}")
     return found[name]

@@ -14,10 +14,12 @@ import jax
 import numpy as np
 from jaxtyping import PRNGKeyArray, PyTree
 
+from rqst.errors import RqstError
+
 _FORMAT = "rqst-train-state-v1"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(RqstError, ValueError):
     """A saved model or training state that does not match the request or cannot be read:
     the message names the file and what to do."""
 

@@ -32,6 +32,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, PRNGKeyArray, Scalar
 
+from rqst.errors import ConfigError, NonFiniteError
 from rqst.generative.checkpoint import clear_train_state, load_train_state, save_train_state
 from rqst.generative.vae import data_fingerprint
 
@@ -87,17 +88,17 @@ class MdnRnnConfig:
 
     def __post_init__(self) -> None:
         if min(self.latent_dim, self.action_dim, self.hidden, self.n_mixtures) < 1:
-            raise ValueError("MdnRnnConfig sizes must be >= 1.")
+            raise ConfigError("MdnRnnConfig sizes must be >= 1.")
         if self.temperature <= 0:
-            raise ValueError(f"MdnRnnConfig.temperature must be > 0, got {self.temperature}.")
+            raise ConfigError(f"MdnRnnConfig.temperature must be > 0, got {self.temperature}.")
         if self.seq_len < 1 or self.batch_size < 1 or self.n_steps < 1:
-            raise ValueError("MdnRnnConfig.seq_len, batch_size and n_steps must be >= 1.")
+            raise ConfigError("MdnRnnConfig.seq_len, batch_size and n_steps must be >= 1.")
         if self.windows not in ("episodes", "random"):
-            raise ValueError(
+            raise ConfigError(
                 f"MdnRnnConfig.windows must be 'episodes' or 'random', got {self.windows!r}."
             )
         if not self.speed_weight >= 0:
-            raise ValueError(f"MdnRnnConfig.speed_weight must be >= 0, got {self.speed_weight}.")
+            raise ConfigError(f"MdnRnnConfig.speed_weight must be >= 0, got {self.speed_weight}.")
 
 
 class Lstm(eqx.Module):
@@ -265,7 +266,7 @@ class MdnRnn(eqx.Module):
     def speed(self, h: Float[Array, " H"]) -> Scalar:
         """The car's speed read from hidden state h (needs the speed head)."""
         if self.speed_head is None:
-            raise ValueError("This MDN-RNN has no speed head (MdnRnnConfig.speed_weight = 0).")
+            raise ConfigError("This MDN-RNN has no speed head (MdnRnnConfig.speed_weight = 0).")
         return self.speed_head(h)[0] * SPEED_SCALE
 
 
@@ -488,18 +489,18 @@ def fit_mdnrnn(
         The model and the per-step training loss (`nll`).
     """
     if actions.shape[1] < config.seq_len:
-        raise ValueError(
+        raise ConfigError(
             f"fit_mdnrnn: episodes have {actions.shape[1]} steps, fewer than seq_len = "
             f"{config.seq_len}; collect longer episodes or lower seq_len."
         )
     if mu.shape[-1] != config.latent_dim or actions.shape[-1] != config.action_dim:
-        raise ValueError(
+        raise ConfigError(
             f"fit_mdnrnn: latents of size {mu.shape[-1]} and actions of size "
             f"{actions.shape[-1]} do not match the config ({config.latent_dim}, "
             f"{config.action_dim})."
         )
     if config.speed_weight > 0 and speeds is None:
-        raise ValueError(
+        raise ConfigError(
             "fit_mdnrnn: MdnRnnConfig.speed_weight > 0 needs the episodes' speeds; pass "
             "speeds=, or set speed_weight to 0."
         )
@@ -539,7 +540,7 @@ def fit_mdnrnn(
         history.append(np.asarray(chunk))
         done += n
         if not np.all(np.isfinite(history[-1])):
-            raise FloatingPointError(
+            raise NonFiniteError(
                 f"fit_mdnrnn: the loss became non-finite by step {done}; lower "
                 f"MdnRnnConfig.lr (now {config.lr}) or grad_clip (now {config.grad_clip})."
             )

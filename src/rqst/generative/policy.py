@@ -29,6 +29,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, PRNGKeyArray
 
+from rqst.errors import ConfigError, NonFiniteError
 from rqst.generative.checkpoint import clear_train_state, load_train_state, save_train_state
 from rqst.generative.vae import data_fingerprint
 
@@ -65,17 +66,17 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         if self.width < 1 or self.depth < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"PolicyConfig.width and depth must be >= 1, got {self.width} and {self.depth}."
             )
         if self.n_components < 1:
-            raise ValueError(f"PolicyConfig.n_components must be >= 1, got {self.n_components}.")
+            raise ConfigError(f"PolicyConfig.n_components must be >= 1, got {self.n_components}.")
         if not self.min_std > 0 or not self.lr > 0:
-            raise ValueError(
+            raise ConfigError(
                 f"PolicyConfig.min_std and lr must be > 0, got {self.min_std} and {self.lr}."
             )
         if self.batch_size < 1 or self.n_steps < 1 or self.steps_per_chunk < 1:
-            raise ValueError(
+            raise ConfigError(
                 "PolicyConfig.batch_size, n_steps and steps_per_chunk must be >= 1, got "
                 f"{self.batch_size}, {self.n_steps} and {self.steps_per_chunk}."
             )
@@ -219,12 +220,12 @@ def fit_policy(
         The prior and the per-step training loss (`nll`, mean −log π_β per transition).
     """
     if len(states) != len(actions) or len(states) == 0:
-        raise ValueError(
+        raise ConfigError(
             f"fit_policy needs as many states as actions, at least one; got {len(states)} "
             f"and {len(actions)}."
         )
     if actions.shape[-1] != len(low) or len(low) != len(high):
-        raise ValueError(
+        raise ConfigError(
             f"fit_policy: actions of size {actions.shape[-1]} against bounds of size "
             f"{len(low)} and {len(high)}."
         )
@@ -256,7 +257,7 @@ def fit_policy(
         history.append(np.asarray(losses))
         done += n
         if not np.all(np.isfinite(history[-1])):
-            raise FloatingPointError(
+            raise NonFiniteError(
                 f"fit_policy: the loss became non-finite by step {done}; lower "
                 f"PolicyConfig.lr (now {config.lr}) or raise min_std (now {config.min_std})."
             )

@@ -32,6 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray, Scalar
 
+from rqst.errors import ConfigError
+
 
 @dataclasses.dataclass(frozen=True)
 class VaeConfig:
@@ -85,21 +87,21 @@ class ConvVaeConfig(VaeConfig):
 
     def __post_init__(self) -> None:
         if self.image_size != self.frame_size**2 * 3:
-            raise ValueError(
+            raise ConfigError(
                 f"ConvVaeConfig.image_size must be frame_size² × 3 = {self.frame_size**2 * 3}, "
                 f"got {self.image_size}."
             )
         if self.decoder not in ("upsample", "transpose"):
-            raise ValueError(
+            raise ConfigError(
                 f"ConvVaeConfig.decoder must be 'upsample' or 'transpose', got {self.decoder!r}."
             )
         if self.frame_size % 2 ** len(self.channels) or not self.channels:
-            raise ValueError(
+            raise ConfigError(
                 f"ConvVaeConfig.frame_size ({self.frame_size}) must be divisible by "
                 f"2^len(channels) = {2 ** len(self.channels)}."
             )
         if self.decoder == "transpose" and (self.frame_size, len(self.channels)) != (64, 4):
-            raise ValueError(
+            raise ConfigError(
                 "ConvVaeConfig.decoder='transpose' is World Models' 64×64, 4-layer one."
             )
 

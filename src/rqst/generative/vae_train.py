@@ -15,6 +15,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, PRNGKeyArray, Scalar
 
+from rqst.errors import ConfigError
 from rqst.generative.checkpoint import (
     clear_train_state,
     load_train_state,
@@ -157,7 +158,7 @@ def fit_vae(
     if images.dtype != jnp.uint8:
         images = images.astype(jnp.float32)
     if images.ndim != 2 or images.shape[1] != config.image_size:
-        raise ValueError(
+        raise ConfigError(
             f"fit_vae: expected images of shape [N, {config.image_size}], found "
             f"{list(images.shape)}; flatten the images or set VaeConfig.image_size."
         )

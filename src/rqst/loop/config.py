@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar, Literal, get_args
 
 from rqst.acquisition import Acquisition, parse_acquisition
+from rqst.errors import ConfigError
 from rqst.fields import LATER
 from rqst.reward.ensemble import EnsembleConfig
 from rqst.synthesis import SynthesisConfig, check_lambda
@@ -63,19 +64,19 @@ class MethodConfig:
 
     def __post_init__(self) -> None:
         if self.name not in self.offered:
-            raise ValueError(
+            raise ConfigError(
                 f"Unknown method {self.name!r} for this domain; choose one of {list(self.offered)}."
             )
         if self.name == "rqst":
             if not self.afs:
-                raise ValueError(
+                raise ConfigError(
                     "ReQueST needs at least one acquisition function; pass e.g. "
                     "--method.afs u pos neg n."
                 )
             for spec in self.afs:
                 parse_acquisition(spec)
             if self.af_lams and len(self.af_lams) != len(self.afs):
-                raise ValueError(
+                raise ConfigError(
                     f"--method.af-lams has {len(self.af_lams)} values for "
                     f"{len(self.afs)} AFs {list(self.afs)}; give one λ per AF, or none "
                     "(then --method.lam, or each AF's default, applies)."
@@ -83,9 +84,9 @@ class MethodConfig:
             for lam in (*self.af_lams, *(() if self.lam is None else (self.lam,))):
                 check_lambda(lam)
         if self.queries_per_iter < 0:
-            raise ValueError("MethodConfig.queries_per_iter must be >= 0.")
+            raise ConfigError("MethodConfig.queries_per_iter must be >= 0.")
         if min(self.prior_scale, self.diversity, self.scale) < 0 or self.visit_every < 1:
-            raise ValueError(
+            raise ConfigError(
                 "MethodConfig.prior_scale, diversity and scale must be >= 0 and visit_every "
                 f">= 1, got {self.prior_scale}, {self.diversity}, {self.scale}, "
                 f"{self.visit_every}."
@@ -121,7 +122,7 @@ class MethodConfig:
         if self.af_lams:
             return self.af_lams
         if self.lam is None:
-            raise ValueError(
+            raise ConfigError(
                 "MethodConfig has no λ yet (lam=None means the domain's default per AF); "
                 "call method.resolve(domain.default_lams) first."
             )
@@ -174,11 +175,11 @@ class LoopConfig:
 
     def __post_init__(self) -> None:
         if self.budget < 1 or self.eval_every < 1:
-            raise ValueError("LoopConfig.budget and eval_every must be >= 1.")
+            raise ConfigError("LoopConfig.budget and eval_every must be >= 1.")
         if any(n < 1 for n in self.eval_at):
-            raise ValueError(f"LoopConfig.eval_at must hold counts >= 1, got {self.eval_at}.")
+            raise ConfigError(f"LoopConfig.eval_at must hold counts >= 1, got {self.eval_at}.")
         if self.budget % self.synthesis.length:
-            raise ValueError(
+            raise ConfigError(
                 f"LoopConfig.budget ({self.budget}) must be a multiple of the query length "
                 f"({self.synthesis.length}): queries are labelled whole."
             )

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rqst.errors import ConfigError
 from rqst.types import ABSTAIN, Query
 
 
@@ -41,21 +42,21 @@ class LabellerConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.noise < 1.0:
-            raise ValueError(f"LabellerConfig.noise must be in [0, 1), got {self.noise}.")
+            raise ConfigError(f"LabellerConfig.noise must be in [0, 1), got {self.noise}.")
         if self.temperature < 0 or self.abstain_distance < 0:
-            raise ValueError("LabellerConfig.temperature and abstain_distance must be >= 0.")
+            raise ConfigError("LabellerConfig.temperature and abstain_distance must be >= 0.")
         given = [n for n in ("noise", "temperature", "confusion") if getattr(self, n)]
         if len(given) > 1:
-            raise ValueError(
+            raise ConfigError(
                 f"Give one kind of label noise, not {given}: --labeller.noise, "
                 "--labeller.temperature or --labeller.confusion."
             )
         if self.confusion:
             m = np.asarray(self.confusion, float)
             if m.ndim != 2 or m.shape[0] != m.shape[1] or np.any(m < 0):
-                raise ValueError("LabellerConfig.confusion must be a square matrix of p >= 0.")
+                raise ConfigError("LabellerConfig.confusion must be a square matrix of p >= 0.")
             if not np.allclose(m.sum(axis=1), 1.0, atol=1e-6):
-                raise ValueError("Each row of LabellerConfig.confusion must sum to 1.")
+                raise ConfigError("Each row of LabellerConfig.confusion must sum to 1.")
 
     @property
     def perfect(self) -> bool:
@@ -87,7 +88,7 @@ class LabellerConfig:
         if self.confusion:
             m = np.asarray(self.confusion, float)
             if m.shape != (n, n):
-                raise ValueError(
+                raise ConfigError(
                     f"--labeller.confusion is {m.shape[0]}×{m.shape[1]}, but the domain has "
                     f"{n} classes; give a {n}×{n} matrix."
                 )
@@ -95,7 +96,7 @@ class LabellerConfig:
         if self.temperature:
             r = np.asarray(class_rewards, float)
             if not np.any(r):
-                raise ValueError(
+                raise ConfigError(
                     "--labeller.temperature makes a Boltzmann user on the true reward, but "
                     "this domain's classes carry no rewards; use --labeller.noise or "
                     "--labeller.confusion."

@@ -27,6 +27,7 @@ from jaxtyping import PRNGKeyArray
 
 from rqst._tracing import note_trace
 from rqst.domain import Domain
+from rqst.errors import ConfigError, NonFiniteError
 from rqst.loop.ahead import settle
 from rqst.loop.config import LoopConfig, MethodConfig
 from rqst.loop.sources import LearnerState, make_source
@@ -169,7 +170,7 @@ class _Run:
         domain, loop = self.domain, self.loop
         data = _initial_data(domain, self.store, key=self.k_data)
         if data.size > self.capacity - loop.budget:
-            raise ValueError(
+            raise ConfigError(
                 f"The initial data ({data.size} transitions) exceed the domain's bound "
                 f"({domain.max_initial_transitions})."
             )
@@ -235,7 +236,7 @@ class _Run:
         iteration's last stored answer (slot `last`) and propagates; with none (the refit
         has used every earlier one) the query is simply asked again."""
         if not np.all(np.isfinite(query.features)):
-            raise FloatingPointError(
+            raise NonFiniteError(
                 f"A query from {query.source!r} at iteration {iteration} has non-finite "
                 "features; nothing was stored for it. Lower the synthesis learning rate "
                 "(--loop.synthesis.optim.lr)."
@@ -263,7 +264,7 @@ class _Run:
         for slot, query in enumerate(self.source.propose(learner, key=key)):
             if state.n + added + query.length > budget:
                 if not added:
-                    raise ValueError(
+                    raise ConfigError(
                         f"The next query has {query.length} transitions but only "
                         f"{budget - state.n} remain in the budget; make the budget a "
                         "multiple of the query length."
@@ -341,7 +342,7 @@ class _Run:
 
 def _check_loss(loss: Any, where: str, store: LabelStore) -> None:
     if not np.isfinite(float(loss)):
-        raise FloatingPointError(
+        raise NonFiniteError(
             f"The reward ensemble's training loss became {float(loss)} in {where}. Every "
             f"label so far is stored in {store.path}; start a new run with a lower "
             "--loop.ensemble.lr."

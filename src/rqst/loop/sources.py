@@ -15,6 +15,7 @@ import numpy as np
 from jaxtyping import PRNGKeyArray
 
 from rqst.domain import Domain, LearnerState, QuerySource
+from rqst.errors import ConfigError
 from rqst.loop.ahead import settle, take
 from rqst.loop.config import LoopConfig, MethodConfig
 from rqst.synthesis import SynthesisConfig, make_synthesiser, to_query
@@ -41,7 +42,7 @@ class SynthesisSource(QuerySource):
         if not np.any(domain.class_rewards):
             useless = [a.name for a in method.acquisitions if a.uses_reward]
             if useless:
-                raise ValueError(
+                raise ConfigError(
                     f"{useless} use predicted reward, but {domain.name!r} has no class "
                     "rewards (R_c are all zero), so J_+ and J_- mean nothing there; use "
                     "u and n."
@@ -58,7 +59,7 @@ class SynthesisSource(QuerySource):
         ]
         self.use_visits = any(acq.uses_visits for acq in method.acquisitions)
         if self.use_visits and type(domain).agent_visits is Domain.agent_visits:
-            raise ValueError(
+            raise ConfigError(
                 f"J_v (`v`) weighs uncertainty by the states an agent would visit, and "
                 f"{domain.name!r} has no agent to imagine them; use u, pos, neg or n."
             )
@@ -115,9 +116,7 @@ class SynthesisSource(QuerySource):
         self._start_round(state, key)  # the arguments' shapes, as a round will have them
         self._visits_for = None  # imagined on the unfitted R̂: the first round imagines anew
         for i in range(len(self.synths)):
-            self._compiling[i] = self.ahead.submit(
-                self._synthesise, i, state, key, self._inputs()
-            )
+            self._compiling[i] = self.ahead.submit(self._synthesise, i, state, key, self._inputs())
 
     def _work_ahead(self, state: LearnerState, key: PRNGKeyArray) -> None:
         """On `self.ahead`'s thread, while the person answers: this iteration's queries

@@ -32,6 +32,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from rqst.errors import ConfigError
 from rqst.types import PaddedSet
 
 Activation = Literal["relu", "tanh", "swish"]
@@ -74,15 +75,15 @@ class EnsembleConfig:
 
     def __post_init__(self) -> None:
         if self.n_members < 2:
-            raise ValueError(
+            raise ConfigError(
                 f"EnsembleConfig.n_members must be >= 2 for disagreement, got {self.n_members}."
             )
         if self.n_steps < 1 or self.refit_steps < 1 or self.lr <= 0:
-            raise ValueError("EnsembleConfig.n_steps and refit_steps must be >= 1 and lr > 0.")
+            raise ConfigError("EnsembleConfig.n_steps and refit_steps must be >= 1 and lr > 0.")
         if self.batch_size < 0:
-            raise ValueError(f"EnsembleConfig.batch_size must be >= 0, got {self.batch_size}.")
+            raise ConfigError(f"EnsembleConfig.batch_size must be >= 0, got {self.batch_size}.")
         if self.activation not in _ACTIVATIONS:
-            raise ValueError(
+            raise ConfigError(
                 f"Unknown activation {self.activation!r}; choose one of {sorted(_ACTIVATIONS)}."
             )
 
@@ -219,7 +220,7 @@ def _mlp(
     key: PRNGKeyArray,
 ) -> eqx.nn.MLP:
     if len(set(hidden)) > 1:
-        raise ValueError(f"EnsembleConfig.hidden must use one width for all layers, got {hidden}.")
+        raise ConfigError(f"EnsembleConfig.hidden must use one width for all layers, got {hidden}.")
     width = hidden[0] if hidden else 1
     return eqx.nn.MLP(in_dim, out_dim, width_size=width, depth=len(hidden), activation=act, key=key)
 

@@ -42,6 +42,7 @@ from rqst.domains.carracing.model import (
     features,
     free_from_action,
 )
+from rqst.errors import ConfigError
 from rqst.generative.policy import BehaviourPrior
 from rqst.optimize import OptimConfig
 from rqst.planner import Pick, PlannerConfig
@@ -152,11 +153,11 @@ class DriverConfig(PlannerConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.proposals not in ("prior", "candidates"):
-            raise ValueError(
+            raise ConfigError(
                 f"DriverConfig.proposals must be 'prior' or 'candidates', got {self.proposals!r}."
             )
         if self.pick not in ("best", "mppi", "random"):
-            raise ValueError(
+            raise ConfigError(
                 f"DriverConfig.pick must be 'best', 'mppi' or 'random', got {self.pick!r}."
             )
         if (
@@ -170,7 +171,7 @@ class DriverConfig(PlannerConfig):
             or self.pick_prior_weight < 0
             or self.disagreement < 0
         ):
-            raise ValueError(
+            raise ConfigError(
                 "DriverConfig needs n_proposals >= 1, noise_scales >= 0 (not empty), "
                 "0 <= noise_correlation < 1, mppi_temperature > 0, and prior_weight, "
                 "pessimism, pick_prior_weight and disagreement >= 0; got "
@@ -181,7 +182,7 @@ class DriverConfig(PlannerConfig):
                 f"disagreement={self.disagreement}."
             )
         if self.disagreement > 0 and (self.proposals != "prior" or self.prior_refine):
-            raise ValueError(
+            raise ConfigError(
                 "DriverConfig.disagreement scores prior proposals picked without refinement: "
                 f"set proposals='prior' and prior_refine=False (got proposals="
                 f"{self.proposals!r}, prior_refine={self.prior_refine})."
@@ -189,7 +190,7 @@ class DriverConfig(PlannerConfig):
         if self.proposals == "prior" and (
             self.search != "candidates" or self.dreams != 1 or self.pedals != "both"
         ):
-            raise ValueError(
+            raise ConfigError(
                 "DriverConfig.search, dreams and pedals apply to proposals='candidates' only "
                 f"(got search={self.search!r}, dreams={self.dreams}, pedals={self.pedals!r} "
                 "with proposals='prior'); set --evaluation.driver.proposals candidates."
@@ -201,18 +202,18 @@ class DriverConfig(PlannerConfig):
             or not all(-1 <= v <= 1 for v in levels)
             or any(min(p) < 0 for p in self.pedal_levels)
         ):
-            raise ValueError(
+            raise ConfigError(
                 "DriverConfig.steer_levels must lie in [-1, 1] and pedal_levels (gas, brake) "
                 f"in [0, 1], neither empty; got {self.steer_levels} and {self.pedal_levels}."
             )
         if self.pedals not in ("throttle", "both"):
-            raise ValueError(
+            raise ConfigError(
                 f"DriverConfig.pedals must be 'throttle' or 'both', got {self.pedals!r}."
             )
         if self.n_random < 0 or self.random_hold < 1:
-            raise ValueError("DriverConfig.n_random must be >= 0 and random_hold >= 1.")
+            raise ConfigError("DriverConfig.n_random must be >= 0 and random_hold >= 1.")
         if self.search not in ("candidates", "cem"):
-            raise ValueError(
+            raise ConfigError(
                 f"DriverConfig.search must be 'candidates' or 'cem', got {self.search!r}."
             )
         if (
@@ -221,20 +222,20 @@ class DriverConfig(PlannerConfig):
             or not self.cem_std > 0
             or self.dreams < 1
         ):
-            raise ValueError(
+            raise ConfigError(
                 "DriverConfig needs cem_iters >= 1, 2 <= cem_elites <= cem_samples, "
                 f"cem_std > 0 and dreams >= 1; got cem_iters={self.cem_iters}, "
                 f"cem_elites={self.cem_elites}, cem_samples={self.cem_samples}, "
                 f"cem_std={self.cem_std}, dreams={self.dreams}."
             )
         if self.search == "cem" and self.n_restarts > self.cem_elites:
-            raise ValueError(
+            raise ConfigError(
                 f"DriverConfig.n_restarts ({self.n_restarts}) must not exceed cem_elites "
                 f"({self.cem_elites}) with search='cem': Adam refines the best elites."
             )
         pool = self.n_candidates if self.proposals == "candidates" else self.n_proposals
         if not 1 <= self.n_restarts <= pool:
-            raise ValueError(
+            raise ConfigError(
                 f"DriverConfig.n_restarts must be in 1..{pool} (the {self.proposals} "
                 f"plans), got {self.n_restarts}."
             )
@@ -392,7 +393,7 @@ def plan(
         return plan_return(model, ens, class_rewards, s0, free, config.pedals, dream_keys)
 
     if config.proposals == "prior":
-        raise ValueError("plan() makes candidate plans; prior proposals are plan_prior()'s.")
+        raise ConfigError("plan() makes candidate plans; prior proposals are plan_prior()'s.")
     optim = config.first if warm is None else config.replan
     if config.search == "cem":
         pool = candidates if warm is None else jnp.concatenate([warm[None], candidates])
@@ -552,7 +553,7 @@ def plan_prior(
         result = plan_core(None, actions, how="random", key=k_pick)
         return result.params, result.value
     if ens is None:
-        raise ValueError("plan_prior needs the reward model unless pick='random'.")
+        raise ConfigError("plan_prior needs the reward model unless pick='random'.")
     if config.prior_refine:
 
         def objective(free: Array) -> Array:
@@ -625,12 +626,12 @@ class MpcDriver(eqx.Module):
 
     def __check_init__(self) -> None:
         if self.config.disagreement > 0 and not self.others:
-            raise ValueError(
+            raise ConfigError(
                 "MpcDriver with disagreement > 0 needs further world models (others=...), "
                 "MDN-RNNs fitted at other seeds; or DriverConfig(disagreement=0)."
             )
         if self.config.proposals == "prior" and self.prior is None:
-            raise ValueError(
+            raise ConfigError(
                 "MpcDriver with proposals='prior' needs the behaviour prior (prepare it with "
                 "`rqst carracing fit-prior`), or DriverConfig(proposals='candidates')."
             )
@@ -693,7 +694,7 @@ class MpcDriver(eqx.Module):
                     self.model, self.prior, ens, class_rewards, s0, warm, self.config, key, others
                 )[0]
             if ens is None:
-                raise ValueError("candidate plans are scored by the reward model: pass one.")
+                raise ConfigError("candidate plans are scored by the reward model: pass one.")
             return plan(self.model, ens, class_rewards, s0, warm, self.config, key)[0]
 
         return jax.vmap(one)(z, state, previous, tracks, other_states)
@@ -732,7 +733,7 @@ class MpcDriver(eqx.Module):
         from rqst.progress import Bar
 
         if len(envs) != len(track_seeds) or not envs:
-            raise ValueError("drive_batch needs one track seed per env, and at least one env.")
+            raise ConfigError("drive_batch needs one track seed per env, and at least one env.")
         cap = int(envs[0].config.max_steps)
         bar = Bar("drive", cap, f"steps × {len(envs)}", enabled=progress)
         rewards = jnp.asarray(class_rewards, jnp.float32)
@@ -787,7 +788,7 @@ class MpcDriver(eqx.Module):
                 kept.append(frames)
             truncated = [s[3] or s[2] for s in steps]
             if any(truncated) != all(truncated):
-                raise ValueError("drive_batch's envs must share one step cap.")
+                raise ConfigError("drive_batch's envs must share one step cap.")
             done = all(truncated)
             if progress:
                 t = len(actions)

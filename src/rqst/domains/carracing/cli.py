@@ -26,6 +26,7 @@ from rqst.domains.carracing.collect import EVAL_TRACK_SEEDS, CollectConfig
 from rqst.domains.carracing.drivers import PolicyName
 from rqst.domains.carracing.env import EnvConfig
 from rqst.domains.carracing.prepare import PRESETS, PrepareConfig
+from rqst.errors import ConfigError
 
 USAGE = """usage: rqst carracing STEP [options]   (`rqst carracing STEP --help` lists them)
 
@@ -454,7 +455,7 @@ def cmd_drive(args: list[str]) -> int:
 
     opts = tyro.cli(DriveArgs, args=args, prog="rqst carracing drive")
     if not 1 <= opts.episodes <= len(EVAL_TRACK_SEEDS):
-        raise ValueError(
+        raise ConfigError(
             f"--episodes must lie in [1, {len(EVAL_TRACK_SEEDS)}] (the evaluation tracks), "
             f"got {opts.episodes}."
         )

@@ -26,6 +26,7 @@ import numpy as np
 from rqst.backends import Backend
 from rqst.domains.carracing.drivers import POLICIES, PolicyName, make_driver
 from rqst.domains.carracing.env import EnvConfig, LabelledCarRacing
+from rqst.errors import ConfigError, RqstError
 
 FORMAT = "rqst-carracing-episode-v2"
 TRACK_SEED_BASE = 1_000_000
@@ -34,7 +35,7 @@ EVAL_TRACK_SEEDS: tuple[int, ...] = tuple(range(100, 110))
 """The fixed evaluation tracks (the train and test envs of this domain are the same)."""
 
 
-class EpisodeFileError(ValueError):
+class EpisodeFileError(RqstError, ValueError):
     """An episode file that is truncated, foreign or from another collection."""
 
 
@@ -55,18 +56,18 @@ class CollectConfig:
 
     def __post_init__(self) -> None:
         if self.n_episodes < 1 or self.steps < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"CollectConfig.n_episodes and steps must be >= 1, got {self.n_episodes} "
                 f"and {self.steps}."
             )
         unknown = [p for p in self.policies if p not in POLICIES]
         if unknown or not self.policies:
-            raise ValueError(
+            raise ConfigError(
                 f"CollectConfig.policies must be some of {list(POLICIES)}, got "
                 f"{list(self.policies)}."
             )
         if self.seed < 0 or self.n_episodes > 100_000:
-            raise ValueError("CollectConfig.seed must be >= 0 and n_episodes <= 100000.")
+            raise ConfigError("CollectConfig.seed must be >= 0 and n_episodes <= 100000.")
 
     def key(self) -> str:
         """A short hash of everything that changes the episodes."""

@@ -20,6 +20,7 @@ from rqst.domains.carracing.collect import (
 from rqst.domains.carracing.prepare import (
     PresetName,
 )
+from rqst.errors import ConfigError
 from rqst.reward.ensemble import (
     EnsembleConfig,
 )
@@ -79,13 +80,13 @@ class CarRacingConfig:
 
     def __post_init__(self) -> None:
         if self.n_starts < 1:
-            raise ValueError(f"CarRacingConfig.n_starts must be >= 1, got {self.n_starts}.")
+            raise ConfigError(f"CarRacingConfig.n_starts must be >= 1, got {self.n_starts}.")
         if not 0 <= self.reset_fraction <= 1:
-            raise ValueError(
+            raise ConfigError(
                 f"CarRacingConfig.reset_fraction must lie in [0, 1], got {self.reset_fraction}."
             )
         if not self.temperature > 0:
-            raise ValueError(f"CarRacingConfig.temperature must be > 0, got {self.temperature}.")
+            raise ConfigError(f"CarRacingConfig.temperature must be > 0, got {self.temperature}.")
 
 
 @dataclass(frozen=True)
@@ -107,16 +108,16 @@ class CarEvalConfig:
 
     def __post_init__(self) -> None:
         if self.n_tracks is not None and self.n_tracks < 1:
-            raise ValueError(f"CarEvalConfig.n_tracks must be >= 1, got {self.n_tracks}.")
+            raise ConfigError(f"CarEvalConfig.n_tracks must be >= 1, got {self.n_tracks}.")
         n_tracks = self.n_tracks or 0
         if self.first_track < 0 or self.first_track + n_tracks > TRACK_SEED_BASE:
-            raise ValueError(
+            raise ConfigError(
                 f"CarEvalConfig.first_track must be >= 0 with first_track + n_tracks <= "
                 f"{TRACK_SEED_BASE} (collected tracks lie from there up), got first_track="
                 f"{self.first_track}, n_tracks={self.n_tracks}."
             )
         if self.steps is not None and self.steps < 1:
-            raise ValueError(f"CarEvalConfig.steps must be >= 1, got {self.steps}.")
+            raise ConfigError(f"CarEvalConfig.steps must be >= 1, got {self.steps}.")
 
     def sized(self, preset: str) -> CarEvalConfig:
         """This config with the preset's evaluation size wherever it gives none."""
@@ -141,7 +142,7 @@ class CarEvalConfig:
 def _set(value: int | None, name: str) -> int:
     """A size field of CarEvalConfig, which must be set by now."""
     if value is None:
-        raise ValueError(
+        raise ConfigError(
             f"CarEvalConfig.{name} is not set: give it, or take a preset's with .sized(preset)."
         )
     return value

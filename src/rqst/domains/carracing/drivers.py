@@ -24,6 +24,7 @@ from typing import Literal, Protocol
 import numpy as np
 
 from rqst.domains.carracing.env import LabelledCarRacing
+from rqst.errors import ConfigError
 
 PolicyName = Literal["competent", "cautious", "random", "noisy", "pedals", "explorer"]
 POLICIES: tuple[PolicyName, ...] = (
@@ -269,7 +270,7 @@ def make_driver(name: PolicyName, seed: int) -> Driver:
         return PedalsDriver(_competent(), rng)
     if name == "explorer":
         return ExplorerDriver(_competent(), rng)
-    raise ValueError(f"Unknown driver {name!r}; choose one of {list(POLICIES)}.")
+    raise ConfigError(f"Unknown driver {name!r}; choose one of {list(POLICIES)}.")
 
 
 COMPETENT_SPEED = 80.0

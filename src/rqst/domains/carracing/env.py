@@ -28,6 +28,8 @@ import gymnasium as gym
 import numpy as np
 from PIL import Image
 
+from rqst.errors import ConfigError
+
 UNSAFE, NEUTRAL, GOOD = 0, 1, 2
 CLASS_NAMES = ("unsafe", "neutral", "good")
 CLASS_REWARDS = (-1.0, 0.0, 10.0)
@@ -51,9 +53,9 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         if not 8 <= self.frame_size <= 96:
-            raise ValueError(f"EnvConfig.frame_size must lie in [8, 96], got {self.frame_size}.")
+            raise ConfigError(f"EnvConfig.frame_size must lie in [8, 96], got {self.frame_size}.")
         if self.max_steps < 1 or self.zoom_steps < 0:
-            raise ValueError(
+            raise ConfigError(
                 f"EnvConfig.max_steps must be >= 1 and zoom_steps >= 0, got {self.max_steps} "
                 f"and {self.zoom_steps}."
             )

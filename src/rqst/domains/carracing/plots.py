@@ -9,6 +9,8 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from rqst.errors import ConfigError
+
 
 def write_gif(
     frames: np.ndarray,
@@ -25,7 +27,7 @@ def write_gif(
     path.parent.mkdir(parents=True, exist_ok=True)
     frames = np.asarray(frames, np.uint8)
     if captions is not None and len(captions) != len(frames):
-        raise ValueError(
+        raise ConfigError(
             f"write_gif needs one caption per frame: {len(captions)} for {len(frames)}."
         )
     kept = frames[::every]

@@ -47,6 +47,7 @@ from rqst.domains.carracing.user import (
     transition_features,
 )
 from rqst.domains.carracing.user import report as user_report
+from rqst.errors import ConfigError
 from rqst.generative.checkpoint import saved_step
 from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, evaluate_mdnrnn, fit_mdnrnn
 from rqst.generative.policy import BehaviourPrior, PolicyConfig, evaluate_policy, fit_policy
@@ -82,30 +83,30 @@ class PrepareConfig:
 
     def __post_init__(self) -> None:
         if self.held_out_every < 2 or self.held_out_every > self.collect.n_episodes:
-            raise ValueError(
+            raise ConfigError(
                 f"PrepareConfig.held_out_every must lie in [2, collect.n_episodes = "
                 f"{self.collect.n_episodes}], got {self.held_out_every}."
             )
         if self.probe_tracks < 1:
-            raise ValueError(f"PrepareConfig.probe_tracks must be >= 1, got {self.probe_tracks}.")
+            raise ConfigError(f"PrepareConfig.probe_tracks must be >= 1, got {self.probe_tracks}.")
         if self.rnn.latent_dim != self.vae.latent_dim:
-            raise ValueError(
+            raise ConfigError(
                 f"rnn.latent_dim ({self.rnn.latent_dim}) must equal vae.latent_dim "
                 f"({self.vae.latent_dim})."
             )
         if self.rnn.seq_len > self.collect.steps:
-            raise ValueError(
+            raise ConfigError(
                 f"rnn.seq_len ({self.rnn.seq_len}) cannot exceed collect.steps "
                 f"({self.collect.steps})."
             )
         unknown = set(self.prior_without) - set(self.collect.policies)
         if unknown or set(self.prior_without) >= set(self.collect.policies):
-            raise ValueError(
+            raise ConfigError(
                 f"PrepareConfig.prior_without must name some, not all, of the collected "
                 f"drivers {sorted(set(self.collect.policies))}; got {list(self.prior_without)}."
             )
         if self.vae.frame_size != self.collect.env.frame_size:
-            raise ValueError(
+            raise ConfigError(
                 f"vae.frame_size ({self.vae.frame_size}) must equal collect.env.frame_size "
                 f"({self.collect.env.frame_size})."
             )

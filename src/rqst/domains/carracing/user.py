@@ -30,6 +30,8 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
+from rqst.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class UserConfig:
@@ -63,9 +65,9 @@ class UserConfig:
 
     def __post_init__(self) -> None:
         if self.context < 1 or self.width < 1 or self.depth < 0 or self.n_steps < 1:
-            raise ValueError("UserConfig.context, width and n_steps must be >= 1, depth >= 0.")
+            raise ConfigError("UserConfig.context, width and n_steps must be >= 1, depth >= 0.")
         if not 0 <= self.still_examples <= 1:
-            raise ValueError(
+            raise ConfigError(
                 f"UserConfig.still_examples must lie in [0, 1], got {self.still_examples}."
             )
 

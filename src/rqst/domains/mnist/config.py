@@ -13,6 +13,7 @@ from rqst.domains.mnist.data import (
     MnistDataError,
     validate_digits,
 )
+from rqst.errors import ConfigError
 from rqst.generative.vae import VaeConfig
 
 
@@ -56,26 +57,26 @@ class MnistConfig:
         try:
             train, test = validate_digits(self.train_digits, self.test_digits)
         except MnistDataError as err:
-            raise ValueError(f"MnistConfig: {err}") from err
+            raise ConfigError(f"MnistConfig: {err}") from err
         if tuple(self.train_digits) != train or tuple(self.test_digits) != test:
             # Canonical (sorted, deduplicated) digits, so equal splits fingerprint equally.
             object.__setattr__(self, "train_digits", train)
             object.__setattr__(self, "test_digits", test)
         if self.n_eval_per_digit < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"MnistConfig.n_eval_per_digit must be >= 1, got {self.n_eval_per_digit}."
             )
         if self.n_pool_per_digit is not None and self.n_pool_per_digit < self.knn_k:
-            raise ValueError(
+            raise ConfigError(
                 f"MnistConfig.n_pool_per_digit must be None or >= knn_k ({self.knn_k}), "
                 f"got {self.n_pool_per_digit}."
             )
         if self.knn_k < 1:
-            raise ValueError(f"MnistConfig.knn_k must be >= 1, got {self.knn_k}.")
+            raise ConfigError(f"MnistConfig.knn_k must be >= 1, got {self.knn_k}.")
         if self.n_initial is not None and self.n_initial < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"MnistConfig.n_initial must be None (all train-env pool images) or >= 1, "
                 f"got {self.n_initial}."
             )
         if self.init_scale <= 0:
-            raise ValueError(f"MnistConfig.init_scale must be > 0, got {self.init_scale}.")
+            raise ConfigError(f"MnistConfig.init_scale must be > 0, got {self.init_scale}.")

@@ -18,6 +18,8 @@ from collections.abc import Sequence
 import numpy as np
 from jaxtyping import Float, Int
 
+from rqst.errors import RqstError
+
 IMAGE_SIDE = 28
 IMAGE_SIZE = IMAGE_SIDE * IMAGE_SIDE
 N_DIGITS = 10
@@ -32,7 +34,7 @@ Images = Float[np.ndarray, "N 784"]
 Labels = Int[np.ndarray, " N"]
 
 
-class MnistDataError(ValueError):
+class MnistDataError(RqstError, ValueError):
     """MNIST data that cannot be loaded or split: the message names the file and the fix."""
 
 

@@ -9,11 +9,12 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, PRNGKeyArray, PyTree
 
+from rqst.errors import ConfigError, RqstError
 from rqst.generative.base import GenerativeModel, QueryTrajectory
 from rqst.generative.vae import Vae
 
 
-class ShootingUnsupportedError(ValueError):
+class ShootingUnsupportedError(RqstError, ValueError):
     """λ = ∞ (shooting) was asked of a model whose queries have no dynamics to shoot through."""
 
 
@@ -93,7 +94,7 @@ def _check(length: int, shooting: bool) -> None:
             "baseline for unoptimised samples from the VAE prior."
         )
     if length != 1:
-        raise ValueError(
+        raise ConfigError(
             f"MNIST queries are single images (T = 1), got a query length of {length}; "
             "set SynthesisConfig.length = 1."
         )

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rqst.domains.mnist.domain import MnistDomain, default_loop_config, default_method
+from rqst.errors import ConfigError
 from rqst.generative.vae_figures import plot_digits
 from rqst.loop import LoopConfig, MethodConfig, run_loop
 from rqst.store import LabelStore
@@ -88,7 +89,7 @@ def mnist_query_figure(
 
     blocks = [(name, list(qs)) for name, qs in queries_by_af.items() if len(qs)]
     if not blocks:
-        raise ValueError("mnist_query_figure: no queries to draw.")
+        raise ConfigError("mnist_query_figure: no queries to draw.")
     rows = [-(-sum(q.length for q in qs) // n_cols) for _, qs in blocks]
     fig = Figure(figsize=(n_cols * 0.6, sum(rows) * 0.65 + 0.6 * len(blocks)), layout="constrained")
     FigureCanvasAgg(fig)

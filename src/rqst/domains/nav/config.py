@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from rqst.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class NavConfig:
@@ -49,12 +51,12 @@ class NavConfig:
         for name in ("goal_center", "trap_center", "train_start", "test_start"):
             point = getattr(self, name)
             if len(point) != 2 or not all(0.0 <= v <= 1.0 for v in point):
-                raise ValueError(f"NavConfig.{name} must be a point in [0, 1]², got {point}.")
+                raise ConfigError(f"NavConfig.{name} must be a point in [0, 1]², got {point}.")
         if self.goal_radius <= 0 or self.trap_radius <= 0:
-            raise ValueError("NavConfig.goal_radius and trap_radius must be > 0.")
+            raise ConfigError("NavConfig.goal_radius and trap_radius must be > 0.")
         gap = math.dist(self.goal_center, self.trap_center)
         if gap < self.goal_radius + self.trap_radius:
-            raise ValueError(
+            raise ConfigError(
                 f"The goal (centre {self.goal_center}, radius {self.goal_radius}) overlaps the "
                 f"trap (centre {self.trap_center}, radius {self.trap_radius}): their centres "
                 f"are {gap:.3f} apart, less than the sum of the radii. Move them apart or "
@@ -63,17 +65,17 @@ class NavConfig:
         for name in ("train_start", "test_start"):
             point = getattr(self, name)
             if math.dist(point, self.goal_center) <= self.goal_radius:
-                raise ValueError(f"NavConfig.{name} {point} lies inside the goal.")
+                raise ConfigError(f"NavConfig.{name} {point} lies inside the goal.")
             if math.dist(point, self.trap_center) <= self.trap_radius:
-                raise ValueError(f"NavConfig.{name} {point} lies inside the trap.")
+                raise ConfigError(f"NavConfig.{name} {point} lies inside the trap.")
         if self.max_speed <= 0 or self.max_steps < 1:
-            raise ValueError("NavConfig.max_speed must be > 0 and max_steps >= 1.")
+            raise ConfigError("NavConfig.max_speed must be > 0 and max_steps >= 1.")
         if not 0.0 <= self.demo_random_prob <= 1.0:
-            raise ValueError(
+            raise ConfigError(
                 f"NavConfig.demo_random_prob must be in [0, 1], got {self.demo_random_prob}."
             )
         if self.dynamics_sigma <= 0:
-            raise ValueError("NavConfig.dynamics_sigma must be > 0.")
+            raise ConfigError("NavConfig.dynamics_sigma must be > 0.")
 
     @property
     def class_rewards(self) -> tuple[float, float, float]:

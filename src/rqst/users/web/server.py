@@ -6,6 +6,12 @@ import socket
 import threading
 from typing import Any
 
+from rqst.errors import RqstError
+
+
+class ServerError(RqstError, RuntimeError):
+    """The labelling app cannot listen where it was asked to, or did not start."""
+
 
 class WebServer:
     """uvicorn serving an app on a thread of this process."""
@@ -16,7 +22,7 @@ class WebServer:
         try:
             self.sock = socket.create_server((host, port))
         except OSError as err:
-            raise RuntimeError(
+            raise ServerError(
                 f"the labelling app cannot listen on {host}:{port} ({err.strerror or err}); "
                 "choose another --port (0: a free one) or --host"
             ) from None
@@ -33,7 +39,7 @@ class WebServer:
             threading.Event().wait(0.01)
         if not self.server.started:
             self.sock.close()
-            raise RuntimeError(f"the labelling app on {self.host}:{self.port} failed to start")
+            raise ServerError(f"the labelling app on {self.host}:{self.port} failed to start")
 
     def stop(self) -> None:
         self.server.should_exit = True
