@@ -179,3 +179,17 @@ def test_configs_of_an_earlier_algorithm_get_new_fingerprints(version):
     for name, entry in saved.items():
         config = config_from_dict(entry["config"])
         assert fingerprint(config) != entry["fingerprint"], name
+
+
+def test_a_run_config_loads_from_its_run_directory_and_refuses_another_domains(tmp_path):
+    from rqst.configs import ConfigError
+    from rqst.domains.mnist.run import MnistRunConfig
+
+    config = NavRunConfig(run_dir=tmp_path / "run")
+    config.run_dir.mkdir()
+    (config.run_dir / "config.json").write_text(json.dumps(config_to_dict(config)))
+    assert NavRunConfig.load(config.run_dir) == config
+    with pytest.raises(ConfigError, match="holds a 'nav' run, not a 'mnist' one"):
+        MnistRunConfig.load(config.run_dir)
+    with pytest.raises(ConfigError, match=r"No config\.json"):
+        NavRunConfig.load(tmp_path / "nowhere")

@@ -15,7 +15,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, Self
 
 from rqst.domain import Domain
 from rqst.errors import ConfigError as ConfigError  # raised here; defined for every layer
@@ -70,6 +70,21 @@ class RunConfig:
     def domain_name(self) -> str:
         """The domain's registry name (its Domain class's `name`)."""
         return self.domain_class.name
+
+    @classmethod
+    def load(cls, run_dir: Path) -> Self:
+        """The run config in `run_dir`'s config.json, checked to be one of this class's.
+
+        Raises:
+            ConfigError: no valid config.json there, or one of another domain's run.
+        """
+        config = load_config_file(Path(run_dir) / "config.json")
+        if not isinstance(config, cls):
+            raise ConfigError(
+                f"{run_dir} holds a {config.domain_name!r} run, not a "
+                f"{cls.domain_class.name!r} one."
+            )
+        return config
 
     run_dir: Path = field(default=Path("runs/run"), metadata=SHOWN)
     """Where config.json, metrics.jsonl and labels.sqlite are written."""

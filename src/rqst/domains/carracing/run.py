@@ -9,7 +9,7 @@ from typing import Any, ClassVar, Literal, get_args
 
 import numpy as np
 
-from rqst.configs import ConfigError, RunConfig, fingerprint, load_config_file
+from rqst.configs import RunConfig, fingerprint
 from rqst.domain import Domain
 from rqst.domains.carracing.config import CAR_ENSEMBLE, CarEvalConfig, CarRacingConfig
 from rqst.domains.carracing.domain import CarRacingDomain
@@ -95,9 +95,7 @@ def run_figures(run_dir: Path) -> list[Path]:
     """A Car Racing run's synthesised queries: per AF, the last query as a frame strip
     (`queries.png`) and as a GIF (`query-<AF>.gif`), decoded by the run's VAE."""
     run_dir = Path(run_dir)
-    config = load_config_file(run_dir / "config.json")
-    if not isinstance(config, CarRacingRunConfig):
-        raise ConfigError(f"{run_dir} holds a {config.domain_name!r} run, not a Car Racing one.")
+    config = CarRacingRunConfig.load(run_dir)
     store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
     last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for iteration, _, query, labels in store.records():

@@ -64,14 +64,12 @@ def run_figures(run_dir: Path, n_per_source: int = 20) -> list[Path]:
     refits silently: the cache key is the run's VAE config and data)."""
     from dataclasses import replace
 
-    from rqst.configs import ConfigError, fingerprint, load_config_file
+    from rqst.configs import fingerprint
     from rqst.domains.mnist.plots import mnist_query_figure, queries_by_source
     from rqst.store import LabelStore
 
     run_dir = Path(run_dir)
-    config = load_config_file(run_dir / "config.json")
-    if not isinstance(config, MnistRunConfig):
-        raise ConfigError(f"{run_dir} holds a {config.domain_name!r} run, not an MNIST one.")
+    config = MnistRunConfig.load(run_dir)
     domain = build(replace(config, progress=False))
     store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
     picked = queries_by_source(store, n_per_source)

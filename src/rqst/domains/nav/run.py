@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
 
-from rqst.configs import ConfigError, RunConfig, load_config_file
+from rqst.configs import RunConfig
 from rqst.domain import Domain
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavDomain, NavEvalConfig
@@ -43,9 +43,7 @@ def run_figures(run_dir: Path) -> list[Path]:
     """Where a nav run's labelled states lie (`queries.png`)."""
     from rqst.domains.nav.plots import draw_nav_queries
 
-    config = load_config_file(Path(run_dir) / "config.json")
-    if not isinstance(config, NavRunConfig):
-        raise ConfigError(f"{run_dir} holds a {config.domain_name!r} run, not a nav one.")
+    config = NavRunConfig.load(run_dir)
     return [draw_nav_queries(run_dir, config, config.nav)]
 
 
