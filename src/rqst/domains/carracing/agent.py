@@ -627,8 +627,9 @@ class MpcDriver(eqx.Module):
     def __check_init__(self) -> None:
         if self.config.disagreement > 0 and not self.others:
             raise ConfigError(
-                "MpcDriver with disagreement > 0 needs further world models (others=...), "
-                "MDN-RNNs fitted at other seeds; or DriverConfig(disagreement=0)."
+                "MpcDriver with disagreement > 0 needs further world models (others=...: "
+                "MDN-RNNs fitted at other seeds, as benchmarks/carracing_planner.py "
+                "--world-models fits them; a run does not fit them yet), or disagreement 0."
             )
         if self.config.proposals == "prior" and self.prior is None:
             raise ConfigError(
