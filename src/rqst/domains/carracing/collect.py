@@ -276,6 +276,7 @@ def collect(
 
     directory = collection_dir(root, config)
     directory.mkdir(parents=True, exist_ok=True)
+    _remove_partial(directory)  # a run killed before left them
     (directory / "config.json").write_text(
         json.dumps({"format": FORMAT, **dataclasses.asdict(config)}, indent=2)
     )
@@ -293,17 +294,27 @@ def collect(
     if todo:
         n_workers = worker_count(workers, len(todo))
         done_frames = 0
-        with Workers(backend, n_workers, ray_address) as pool:
-            for _, result in pool.each(_worker_episode, todo, name="rqst-episode"):
-                out = result()
-                counts[out["index"]] = out["labels"]
-                done_frames += config.steps
-                rate = done_frames / max(time.perf_counter() - t0, 1e-9)
-                bar.update(len(counts), {"frames/s": f"{rate:.0f}"})
+        try:
+            with Workers(backend, n_workers, ray_address) as pool:
+                for _, result in pool.each(_worker_episode, todo, name="rqst-episode"):
+                    out = result()
+                    counts[out["index"]] = out["labels"]
+                    done_frames += config.steps
+                    rate = done_frames / max(time.perf_counter() - t0, 1e-9)
+                    bar.update(len(counts), {"frames/s": f"{rate:.0f}"})
+        finally:  # the workers are stopped: one stopped mid-write leaves a partial file
+            _remove_partial(directory)
     seconds = bar.close() if todo else 0.0
     summary = _summary(specs, counts, config)
     (directory / "summary.json").write_text(json.dumps(summary, indent=2))
     return Collection(directory, config, seconds=seconds, newly_collected=len(todo))
+
+
+def _remove_partial(directory: Path) -> None:
+    """Removes the temporary files of episodes whose writing never finished (each episode
+    is written to one and renamed into place: a finished episode never is one)."""
+    for tmp in directory.glob(".ep_*.tmp"):
+        tmp.unlink(missing_ok=True)
 
 
 def _summary(
