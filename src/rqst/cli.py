@@ -30,6 +30,7 @@ from rqst.backends import BACKENDS, ExecutionOptions
 from rqst.configs import RunConfig, UserName
 from rqst.errors import RqstError
 from rqst.registry import DomainCommand
+from rqst.results import INTERVAL_NAMES
 
 _LIST_ITEM = re.compile(r"^(?:[-*•]|\d+[.)])\s")
 
@@ -435,11 +436,6 @@ def print_summary(summary: dict) -> None:
         print(f"figure: {p}")
     if summary.get("wall_time_s") is not None:
         print(f"wall time: {summary['wall_time_s']:.0f} s")
-
-
-INTERVAL_NAMES = {"t": "95% t-interval", "bootstrap": "95% percentile bootstrap"}
-"""What a summary's `interval` names (`bootstrap`: summaries written before the
-t-interval)."""
 
 
 def print_curves(summary: dict) -> None:

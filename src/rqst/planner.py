@@ -80,11 +80,11 @@ def pick(
     """
     if how == "random":
         if key is None:
-            raise ConfigError("pick(how='random') needs a key.")
+            raise ValueError("pick(how='random') needs a key.")
         k = jax.random.randint(key, (), 0, plans.shape[0])
         return plans[k], jnp.full((), jnp.nan)
     if scores is None:
-        raise ConfigError(f"pick(how={how!r}) needs the proposals' scores.")
+        raise ValueError(f"pick(how={how!r}) needs the proposals' scores.")
     finite = jnp.isfinite(scores)
     safe = jnp.where(finite, scores, -jnp.inf)
     if how == "best":
@@ -92,11 +92,11 @@ def pick(
         return plans[k], scores[k]
     if how == "mppi":
         if not temperature > 0:
-            raise ConfigError(f"pick(how='mppi') needs temperature > 0, got {temperature}.")
+            raise ValueError(f"pick(how='mppi') needs temperature > 0, got {temperature}.")
         w = jax.nn.softmax(safe / temperature)
         mean = jnp.tensordot(w, plans, axes=1)
         return mean, jnp.sum(w * jnp.where(finite, scores, 0.0))
-    raise ConfigError(f"pick: unknown how={how!r}; choose 'best', 'mppi' or 'random'.")
+    raise ValueError(f"pick: unknown how={how!r}; choose 'best', 'mppi' or 'random'.")
 
 
 def plan(
@@ -126,14 +126,14 @@ def plan(
     """
     if refine is not None:
         if objective is None:
-            raise ConfigError("plan(refine=...) needs an objective.")
+            raise ValueError("plan(refine=...) needs an objective.")
         return refine_best(objective, proposals, n_refine, warm, refine)
     zero = jnp.asarray(0, jnp.int32)
     if how == "random":
         chosen, value = pick(proposals, None, "random", key=key)
         return OptimResult(chosen, value, zero, jnp.asarray(0.0))
     if objective is None:
-        raise ConfigError(f"plan(how={how!r}) needs an objective to score plans with.")
+        raise ValueError(f"plan(how={how!r}) needs an objective to score plans with.")
     if scores is None:
         scores = jax.vmap(objective)(proposals)
     if warm is not None:

@@ -24,7 +24,9 @@ from rqst.figures import COLORS, pretty, style
 from rqst.progress import plural
 from rqst.registry import DomainRegistryError, get_domain
 from rqst.results import (
+    INTERVAL_NAMES,
     mean_ci,
+    mean_stderr,
     read_metrics,
     read_results,
     read_sweep_results,
@@ -62,7 +64,7 @@ def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str, band: str =
     if band == "t":
         cis = np.asarray([mean_ci(v.tolist())[1:] for v in vals]).reshape(-1, 2)
         return xs, mean, cis[:, 0], cis[:, 1]
-    se = np.asarray([v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else 0.0 for v in vals])
+    se = np.asarray([mean_stderr(v.tolist())[1] for v in vals])
     return xs, mean, mean - se, mean + se
 
 
@@ -185,7 +187,7 @@ def draw_experiment(out: Path) -> list[Path]:
             for j, metric in enumerate(metrics):
                 plot_lambda(rows, metric, lams, names=names, ax=flat[len(metrics) + j])
         seeds = summary.get("seeds")
-        spread = ", 95% t-interval" if band == "t" else " ± s.e."
+        spread = f", {INTERVAL_NAMES['t']}" if band == "t" else " ± s.e."
         labeller = f"; labeller: {summary['labeller']}" if summary.get("labeller") else ""
         fig.suptitle(
             f"{summary['experiment']}: {summary['title']}\n"

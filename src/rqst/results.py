@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from rqst.errors import ConfigError, RqstError
+from rqst.errors import RqstError
 
 RESULT_FIELDS = ("experiment", "method", "config", "seed", "n_queries", "metric", "value")
 """The columns of an experiment's results.csv."""
@@ -46,7 +46,7 @@ def read_metrics(path: Path) -> list[dict[str, Any]]:
         try:
             record = json.loads(line)
             if not isinstance(record, dict) or not isinstance(record.get("n_queries"), int):
-                raise ConfigError("not a record with an integer n_queries")
+                raise ValueError("not a record with an integer n_queries")
         except ValueError as err:
             last = number == len(lines)
             what = "is incomplete (the run was killed while writing it)" if last else "is bad"
@@ -153,20 +153,24 @@ def mean_ci(values: Sequence[float], *, level: float = 0.95) -> tuple[float, flo
 
     Over the 3–10 seeds an experiment runs, the t-interval is the one that holds: on
     normal draws it covers the mean 95% of the time at n = 3, 5 and 10, where a
-    percentile bootstrap covers 76%, 85% and 91% (and BCa no better); on skewed draws
+    percentile bootstrap covers 76%, 85% and 90% (and BCa no better); on skewed draws
     every interval undercovers, the t-interval least (`benchmarks/interval_coverage.py`
     measures all three; `tests/test_results.py` checks it).
 
     Returns:
         (mean, lower bound, upper bound); a single value gives a zero-width interval.
     """
-    x = np.asarray(values, float)
-    if x.size == 0:
-        raise ConfigError("mean_ci needs at least one value.")
-    mean = float(x.mean())
-    if x.size < 2:
+    if len(values) == 0:
+        raise ValueError("mean_ci needs at least one value.")
+    mean, se = mean_stderr(list(values))
+    if len(values) < 2:
         return mean, mean, mean
     from scipy.stats import t
 
-    half = float(t.ppf(0.5 + level / 2, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+    half = float(t.ppf(0.5 + level / 2, len(values) - 1)) * se
     return mean, mean - half, mean + half
+
+
+INTERVAL_NAMES = {"t": "95% t-interval", "bootstrap": "95% percentile bootstrap"}
+"""What an experiment summary's `interval` names, as figures and tables say it
+(`bootstrap`: summaries written before the t-interval)."""

@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from rqst.errors import ConfigError, RqstError
+from rqst.errors import RqstError
 from rqst.types import ABSTAIN, LabelledSet, Query
 
 T = TypeVar("T")
@@ -72,7 +72,7 @@ def _pack(x: np.ndarray) -> bytes:
 
 def _unpack(b: bytes) -> np.ndarray:
     if not isinstance(b, bytes):
-        raise ConfigError(f"expected an array blob, got {type(b).__name__}")
+        raise ValueError(f"expected an array blob, got {type(b).__name__}")
     return np.load(io.BytesIO(b), allow_pickle=False)
 
 
@@ -236,7 +236,7 @@ class LabelStore:
             try:
                 length = int(_unpack(features).shape[0])
                 if segments is not None and _unpack(segments).shape != (length,):
-                    raise ConfigError("segments do not match the transitions")
+                    raise ValueError("segments do not match the transitions")
             except (ValueError, OSError, EOFError) as err:
                 raise self._bad(where, f"does not decode ({err})") from None
             got = sorted(labels.get(qid, []))

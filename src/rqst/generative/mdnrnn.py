@@ -266,7 +266,7 @@ class MdnRnn(eqx.Module):
     def speed(self, h: Float[Array, " H"]) -> Scalar:
         """The car's speed read from hidden state h (needs the speed head)."""
         if self.speed_head is None:
-            raise ConfigError("This MDN-RNN has no speed head (MdnRnnConfig.speed_weight = 0).")
+            raise ValueError("This MDN-RNN has no speed head (MdnRnnConfig.speed_weight = 0).")
         return self.speed_head(h)[0] * SPEED_SCALE
 
 

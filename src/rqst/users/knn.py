@@ -12,8 +12,6 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from rqst.errors import ConfigError
-
 
 @functools.partial(jax.jit, static_argnames=("k", "n_classes"))
 def knn_predict_proba(
@@ -44,7 +42,7 @@ def knn_predict_proba(
     """
     n_ref = ref_latents.shape[0]
     if not 1 <= k <= n_ref:
-        raise ConfigError(f"knn_predict_proba: k must be in 1..{n_ref} (the references), got {k}.")
+        raise ValueError(f"knn_predict_proba: k must be in 1..{n_ref} (the references), got {k}.")
     # ‖q‖² + ‖r‖² − 2 q·r picks the neighbours in O(QN) memory; their distances are then
     # recomputed exactly from differences, so a query on a reference gets distance 0.
     sq = (

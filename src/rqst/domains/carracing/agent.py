@@ -393,7 +393,7 @@ def plan(
         return plan_return(model, ens, class_rewards, s0, free, config.pedals, dream_keys)
 
     if config.proposals == "prior":
-        raise ConfigError("plan() makes candidate plans; prior proposals are plan_prior()'s.")
+        raise ValueError("plan() makes candidate plans; prior proposals are plan_prior()'s.")
     optim = config.first if warm is None else config.replan
     if config.search == "cem":
         pool = candidates if warm is None else jnp.concatenate([warm[None], candidates])
@@ -553,7 +553,7 @@ def plan_prior(
         result = plan_core(None, actions, how="random", key=k_pick)
         return result.params, result.value
     if ens is None:
-        raise ConfigError("plan_prior needs the reward model unless pick='random'.")
+        raise ValueError("plan_prior needs the reward model unless pick='random'.")
     if config.prior_refine:
 
         def objective(free: Array) -> Array:
@@ -611,6 +611,13 @@ class Rollout(NamedTuple):
     """Plans made in the episode."""
 
 
+def _advance(
+    model: WorldModel, state: tuple[Array, Array], z: Array, a: Array
+) -> tuple[Array, Array]:
+    """A batch of episodes' LSTM states of `model` after consuming each one's (z, a)."""
+    return jax.vmap(lambda si, zi, ai: model.rnn.step(si, zi, ai)[0])(state, z, a)
+
+
 class MpcDriver(eqx.Module):
     """Jitted pieces of the driver, each over a batch of episodes: encode frames, advance
     the LSTM, plan."""
@@ -646,17 +653,14 @@ class MpcDriver(eqx.Module):
     @eqx.filter_jit
     def advance_batch(self, state: tuple[Array, Array], z: Array, a: Array) -> tuple[Array, Array]:
         """Each episode's LSTM state after consuming its (z, a)."""
-        return jax.vmap(lambda si, zi, ai: self.model.rnn.step(si, zi, ai)[0])(state, z, a)
+        return _advance(self.model, state, z, a)
 
     @eqx.filter_jit
     def advance_others(
         self, states: tuple[tuple[Array, Array], ...], z: Array, a: Array
     ) -> tuple[tuple[Array, Array], ...]:
         """Each further world model's LSTM states after consuming each episode's (z, a)."""
-        return tuple(
-            jax.vmap(lambda si, zi, ai, m=m: m.rnn.step(si, zi, ai)[0])(st, z, a)
-            for m, st in zip(self.others, states, strict=True)
-        )
+        return tuple(_advance(m, st, z, a) for m, st in zip(self.others, states, strict=True))
 
     @eqx.filter_jit
     def plan_batch(
@@ -695,7 +699,7 @@ class MpcDriver(eqx.Module):
                     self.model, self.prior, ens, class_rewards, s0, warm, self.config, key, others
                 )[0]
             if ens is None:
-                raise ConfigError("candidate plans are scored by the reward model: pass one.")
+                raise ValueError("candidate plans are scored by the reward model: pass one.")
             return plan(self.model, ens, class_rewards, s0, warm, self.config, key)[0]
 
         return jax.vmap(one)(z, state, previous, tracks, other_states)
@@ -734,7 +738,7 @@ class MpcDriver(eqx.Module):
         from rqst.progress import Bar
 
         if len(envs) != len(track_seeds) or not envs:
-            raise ConfigError("drive_batch needs one track seed per env, and at least one env.")
+            raise ValueError("drive_batch needs one track seed per env, and at least one env.")
         cap = int(envs[0].config.max_steps)
         bar = Bar("drive", cap, f"steps × {len(envs)}", enabled=progress)
         rewards = jnp.asarray(class_rewards, jnp.float32)
@@ -789,7 +793,7 @@ class MpcDriver(eqx.Module):
                 kept.append(frames)
             truncated = [s[3] or s[2] for s in steps]
             if any(truncated) != all(truncated):
-                raise ConfigError("drive_batch's envs must share one step cap.")
+                raise ValueError("drive_batch's envs must share one step cap.")
             done = all(truncated)
             if progress:
                 t = len(actions)
