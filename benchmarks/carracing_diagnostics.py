@@ -158,7 +158,7 @@ def proposals_against_world(
     h = config.horizon
     rewards = jnp.asarray(domain.class_rewards)
     env = domain._env_batch(1, lead + h)[0]
-    states = jax.jit(lambda rnn, z, a: real_states(rnn, z, a))
+    states = jax.jit(real_states)
     score = jax.jit(lambda f: reward_sum(ens, rewards, f))
     spread = jax.jit(
         jax.vmap(lambda a, f, o: world_disagreement(model, a, f, o), in_axes=(0, 0, None))
@@ -355,17 +355,10 @@ def main(argv: list[str] | None = None) -> int:
                 f"{row['mean_abs_steer']:.2f}, speed {row['speed']:.1f}{head}"
             )
     if args.world_models > 1:
-        import dataclasses
+        from rqst.domains.carracing.prepare import fit_rnn_seeds
 
-        from rqst.domains.carracing.model import WorldModel
-        from rqst.domains.carracing.prepare import fit_rnn_step
-
-        prep, model = PRESETS[args.preset], domain.model
-        others = []
-        for k in range(1, args.world_models):
-            rnn = dataclasses.replace(prep.rnn, seed=k)
-            fitted = fit_rnn_step(dataclasses.replace(prep, rnn=rnn), args.prepared)
-            others.append(WorldModel(fitted.model, model.starts, model.temperature))
+        fitted = fit_rnn_seeds(PRESETS[args.preset], args.prepared, range(1, args.world_models))
+        others = [domain.world_model_of(f.model) for f in fitted]
         tracks_probed = list(
             range(args.probe_first_track, args.probe_first_track + args.probe_tracks)
         )

@@ -84,8 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     from rqst.domains.carracing.agent import MpcDriver
     from rqst.domains.carracing.config import CarEvalConfig, CarRacingConfig
     from rqst.domains.carracing.domain import CarRacingDomain
-    from rqst.domains.carracing.model import WorldModel
-    from rqst.domains.carracing.prepare import PRESETS, fit_prior_step, fit_rnn_step
+    from rqst.domains.carracing.prepare import PRESETS, fit_prior_step, fit_rnn_seeds
     from rqst.optimize import OptimConfig
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -194,15 +193,9 @@ def main(argv: list[str] | None = None) -> int:
         poor = domain.fit_offline(np.asarray(query.features), labels, key=jax.random.key(0))
         measure("demo-only", [(default, poor, 0)])
     if "disagreement" in rows:
-        others = []
-        for k in range(1, args.world_models):
-            fitted = fit_rnn_step(
-                dataclasses.replace(prep, rnn=dataclasses.replace(prep.rnn, seed=k)),
-                args.prepared,
-                progress=True,
-            )
-            others.append(WorldModel(fitted.model, model.starts, model.temperature))
-            report.setdefault("world_models", {})[k] = fitted.metrics["held_out"]
+        fitted = fit_rnn_seeds(prep, args.prepared, range(1, args.world_models))
+        others = [domain.world_model_of(f.model) for f in fitted]
+        report["world_models"] = {k + 1: f.metrics["held_out"] for k, f in enumerate(fitted)}
         for weight in args.disagreement:
             wary = MpcDriver(
                 vae,

@@ -13,6 +13,8 @@ import textwrap
 
 import pytest
 
+# The tiny nav run of `tests.conftest.tiny_nav_config`, restated: importing the test
+# suite's conftest would set the level-0 flag this test must run without.
 SCRIPT = textwrap.dedent(
     """
     import json, sys

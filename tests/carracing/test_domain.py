@@ -282,3 +282,20 @@ def test_the_labelling_page_plays_a_query_and_labels_each_frame(domain):
         assert asked.got.tolist() == [0] + [2] * (T - 1)
     finally:
         asked.close()
+
+
+def test_further_world_models_are_fitted_at_their_seeds_beside_the_presets(
+    domain, smoke_prepared, tmp_path
+):
+    from rqst.domains.carracing.prepare import fit_rnn_seeds
+
+    root = tmp_path / "prepared"
+    shutil.copytree(smoke_prepared, root)  # the shared world model stays as it was
+    (other,) = fit_rnn_seeds(PRESETS["smoke"], root, [1], progress=False)
+    assert not other.reused and other.directory != rnn_dir(root, PRESETS["smoke"])
+    leaves = zip(jax.tree.leaves(other.model), jax.tree.leaves(domain.model.rnn), strict=True)
+    assert any(not np.array_equal(a, b) for a, b in leaves)  # another fit, not a copy
+    (again,) = fit_rnn_seeds(PRESETS["smoke"], root, [1], progress=False)
+    assert again.reused
+    model = domain.world_model_of(other.model)
+    assert model.rnn is other.model and model.starts is domain.model.starts

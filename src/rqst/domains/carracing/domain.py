@@ -45,6 +45,7 @@ from rqst.domains.carracing.prepare import (
     split,
 )
 from rqst.domains.carracing.prepared import Prepared, load_prepared, resolve_preset
+from rqst.generative.mdnrnn import MdnRnn
 from rqst.progress import plural
 from rqst.reward.ensemble import (
     EnsembleConfig,
@@ -147,6 +148,11 @@ class CarRacingDomain(Domain):
     @property
     def feature_dim(self) -> int:
         return self._model.feature_dim
+
+    def world_model_of(self, rnn: MdnRnn) -> WorldModel:
+        """Another MDN-RNN of this domain's latents (`prepare.fit_rnn_seeds`) as a world
+        model with this one's start states and temperature."""
+        return WorldModel(rnn=rnn, starts=self._model.starts, temperature=self._model.temperature)
 
     @property
     def model(self) -> WorldModel:

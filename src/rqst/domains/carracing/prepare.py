@@ -20,6 +20,7 @@ import dataclasses
 import hashlib
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Generic, Literal, TypeVar
@@ -498,6 +499,21 @@ def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
     }
     (directory / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return StepResult(directory, model, metrics, reused=False)
+
+
+def fit_rnn_seeds(
+    config: PrepareConfig, root: Path, seeds: Sequence[int], *, progress: bool = True
+) -> list[StepResult[MdnRnn]]:
+    """Further MDN-RNNs on the same latents, one fitted (or loaded) at each of `seeds`
+    beside the preset's own (a world-model ensemble: `DriverConfig.disagreement`)."""
+    return [
+        fit_rnn_step(
+            dataclasses.replace(config, rnn=dataclasses.replace(config.rnn, seed=seed)),
+            root,
+            progress=progress,
+        )
+        for seed in seeds
+    ]
 
 
 def user_dir(root: Path, config: PrepareConfig) -> Path:
