@@ -125,11 +125,13 @@ def test_a_killed_collection_keeps_its_episodes_and_resumes_without_repeats(refe
     kept = sorted(directory.glob("ep_*.npz"))
     assert 1 <= len(kept) < 4, "the kill should land mid-collection"
     before = {p.name: (p.stat().st_mtime_ns, _arrays(p)) for p in kept}
-    partial = directory / ".ep_00003.npz.999999.tmp"  # a write the kill cut short
+    partial = directory / f".ep_00003.npz.{proc.pid}.tmp"  # a write the kill cut short
     partial.write_bytes(b"PK\x03")
+    writing = directory / f".ep_00009.npz.{os.getpid()}.tmp"  # a live writer's own file
+    writing.write_bytes(b"PK\x03")
     result = collect(config, tmp_path, workers=1, progress=False)
     assert result.newly_collected == 4 - len(kept)
-    assert not list(directory.glob(".ep_*.tmp"))  # partial writes are not left behind
+    assert list(directory.glob(".ep_*.tmp")) == [writing]  # the dead writer's is removed
     for p in kept:  # finished episodes were kept, not driven again
         assert p.stat().st_mtime_ns == before[p.name][0]
     fresh = collect(config, tmp_path / "fresh", workers=2, progress=False)

@@ -151,6 +151,15 @@ def drive(
 def save_episode(path: Path, episode: Episode, key: str) -> None:
     """Writes an episode atomically (a temporary file renamed into place)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        _write_episode(tmp, episode, key)
+    except BaseException:  # Ctrl-C mid-write: no partial file is left
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+
+
+def _write_episode(tmp: Path, episode: Episode, key: str) -> None:
     with open(tmp, "wb") as f:
         np.savez_compressed(
             f,
@@ -163,7 +172,6 @@ def save_episode(path: Path, episode: Episode, key: str) -> None:
             format=np.str_(FORMAT),
             key=np.str_(key),
         )
-    os.replace(tmp, path)
 
 
 def load_episode(path: Path, key: str | None = None) -> Episode:
@@ -311,10 +319,23 @@ def collect(
 
 
 def _remove_partial(directory: Path) -> None:
-    """Removes the temporary files of episodes whose writing never finished (each episode
-    is written to one and renamed into place: a finished episode never is one)."""
+    """Removes the temporary files of episodes whose writing never finished: each episode
+    is written to `.ep_N.npz.<pid>.tmp` and renamed into place, so such a file whose
+    writer has died is a partial episode (a live writer's is left to it)."""
     for tmp in directory.glob(".ep_*.tmp"):
-        tmp.unlink(missing_ok=True)
+        pid = tmp.name.split(".")[-2]
+        if not (pid.isdigit() and _alive(int(pid))):
+            tmp.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True
 
 
 def _summary(
