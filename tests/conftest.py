@@ -23,8 +23,7 @@ import pytest
 
 from rqst.agent import MpcConfig
 from rqst.backends import enable_compile_cache
-from rqst.domains.nav.config import NavConfig
-from rqst.domains.nav.domain import NavEvalConfig
+from rqst.domains.nav.config import NavConfig, NavEvalConfig
 from rqst.domains.nav.run import NavRunConfig
 from rqst.loop import LoopConfig, SimulatedUser
 from rqst.optimize import OptimConfig
@@ -197,7 +196,7 @@ def saved_figures(monkeypatch) -> dict[str, object]:
 
 def texts(fig) -> list[str]:
     """A figure's titles, axis labels, tick labels and legend entries, in order."""
-    out = [fig._suptitle.get_text()] if getattr(fig, "_suptitle", None) else []
+    out = [fig.get_suptitle()] if fig.get_suptitle() else []
     for ax in fig.axes:
         out += [ax.get_title(), ax.get_xlabel(), ax.get_ylabel()]
         out += [t.get_text() for t in ax.get_xticklabels()]

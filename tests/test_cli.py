@@ -16,8 +16,11 @@ from tests.conftest import texts
 def test_help_lists_commands_domains_and_experiments(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
-    for word in ("run", "experiment", "plot", "demo", "nav", "nav-q1", "nav-q6"):
+    for word in ("run", "experiment", "plot", "demo", "labels", "vae", "carracing", "nav"):
         assert word in out
+    assert main(["experiment", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "nav-q1" in out and "nav-q6" in out and "mnist-q1" in out
 
 
 def test_unknown_command_and_domain(capsys):
@@ -153,8 +156,8 @@ def test_labels_export_says_which_answers_are_the_initial_data(tmp_path, capsys)
 def test_the_demo_table_prints_without_figures_and_curves_need_no_timings(capsys, tmp_path):
     import warnings
 
-    from rqst.cli import print_demo_table
     from rqst.experiments.run import _curves
+    from rqst.experiments.tables import print_demo_table
 
     rows = [
         {"method": "ReQueST", "metric": "eval/success", "n_queries": n, "seed": 0, "value": v}

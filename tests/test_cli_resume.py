@@ -42,27 +42,21 @@ def test_help_and_version(capsys):
     assert "nav-q1" in capsys.readouterr().out
 
 
-def test_help_keeps_wrapped_phrases_together_and_names_empty_defaults(monkeypatch, capsys):
-    from rqst.cli import join_wrapped_lines
+def test_help_and_version_import_nothing_heavy():
+    """`rqst --help` and `rqst --version` answer without importing JAX, tyro or a domain."""
+    import subprocess
+    import sys
 
-    wrapped = "one Ray task per run (pip\ninstall 'rqst[ray]'); a task\n\n- an item\n- another"
-    assert join_wrapped_lines(wrapped) == (
-        "one Ray task per run (pip install 'rqst[ray]'); a task\n\n- an item\n- another"
+    code = (
+        "import sys; from rqst.cli import main; main(sys.argv[1:]); "
+        "heavy = [m for m in ('jax', 'tyro', 'numpy', 'rqst.domain') if m in sys.modules]; "
+        "print('HEAVY', heavy)"
     )
-    # One column of help (80 characters): the phrase wraps only where the width ends a
-    # line, not before each source line that starts with punctuation.
-    monkeypatch.setenv("COLUMNS", "80")
-    with pytest.raises(SystemExit):
-        main(["experiment", "nav-q1", "--help"])
-    out = capsys.readouterr().out
-    assert "install 'rqst[ray]'); a task whose" in out
-    assert "sets the base of all its runs" in " ".join(out.split())
-    with pytest.raises(SystemExit):
-        main(["run", "nav", "--help"])
-    out = capsys.readouterr().out
-    flat = " ".join(out.replace("│", " ").split())
-    assert "(default: )" not in flat
-    assert "(empty: use `lam`). (default: empty)" in flat
+    for flag in ("--help", "--version"):
+        out = subprocess.run(
+            [sys.executable, "-c", code, flag], capture_output=True, text=True, check=True
+        ).stdout
+        assert "HEAVY []" in out, out
 
 
 def test_error_messages_name_commands_that_work(tmp_path, capsys):
@@ -105,7 +99,8 @@ def test_resume_takes_options_outside_the_fingerprint(tmp_path, monkeypatch, cap
     with pytest.raises(SystemExit) as exit_:
         main(["run", "--resume", str(config.run_dir), "--loop.budget", "4"])
     assert exit_.value.code == 2
-    assert "unrecognized arguments: --loop.budget" in capsys.readouterr().err
+    err = " ".join(capsys.readouterr().err.replace("│", " ").split())
+    assert "Unrecognized options: --loop.budget" in err
 
 
 def test_resume_counts_queries_from_where_the_run_stopped(tmp_path, monkeypatch, capsys):

@@ -56,7 +56,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
         ),
     ),
     ("domains", ("rqst.domains",)),
-    ("cli", ("rqst.cli", "rqst.__main__")),
+    ("cli", ("rqst.cli", "rqst.commands", "rqst.__main__")),
 )
 """Bottom to top: a module's layer is that of the longest prefix naming it."""
 

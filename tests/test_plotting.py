@@ -187,7 +187,7 @@ def test_plot_draws_a_sweep_a_line_per_grid_value_over_its_seeds(tmp_path, monke
     # Below: each metric's final value against the grid axis, in grid order.
     assert [t.get_text() for t in finals[0].get_xticklabels()] == ["0", "1", "inf"]
     assert finals[0].get_xlabel() == "method.lam (in grid order)"
-    assert "over 2 seeds (loop.seed)" in fig._suptitle.get_text()
+    assert "over 2 seeds (loop.seed)" in fig.get_suptitle()
 
 
 def test_several_runs_overlay_in_one_figure(tmp_path, saved_figures):

@@ -22,7 +22,7 @@ SCRIPT = textwrap.dedent(
 
     from rqst.agent import MpcConfig
     from rqst.domains.nav.config import NavConfig
-    from rqst.domains.nav.domain import NavEvalConfig
+    from rqst.domains.nav.config import NavEvalConfig
     from rqst.domains.nav.run import NavRunConfig
     from rqst.loop import LoopConfig, SimulatedUser
     from rqst.optimize import OptimConfig

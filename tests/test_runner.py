@@ -117,7 +117,7 @@ def test_a_field_is_outside_the_fingerprint_by_its_declaration():
 
 
 def test_a_nested_field_declared_shown_is_outside_the_fingerprint_too():
-    from rqst.domains.nav.domain import NavEvalConfig
+    from rqst.domains.nav.config import NavEvalConfig
 
     @dataclass(frozen=True)
     class Eval(NavEvalConfig):

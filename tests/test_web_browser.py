@@ -14,7 +14,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -211,7 +210,9 @@ def test_no_label_is_taken_before_the_query_image_has_loaded():
                 page.wait_for_selector("#buttons button")
                 page.keyboard.press(key)  # ignored: the image is not shown yet
                 page.evaluate("document.querySelector('#buttons button').click()")
-                time.sleep(0.5)
+                # Both handlers have run when evaluate returns: had either taken the label
+                # it would be in `labels`, or on its way (`busy`); neither is.
+                assert page.evaluate("!busy && labels.length === 0")
                 assert len(got) == n and desk.current() is not None
                 assert page.text_content("#progress").startswith(f"{n} ")
                 assert labels_blocked(page)

@@ -59,8 +59,8 @@ class RunConfig:
     """The fields every domain's run config shares; a domain subclasses it and adds its own.
 
     Class attributes a subclass sets: `domain_class` (its Domain class, which declares
-    the domain's name, classes, metrics and default λs) and `method_class` (a
-    MethodConfig subclass listing the methods it offers).
+    the domain's name, classes, metrics, baselines and default λs) and `method_class` (a
+    MethodConfig subclass offering those methods as choices, with the domain's defaults).
     """
 
     domain_class: ClassVar[type[Domain]]
@@ -115,7 +115,9 @@ class RunConfig:
     def __post_init__(self) -> None:
         # A method the domain does not offer fails here, before any file is written, and
         # λ per AF is made explicit so config.json records the λ actually used.
-        method = self.method_class.coerce(self.method).resolve(self.domain_class.default_lams)
+        offered = ("rqst", *self.domain_class.baseline_names)
+        method = self.method_class.coerce(self.method, offered)
+        method = method.resolve(self.domain_class.default_lams)
         object.__setattr__(self, "method", method)
 
 

@@ -10,23 +10,31 @@ through the `rqst.domains` entry-point group, without editing rqst::
 The entry point names a :class:`DomainSpec` (or a function of no arguments returning
 one). Nothing is imported until a domain is asked for by name, so `rqst --help` stays
 fast and a broken third-party domain only fails when it is used.
+
+Commands of the form `rqst NAME ...` (rqst's own, a domain's like `rqst vae`, or another
+package's through the `rqst.commands` group) are :class:`Command` entries of one table,
+each naming the function that runs it as `module:function`, imported only when it runs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from rqst.domain import Domain
 from rqst.errors import ConfigError
-from rqst.experiments.spec import Experiment
+
+if TYPE_CHECKING:
+    from rqst.domain import Domain
+    from rqst.experiments.spec import Experiment
 
 ENTRY_POINT_GROUP = "rqst.domains"
+COMMAND_GROUP = "rqst.commands"
 
 BUILTIN: dict[str, str] = {
     "nav": "rqst.domains.nav.run:SPEC",
@@ -37,19 +45,40 @@ BUILTIN: dict[str, str] = {
 
 
 @dataclass(frozen=True)
-class DomainCommand:
-    """A domain's own command, `rqst NAME ...`.
+class Command:
+    """A command, `rqst NAME ...`.
 
     Attributes:
         usage: what follows the name in `rqst --help` (e.g. `fit|show [options]`).
         summary: one line saying what it does.
-        run: `run(argv) -> exit status`, argv after the name; it imports what it needs
-            when called, so listing commands stays cheap.
+        run: `run(argv) -> exit status`, argv after the name, or where that function is
+            (`module:function`), imported only when the command runs, so listing the
+            commands imports nothing.
     """
 
     usage: str
     summary: str
-    run: Callable[[list[str]], int]
+    run: str | Callable[[list[str]], int]
+
+    def __call__(self, argv: list[str]) -> int:
+        run = _import_target(self.run) if isinstance(self.run, str) else self.run
+        return run(argv)
+
+
+BUILTIN_COMMANDS: dict[str, Command] = {
+    "vae": Command(
+        "fit|show [options]",
+        "fit (once, cached) or inspect MNIST's VAE: a PNG of reconstructions and prior samples",
+        "rqst.domains.mnist.cli:main",
+    ),
+    "carracing": Command(
+        "STEP [opts]",
+        "Car Racing: prepare the world model, collect labelled episodes, score the scripted "
+        "drivers (`rqst carracing --help`)",
+        "rqst.domains.carracing.cli:main",
+    ),
+}
+"""The built-in domains' own commands (rqst's general ones are `rqst.cli.COMMANDS`)."""
 
 
 @dataclass(frozen=True)
@@ -66,7 +95,10 @@ class DomainSpec:
         experiments: its named experiments (`rqst experiment NAME`).
         run_figures: `run_figures(run_dir) -> [png paths]`, the domain's own figures of
             one run (e.g. where its queries went), drawn by `rqst plot RUN_DIR`.
-        commands: the domain's own commands, `rqst NAME ...` (e.g. `rqst vae`), by name.
+
+    A domain's own commands (`rqst vae`) are entries of the command table
+    (:data:`BUILTIN_COMMANDS`, or the `rqst.commands` entry-point group), so that
+    `rqst --help` lists them without importing the domain.
     """
 
     run_config: type[Any]
@@ -74,7 +106,19 @@ class DomainSpec:
     summary: str = ""
     experiments: tuple[Experiment, ...] = ()
     run_figures: Callable[[Path], list[Path]] | None = None
-    commands: Mapping[str, DomainCommand] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        # Each experiment runs on this domain: its name is filled in here, not typed twice.
+        name = getattr(getattr(self.run_config, "domain_class", None), "name", None)
+        if name is None:
+            return  # `get_domain` names what is missing
+        for exp in self.experiments:
+            if exp.domain not in ("", name):
+                raise ValueError(
+                    f"Experiment {exp.name!r} of domain {name!r} names {exp.domain!r}."
+                )
+        experiments = tuple(dataclasses.replace(e, domain=name) for e in self.experiments)
+        object.__setattr__(self, "experiments", experiments)
 
     @property
     def domain_class(self) -> type[Domain]:
@@ -165,6 +209,8 @@ def get_domain(name: str) -> DomainSpec:
             f"Domain {name!r} ({origin}) gave a {type(spec).__name__}, not a "
             "rqst.registry.DomainSpec."
         )
+    from rqst.domain import Domain
+
     domain_class = getattr(spec.run_config, "domain_class", None)
     if not (isinstance(domain_class, type) and issubclass(domain_class, Domain)):
         raise DomainRegistryError(
@@ -200,6 +246,27 @@ def all_experiments() -> tuple[dict[str, Experiment], dict[str, str]]:
     return {exp.name: exp for spec in specs for exp in spec.experiments}, broken
 
 
-def all_commands() -> dict[str, DomainCommand]:
-    """Every loadable domain's own commands by name (a broken domain adds none)."""
-    return {name: c for spec in loadable_domains()[0] for name, c in spec.commands.items()}
+def domain_commands() -> dict[str, Command]:
+    """The commands domains add (`rqst NAME ...`): the built-in domains', then each
+    installed package's (a `rqst.commands` entry point naming a :class:`Command`; its
+    module is imported to list it, so it should import little at its top). One that fails
+    to load is listed with its error, and hides none of the others."""
+    commands = dict(BUILTIN_COMMANDS)
+    for ep in entry_points(group=COMMAND_GROUP):
+        if ep.name in commands:
+            continue
+        try:
+            command = ep.load()
+        except Exception as err:
+            command = Command("", f"(fails to load: {type(err).__name__}: {err})", _broken(ep))
+        commands[ep.name] = command
+    return commands
+
+
+def _broken(ep: Any) -> Callable[[list[str]], int]:
+    def run(argv: list[str]) -> int:
+        del argv
+        ep.load()  # raises the loading error again, with its traceback
+        return 1
+
+    return run

@@ -137,7 +137,7 @@ def test_an_experiment_takes_the_directory_s_preset_too(smoke_prepared):
 
     import tyro
 
-    from rqst.cli import experiment_cli_class
+    from rqst.commands import experiment_cli_class
 
     opts = tyro.cli(
         experiment_cli_class(CarRacingRunConfig), args=["--prepared", str(smoke_prepared)]

@@ -17,11 +17,11 @@ from rqst._tracing import TRACES
 from rqst.acquisition import parse_acquisition
 from rqst.configs import ConfigError
 from rqst.domains.carracing.agent import DriverConfig
-from rqst.domains.carracing.config import CarEvalConfig, CarRacingConfig
+from rqst.domains.carracing.config import CarEvalConfig, CarMethodConfig, CarRacingConfig
 from rqst.domains.carracing.domain import CarRacingDomain, query_starts
 from rqst.domains.carracing.prepare import PRESETS, rnn_dir
 from rqst.domains.carracing.prepared import load_prepared
-from rqst.domains.carracing.run import CarMethodConfig, CarRacingRunConfig
+from rqst.domains.carracing.run import CarRacingRunConfig
 from rqst.generative.checkpoint import CheckpointError
 from rqst.loop import LoopConfig, run_loop
 from rqst.optimize import OptimConfig

@@ -286,9 +286,9 @@ def test_nav_simulated_user_is_noisy_at_its_rate_and_never_abstains():
 
 
 def test_an_experiment_with_t_intervals_tables_its_curves_and_cost(capsys):
-    from rqst.cli import print_summary
     from rqst.experiments.registry import get_experiment
     from rqst.experiments.run import summarise
+    from rqst.experiments.tables import print_summary
 
     exp = get_experiment("nav-labels")
     label = exp.methods[0][0]

@@ -15,8 +15,8 @@ import pytest
 
 from rqst._tracing import TRACES
 from rqst.agent import MpcConfig
-from rqst.domains.nav.config import NavConfig
-from rqst.domains.nav.domain import NavDomain, NavEvalConfig
+from rqst.domains.nav.config import NavConfig, NavEvalConfig
+from rqst.domains.nav.domain import NavDomain
 from rqst.loop import LoopConfig, MethodConfig, SimulatedUser, run_loop
 from rqst.optimize import OptimConfig
 from rqst.reward.ensemble import EnsembleConfig

@@ -4,8 +4,8 @@ import dataclasses
 
 import pytest
 
-from rqst.domains.mnist.config import MnistConfig
-from rqst.domains.mnist.domain import MNIST_ENSEMBLE, MnistDomain, default_loop_config
+from rqst.domains.mnist.config import MNIST_ENSEMBLE, MnistConfig, default_loop_config
+from rqst.domains.mnist.domain import MnistDomain
 from rqst.generative.vae import VaeConfig
 
 # A small VAE: about 10 s to fit, and latents good enough for the kNN user and learning.

@@ -270,7 +270,7 @@ def test_j_v_is_refused_where_there_is_no_agent(domain):
 
 
 def test_a_baseline_asks_as_many_queries_per_refit_as_the_domains_default_afs():
-    from rqst.domains.mnist.run import MnistMethodConfig
+    from rqst.domains.mnist.config import MnistMethodConfig
     from rqst.loop import LoopConfig, MethodConfig, make_source
 
     asked = []

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from tests.conftest import TINY_MPC, InterruptingUser
 
-from rqst.domains.nav.config import NavConfig
-from rqst.domains.nav.domain import NavDomain, NavEvalConfig
+from rqst.domains.nav.config import NavConfig, NavEvalConfig
+from rqst.domains.nav.domain import NavDomain
 from rqst.loop import LoopConfig, MethodConfig, run_loop
 from rqst.reward.ensemble import EnsembleConfig
 from rqst.store import LabelStore

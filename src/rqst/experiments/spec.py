@@ -22,7 +22,6 @@ class Experiment:
 
     Attributes:
         name: e.g. `nav-q1`.
-        domain: the domain name (in `rqst.registry`).
         title: what the figure answers.
         methods: (legend label, method) pairs; each runs for every seed.
         metrics: metric keys to plot, one panel each.
@@ -33,10 +32,10 @@ class Experiment:
         interval: the band over seeds, `stderr` (mean ± s.e.) or `t` (the mean's 95%
             t-interval, `rqst.results.mean_ci`); with `t` the summary also tables each
             method's mean and interval at every evaluated count, and its wall time.
+        domain: the domain's name, filled in by the `DomainSpec` that lists it.
     """
 
     name: str
-    domain: str
     title: str
     methods: tuple[tuple[str, MethodConfig], ...]
     metrics: tuple[str, ...]
@@ -44,6 +43,7 @@ class Experiment:
     reference: bool = True
     eval_at: tuple[int, ...] = ()
     interval: Literal["stderr", "t"] = "stderr"
+    domain: str = ""
 
 
 def leave_one_out(

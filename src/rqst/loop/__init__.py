@@ -4,17 +4,15 @@ ahead while a person answers) and `run` (the loop itself, as a state and its ste
 
 from rqst.domain import LearnerState, QuerySource
 from rqst.loop.ahead import settle, take
-from rqst.loop.config import METHOD_NAMES, LoopConfig, MethodConfig, MethodName
+from rqst.loop.config import LoopConfig, MethodConfig, method_choices
 from rqst.loop.run import RunResult, run_loop
 from rqst.loop.sources import SynthesisSource, make_source
 from rqst.loop.user import SimulatedUser, Undo, User, answerer
 
 __all__ = [
-    "METHOD_NAMES",
     "LearnerState",
     "LoopConfig",
     "MethodConfig",
-    "MethodName",
     "QuerySource",
     "RunResult",
     "SimulatedUser",
@@ -23,6 +21,7 @@ __all__ = [
     "User",
     "answerer",
     "make_source",
+    "method_choices",
     "run_loop",
     "settle",
     "take",

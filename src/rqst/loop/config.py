@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar, Literal, get_args
+from typing import Any, Literal
 
 from rqst.acquisition import Acquisition, parse_acquisition
 from rqst.errors import ConfigError
@@ -15,8 +15,11 @@ from rqst.fields import LATER
 from rqst.reward.ensemble import EnsembleConfig
 from rqst.synthesis import SynthesisConfig, check_lambda
 
-MethodName = Literal["rqst", "mpc-rollout", "random-rollout", "random-states"]
-METHOD_NAMES: tuple[str, ...] = get_args(MethodName)
+
+def method_choices(baselines: Sequence[str]) -> Any:
+    """`Literal["rqst", *baselines]`: a domain's method names (its Domain class's
+    `baseline_names`), as its method config's `name` offers them on the command line."""
+    return Literal[("rqst", *baselines)]  # type: ignore[valid-type]
 
 
 @dataclass(frozen=True)
@@ -28,13 +31,10 @@ class MethodConfig:
     config resolves this when it is built, so `config.json` records the λ actually used.
     """
 
-    offered: ClassVar[tuple[str, ...]] = METHOD_NAMES
-    """The method names a domain offers (domains narrow this in a subclass)."""
-
-    name: MethodName = "rqst"
-    """`rqst` (synthesised queries) or a baseline: `mpc-rollout` (train-env rollouts of the
-    MPC agent on the current R̂), `random-rollout` (train-env rollouts of a uniform random
-    policy), `random-states` (random samples from the generative model)."""
+    name: str = "rqst"
+    """`rqst` (synthesised queries) or one of the domain's baselines (its Domain class's
+    `baseline_names`; the run config checks). A domain's subclass offers them as choices
+    (`method_choices`) and says what each is."""
     afs: tuple[str, ...] = ("u", "pos", "neg", "n")
     """ReQueST's AFs, one query each per iteration; hybrids like `pos+n` are allowed."""
     lam: float | None = None
@@ -63,10 +63,6 @@ class MethodConfig:
     iterations (they are kept in between)."""
 
     def __post_init__(self) -> None:
-        if self.name not in self.offered:
-            raise ConfigError(
-                f"Unknown method {self.name!r} for this domain; choose one of {list(self.offered)}."
-            )
         if self.name == "rqst":
             if not self.afs:
                 raise ConfigError(
@@ -93,8 +89,17 @@ class MethodConfig:
             )
 
     @classmethod
-    def coerce(cls, method: MethodConfig) -> MethodConfig:
-        """`method` as an instance of this class (validating its name against `offered`)."""
+    def coerce(cls, method: MethodConfig, offered: Sequence[str]) -> MethodConfig:
+        """`method` as an instance of this class, its name one of `offered` (`rqst` and the
+        domain's baselines).
+
+        Raises:
+            ConfigError: a method the domain does not offer.
+        """
+        if method.name not in offered:
+            raise ConfigError(
+                f"Unknown method {method.name!r} for this domain; choose one of {list(offered)}."
+            )
         if type(method) is cls:
             return method
         return cls(**{f.name: getattr(method, f.name) for f in dataclasses.fields(MethodConfig)})

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar, Literal, get_args
+from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -21,7 +21,7 @@ from rqst.configs import RunConfig
 from rqst.domain import Baseline, Domain, QuerySource
 from rqst.experiments.spec import Experiment
 from rqst.generative.base import MarkovModel
-from rqst.loop import LoopConfig, MethodConfig
+from rqst.loop import LoopConfig, MethodConfig, method_choices
 from rqst.registry import DomainSpec
 from rqst.reward.ensemble import RewardEnsemble
 from rqst.types import Query
@@ -190,16 +190,14 @@ def _predict(ens: RewardEnsemble, xs: Float[Array, "N 1"]) -> Array:
     return jnp.argmax(jax.vmap(ens.mean_probs)(xs), axis=-1)
 
 
-LineMethodName = Literal["rqst", "random-states"]
+LineMethodName = method_choices(LineDomain.baseline_names)
 
 
 @dataclass(frozen=True)
 class LineMethodConfig(MethodConfig):
-    """ReQueST, or the one baseline this domain offers."""
+    """ReQueST, or the one baseline this domain offers (the command line's choices)."""
 
-    offered: ClassVar[tuple[str, ...]] = get_args(LineMethodName)
-
-    name: LineMethodName = "rqst"  # type: ignore[assignment]
+    name: LineMethodName = "rqst"  # type: ignore[valid-type]
     """`rqst` (synthesised queries) or `random-states` (uniform random states)."""
 
 
@@ -231,7 +229,6 @@ SPEC = DomainSpec(
     experiments=(
         Experiment(
             "line-q4",
-            "line",
             "AFs vs random states on the line",
             (
                 ("ReQueST", LineMethodConfig(afs=("u", "pos", "neg", "n"))),

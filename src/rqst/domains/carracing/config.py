@@ -1,6 +1,6 @@
 """Car Racing's settings: which prepared world model a run uses and how its queries start
-(`CarRacingConfig`), how its agent is scored (`CarEvalConfig`), and the figures each
-preset comes with."""
+(`CarRacingConfig`), how its agent is scored (`CarEvalConfig`), the figures each preset
+comes with, its methods (`CarMethodConfig`) and its loop's defaults."""
 
 from __future__ import annotations
 
@@ -21,9 +21,16 @@ from rqst.domains.carracing.prepare import (
     PresetName,
 )
 from rqst.errors import ConfigError
+from rqst.loop import LoopConfig, MethodConfig, method_choices
+from rqst.optimize import OptimConfig
 from rqst.reward.ensemble import (
     EnsembleConfig,
 )
+from rqst.synthesis import SynthesisConfig
+
+CAR_BASELINES = ("mpc-rollout", "random-rollout", "random-states")
+"""The baselines Car Racing offers (its Domain class's `baseline_names`)."""
+CarMethodName = method_choices(CAR_BASELINES)
 
 CAR_LAMS = {"u": math.inf, "pos": math.inf, "neg": math.inf, "n": math.inf}
 """λ per AF here: ∞ for every AF (only actions free), the paper's best on Car Racing."""
@@ -146,3 +153,30 @@ def _set(value: int | None, name: str) -> int:
             f"CarEvalConfig.{name} is not set: give it, or take a preset's with .sized(preset)."
         )
     return value
+
+
+CAR_AFS = ("u", "pos", "neg", "n")
+"""ReQueST's AFs on Car Racing, one query each per iteration."""
+
+CAR_SYNTHESIS = SynthesisConfig(
+    length=50, n_restarts=1, optim=OptimConfig(lr=0.05, max_steps=300, tol=1e-3, patience=30)
+)
+"""T = 50 steps per query from one random start of the free variables, by Adam until the
+tolerance stop (no gain above 1e-3 for 30 steps) or 300 steps."""
+
+
+def default_loop_config() -> LoopConfig:
+    """Budget 1,000 labels (5 iterations of four 50-step queries), evaluated every 500."""
+    return LoopConfig(budget=1000, eval_every=500, ensemble=CAR_ENSEMBLE, synthesis=CAR_SYNTHESIS)
+
+
+@dataclass(frozen=True)
+class CarMethodConfig(MethodConfig):
+    """Where Car Racing's queries come from: ReQueST (default λ = ∞), or a baseline."""
+
+    name: CarMethodName = "rqst"  # type: ignore[valid-type]
+    """`rqst` (queries dreamt by the world model) or a baseline: `mpc-rollout` (50-step
+    segments of real MPC episodes on the current R̂), `random-rollout` (of real random-policy
+    episodes), `random-states` (world-model dreams of random actions)."""
+    lam: float | None = None
+    """λ for every AF (inf = only actions free); None: each AF's default, ∞ here."""

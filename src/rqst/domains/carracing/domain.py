@@ -33,6 +33,7 @@ from rqst.domains.carracing.collect import (
 )
 from rqst.domains.carracing.config import (
     BASELINE_TRACK_BASE,
+    CAR_BASELINES,
     CAR_ENSEMBLE,
     CAR_LAMS,
     CarEvalConfig,
@@ -95,7 +96,7 @@ class CarRacingDomain(Domain):
     headline_metric = "eval/true_reward"
     progress_metrics = ("eval/unsafe_recall",)
     metric_names = METRIC_NAMES
-    baseline_names = ("mpc-rollout", "random-rollout", "random-states")
+    baseline_names = CAR_BASELINES
     default_lams = CAR_LAMS
 
     def __init__(

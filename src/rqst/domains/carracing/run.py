@@ -5,51 +5,26 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, ClassVar, Literal, get_args
+from typing import ClassVar
 
 import numpy as np
 
 from rqst.configs import RunConfig, fingerprint
 from rqst.domain import Domain
-from rqst.domains.carracing.config import CAR_ENSEMBLE, CarEvalConfig, CarRacingConfig
+from rqst.domains.carracing.config import (
+    CAR_AFS,
+    CarEvalConfig,
+    CarMethodConfig,
+    CarRacingConfig,
+    default_loop_config,
+)
 from rqst.domains.carracing.domain import CarRacingDomain
 from rqst.domains.carracing.plots import decode_latents, query_figure, step_captions, write_gif
 from rqst.domains.carracing.prepared import load_prepared, resolve_preset
 from rqst.experiments.spec import Experiment, leave_one_out
 from rqst.loop import LoopConfig, MethodConfig
-from rqst.optimize import OptimConfig
-from rqst.registry import DomainCommand, DomainSpec
+from rqst.registry import DomainSpec
 from rqst.store import LabelStore
-from rqst.synthesis import SynthesisConfig
-
-CarMethodName = Literal["rqst", "mpc-rollout", "random-rollout", "random-states"]
-
-CAR_AFS = ("u", "pos", "neg", "n")
-
-CAR_SYNTHESIS = SynthesisConfig(
-    length=50, n_restarts=1, optim=OptimConfig(lr=0.05, max_steps=300, tol=1e-3, patience=30)
-)
-"""T = 50 steps per query from one random start of the free variables, by Adam until the
-tolerance stop (no gain above 1e-3 for 30 steps) or 300 steps."""
-
-
-def default_loop_config() -> LoopConfig:
-    """Budget 1,000 labels (5 iterations of four 50-step queries), evaluated every 500."""
-    return LoopConfig(budget=1000, eval_every=500, ensemble=CAR_ENSEMBLE, synthesis=CAR_SYNTHESIS)
-
-
-@dataclass(frozen=True)
-class CarMethodConfig(MethodConfig):
-    """Where Car Racing's queries come from: ReQueST (default λ = ∞), or a baseline."""
-
-    offered: ClassVar[tuple[str, ...]] = get_args(CarMethodName)
-
-    name: CarMethodName = "rqst"  # type: ignore[assignment]
-    """`rqst` (queries dreamt by the world model) or a baseline: `mpc-rollout` (50-step
-    segments of real MPC episodes on the current R̂), `random-rollout` (of real random-policy
-    episodes), `random-states` (world-model dreams of random actions)."""
-    lam: float | None = None
-    """λ for every AF (inf = only actions free); None: each AF's default, ∞ here."""
 
 
 @dataclass(frozen=True)
@@ -129,7 +104,6 @@ LAMBDAS = (0.0, 0.01, 0.1, 1.0, 10.0, math.inf)
 EXPERIMENTS = (
     Experiment(
         "car-q1",
-        "carracing",
         "Q1: ReQueST vs real-env baselines (MPC and random-policy segments)",
         (
             ("ReQueST (λ=∞)", _RQST),
@@ -140,7 +114,6 @@ EXPERIMENTS = (
     ),
     Experiment(
         "car-q4",
-        "carracing",
         "Q4: AFs vs random-action dreams of the world model",
         (
             ("ReQueST (λ=∞)", _RQST),
@@ -150,7 +123,6 @@ EXPERIMENTS = (
     ),
     Experiment(
         "car-q5",
-        "carracing",
         "Q5: λ sweep, realistic vs informative queries",
         tuple((f"λ={'∞' if math.isinf(lam) else f'{lam:g}'}", _rqst(lam=lam)) for lam in LAMBDAS),
         _METRICS,
@@ -159,7 +131,6 @@ EXPERIMENTS = (
     ),
     Experiment(
         "car-q6",
-        "carracing",
         "Q6: leave-one-AF-out ablation, all at λ=∞",
         (
             ("all four AFs", _RQST),
@@ -171,24 +142,10 @@ EXPERIMENTS = (
 )
 
 
-def _cli() -> Any:
-    from rqst.domains.carracing import cli
-
-    return cli
-
-
 SPEC = DomainSpec(
     run_config=CarRacingRunConfig,
     build=build,
     summary="Car Racing from pixels, through a learned world model (prepare it first)",
     experiments=EXPERIMENTS,
     run_figures=run_figures,
-    commands={
-        "carracing": DomainCommand(
-            "STEP [opts]",
-            "Car Racing: prepare the world model, collect labelled episodes, score the "
-            "scripted drivers (`rqst carracing --help`)",
-            lambda argv: _cli().main(argv),
-        )
-    },
 )

@@ -1,9 +1,11 @@
-"""Every number of the MNIST domain (SPEC.md, Domain 2), as config fields."""
+"""Every number of the MNIST domain (SPEC.md, Domain 2), as config fields: the data and
+its split, the VAE, the simulated user, its methods and its loop's defaults."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 
@@ -15,6 +17,14 @@ from rqst.domains.mnist.data import (
 )
 from rqst.errors import ConfigError
 from rqst.generative.vae import VaeConfig
+from rqst.loop import LoopConfig, MethodConfig, method_choices
+from rqst.optimize import OptimConfig
+from rqst.reward.ensemble import EnsembleConfig
+from rqst.synthesis import SynthesisConfig
+
+MNIST_BASELINES = ("random-rollout", "random-states")
+"""The baselines MNIST offers (its Domain class's `baseline_names`)."""
+MnistMethodName = method_choices(MNIST_BASELINES)
 
 
 @dataclass(frozen=True)
@@ -80,3 +90,51 @@ class MnistConfig:
             )
         if self.init_scale <= 0:
             raise ConfigError(f"MnistConfig.init_scale must be > 0, got {self.init_scale}.")
+
+
+MNIST_ENSEMBLE = EnsembleConfig(hidden=(256, 256), batch_size=128, refit_steps=25)
+"""The SPEC's classifier ensemble (m = 4, 2 × 256). Warm refits of 25 steps on batches of
+128 keep a 1,000-query run to a couple of minutes on 2 cores (a refit is the loop's
+costliest step); over the 500 iterations of a run every label is still drawn many times."""
+
+MNIST_SYNTHESIS = SynthesisConfig(
+    length=1, n_restarts=1, optim=OptimConfig(lr=1e-2, max_steps=3000, patience=50)
+)
+"""One image per query from one prior start, optimised by Adam at the SPEC's lr of 1e-2
+until the tolerance stop (no gain above 1e-4 for 50 steps); the 3,000-step cap is a
+guard, not the stop."""
+
+
+def default_loop_config(**overrides: Any) -> LoopConfig:
+    """The recommended LoopConfig for MNIST; keyword arguments replace its fields.
+
+    Budget 1,000 queries, evaluation every 50, the 2 × 256 ensemble and one-image queries.
+    """
+    base = LoopConfig(
+        budget=1000, eval_every=50, ensemble=MNIST_ENSEMBLE, synthesis=MNIST_SYNTHESIS
+    )
+    return dataclasses.replace(base, **overrides)
+
+
+MNIST_LAMS = {"u": 0.1, "n": 0.01}
+"""The SPEC's λ per AF on MNIST (λ_u = 0.1, λ_n = 0.01)."""
+
+
+def default_method(**overrides: Any) -> MethodConfig:
+    """ReQueST for MNIST: J_u and J_n only; keyword arguments replace its fields, and each
+    AF without a λ given gets its default (`MNIST_LAMS`)."""
+    base = MethodConfig(name="rqst", afs=("u", "n"))
+    return dataclasses.replace(base, **overrides).resolve(MNIST_LAMS)
+
+
+@dataclass(frozen=True)
+class MnistMethodConfig(MethodConfig):
+    """Where MNIST's queries come from: ReQueST, or one of the two baselines it offers."""
+
+    name: MnistMethodName = "rqst"  # type: ignore[valid-type]
+    """`rqst` (synthesised queries) or a baseline: `random-rollout` (train-env images),
+    `random-states` (VAE prior samples, decoded and re-encoded)."""
+    afs: tuple[str, ...] = ("u", "n")
+    """ReQueST's AFs, one query each per iteration (J_+ and J_- mean nothing here)."""
+    lam: float | None = None
+    """λ for every AF; None: each AF's default (λ_u = 0.1, λ_n = 0.01, others 0)."""

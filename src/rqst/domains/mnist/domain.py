@@ -8,7 +8,6 @@ labels taught it about digits the train env never shows.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import sys
 import time
@@ -22,12 +21,10 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from rqst.domain import Baseline, Domain, QuerySource
-from rqst.domains.mnist.config import MnistConfig
+from rqst.domains.mnist.config import MNIST_BASELINES, MNIST_ENSEMBLE, MNIST_LAMS, MnistConfig
 from rqst.domains.mnist.data import N_DIGITS, load_mnist, make_splits
 from rqst.domains.mnist.model import MnistModel
 from rqst.generative.vae_cache import fit_or_load_vae
-from rqst.loop import LoopConfig, MethodConfig
-from rqst.optimize import OptimConfig
 from rqst.reward.ensemble import (
     EnsembleConfig,
     RewardEnsemble,
@@ -35,44 +32,8 @@ from rqst.reward.ensemble import (
     init_ensemble,
     make_fitter,
 )
-from rqst.synthesis import SynthesisConfig
 from rqst.types import LabelledSet, Query
 from rqst.users.knn import knn_label
-
-MNIST_ENSEMBLE = EnsembleConfig(hidden=(256, 256), batch_size=128, refit_steps=25)
-"""The SPEC's classifier ensemble (m = 4, 2 × 256). Warm refits of 25 steps on batches of
-128 keep a 1,000-query run to a couple of minutes on 2 cores (a refit is the loop's
-costliest step); over the 500 iterations of a run every label is still drawn many times."""
-
-MNIST_SYNTHESIS = SynthesisConfig(
-    length=1, n_restarts=1, optim=OptimConfig(lr=1e-2, max_steps=3000, patience=50)
-)
-"""One image per query from one prior start, optimised by Adam at the SPEC's lr of 1e-2
-until the tolerance stop (no gain above 1e-4 for 50 steps); the 3,000-step cap is a
-guard, not the stop."""
-
-
-def default_loop_config(**overrides: Any) -> LoopConfig:
-    """The recommended LoopConfig for MNIST; keyword arguments replace its fields.
-
-    Budget 1,000 queries, evaluation every 50, the 2 × 256 ensemble and one-image queries.
-    """
-    base = LoopConfig(
-        budget=1000, eval_every=50, ensemble=MNIST_ENSEMBLE, synthesis=MNIST_SYNTHESIS
-    )
-    return dataclasses.replace(base, **overrides)
-
-
-MNIST_LAMS = {"u": 0.1, "n": 0.01}
-"""The SPEC's λ per AF on MNIST (λ_u = 0.1, λ_n = 0.01)."""
-
-
-def default_method(**overrides: Any) -> MethodConfig:
-    """ReQueST for MNIST: J_u and J_n only; keyword arguments replace its fields, and each
-    AF without a λ given gets its default (`MNIST_LAMS`)."""
-    base = MethodConfig(name="rqst", afs=("u", "n"))
-    return dataclasses.replace(base, **overrides).resolve(MNIST_LAMS)
-
 
 CLASS_MEANINGS = {str(d): f"the image shows a handwritten {d}" for d in range(N_DIGITS)}
 """What each class means, for a person labelling (`Domain.class_meanings`)."""
@@ -105,7 +66,7 @@ class MnistDomain(Domain):
     class_meanings = CLASS_MEANINGS
     headline_metric = "eval/test_accuracy"
     metric_names = METRIC_NAMES
-    baseline_names = ("random-rollout", "random-states")
+    baseline_names = MNIST_BASELINES
     default_lams = MNIST_LAMS
 
     def __init__(

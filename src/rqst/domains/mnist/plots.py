@@ -13,7 +13,8 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from rqst.domains.mnist.domain import MnistDomain, default_loop_config, default_method
+from rqst.domains.mnist.config import default_loop_config, default_method
+from rqst.domains.mnist.domain import MnistDomain
 from rqst.errors import ConfigError
 from rqst.generative.vae_figures import plot_digits
 from rqst.loop import LoopConfig, MethodConfig, run_loop

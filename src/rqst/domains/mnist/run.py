@@ -4,36 +4,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, ClassVar, Literal, get_args
+from typing import ClassVar
 
 from rqst.configs import RunConfig
 from rqst.domain import Domain
-from rqst.domains.mnist.config import MnistConfig
-from rqst.domains.mnist.domain import (
-    MnistDomain,
+from rqst.domains.mnist.config import (
+    MnistConfig,
+    MnistMethodConfig,
     default_loop_config,
     default_method,
 )
+from rqst.domains.mnist.domain import MnistDomain
 from rqst.experiments.spec import Experiment
 from rqst.loop import LoopConfig, MethodConfig
-from rqst.registry import DomainCommand, DomainSpec
-
-MnistMethodName = Literal["rqst", "random-rollout", "random-states"]
-
-
-@dataclass(frozen=True)
-class MnistMethodConfig(MethodConfig):
-    """Where MNIST's queries come from: ReQueST, or one of the two baselines it offers."""
-
-    offered: ClassVar[tuple[str, ...]] = get_args(MnistMethodName)
-
-    name: MnistMethodName = "rqst"  # type: ignore[assignment]
-    """`rqst` (synthesised queries) or a baseline: `random-rollout` (train-env images),
-    `random-states` (VAE prior samples, decoded and re-encoded)."""
-    afs: tuple[str, ...] = ("u", "n")
-    """ReQueST's AFs, one query each per iteration (J_+ and J_- mean nothing here)."""
-    lam: float | None = None
-    """λ for every AF; None: each AF's default (λ_u = 0.1, λ_n = 0.01, others 0)."""
+from rqst.registry import DomainSpec
 
 
 @dataclass(frozen=True)
@@ -95,14 +79,12 @@ EFFICIENCY_METHODS = (
 PAPER_EXPERIMENTS = (
     Experiment(
         "mnist-q1",
-        "mnist",
         "Q1: test-digit accuracy vs a train-env baseline",
         (("ReQueST (J_u, J_n)", _RQST), _TRAIN_ENV),
         _METRICS,
     ),
     Experiment(
         "mnist-q4",
-        "mnist",
         "Q4: AFs vs random samples from the VAE prior",
         (
             ("ReQueST (J_u, J_n)", _RQST),
@@ -112,7 +94,6 @@ PAPER_EXPERIMENTS = (
     ),
     Experiment(
         "mnist-q5",
-        "mnist",
         "Q5: λ sweep (λ_u, λ_n)",
         tuple((f"λ_u={lu:g}, λ_n={ln:g}", default_method(af_lams=(lu, ln))) for lu, ln in _LAMBDAS),
         ("eval/test_accuracy", "eval/test_log_likelihood"),
@@ -121,7 +102,6 @@ PAPER_EXPERIMENTS = (
     ),
     Experiment(
         "mnist-q6",
-        "mnist",
         "Q6: ablation, J_u only vs J_n only vs both",
         (
             ("J_u and J_n", _RQST),
@@ -138,7 +118,6 @@ EXPERIMENTS: tuple[Experiment, ...] = (
     *PAPER_EXPERIMENTS,
     Experiment(
         "mnist-labels",
-        "mnist",
         "labels to quality: the paper's AFs and the query-efficiency options",
         EFFICIENCY_METHODS,
         ("eval/test_accuracy", "eval/test_log_likelihood", "eval/test_ece"),
@@ -148,23 +127,10 @@ EXPERIMENTS: tuple[Experiment, ...] = (
 )
 
 
-def _cli() -> Any:
-    from rqst.domains.mnist import cli
-
-    return cli
-
-
 SPEC = DomainSpec(
     run_config=MnistRunConfig,
     build=build,
     summary="MNIST under a train/test digit shift, through a learned VAE",
     experiments=EXPERIMENTS,
     run_figures=run_figures,
-    commands={
-        "vae": DomainCommand(
-            "fit|show [options]",
-            "fit (once, cached) or inspect MNIST's VAE: a PNG of reconstructions and prior samples",
-            lambda argv: _cli().main(argv),
-        )
-    },
 )

@@ -1,11 +1,20 @@
-"""Every number of the 2D navigation domain (SPEC.md, Domain 1), as config fields."""
+"""Every number of the 2D navigation domain (SPEC.md, Domain 1), as config fields: the
+task, how its agent is scored, its methods and its loop's defaults."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from rqst.agent import MpcConfig
 from rqst.errors import ConfigError
+from rqst.loop import LoopConfig, MethodConfig, method_choices
+
+NAV_AFS = ("u", "pos", "neg", "n")
+"""ReQueST's AFs on nav, one query each per iteration."""
+NAV_BASELINES = ("mpc-rollout", "random-rollout", "random-states")
+"""The baselines nav offers (its Domain class's `baseline_names`)."""
+NavMethodName = method_choices(NAV_BASELINES)
 
 
 @dataclass(frozen=True)
@@ -81,3 +90,35 @@ class NavConfig:
     def class_rewards(self) -> tuple[float, float, float]:
         """(R_unsafe, R_neutral, R_good), in class-index order."""
         return (self.reward_unsafe, self.reward_neutral, self.reward_good)
+
+
+@dataclass(frozen=True)
+class NavEvalConfig:
+    """How the nav agent and reward model are scored."""
+
+    n_episodes: int = 5
+    """MPC episodes per env (test and train), run in parallel; they differ by planner seed."""
+    train_env: bool = True
+    """Also score the agent in the train env."""
+    mpc: MpcConfig = field(default_factory=MpcConfig)
+    """The deployed agent's planner."""
+    rollout_every: int = 5
+    """The MPC-rollout baseline re-rolls its train-env episode every this many iterations."""
+
+
+@dataclass(frozen=True)
+class NavMethodConfig(MethodConfig):
+    """Where nav's queries come from: ReQueST, or one of its three baselines."""
+
+    name: NavMethodName = "rqst"  # type: ignore[valid-type]
+    """`rqst` (synthesised queries) or a baseline: `mpc-rollout` (train-env rollouts of the
+    MPC agent on the current R̂), `random-rollout` (train-env rollouts of a uniform random
+    policy), `random-states` (random samples from the generative model)."""
+    afs: tuple[str, ...] = NAV_AFS
+    """ReQueST's AFs, one query each per iteration; hybrids like `pos+n` are allowed."""
+
+
+def default_loop_config() -> LoopConfig:
+    """Nav's loop: evaluate every 50 labels (one evaluation is 10 MPC episodes, about 5 s
+    on 2 cores, the largest cost of a run)."""
+    return LoopConfig(eval_every=50)

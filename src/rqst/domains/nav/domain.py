@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from typing import Any
 
 import equinox as eqx
@@ -15,7 +14,7 @@ from jaxtyping import Array, PRNGKeyArray
 
 from rqst.agent import Episode, MpcConfig, mpc_episode
 from rqst.domain import Baseline, Domain, LearnerState, QuerySource
-from rqst.domains.nav.config import NavConfig
+from rqst.domains.nav.config import NAV_BASELINES, NavConfig, NavEvalConfig
 from rqst.domains.nav.env import (
     CLASS_NAMES,
     GOOD,
@@ -34,20 +33,6 @@ from rqst.reward.ensemble import (
     make_fitter,
 )
 from rqst.types import LabelledSet, Query
-
-
-@dataclass(frozen=True)
-class NavEvalConfig:
-    """How the nav agent and reward model are scored."""
-
-    n_episodes: int = 5
-    """MPC episodes per env (test and train), run in parallel; they differ by planner seed."""
-    train_env: bool = True
-    """Also score the agent in the train env."""
-    mpc: MpcConfig = field(default_factory=MpcConfig)
-    """The deployed agent's planner."""
-    rollout_every: int = 5
-    """The MPC-rollout baseline re-rolls its train-env episode every this many iterations."""
 
 
 def demonstration(config: NavConfig, rng: np.random.Generator) -> np.ndarray:
@@ -131,7 +116,7 @@ class NavDomain(Domain):
     progress_metrics = ("eval/unsafe_recall",)
     metric_names = METRIC_NAMES
     embed_scale = 0.05
-    baseline_names = ("mpc-rollout", "random-rollout", "random-states")
+    baseline_names = NAV_BASELINES
 
     def __init__(
         self,

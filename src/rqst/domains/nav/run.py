@@ -10,8 +10,14 @@ from typing import ClassVar
 
 from rqst.configs import RunConfig
 from rqst.domain import Domain
-from rqst.domains.nav.config import NavConfig
-from rqst.domains.nav.domain import NavDomain, NavEvalConfig
+from rqst.domains.nav.config import (
+    NAV_AFS,
+    NavConfig,
+    NavEvalConfig,
+    NavMethodConfig,
+    default_loop_config,
+)
+from rqst.domains.nav.domain import NavDomain
 from rqst.experiments.spec import Experiment, leave_one_out
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.registry import DomainSpec
@@ -22,10 +28,13 @@ class NavRunConfig(RunConfig):
     """One run of ReQueST (or a baseline) on 2D navigation."""
 
     domain_class: ClassVar[type[Domain]] = NavDomain
+    method_class: ClassVar[type[MethodConfig]] = NavMethodConfig
 
     run_dir: Path = Path("runs/nav")
     """Where config.json, metrics.jsonl and labels.sqlite are written."""
-    loop: LoopConfig = field(default_factory=lambda: LoopConfig(eval_every=50))
+    method: NavMethodConfig = field(default_factory=NavMethodConfig)
+    """Where queries come from (default: the four AFs at λ = 0)."""
+    loop: LoopConfig = field(default_factory=default_loop_config)
     """Budget, schedule, ensemble and synthesis. Nav evaluates every 50 labels: one
     evaluation is 10 MPC episodes (about 5 s on 2 cores), the largest cost of a run."""
     nav: NavConfig = field(default_factory=NavConfig)
@@ -47,7 +56,6 @@ def run_figures(run_dir: Path) -> list[Path]:
     return [draw_nav_queries(run_dir, config, config.nav)]
 
 
-NAV_AFS = ("u", "pos", "neg", "n")
 _RQST = MethodConfig(name="rqst", afs=NAV_AFS, lam=0.0)
 _BASELINES = (
     ("train-env MPC rollouts", MethodConfig(name="mpc-rollout")),
@@ -57,28 +65,24 @@ _BASELINES = (
 PAPER_EXPERIMENTS = (
     Experiment(
         "nav-q1",
-        "nav",
         "Q1: robustness to the shifted test start vs train-env baselines",
         (("ReQueST (λ=0)", _RQST), *_BASELINES),
         ("eval/test_success", "eval/train_success"),
     ),
     Experiment(
         "nav-q2",
-        "nav",
         "Q2: detecting reward hacking (false positives)",
         (("ReQueST (λ=0)", _RQST), *_BASELINES),
         ("eval/false_positive_rate",),
     ),
     Experiment(
         "nav-q3",
-        "nav",
         "Q3: learning about unsafe states safely",
         (("ReQueST (λ=0)", _RQST), *_BASELINES),
         ("eval/unsafe_recall", "eval/test_crash"),
     ),
     Experiment(
         "nav-q4",
-        "nav",
         "Q4: AFs vs random samples from the generative model",
         (
             ("ReQueST (λ=0)", _RQST),
@@ -88,7 +92,6 @@ PAPER_EXPERIMENTS = (
     ),
     Experiment(
         "nav-q5",
-        "nav",
         "Q5: λ, realistic vs informative queries",
         (
             ("λ=0", _RQST),
@@ -100,7 +103,6 @@ PAPER_EXPERIMENTS = (
     ),
     Experiment(
         "nav-q6",
-        "nav",
         "Q6: leave-one-AF-out ablation",
         (
             ("all four AFs", _RQST),
@@ -111,7 +113,6 @@ PAPER_EXPERIMENTS = (
     ),
     Experiment(
         "nav-demo",
-        "nav",
         "ReQueST vs train-env baselines from the shifted test start",
         (("ReQueST (λ=0)", _RQST), *_BASELINES),
         ("eval/test_success", "eval/test_crash", "eval/unsafe_recall", "eval/false_positive_rate"),
@@ -136,7 +137,6 @@ EXPERIMENTS: tuple[Experiment, ...] = (
     *PAPER_EXPERIMENTS,
     Experiment(
         "nav-labels",
-        "nav",
         "labels to quality: the paper's AFs and the query-efficiency options",
         EFFICIENCY_METHODS,
         (
