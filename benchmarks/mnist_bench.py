@@ -18,8 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rqst.domains.mnist.config import MnistConfig
-from rqst.domains.mnist.domain import MnistDomain, default_loop_config, default_method
+from rqst.domains.mnist.config import MnistConfig, default_loop_config, default_method
+from rqst.domains.mnist.domain import MnistDomain
 from rqst.loop import LoopConfig, MethodConfig, run_loop
 from rqst.reward.ensemble import init_ensemble, make_fitter
 from rqst.store import LabelStore

@@ -171,8 +171,8 @@ def experiment(name: str, target: str, *options: str, shown: str = "") -> tuple[
 
 def mnist(repeats: int, run: bool) -> list[tuple[str, float, str]]:
     from mnist_bench import time_queries, time_runs
-    from rqst.domains.mnist.config import MnistConfig
-    from rqst.domains.mnist.domain import MnistDomain, default_loop_config
+    from rqst.domains.mnist.config import MnistConfig, default_loop_config
+    from rqst.domains.mnist.domain import MnistDomain
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
