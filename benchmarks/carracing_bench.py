@@ -100,14 +100,9 @@ def vae_rows(repeats: int) -> list[Row]:
 
 def rnn_rows(repeats: int) -> list[Row]:
     """Training sequences/s of the default MDN-RNN (32-step windows, batch 16)."""
-    from rqst.generative.mdnrnn import (
-        Data,
-        MdnRnn,
-        MdnRnnConfig,
-        _optimizer,
-        _train_chunk,
-        init_streams,
-    )
+    from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig
+    from rqst.generative.mdnrnn_train import _optimizer, _train_chunk
+    from rqst.generative.mdnrnn_windows import Data, init_streams
 
     config = MdnRnnConfig()
     rng = np.random.default_rng(0)

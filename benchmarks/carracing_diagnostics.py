@@ -84,7 +84,7 @@ def plan_against_world(domain, ens, tracks: list[int], horizon: int) -> list[dic
     first `horizon` actions, scored in the dream, on the real frames, and by the env."""
     from rqst.domains.carracing.agent import plan, plan_prior
     from rqst.domains.carracing.collect import drive
-    from rqst.domains.carracing.model import real_states
+    from rqst.domains.carracing.model import real_states, speed_of
 
     model, config = domain.model, domain.evaluation.driver
     rewards = jnp.asarray(domain.class_rewards)
@@ -94,7 +94,7 @@ def plan_against_world(domain, ens, tracks: list[int], horizon: int) -> list[dic
             0,
         )
     )
-    speed = jax.jit(jax.vmap(lambda f: model.rnn.speed(f[-model.hidden :])))
+    speed = jax.jit(jax.vmap(lambda f: speed_of(model.rnn, f[-model.hidden :])))
     if config.proposals == "prior":
         prior = domain.world.prior
         first = jax.jit(lambda s, k: plan_prior(model, prior, ens, rewards, s, None, config, k)[0])
@@ -123,7 +123,7 @@ def plan_against_world(domain, ens, tracks: list[int], horizon: int) -> list[dic
                 speeds.append(env.speed())
             z = domain._driver.encode_batch(jnp.asarray(np.stack(frames)))
             feats, _ = real_states(model.rnn, z, jnp.asarray(actions))
-            head = np.asarray(speed(feats)) if model.rnn.speed_head is not None else None
+            head = np.asarray(speed(feats)) if model.rnn.aux_head is not None else None
             out.append(
                 {
                     "track": track,

@@ -13,10 +13,13 @@ import pytest
 
 from rqst.acquisition import parse_acquisition
 from rqst.domains.carracing.model import (
+    SPEED_SCALE,
+    CarRnnConfig,
     WorldModel,
     action_from_free,
     free_from_action,
     real_states,
+    speed_of,
 )
 from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig
 from rqst.optimize import OptimConfig
@@ -100,6 +103,21 @@ def test_real_states_continue_the_real_episode(world):
     )
     np.testing.assert_allclose(traj.features[0, 3:], feats[t, 3:], atol=1e-3)
     np.testing.assert_allclose(traj.states[0], z[t])
+
+
+def test_the_speed_head_is_the_mdnrnns_auxiliary_target_in_speed_units():
+    config = CarRnnConfig(latent_dim=3, hidden=8, n_mixtures=2, speed_weight=0.5)
+    assert (config.aux_weight, config.aux_scale) == (0.5, SPEED_SCALE)
+    rnn = MdnRnn(config, key=jax.random.key(0))
+    h = jax.random.normal(jax.random.key(1), (8,))
+    np.testing.assert_allclose(speed_of(rnn, h), rnn.aux(h) * SPEED_SCALE)
+    # A config without the head initialises the same LSTM and mixture head.
+    plain = MdnRnn(CarRnnConfig(latent_dim=3, hidden=8, n_mixtures=2), key=jax.random.key(0))
+    np.testing.assert_array_equal(plain.head.weight, rnn.head.weight)
+    with pytest.raises(ValueError, match="no speed head"):
+        speed_of(plain, h)
+    with pytest.raises(ValueError, match="speed_weight must be >= 0"):
+        CarRnnConfig(speed_weight=-1.0)
 
 
 @pytest.mark.parametrize("lam", [0.0, 1.0, math.inf])

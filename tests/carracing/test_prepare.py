@@ -4,6 +4,7 @@ caching, and damaged models."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -90,6 +91,19 @@ def test_inconsistent_prepare_configs_are_refused():
         PrepareConfig(rnn=dataclasses.replace(SMOKE.rnn, latent_dim=5))
     with pytest.raises(ValueError, match=r"probe_tracks must be >= 1, got 0"):
         dataclasses.replace(SMOKE, probe_tracks=0)
+
+
+def test_the_presets_step_directories_keep_their_names():
+    """A preparation made by an earlier version is found again: the MDN-RNN's and the
+    prior's directories are keyed by the same config fields and values (the speed head's
+    weight among the MDN-RNN's) as when they were made."""
+    root = Path("r")
+    names = {p: (rnn_dir(root, c).name, prior_dir(root, c).name) for p, c in PRESETS.items()}
+    assert names == {
+        "smoke": ("rnn-4800fb886c9f", "prior-459d4c1ca6ca"),
+        "fast": ("rnn-c6b8464943c5", "prior-5e5269fba6df"),
+        "paper": ("rnn-8014a2dc8c06", "prior-f7edf9be55e7"),
+    }
 
 
 def test_show_writes_the_figure_and_the_dream_gif(prepared, tmp_path):

@@ -11,15 +11,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from rqst.generative.mdnrnn import (
-    Data,
-    Lstm,
-    MdnRnn,
-    MdnRnnConfig,
-    Mixture,
-    evaluate_mdnrnn,
-    fit_mdnrnn,
-)
+from rqst.generative.mdnrnn import Lstm, MdnRnn, MdnRnnConfig, Mixture
+from rqst.generative.mdnrnn_eval import evaluate_mdnrnn
+from rqst.generative.mdnrnn_train import fit_mdnrnn
+from rqst.generative.mdnrnn_windows import Data
 
 
 def test_mixture_log_density_matches_scipy():
@@ -102,18 +97,18 @@ def test_dream_equals_feeding_back_the_mixture_mean_step_by_step():
 
 
 def test_windows_are_posterior_samples_or_means():
-    from rqst.generative.mdnrnn import _window_batch
+    from rqst.generative.mdnrnn_windows import window_batch
 
     mu = jnp.arange(2 * 11 * 2, dtype=jnp.float32).reshape(2, 11, 2)
     data = Data(mu, jnp.zeros_like(mu), jnp.zeros((2, 10, 1)), jnp.zeros((2, 11)))
-    z = _window_batch(data, jax.random.key(0), 4, 5, False, 3).z
+    z = window_batch(data, jax.random.key(0), 4, 5, False, 3).z
     assert np.all(np.isin(np.asarray(z), np.asarray(mu)))  # exactly the means
-    z = _window_batch(data, jax.random.key(0), 4, 5, True, 3).z
+    z = window_batch(data, jax.random.key(0), 4, 5, True, 3).z
     assert not np.any(np.isin(np.asarray(z), np.asarray(mu)))  # unit-variance noise added
 
 
 def test_dream_starts_fit_the_episode():
-    from rqst.generative.mdnrnn import dream_starts
+    from rqst.generative.mdnrnn_eval import dream_starts
 
     starts, h = dream_starts(400, 50)
     assert h == 50 and starts.tolist() == [50, 100, 150, 200, 250, 300, 350]
@@ -190,7 +185,8 @@ def test_episode_windows_carry_the_state_and_equal_one_long_unroll():
     """Truncated backpropagation through whole episodes: consecutive windows from the
     carried (h, c) give exactly the states and log-likelihoods of one unroll of the whole
     episode from zeros; past the episode's end the stream starts another from zeros."""
-    from rqst.generative.mdnrnn import Streams, advance_streams, stream_batch, window_loss
+    from rqst.generative.mdnrnn_train import window_loss
+    from rqst.generative.mdnrnn_windows import Streams, advance_streams, stream_batch
 
     mu, logvar, a = _episodes(3, 4)  # 30 steps: windows of 8 are 8, 8, 8 and 6 (masked)
     config = dataclasses.replace(TINY, sample_latents=False, batch_size=1)
@@ -222,7 +218,8 @@ def test_episode_windows_carry_the_state_and_equal_one_long_unroll():
 def test_windows_of_a_stream_mid_episode_start_from_the_carried_state():
     """Streams start at window boundaries with the state unrolled there from the episode's
     start, and a stream's window starts from that carried state, not from zeros."""
-    from rqst.generative.mdnrnn import init_streams, stream_batch, window_loss
+    from rqst.generative.mdnrnn_train import window_loss
+    from rqst.generative.mdnrnn_windows import init_streams, stream_batch
 
     mu, logvar, a = _episodes(2, 6)
     config = dataclasses.replace(TINY, sample_latents=False, batch_size=4)
@@ -246,18 +243,33 @@ def test_windows_of_a_stream_mid_episode_start_from_the_carried_state():
     assert np.all(moved[mid] > 1e-4) and np.all(moved[~mid] < 1e-6)
 
 
-def test_the_speed_head_learns_the_speed_and_needs_speeds():
+@dataclasses.dataclass(frozen=True)
+class _WithTarget(MdnRnnConfig):
+    """A domain's config with an auxiliary target, as a subclass sets one."""
+
+    @property
+    def aux_weight(self) -> float:
+        return 1.0
+
+    @property
+    def aux_scale(self) -> float:
+        return 20.0
+
+
+def test_an_auxiliary_head_learns_its_target_and_needs_one():
     mu, logvar, a = _episodes(20, 3)
-    speeds = (20.0 * np.abs(mu[..., 0]) + 5.0).astype(np.float32)
-    config = dataclasses.replace(TINY, speed_weight=1.0)
-    with pytest.raises(ValueError, match="speeds"):
+    target = (20.0 * np.abs(mu[..., 0]) + 5.0).astype(np.float32)
+    config = _WithTarget(**dataclasses.asdict(TINY))
+    with pytest.raises(ValueError, match="aux_target"):
         fit_mdnrnn(mu, logvar, a, config)
-    model, _ = fit_mdnrnn(mu, logvar, a, config, speeds=speeds)
+    model, _ = fit_mdnrnn(mu, logvar, a, config, aux_target=target)
     held_mu, _, held_a = _episodes(5, 11)
     held_v = 20.0 * np.abs(held_mu[..., 0]) + 5.0
     hs = jax.vmap(lambda z, x: model.hidden_states(z[:-1], x, None))(held_mu, held_a)
-    pred = np.asarray(jax.vmap(jax.vmap(model.speed))(hs))
+    pred = np.asarray(jax.vmap(jax.vmap(model.aux))(hs)) * config.aux_scale
     err = np.mean((pred - held_v[:, 1:]) ** 2)
     assert err < 0.5 * np.var(held_v[:, 1:]), (err, np.var(held_v[:, 1:]))
-    with pytest.raises(ValueError, match="speed head"):
-        MdnRnn(TINY, key=jax.random.key(0)).speed(jnp.zeros(TINY.hidden))
+    plain = MdnRnn(TINY, key=jax.random.key(0))
+    assert plain.aux_head is None
+    with pytest.raises(ValueError, match="auxiliary head"):
+        plain.aux(jnp.zeros(TINY.hidden))

@@ -1,51 +1,39 @@
 """The MDN-RNN of World Models (Ha & Schmidhuber 2018): an LSTM over (latent, action) that
-predicts the next VAE latent as a mixture of Gaussians, K per latent dimension.
+predicts the next VAE latent as a mixture of Gaussians, K per latent dimension: the config,
+the LSTM cell, the mixture and the model (training windows: `mdnrnn_windows`; fitting:
+`mdnrnn_train`; held-out figures: `mdnrnn_eval`).
 
 p(z_{t+1} | z_≤t, a_≤t) = Π_j Σ_k π_jk N(z_{t+1,j}; μ_jk, σ_jk²), where (π, μ, σ) are read
 from the LSTM's hidden state h_{t+1} after it consumed [z_t, a_t]. A temperature τ scales
 the mixture logits by 1/τ and the variances by τ, as World Models samples its dreams.
-Training, as the model is used (from an episode's reset, for hundreds of steps):
-truncated backpropagation through whole episodes. Each of `batch_size` streams walks
-through one training episode in consecutive windows of `seq_len` steps, the LSTM state
-(h, c) carried from one window to the next without gradient and zeros only at the
-episode's start; a stream that reaches its episode's end takes a fresh one
-(`windows="random"`: windows cut at random offsets, each from a zero state). Latents are
-sampled from the VAE's posterior per window (as World Models does; or its means). An
-optional head reads the car's speed from h (`speed_weight`), so the state is made to
-carry it. Chunks of steps between saved training states, so a killed fit resumes.
+A domain whose episodes carry a scalar the frames do not show may add a head that reads it
+linearly from h while the model trains (`MdnRnnConfig.aux_weight`, set by the domain's
+config), so the state is made to carry it.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import time
-from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from jaxtyping import Array, Float, PRNGKeyArray, Scalar
 
-from rqst.errors import ConfigError, NonFiniteError
-from rqst.generative.checkpoint import clear_train_state, load_train_state, save_train_state
-from rqst.generative.vae import data_fingerprint
+from rqst.errors import ConfigError
 
-Progress = Callable[[int, Mapping[str, float]], None]
 LOG_2PI = float(np.log(2 * np.pi))
-SPEED_SCALE = 50.0
-"""Speeds are divided by this for the speed head's squared error (the competent driver's
-cruising speed is about 1.5 of it)."""
 
 
 @dataclass(frozen=True)
 class MdnRnnConfig:
-    """Shape and training of the MDN-RNN."""
+    """Shape and training of the MDN-RNN.
+
+    A domain with an auxiliary target subclasses it with the target's own option and
+    overrides `aux_weight` and `aux_scale`.
+    """
 
     latent_dim: int = 32
     """Size of the VAE latent it predicts."""
@@ -82,9 +70,6 @@ class MdnRnnConfig:
     (h, c) carried across them, zeros only at an episode's start), so every LSTM state the
     model meets when used from a reset is one it was trained from; `random`: windows from
     random offsets, each from a zero state."""
-    speed_weight: float = 0.0
-    """Weight of an auxiliary squared error of the car's speed (÷ `SPEED_SCALE`) read
-    linearly from h_{t+1}; 0 leaves the head out. Needs the episodes' speeds."""
 
     def __post_init__(self) -> None:
         if min(self.latent_dim, self.action_dim, self.hidden, self.n_mixtures) < 1:
@@ -97,8 +82,17 @@ class MdnRnnConfig:
             raise ConfigError(
                 f"MdnRnnConfig.windows must be 'episodes' or 'random', got {self.windows!r}."
             )
-        if not self.speed_weight >= 0:
-            raise ConfigError(f"MdnRnnConfig.speed_weight must be >= 0, got {self.speed_weight}.")
+
+    @property
+    def aux_weight(self) -> float:
+        """Weight of the auxiliary target's squared error (÷ `aux_scale`²) in the training
+        loss, the target read linearly from h_{t+1}; 0, the default, leaves the head out."""
+        return 0.0
+
+    @property
+    def aux_scale(self) -> float:
+        """The auxiliary target's unit: the head reads the target ÷ this."""
+        return 1.0
 
 
 class Lstm(eqx.Module):
@@ -174,11 +168,12 @@ class Mixture(eqx.Module):
 
 
 class MdnRnn(eqx.Module):
-    """LSTM over [z_t, a_t] → (h, c); the mixture of z_{t+1} from h."""
+    """LSTM over [z_t, a_t] → (h, c); the mixture of z_{t+1} from h, and the auxiliary
+    target from h where the config weighs one."""
 
     lstm: Lstm
     head: eqx.nn.Linear
-    speed_head: eqx.nn.Linear | None
+    aux_head: eqx.nn.Linear | None
     latent_dim: int = eqx.field(static=True)
     n_mixtures: int = eqx.field(static=True)
     residual: bool = eqx.field(static=True)
@@ -188,9 +183,7 @@ class MdnRnn(eqx.Module):
         self.lstm = Lstm(config.latent_dim + config.action_dim, config.hidden, key=k1)
         out = 3 * config.latent_dim * config.n_mixtures
         self.head = eqx.nn.Linear(config.hidden, out, key=k2)
-        self.speed_head = (
-            eqx.nn.Linear(config.hidden, 1, key=k3) if config.speed_weight > 0 else None
-        )
+        self.aux_head = eqx.nn.Linear(config.hidden, 1, key=k3) if config.aux_weight > 0 else None
         self.latent_dim, self.n_mixtures = config.latent_dim, config.n_mixtures
         self.residual = config.residual
 
@@ -263,387 +256,9 @@ class MdnRnn(eqx.Module):
         """log p(z_{t+1}) of each step, read from the hidden state h_{t+1} after z_t."""
         return jax.vmap(lambda h, zp, zn: self.mixture(h, zp).log_prob(zn))(hs, z[:-1], z[1:])
 
-    def speed(self, h: Float[Array, " H"]) -> Scalar:
-        """The car's speed read from hidden state h (needs the speed head)."""
-        if self.speed_head is None:
-            raise ValueError("This MDN-RNN has no speed head (MdnRnnConfig.speed_weight = 0).")
-        return self.speed_head(h)[0] * SPEED_SCALE
-
-
-class Data(NamedTuple):
-    """Training episodes, on device: VAE posteriors [E, T + 1, d], actions [E, T, a] and
-    speeds [E, T + 1] (zeros when not given)."""
-
-    mu: Array
-    logvar: Array
-    actions: Array
-    speeds: Array
-
-
-class Streams(NamedTuple):
-    """Where each of the batch's streams is (`windows="episodes"`): its episode, the step
-    its next window starts at, and the LSTM state there."""
-
-    episode: Array
-    """[B] int32"""
-    offset: Array
-    """[B] int32"""
-    h: Array
-    """[B, H]"""
-    c: Array
-    """[B, H]"""
-
-
-class Batch(NamedTuple):
-    """One Adam step's windows: latents [B, L + 1, d], actions [B, L, a], speeds after each
-    action [B, L], which targets are real steps [B, L], and the LSTM state each starts from."""
-
-    z: Array
-    a: Array
-    speeds: Array
-    mask: Array
-    state: tuple[Array, Array]
-
-
-def _gather(data: Data, ep: Array, start: Array, length: int, key: PRNGKeyArray, sample: bool):
-    """Windows of `length` steps from (episode, start) pairs; steps past an episode's end
-    are clamped to it and masked out."""
-    n_steps = data.actions.shape[1]
-    t = start[:, None] + jnp.arange(length + 1)[None]
-    valid = t[:, 1:] <= n_steps
-    t = jnp.minimum(t, n_steps)
-    z_mu, z_lv = data.mu[ep[:, None], t], data.logvar[ep[:, None], t]
-    z = z_mu + jnp.exp(0.5 * z_lv) * jax.random.normal(key, z_mu.shape) if sample else z_mu
-    a = data.actions[ep[:, None], jnp.minimum(t[:, :-1], n_steps - 1)]
-    return z, a, data.speeds[ep[:, None], t[:, 1:]], valid.astype(jnp.float32)
-
-
-def _window_batch(
-    data: Data, key: PRNGKeyArray, batch: int, length: int, sample: bool, hidden: int
-) -> Batch:
-    """`windows="random"`: windows from random offsets, each from a zero LSTM state."""
-    k_ep, k_start, k_eps = jax.random.split(key, 3)
-    n_ep, n_steps = data.actions.shape[0], data.actions.shape[1]
-    ep = jax.random.randint(k_ep, (batch,), 0, n_ep)
-    start = jax.random.randint(k_start, (batch,), 0, n_steps - length + 1)
-    z, a, v, mask = _gather(data, ep, start, length, k_eps, sample)
-    zeros = jnp.zeros((batch, hidden))
-    return Batch(z, a, v, mask, (zeros, zeros))
-
-
-def init_streams(model: MdnRnn, data: Data, batch: int, length: int, key: PRNGKeyArray) -> Streams:
-    """`batch` streams, each on a random episode at a random window boundary, its LSTM
-    state unrolled there from the episode's start on the posterior means (so the streams
-    do not all reach their episodes' ends together, and no state is ever a zero one
-    mid-episode)."""
-    k_ep, k_at = jax.random.split(key)
-    n_ep, n_steps = data.actions.shape[0], data.actions.shape[1]
-    n_windows = -(-n_steps // length)
-    ep = jax.random.randint(k_ep, (batch,), 0, n_ep)
-    offset = jax.random.randint(k_at, (batch,), 0, n_windows) * length
-
-    def state_at(e: Array, off: Array) -> tuple[Array, Array]:
-        hs, cs = model.states(data.mu[e, :-1], data.actions[e], None)
-        h0, c0 = model.initial_state()
-        hs = jnp.concatenate([h0[None], hs])
-        cs = jnp.concatenate([c0[None], cs])
-        return hs[off], cs[off]
-
-    h, c = jax.vmap(state_at)(ep, offset)
-    return Streams(ep.astype(jnp.int32), offset.astype(jnp.int32), h, c)
-
-
-def stream_batch(
-    streams: Streams, data: Data, key: PRNGKeyArray, length: int, sample: bool
-) -> Batch:
-    """`windows="episodes"`: each stream's next window, from its carried state."""
-    z, a, v, mask = _gather(data, streams.episode, streams.offset, length, key, sample)
-    return Batch(z, a, v, mask, (streams.h, streams.c))
-
-
-def advance_streams(
-    streams: Streams,
-    last: tuple[Array, Array],
-    data: Data,
-    length: int,
-    key: PRNGKeyArray,
-) -> Streams:
-    """The streams after a window whose final LSTM states are `last` (taken without
-    gradient): one window on, or, past its episode's end, at the start of a random
-    episode with zero state."""
-    n_ep, n_steps = data.actions.shape[0], data.actions.shape[1]
-    offset = streams.offset + length
-    done = offset >= n_steps
-    fresh = jax.random.randint(key, streams.episode.shape, 0, n_ep).astype(jnp.int32)
-    h, c = jax.tree.map(jax.lax.stop_gradient, last)
-    keep = (~done)[:, None]
-    return Streams(
-        episode=jnp.where(done, fresh, streams.episode),
-        offset=jnp.where(done, 0, offset).astype(jnp.int32),
-        h=jnp.where(keep, h, 0.0),
-        c=jnp.where(keep, c, 0.0),
-    )
-
-
-def _optimizer(config: MdnRnnConfig) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(config.grad_clip), optax.adam(config.lr))
-
-
-def window_loss(model: MdnRnn, batch: Batch, config: MdnRnnConfig):
-    """The batch's mean negative log-likelihood per latent dimension over real steps, plus
-    `speed_weight` × the speed head's squared error; the NLL and each window's final
-    (h, c) as auxiliary outputs."""
-
-    def one(z, a, v, m, h0, c0):
-        hs, cs = model.states(z[:-1], a, (h0, c0))
-        logp = model.step_log_probs(hs, z)
-        sq = (
-            jnp.zeros_like(logp)
-            if model.speed_head is None
-            else (jax.vmap(model.speed)(hs) - v) ** 2 / SPEED_SCALE**2
-        )
-        return jnp.sum(logp * m), jnp.sum(sq * m), jnp.sum(m), (hs[-1], cs[-1])
-
-    h0, c0 = batch.state
-    logp, sq, n, last = jax.vmap(one)(batch.z, batch.a, batch.speeds, batch.mask, h0, c0)
-    n_total = jnp.maximum(jnp.sum(n), 1.0)
-    nll = -jnp.sum(logp) / n_total / config.latent_dim
-    return nll + config.speed_weight * jnp.sum(sq) / n_total, (nll, last)
-
-
-def _train_step(
-    params: MdnRnn,
-    opt_state: optax.OptState,
-    streams: Streams,
-    key: PRNGKeyArray,
-    data: Data,
-    config: MdnRnnConfig,
-    *,
-    static: MdnRnn,
-) -> tuple[MdnRnn, optax.OptState, Streams, PRNGKeyArray, Scalar]:
-    """One Adam step on a batch of windows (traced inside `_train_chunk`)."""
-    key, k_batch, k_next = jax.random.split(key, 3)
-    by_episode = config.windows == "episodes"
-    if by_episode:
-        batch = stream_batch(streams, data, k_batch, config.seq_len, config.sample_latents)
-    else:
-        batch = _window_batch(
-            data, k_batch, config.batch_size, config.seq_len, config.sample_latents, config.hidden
-        )
-
-    def loss_fn(p: MdnRnn):
-        return window_loss(eqx.combine(p, static), batch, config)
-
-    (_, (nll, last)), grads = eqx.filter_value_and_grad(loss_fn, has_aux=True)(params)
-    updates, opt_state = _optimizer(config).update(grads, opt_state, params)
-    if by_episode:
-        streams = advance_streams(streams, last, data, config.seq_len, k_next)
-    return eqx.apply_updates(params, updates), opt_state, streams, key, nll
-
-
-@eqx.filter_jit
-def _train_chunk(
-    params: MdnRnn,
-    static: MdnRnn,
-    opt_state: optax.OptState,
-    streams: Streams,
-    key: PRNGKeyArray,
-    data: Data,
-    config: MdnRnnConfig,
-    n: int,
-) -> tuple[MdnRnn, optax.OptState, Streams, PRNGKeyArray, Float[Array, " n"]]:
-    """`n` training steps in one scan (as fast per step as one jitted step at a time,
-    measured on 2 CPU cores, with one dispatch a chunk)."""
-
-    def body(carry, _):
-        params, opt_state, streams, key = carry
-        *carry, loss = _train_step(params, opt_state, streams, key, data, config, static=static)
-        return tuple(carry), loss
-
-    carry, losses = jax.lax.scan(body, (params, opt_state, streams, key), None, n)
-    return *carry, losses
-
-
-def fit_mdnrnn(
-    mu: Float[np.ndarray, "E T1 d"],
-    logvar: Float[np.ndarray, "E T1 d"],
-    actions: Float[np.ndarray, "E T a"],
-    config: MdnRnnConfig,
-    *,
-    speeds: Float[np.ndarray, "E T1"] | None = None,
-    progress: Progress | None = None,
-    checkpoint: Path | None = None,
-) -> tuple[MdnRnn, dict[str, np.ndarray]]:
-    """Fits the MDN-RNN on episodes of VAE posteriors (mean, log-variance) and actions.
-
-    Args:
-        mu, logvar: the VAE posterior of every frame of E equal-length episodes.
-        actions: the actions between them.
-        config: shape and training.
-        speeds: the car's speed at every frame, for the speed head (`speed_weight` > 0).
-        progress: called after every chunk as `progress(step, {"nll", "elapsed_s"})` with
-            the chunk's mean negative log-likelihood per latent dimension (nats).
-        checkpoint: where the training state is saved after every chunk and resumed from.
-
-    Returns:
-        The model and the per-step training loss (`nll`).
-    """
-    if actions.shape[1] < config.seq_len:
-        raise ConfigError(
-            f"fit_mdnrnn: episodes have {actions.shape[1]} steps, fewer than seq_len = "
-            f"{config.seq_len}; collect longer episodes or lower seq_len."
-        )
-    if mu.shape[-1] != config.latent_dim or actions.shape[-1] != config.action_dim:
-        raise ConfigError(
-            f"fit_mdnrnn: latents of size {mu.shape[-1]} and actions of size "
-            f"{actions.shape[-1]} do not match the config ({config.latent_dim}, "
-            f"{config.action_dim})."
-        )
-    if config.speed_weight > 0 and speeds is None:
-        raise ConfigError(
-            "fit_mdnrnn: MdnRnnConfig.speed_weight > 0 needs the episodes' speeds; pass "
-            "speeds=, or set speed_weight to 0."
-        )
-    used_speeds = speeds if config.speed_weight > 0 else None
-    data = Data(
-        jnp.asarray(mu, jnp.float32),
-        jnp.asarray(logvar, jnp.float32),
-        jnp.asarray(actions, jnp.float32),
-        jnp.zeros(mu.shape[:2], jnp.float32)
-        if used_speeds is None
-        else jnp.asarray(used_speeds, jnp.float32),
-    )
-    key = jax.random.key(config.seed)
-    init_key, stream_key, key = jax.random.split(key, 3)
-    model = MdnRnn(config, key=init_key)
-    streams = init_streams(model, data, config.batch_size, config.seq_len, stream_key)
-    params, static = eqx.partition(model, eqx.is_array)
-    opt_state = _optimizer(config).init(params)
-    done, losses = 0, np.zeros(0, np.float32)
-    arrays = (mu, logvar, actions) if used_speeds is None else (mu, logvar, actions, used_speeds)
-    meta = {
-        "config": json.loads(json.dumps(dataclasses.asdict(config))),
-        "data": [data_fingerprint(a) for a in arrays],
-    }
-    if checkpoint is not None and Path(checkpoint).exists():
-        (params, opt_state, streams), key, done, saved = load_train_state(
-            Path(checkpoint), (params, opt_state, streams), meta
-        )
-        losses = saved["nll"]
-    start = time.perf_counter()
-    history = [losses]
-    while done < config.n_steps:
-        n = min(config.steps_per_chunk, config.n_steps - done)
-        params, opt_state, streams, key, chunk = _train_chunk(
-            params, static, opt_state, streams, key, data, config, n
-        )
-        history.append(np.asarray(chunk))
-        done += n
-        if not np.all(np.isfinite(history[-1])):
-            raise NonFiniteError(
-                f"fit_mdnrnn: the loss became non-finite by step {done}; lower "
-                f"MdnRnnConfig.lr (now {config.lr}) or grad_clip (now {config.grad_clip})."
-            )
-        if checkpoint is not None and done < config.n_steps:
-            flat = {"nll": np.concatenate(history)}
-            save_train_state(Path(checkpoint), (params, opt_state, streams), key, done, flat, meta)
-        if progress is not None:
-            progress(
-                done, {"nll": float(np.mean(history[-1])), "elapsed_s": time.perf_counter() - start}
-            )
-    if checkpoint is not None:
-        clear_train_state(Path(checkpoint))
-    return eqx.combine(params, static), {"nll": np.concatenate(history)}
-
-
-@eqx.filter_jit
-def _episode_scores(model: MdnRnn, z: Array, a: Array) -> dict[str, Array]:
-    """Per episode: mean NLL per dimension, and squared errors of three predictors."""
-
-    def one(z, a):
-        hs = model.hidden_states(z[:-1], a, None)
-        mix = jax.vmap(model.mixture)(hs, z[:-1])
-        nll = -jax.vmap(lambda m, zn: m.log_prob(zn))(mix, z[1:])
-        target = z[1:]
-        return {
-            "nll": jnp.mean(nll) / z.shape[-1],
-            "mse_mean": jnp.mean((jax.vmap(lambda m: m.mean())(mix) - target) ** 2),
-            "mse_mode": jnp.mean((jax.vmap(lambda m: m.mode_mean())(mix) - target) ** 2),
-            "mse_copy": jnp.mean((z[:-1] - target) ** 2),
-        }
-
-    return jax.vmap(one)(z, a)
-
-
-def dream_starts(n_steps: int, horizon: int) -> tuple[np.ndarray, int]:
-    """Start steps of the open-loop evaluation in an episode of `n_steps` actions: every
-    `horizon` steps from `horizon` (the LSTM warms up on the real latents before each),
-    at least one; and the horizon, shortened if the episode is too short for one."""
-    horizon = max(1, min(horizon, n_steps - 1))
-    first = max(1, min(horizon, n_steps - horizon))
-    return np.arange(first, n_steps - horizon + 1, horizon), horizon
-
-
-@eqx.filter_jit
-def _dream_errors(model: MdnRnn, z: Array, a: Array, starts: Array, horizon: int) -> Array:
-    """[episodes, starts, 2, horizon]: per-step squared error (mean over dims) of the
-    open-loop mixture-mean dream and of holding the start latent, against the real one."""
-
-    def one(z, a):
-        hs, cs = model.states(z[:-1], a, None)
-
-        def from_start(s):
-            pred = model.dream(
-                (hs[s - 1], cs[s - 1]), z[s], jax.lax.dynamic_slice_in_dim(a, s, horizon)
-            )
-            real = jax.lax.dynamic_slice_in_dim(z, s + 1, horizon)
-            return jnp.stack(
-                [jnp.mean((pred - real) ** 2, axis=-1), jnp.mean((z[s] - real) ** 2, axis=-1)]
-            )
-
-        return jax.vmap(from_start)(starts)
-
-    return jax.vmap(one)(z, a)
-
-
-def evaluate_mdnrnn(
-    model: MdnRnn,
-    mu: np.ndarray,
-    actions: np.ndarray,
-    train_mu: np.ndarray,
-    *,
-    horizon: int = 50,
-) -> dict[str, float]:
-    """Held-out next-latent figures on whole episodes of VAE posterior means.
-
-    One step ahead, the LSTM fed the real latents from zeros at the episode's start:
-    `nll`, the MDN's negative log-likelihood per latent dimension (nats), against a "copy
-    the last latent" Gaussian z_{t+1} ~ N(z_t, s²) with s² per dimension fitted on the
-    training episodes (`nll_copy`); squared errors of the mixture mean (`mse_mean`), of
-    τ → 0, each dimension's most probable component's mean (`mse_mode`), and of copying the
-    last latent (`mse_copy`). Open loop, as a query is made: from real starts every
-    `horizon` steps, the mixture-mean dream under the real actions (`dream_mse_10`,
-    `dream_mse_H`: squared error 10 and `horizon` steps ahead) against holding the start
-    latent (`hold_mse_10`, `hold_mse_H`).
-    """
-    z = jnp.asarray(mu, jnp.float32)
-    a = jnp.asarray(actions, jnp.float32)
-    scores = {k: float(np.mean(v)) for k, v in _episode_scores(model, z, a).items()}
-    step_var = np.var(np.diff(train_mu, axis=1).reshape(-1, train_mu.shape[-1]), axis=0) + 1e-6
-    diff = np.diff(mu, axis=1)
-    nll_copy = 0.5 * (diff**2 / step_var + np.log(step_var) + LOG_2PI)
-    scores["nll_copy"] = float(np.mean(nll_copy))
-    starts, horizon = dream_starts(actions.shape[1], horizon)
-    errors = np.asarray(_dream_errors(model, z, a, jnp.asarray(starts), horizon))
-    per_step = errors.mean(axis=(0, 1))  # [2, horizon]
-    at = min(10, horizon)
-    scores["horizon"] = horizon
-    scores.update(
-        {
-            f"dream_mse_{at}": float(per_step[0, at - 1]),
-            f"hold_mse_{at}": float(per_step[1, at - 1]),
-            f"dream_mse_{horizon}": float(per_step[0, -1]),
-            f"hold_mse_{horizon}": float(per_step[1, -1]),
-        }
-    )
-    return scores
+    def aux(self, h: Float[Array, " H"]) -> Scalar:
+        """The auxiliary target ÷ `MdnRnnConfig.aux_scale` read from hidden state h (needs
+        the auxiliary head)."""
+        if self.aux_head is None:
+            raise ValueError("This MDN-RNN has no auxiliary head (its config's aux_weight = 0).")
+        return self.aux_head(h)[0]

@@ -9,23 +9,61 @@ dimension j, and log p(τ) = −Σ_t CE(softmax(m_t), ψ_t), ψ_t the MDN's own
 A transition's reward-model input is [z_{t+1}, c_{t+1}, h_{t+1}] (the latent and the LSTM's
 cell and hidden state after the step, as the reference implementation's): a frame alone
 does not show how fast the car goes, the LSTM's state can. Its novelty embedding is z_{t+1}.
+The MDN-RNN may be fitted with a head that reads the car's speed from h
+(:class:`CarRnnConfig`), so the state is made to carry it.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, PRNGKeyArray, PyTree
+from jaxtyping import Array, Float, PRNGKeyArray, PyTree, Scalar
 
+from rqst.errors import ConfigError
 from rqst.generative.base import GenerativeModel, QueryTrajectory
-from rqst.generative.mdnrnn import MdnRnn
+from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig
 
 ACTION_DIM = 3
 ACTION_LOW = np.array([-1.0, 0.0, 0.0], np.float32)
 ACTION_HIGH = np.array([1.0, 1.0, 1.0], np.float32)
 """The actions' bounds: steer ∈ [−1, 1], gas ∈ [0, 1], brake ∈ [0, 1]."""
+SPEED_SCALE = 50.0
+"""Speeds are divided by this for the speed head's squared error (the competent driver's
+cruising speed is about 1.5 of it)."""
+
+
+@dataclass(frozen=True)
+class CarRnnConfig(MdnRnnConfig):
+    """The MDN-RNN of Car Racing: the generic one, with the car's speed as its auxiliary
+    target (a head reads it linearly from h_{t+1} while the model trains)."""
+
+    speed_weight: float = 0.0
+    """Weight of an auxiliary squared error of the car's speed (÷ `SPEED_SCALE`) read
+    linearly from h_{t+1}; 0 leaves the head out. Needs the episodes' speeds."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.speed_weight >= 0:
+            raise ConfigError(f"CarRnnConfig.speed_weight must be >= 0, got {self.speed_weight}.")
+
+    @property
+    def aux_weight(self) -> float:
+        return self.speed_weight
+
+    @property
+    def aux_scale(self) -> float:
+        return SPEED_SCALE
+
+
+def speed_of(rnn: MdnRnn, h: Float[Array, " H"]) -> Scalar:
+    """The car's speed read from hidden state h (needs the speed head: `speed_weight` > 0)."""
+    if rnn.aux_head is None:
+        raise ValueError("This MDN-RNN has no speed head (CarRnnConfig.speed_weight = 0).")
+    return rnn.aux(h) * SPEED_SCALE
 
 
 def action_from_free(v: Float[Array, "... 3"]) -> Float[Array, "... 3"]:

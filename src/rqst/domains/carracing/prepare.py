@@ -39,7 +39,7 @@ from rqst.domains.carracing.collect import (
 )
 from rqst.domains.carracing.drivers import POLICIES, PolicyName
 from rqst.domains.carracing.env import CLASS_NAMES, CLASS_REWARDS, EnvConfig
-from rqst.domains.carracing.model import ACTION_HIGH, ACTION_LOW
+from rqst.domains.carracing.model import ACTION_HIGH, ACTION_LOW, CarRnnConfig
 from rqst.domains.carracing.user import (
     UserConfig,
     UserModel,
@@ -50,7 +50,9 @@ from rqst.domains.carracing.user import (
 from rqst.domains.carracing.user import report as user_report
 from rqst.errors import ConfigError
 from rqst.generative.checkpoint import saved_step
-from rqst.generative.mdnrnn import MdnRnn, MdnRnnConfig, evaluate_mdnrnn, fit_mdnrnn
+from rqst.generative.mdnrnn import MdnRnn
+from rqst.generative.mdnrnn_eval import evaluate_mdnrnn
+from rqst.generative.mdnrnn_train import fit_mdnrnn
 from rqst.generative.policy import BehaviourPrior, PolicyConfig, evaluate_policy, fit_policy
 from rqst.generative.vae import ConvVaeConfig, Vae
 from rqst.generative.vae_cache import load_vae, save_vae
@@ -65,8 +67,9 @@ class PrepareConfig:
     """The labelled episodes."""
     vae: ConvVaeConfig = field(default_factory=ConvVaeConfig)
     """The frames' VAE (World Models' shapes: 32-d latent, 4 convolutions)."""
-    rnn: MdnRnnConfig = field(default_factory=MdnRnnConfig)
-    """The MDN-RNN (World Models' shapes: LSTM 256, 5 Gaussians per latent dimension)."""
+    rnn: CarRnnConfig = field(default_factory=CarRnnConfig)
+    """The MDN-RNN (World Models' shapes: LSTM 256, 5 Gaussians per latent dimension) and
+    its speed head."""
     user: UserConfig = field(default_factory=UserConfig)
     """The simulated user of synthetic transitions."""
     prior: PolicyConfig = field(default_factory=PolicyConfig)
@@ -127,7 +130,7 @@ PRESETS: dict[str, PrepareConfig] = {
         vae=ConvVaeConfig(
             latent_dim=8, channels=(4, 8, 16, 32), n_steps=30, steps_per_chunk=10, batch_size=8
         ),
-        rnn=MdnRnnConfig(latent_dim=8, hidden=16, seq_len=16, n_steps=30, steps_per_chunk=10),
+        rnn=CarRnnConfig(latent_dim=8, hidden=16, seq_len=16, n_steps=30, steps_per_chunk=10),
         user=UserConfig(width=16, n_steps=50),
         prior=PolicyConfig(width=16, n_steps=60, steps_per_chunk=20, batch_size=64),
         held_out_every=4,
@@ -136,13 +139,13 @@ PRESETS: dict[str, PrepareConfig] = {
     "fast": PrepareConfig(
         collect=CollectConfig(n_episodes=80, steps=400, policies=EXPLORER_HEAVY),
         vae=ConvVaeConfig(n_steps=1200, steps_per_chunk=100),
-        rnn=MdnRnnConfig(n_steps=2000, speed_weight=1.0),
+        rnn=CarRnnConfig(n_steps=2000, speed_weight=1.0),
         held_out_every=7,
     ),
     "paper": PrepareConfig(
         collect=CollectConfig(n_episodes=160, steps=1000, policies=EXPLORER_HEAVY),
         vae=ConvVaeConfig(n_steps=6000, steps_per_chunk=200),
-        rnn=MdnRnnConfig(n_steps=6000, steps_per_chunk=200, speed_weight=1.0),
+        rnn=CarRnnConfig(n_steps=6000, steps_per_chunk=200, speed_weight=1.0),
         held_out_every=7,
     ),
 }
@@ -472,7 +475,7 @@ def fit_rnn_step(config: PrepareConfig, root: Path, *, progress: bool = True) ->
         latents.logvar[train_idx],
         latents.actions[train_idx],
         config.rnn,
-        speeds=latents.speeds[train_idx],
+        aux_target=latents.speeds[train_idx],
         progress=report,
         checkpoint=state,
     )
