@@ -80,7 +80,7 @@ def make_synthesiser(
         scale: ℓ, the length scale in embedding space of the repulsion and of J_v.
 
     Returns:
-        `synth(ensemble, ref, class_rewards, others=None, visits=None, *, key) ->
+        `synth(ensemble, ref, class_rewards, *, others=None, visits=None, key) ->
         (trajectory, J value, steps, nan flag)`; `others` and `visits` are (embeddings
         [K, e], mask [K]) pairs: the round's earlier queries' states, and the states the
         agent would visit (for J_v).
@@ -99,16 +99,22 @@ def make_synthesiser(
         ens: RewardEnsemble,
         ref: PaddedSet,
         class_rewards: Float[Array, " C"],
+        *,
         others: tuple[Array, Array] | None = None,
         visits: tuple[Array, Array] | None = None,
-        *,
         key: PRNGKeyArray,
     ) -> tuple[QueryTrajectory, Array, Array, Array]:
         note_trace(f"synthesise:{acquisition.name}")
         k_start, k_init, k_ref = jax.random.split(key, 3)
         z0 = model.sample_start(key=k_start)
         af = acquisition.bind(
-            ens, ref, class_rewards, config.novelty_samples, key=k_ref, visits=visits, scale=scale
+            ens,
+            ref,
+            class_rewards,
+            n_ref_samples=config.novelty_samples,
+            key=k_ref,
+            visits=visits,
+            scale=scale,
         )
 
         def objective(params):

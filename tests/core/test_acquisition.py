@@ -7,16 +7,28 @@ import pytest
 from tests.reference import member_probs_np
 
 from rqst.acquisition import (
-    AF_NAMES,
+    ACQUISITIONS,
+    BUILTIN_AFS,
     Acquisition,
+    AfContext,
+    AfSpec,
     kl_disagreement,
     novelty,
     parse_acquisition,
+    register_acquisition,
     reward_sum,
     safe_norm,
     uncertainty,
+    unregister_acquisition,
 )
+from rqst.agent import MpcConfig
+from rqst.domains.nav.config import NavConfig
+from rqst.domains.nav.domain import NavDomain, NavEvalConfig
+from rqst.loop import LoopConfig, MethodConfig, run_loop
+from rqst.optimize import OptimConfig
 from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble
+from rqst.store import LabelStore
+from rqst.synthesis import SynthesisConfig
 from rqst.types import ABSTAIN, LabelledSet
 
 CLASS_REWARDS = np.array([-10.0, 0.0, 1.0], np.float32)
@@ -155,7 +167,7 @@ def test_subsampled_novelty_is_unbiased(ens):
 
     @jax.jit
     def estimate(key):
-        return acq.bind(ens, ref, rewards, 3, key=key)(q, q)
+        return acq.bind(ens, ref, rewards, n_ref_samples=3, key=key)(q, q)
 
     values = jax.vmap(estimate)(jax.random.split(jax.random.key(0), 4000))
     exact = novelty_np(QUERY)
@@ -163,7 +175,9 @@ def test_subsampled_novelty_is_unbiased(ens):
     assert float(jnp.std(values)) > 1e-3
     np.testing.assert_allclose(float(jnp.mean(values)), exact, rtol=0, atol=5e-3)
     # Without a key, bind uses every reference state.
-    np.testing.assert_allclose(float(acq.bind(ens, ref, rewards, 3)(q, q)), exact, rtol=1e-5)
+    np.testing.assert_allclose(
+        float(acq.bind(ens, ref, rewards, n_ref_samples=3)(q, q)), exact, rtol=1e-5
+    )
 
 
 def test_subsampling_uses_every_state_while_few_are_labelled(ens):
@@ -176,7 +190,7 @@ def test_subsampling_uses_every_state_while_few_are_labelled(ens):
 
     @jax.jit
     def estimate(key):
-        return acq.bind(ens, ref, jnp.asarray(CLASS_REWARDS), 8, key=key)(q, q)
+        return acq.bind(ens, ref, jnp.asarray(CLASS_REWARDS), n_ref_samples=8, key=key)(q, q)
 
     values = np.asarray(jax.vmap(estimate)(jax.random.split(jax.random.key(0), 50)))
     np.testing.assert_allclose(values, novelty_np(QUERY), rtol=1e-5)
@@ -219,7 +233,7 @@ def test_parse_acquisition_rejects_with_valid_names(spec):
     with pytest.raises(ValueError) as err:
         parse_acquisition(spec)
     message = str(err.value)
-    for name in AF_NAMES:
+    for name in ACQUISITIONS:
         assert repr(name) in message or f"{name} (" in message, (name, message)
 
 
@@ -227,6 +241,111 @@ def test_uses_reward():
     assert parse_acquisition("pos+n").uses_reward
     assert parse_acquisition("neg").uses_reward
     assert not parse_acquisition("u+n").uses_reward
+
+
+# --- the table of AFs, and one registered from outside ---------------------------------
+
+
+def test_the_table_holds_rqsts_afs_with_what_each_needs():
+    builtin = {spec.name: (spec.symbol, spec.needs) for spec in BUILTIN_AFS}
+    assert builtin == {
+        "u": ("J_u", ()),
+        "pos": ("J_+", ("reward",)),
+        "neg": ("J_-", ("reward",)),
+        "n": ("J_n", ("data",)),
+        "v": ("J_v", ("visits",)),
+    }
+    assert tuple(ACQUISITIONS)[:5] == tuple(builtin)
+    assert all(ACQUISITIONS[spec.name] is spec for spec in BUILTIN_AFS)
+    assert parse_acquisition("u+0.5*n").needs == {"data"}
+    hybrid = parse_acquisition("neg+v")
+    assert (hybrid.uses_reward, hybrid.uses_data, hybrid.uses_visits) == (True, False, True)
+
+
+def test_an_acquisition_of_an_unknown_name_is_refused_not_taken_for_novelty():
+    with pytest.raises(ValueError, match="Unknown acquisition function 'zz'") as err:
+        Acquisition(terms=((1.0, "u"), (1.0, "zz")))
+    assert all(f"{name} (" in str(err.value) for name in ACQUISITIONS)
+
+
+def closeness(c: AfContext) -> jax.Array:
+    """J_o: −Σ_t ‖f(s_t)‖, highest for queries whose states embed near the origin."""
+    return -jnp.sum(safe_norm(c.embeds))
+
+
+TOY = AfSpec(
+    name="toy", symbol="J_o", description="−Σ‖f(s)‖: states near the origin", value=closeness
+)
+
+
+@pytest.fixture
+def toy():
+    """The README's recipe "Add an acquisition function", taken back after the test."""
+    yield register_acquisition(TOY)
+    unregister_acquisition("toy")
+
+
+def test_a_registered_af_is_parsed_summed_and_valued_by_hand(ens, toy):
+    acq = parse_acquisition("toy+0.5*u")
+    assert acq.terms == ((1.0, "toy"), (0.5, "u")) and acq.needs == frozenset()
+    assert MethodConfig(afs=("toy", "n+2*toy"), lam=0.0).acquisitions[1].name == "n+2*toy"
+    with pytest.raises(ValueError, match=r"toy \(J_o: −Σ‖f\(s\)‖"):
+        parse_acquisition("toy+zz")
+    q = QUERY.astype(np.float64)
+    expected = -np.sum(np.linalg.norm(q, axis=1)) + 0.5 * np.mean(
+        [kl_np(member_probs_np(ens, x)) for x in QUERY]
+    )
+    got = acq(ens, padded_ref(), jnp.asarray(CLASS_REWARDS), jnp.asarray(QUERY), jnp.asarray(QUERY))
+    np.testing.assert_allclose(float(got), expected, rtol=1e-5)
+
+
+def test_registration_refuses_a_taken_or_malformed_name_and_can_be_undone():
+    with pytest.raises(ValueError, match="exists already"):
+        register_acquisition(AfSpec("n", "J_x", "another novelty", closeness))
+    for bad in ("Toy", "2x", "a+b", "", "a b"):
+        with pytest.raises(ValueError, match="lower-case letters"):
+            AfSpec(bad, "J_x", "x", closeness)
+    with pytest.raises(ValueError, match="needs"):
+        AfSpec("x", "J_x", "x", closeness, needs=("labels",))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="rqst's own"):
+        unregister_acquisition("n")
+    register_acquisition(AfSpec("near_2", "J_2", "x", closeness, needs=["data"]))  # type: ignore[arg-type]
+    assert parse_acquisition("u+near_2").uses_data
+    unregister_acquisition("near_2")
+    with pytest.raises(ValueError, match="Unknown acquisition function 'near_2'"):
+        parse_acquisition("near_2")
+    with pytest.raises(ValueError, match="No AF is registered"):
+        unregister_acquisition("near_2")
+
+
+def test_rqst_runs_on_nav_with_a_registered_af(toy, tmp_path):
+    mpc = MpcConfig(
+        horizon=50,
+        replan_every=50,
+        action_repeat=5,
+        n_restarts=1,
+        first=OptimConfig(lr=0.1, max_steps=5),
+        replan=OptimConfig(lr=0.1, max_steps=5),
+    )
+    domain = NavDomain(
+        NavConfig(max_steps=50), NavEvalConfig(n_episodes=1, train_env=False, mpc=mpc)
+    )
+    loop = LoopConfig(
+        budget=2,
+        eval_every=2,
+        ensemble=EnsembleConfig(n_steps=20, refit_steps=5, batch_size=0),
+        synthesis=SynthesisConfig(novelty_samples=0, optim=OptimConfig(max_steps=20)),
+    )
+    store = LabelStore(tmp_path / "labels.sqlite", "toy")
+    result = run_loop(
+        domain, MethodConfig(afs=("toy",), lam=0.0), loop, store=store, progress=False
+    )
+    assert [r["n_queries"] for r in result.records] == [0, 2]
+    queries = [query for iteration, _, query, _ in store.records() if iteration >= 0]
+    assert [q.source for q in queries] == ["toy", "toy"]
+    for q in queries:  # each was synthesised on J_o: its value is J_o of its states
+        closeness_np = -np.sum(np.linalg.norm(q.embeds.astype(np.float64), axis=1))
+        np.testing.assert_allclose(q.info["value"], closeness_np, rtol=1e-5)
 
 
 def test_safe_norm_finite_gradient_at_zero():

@@ -227,7 +227,7 @@ def test_a_diverse_round_does_not_ask_the_same_thing_twice():
             points = jnp.zeros((4, 2))
             mask = jnp.zeros(4)
             for i, k in enumerate(keys):
-                traj = synth(ens, data, rewards, (points, mask), None, key=k)[0]
+                traj = synth(ens, data, rewards, others=(points, mask), key=k)[0]
                 points, mask = points.at[i].set(traj.embeds[0]), mask.at[i].set(1.0)
             d = np.linalg.norm(np.asarray(points)[:, None] - np.asarray(points)[None], axis=-1)
             gaps[name].append(d[np.triu_indices(4, 1)].min())

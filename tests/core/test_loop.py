@@ -242,9 +242,9 @@ def test_each_af_is_synthesised_against_the_iterations_earlier_labels(
     def spying(model, acq, lam, config, **options):
         synth = make(model, acq, lam, config, **options)
 
-        def call(ens, ref, rewards, *extra, key):
+        def call(ens, ref, rewards, **inputs):
             seen.append((acq.name, int(np.asarray(ref.mask).sum())))
-            return synth(ens, ref, rewards, *extra, key=key)
+            return synth(ens, ref, rewards, **inputs)
 
         return call
 

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
-from rqst.acquisition import AF_SYMBOLS
+from rqst.acquisition import ACQUISITIONS
 from rqst.loop import MethodConfig
 
 PlotKind = Literal["curves", "lambda"]
@@ -51,5 +51,6 @@ def leave_one_out(
 ) -> tuple[tuple[str, MethodConfig], ...]:
     """Q6's ablations: ("without J_x", `method(afs without x)`) for each AF x of `afs`."""
     return tuple(
-        (f"without {AF_SYMBOLS[drop]}", method(tuple(a for a in afs if a != drop))) for drop in afs
+        (f"without {ACQUISITIONS[drop].symbol}", method(tuple(a for a in afs if a != drop)))
+        for drop in afs
     )

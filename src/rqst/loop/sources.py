@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
+from rqst.acquisition import afs_without, symbols_needing
 from rqst.domain import Domain, LearnerState, QuerySource
 from rqst.errors import ConfigError
 from rqst.loop.ahead import settle, take
@@ -39,13 +40,15 @@ class SynthesisSource(QuerySource):
         self._prepared: dict[tuple[int, int], Future] = {}  # (iteration, slot) → synthesis
         self._compiling: dict[int, Future] = {}  # slot → a compile-only synthesis
         self.class_rewards = jnp.asarray(domain.class_rewards)
+        has_agent = type(domain).agent_visits is not Domain.agent_visits
         if not np.any(domain.class_rewards):
             useless = [a.name for a in method.acquisitions if a.uses_reward]
             if useless:
+                usable = afs_without("reward") if has_agent else afs_without("reward", "visits")
                 raise ConfigError(
                     f"{useless} use predicted reward, but {domain.name!r} has no class "
-                    "rewards (R_c are all zero), so J_+ and J_- mean nothing there; use "
-                    "u and n."
+                    f"rewards (R_c are all zero), so {symbols_needing('reward')} mean "
+                    f"nothing there; use {usable}."
                 )
         self.domain = domain
         self.diversity = method.diversity
@@ -58,10 +61,11 @@ class SynthesisSource(QuerySource):
             for acq, lam in zip(method.acquisitions, method.lambdas, strict=True)
         ]
         self.use_visits = any(acq.uses_visits for acq in method.acquisitions)
-        if self.use_visits and type(domain).agent_visits is Domain.agent_visits:
+        if self.use_visits and not has_agent:
+            blind = [a.name for a in method.acquisitions if a.uses_visits]
             raise ConfigError(
-                f"J_v (`v`) weighs uncertainty by the states an agent would visit, and "
-                f"{domain.name!r} has no agent to imagine them; use u, pos, neg or n."
+                f"{blind} read the states an agent would visit, and {domain.name!r} has no "
+                f"agent to imagine them; use {afs_without('visits')}."
             )
         # A query that reads the labels, or (diverse rounds) the round's earlier queries,
         # cannot be made before the answers it depends on.
@@ -82,9 +86,13 @@ class SynthesisSource(QuerySource):
     ) -> Any:
         others, visits = inputs
         out = self.synths[i](
-            state.ensemble, state.data, self.class_rewards, others, visits,
+            state.ensemble,
+            state.data,
+            self.class_rewards,
+            others=others,
+            visits=visits,
             key=jax.random.fold_in(key, i),
-        )  # fmt: skip
+        )
         return jax.block_until_ready(out)
 
     def _start_round(self, state: LearnerState, key: PRNGKeyArray) -> None:
