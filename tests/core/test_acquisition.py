@@ -280,7 +280,8 @@ TOY = AfSpec(
 
 @pytest.fixture
 def toy():
-    """The README's recipe "Add an acquisition function", taken back after the test."""
+    """The README's recipe "Adding an acquisition function" (`closeness`, `TOY`), taken
+    back after the test."""
     yield register_acquisition(TOY)
     unregister_acquisition("toy")
 
@@ -319,6 +320,7 @@ def test_registration_refuses_a_taken_or_malformed_name_and_can_be_undone():
 
 
 def test_rqst_runs_on_nav_with_a_registered_af(toy, tmp_path):
+    """The README's recipe "Adding an acquisition function" end to end, on a budget of 2."""
     mpc = MpcConfig(
         horizon=50,
         replan_every=50,

@@ -36,7 +36,8 @@ class MethodConfig:
     MPC agent on the current R̂), `random-rollout` (train-env rollouts of a uniform random
     policy), `random-states` (random samples from the generative model)."""
     afs: tuple[str, ...] = ("u", "pos", "neg", "n")
-    """ReQueST's AFs, one query each per iteration; hybrids like `pos+n` are allowed."""
+    """ReQueST's AFs, one query each per iteration: u, pos, neg, n, v or one registered
+    with rqst.acquisition.register_acquisition; hybrids like `pos+n` are allowed."""
     lam: float | None = None
     """λ for every AF (inf = shooting); None: each AF's default for the domain."""
     af_lams: tuple[float, ...] = ()
