@@ -36,7 +36,8 @@ class MethodConfig:
     `baseline_names`; the run config checks). A domain's subclass offers them as choices
     (`method_choices`) and says what each is."""
     afs: tuple[str, ...] = ("u", "pos", "neg", "n")
-    """ReQueST's AFs, one query each per iteration; hybrids like `pos+n` are allowed."""
+    """ReQueST's AFs, one query each per iteration: u, pos, neg, n, v or one registered
+    with rqst.acquisition.register_acquisition; hybrids like `pos+n` are allowed."""
     lam: float | None = None
     """λ for every AF (inf = shooting); None: each AF's default for the domain."""
     af_lams: tuple[float, ...] = ()
