@@ -109,7 +109,13 @@ class Domain(abc.ABC):
 
     @abc.abstractmethod
     def true_labels(self, query: Query) -> np.ndarray:
-        """The simulated user's labels for a query ([T] class indices)."""
+        """The simulated user's labels for a query ([T] class indices).
+
+        This is where a domain declares its simulated user: `--user simulated` answers
+        with it (through `rqst.loop.SimulatedUser`, which adds `--labeller`'s noise and
+        abstention), and the initial data are labelled by it. A domain whose user is a
+        model standing in for a person keeps that model beside it, in its `user.py`.
+        """
 
     def agent_visits(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> np.ndarray | None:
         """Embeddings [K, e] (K fixed) of states the current agent would visit planning on

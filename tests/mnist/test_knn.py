@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rqst.domains.mnist.data import load_mnist, make_splits
-from rqst.users.knn import knn_label, knn_predict_proba
+from rqst.domains.mnist.user import knn_label, knn_predict_proba
 
 
 def test_hand_computed_example():

@@ -25,6 +25,7 @@ from rqst.domain import Baseline, Domain, QuerySource
 from rqst.domains.mnist.config import MnistConfig
 from rqst.domains.mnist.data import N_DIGITS, load_mnist, make_splits
 from rqst.domains.mnist.model import MnistModel
+from rqst.domains.mnist.user import knn_label
 from rqst.generative.vae_cache import fit_or_load_vae
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.optimize import OptimConfig
@@ -37,7 +38,6 @@ from rqst.reward.ensemble import (
 )
 from rqst.synthesis import SynthesisConfig
 from rqst.types import LabelledSet, Query
-from rqst.users.knn import knn_label
 
 MNIST_ENSEMBLE = EnsembleConfig(hidden=(256, 256), batch_size=128, refit_steps=25)
 """The SPEC's classifier ensemble (m = 4, 2 × 256). Warm refits of 25 steps on batches of

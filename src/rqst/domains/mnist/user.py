@@ -1,4 +1,5 @@
-"""A distance-weighted k-nearest-neighbours classifier: the simulated MNIST user.
+"""A distance-weighted k-nearest-neighbours classifier: the simulated MNIST user, which
+`MnistDomain.true_labels` answers with (and so `--user simulated`).
 
 The user labels a (decoded and re-encoded) image by the labels of its k nearest labelled
 images in the VAE's latent space, each neighbour weighted by 1 / (distance + eps).
