@@ -21,16 +21,17 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
-from typing import Annotated, Any, get_args
+from typing import Annotated, Any
 
 import tyro
 
 from rqst import __version__
 from rqst.backends import BACKENDS, ExecutionOptions
-from rqst.configs import RunConfig, UserName
+from rqst.configs import RunConfig
 from rqst.errors import RqstError
 from rqst.registry import DomainCommand
 from rqst.results import INTERVAL_NAMES
+from rqst.users.registry import user_kind_names
 
 _LIST_ITEM = re.compile(r"^(?:[-*•]|\d+[.)])\s")
 
@@ -196,7 +197,7 @@ def _resume_parser() -> argparse.ArgumentParser:
     parser.add_argument("run_dir", type=Path, metavar="RUN_DIR")
     parser.add_argument(
         "--user",
-        choices=get_args(UserName),
+        choices=user_kind_names(),
         default=None,
         help="who labels the remaining queries (default: as the run was started)",
     )

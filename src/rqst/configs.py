@@ -15,7 +15,9 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Literal, Self
+from typing import Annotated, Any, ClassVar, Self
+
+import tyro
 
 from rqst.domain import Domain
 from rqst.errors import ConfigError as ConfigError  # raised here; defined for every layer
@@ -23,8 +25,7 @@ from rqst.fields import LATER, at_later_default
 from rqst.loop import LoopConfig, MethodConfig
 from rqst.loop.labeller import LabellerConfig
 from rqst.registry import get_domain
-
-UserName = Literal["simulated", "terminal", "web"]
+from rqst.users.registry import check_user_kind
 
 RESULTS_VERSION = 3
 """Raised whenever the same config gives different results (2: Algorithm 1's order,
@@ -94,10 +95,12 @@ class RunConfig:
     """Budget, schedule, ensemble and synthesis."""
     progress: bool = field(default=True, metadata=SHOWN)
     """Show a live progress line."""
-    user: UserName = field(default="simulated", metadata=SHOWN)
-    """Who labels: `simulated` (the domain's true labeller), `terminal` (you, at a prompt)
-    or `web` (you, in a browser). Not part of the fingerprint, so a run can be resumed by
-    another kind."""
+    user: Annotated[str, tyro.conf.arg(metavar="KIND")] = field(default="simulated", metadata=SHOWN)
+    """Who labels: `simulated` (the domain's simulated user), `terminal` (you, at a
+    prompt), `web` (you, in a browser), or a kind added with
+    `rqst.users.register_user_kind` or a package's `rqst.users` entry point (README, "Add
+    a kind of user"). Not part of the fingerprint, so a run can be resumed by another
+    kind."""
     labeller: LabellerConfig = field(default_factory=LabellerConfig, metadata=LATER)
     """`--user simulated`: how it departs from the true labeller (label noise, and "can't
     tell" far from real states); the default is the true labeller."""
@@ -113,8 +116,10 @@ class RunConfig:
     """`--user web`: open the page in a browser (`--no-browser`: only print its URL)."""
 
     def __post_init__(self) -> None:
-        # A method the domain does not offer fails here, before any file is written, and
-        # λ per AF is made explicit so config.json records the λ actually used.
+        # A method the domain does not offer, or a user of no known kind, fails here,
+        # before any file is written, and λ per AF is made explicit so config.json records
+        # the λ actually used.
+        check_user_kind(self.user)
         method = self.method_class.coerce(self.method).resolve(self.domain_class.default_lams)
         object.__setattr__(self, "method", method)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from collections.abc import Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -21,8 +20,9 @@ from rqst.configs import (
 )
 from rqst.domain import Domain
 from rqst.errors import RqstError
-from rqst.loop import RunResult, SimulatedUser, User, run_loop
+from rqst.loop import RunResult, User, run_loop
 from rqst.store import LabelStore
+from rqst.users.registry import get_user_kind
 
 
 class RunDirError(RqstError, RuntimeError):
@@ -37,44 +37,13 @@ def build_domain(config: RunConfig) -> Domain:
 
 
 def build_user(config: RunConfig, domain: Domain, store: LabelStore | None = None) -> User:
-    """The User a run config names (`simulated`: the domain's true labeller).
+    """The User a run config names: its `user` kind's factory (rqst.users' table of kinds;
+    `simulated`: the domain's simulated user).
 
-    A terminal user counts the run's queries (`query k of N`), starting after those
-    already in `store`.
+    A user labelling by hand counts the run's queries (`query k of N`), starting after
+    those already in `store`.
     """
-    rqst = config.method.name == "rqst"
-    length = config.loop.synthesis.length if rqst else domain.baseline_length
-    if config.user != "simulated" and not config.labeller.perfect:
-        print(
-            f"note: --labeller ({config.labeller.label}) shapes the simulated user's answers; "
-            f"a person labelling (--user {config.user}) answers as they see fit.",
-            file=sys.stderr,
-        )
-    done = store.count() // length if store is not None else 0
-    if config.user == "web":
-        from rqst.users.web import HISTORY, View, WebUser
-
-        asked = [] if store is None else [lab for it, _, _, lab in store.records() if it >= 0]
-        return WebUser(
-            View.of(domain, hints=config.hints),
-            first=done,
-            total=config.loop.budget // length,
-            host=config.host,
-            port=config.port,
-            browser=config.browser,
-            run_dir=config.run_dir,
-            history=[(n, lab.tolist()) for n, lab in enumerate(asked, 1)][-HISTORY:],
-        )
-    if config.user == "terminal":
-        from rqst.users.terminal import TerminalUser
-
-        return TerminalUser(
-            domain.class_names,
-            lambda query, t: domain.describe_transition(query, t, hints=config.hints),
-            first=done,
-            total=config.loop.budget // length,
-        )
-    return SimulatedUser(domain, config.labeller, seed=config.loop.seed)
+    return get_user_kind(config.user).make(config, domain, store)
 
 
 def is_complete(run_dir: Path) -> bool:

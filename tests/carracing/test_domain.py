@@ -3,6 +3,7 @@ session): the query objective's gradients, compile-once, learning, resume, bad i
 
 from __future__ import annotations
 
+import hashlib
 import math
 import shutil
 
@@ -135,6 +136,26 @@ def test_a_run_compiles_each_program_once(domain, tmp_path):
     for af in ("u", "pos", "neg", "n"):
         assert TRACES[f"synthesise:{af}"] == 1, dict(TRACES)
     assert TRACES["refit"] == 1, dict(TRACES)
+
+
+def test_the_simulated_user_is_the_frame_classifier_the_domain_declares(
+    domain, smoke_prepared, tmp_path
+):
+    """`--user simulated` answers with CarRacingDomain.true_labels: the prepared classifier
+    of frames (domains/carracing/user.py), its draw seeded by the query's content."""
+    from rqst.loop import SimulatedUser
+    from rqst.runner import build_user
+
+    user = build_user(run_config(smoke_prepared, tmp_path / "run"), domain)
+    assert type(user) is SimulatedUser
+    ens = init_ensemble(domain.feature_dim, 3, ENSEMBLE, key=jax.random.key(0))
+    queries = domain.baseline_queries("random-rollout", ens, 2, 0, key=jax.random.key(5))
+    for query, answer in zip(queries, user.label(queries), strict=True):
+        z = np.ascontiguousarray(query.states, np.float32)
+        digest = hashlib.sha256(z.tobytes()).digest()
+        seed = (int.from_bytes(digest[:4], "little") ^ domain.config.label_seed) & 0x7FFFFFFF
+        drawn = domain.world.user.label_sequence(jnp.asarray(z), key=jax.random.key(seed))
+        np.testing.assert_array_equal(answer, np.asarray(drawn))
 
 
 def test_baselines_label_real_segments_and_world_model_dreams(domain):

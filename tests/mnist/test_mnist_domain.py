@@ -59,6 +59,25 @@ def test_knn_user_labels_held_out_images(domain):
     assert accuracy > 0.85, accuracy
 
 
+def test_the_simulated_user_is_the_knn_user_the_domain_declares(domain, tmp_path):
+    """`--user simulated` answers with MnistDomain.true_labels: the kNN user beside it
+    (domains/mnist/user.py) over the pool's latents."""
+    from rqst.domains.mnist.run import MnistRunConfig
+    from rqst.domains.mnist.user import knn_label
+    from rqst.loop import SimulatedUser
+    from rqst.runner import build_user
+
+    config = MnistRunConfig(run_dir=tmp_path, mnist=domain.config, progress=False)
+    user = build_user(config, domain)
+    assert type(user) is SimulatedUser
+    near = domain.pool_latents[:40] + 0.5  # near real images, none on one
+    refs, labels = jnp.asarray(domain.pool_latents), jnp.asarray(domain.pool_labels)
+    expected = np.asarray(knn_label(refs, labels, jnp.asarray(near), k=domain.config.knn_k))
+    answers = user.label([Query(z[None], z[None], z[None], "u") for z in near])
+    np.testing.assert_array_equal(np.concatenate(answers), expected)
+    assert len(set(expected.tolist())) > 1
+
+
 def test_query_trajectory_shapes_and_prior(domain):
     model = domain.model
     params = model.init_query(jnp.zeros(8), 1, False, key=jax.random.key(0))
