@@ -24,6 +24,7 @@ from rqst.domain import Baseline, Domain, QuerySource
 from rqst.domains.mnist.config import MNIST_BASELINES, MNIST_ENSEMBLE, MNIST_LAMS, MnistConfig
 from rqst.domains.mnist.data import N_DIGITS, load_mnist, make_splits
 from rqst.domains.mnist.model import MnistModel
+from rqst.domains.mnist.user import knn_label
 from rqst.generative.vae_cache import fit_or_load_vae
 from rqst.reward.ensemble import (
     EnsembleConfig,
@@ -33,7 +34,6 @@ from rqst.reward.ensemble import (
     make_fitter,
 )
 from rqst.types import LabelledSet, Query
-from rqst.users.knn import knn_label
 
 CLASS_MEANINGS = {str(d): f"the image shows a handwritten {d}" for d in range(N_DIGITS)}
 """What each class means, for a person labelling (`Domain.class_meanings`)."""
