@@ -20,6 +20,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "rqst._tracing",
             "rqst.types",
             "rqst.errors",
+            "rqst.plugins",
             "rqst.fields",
             "rqst.optimize",
             "rqst.results",

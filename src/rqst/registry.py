@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rqst.errors import ConfigError
+from rqst.plugins import entry_point_origin, load_plugin
 
 if TYPE_CHECKING:
     from rqst.domain import Domain
@@ -164,9 +165,7 @@ def _loaders() -> dict[str, tuple[str, Callable[[], Any]]]:
     """name → (where it comes from, loader); rqst's own names cannot be overridden."""
     loaders: dict[str, tuple[str, Callable[[], Any]]] = {}
     for ep in entry_points(group=ENTRY_POINT_GROUP):
-        origin = f"entry point {ep.name!r} = {ep.value!r}" + (
-            f" of package {ep.dist.name!r}" if ep.dist is not None else ""
-        )
+        origin = entry_point_origin(ep)
         loaders[ep.name] = (origin, ep.load)
     for name, loader in _EXTRA.items():
         loaders[name] = (f"register_domain({name!r})", loader)
@@ -196,19 +195,14 @@ def get_domain(name: str) -> DomainSpec:
             f"domain through the {ENTRY_POINT_GROUP!r} entry-point group (see the README)."
         )
     origin, loader = loaders[name]
-    try:
-        spec = loader()
-        if not isinstance(spec, DomainSpec) and callable(spec):
-            spec = spec()
-    except Exception as err:
-        raise DomainRegistryError(
-            f"Domain {name!r} ({origin}) failed to load: {type(err).__name__}: {err}"
-        ) from err
-    if not isinstance(spec, DomainSpec):
-        raise DomainRegistryError(
-            f"Domain {name!r} ({origin}) gave a {type(spec).__name__}, not a "
-            "rqst.registry.DomainSpec."
-        )
+    spec = load_plugin(
+        loader,
+        DomainSpec,
+        what=f"Domain {name!r}",
+        origin=origin,
+        public="rqst.registry.DomainSpec",
+        error=DomainRegistryError,
+    )
     from rqst.domain import Domain
 
     domain_class = getattr(spec.run_config, "domain_class", None)
@@ -256,10 +250,16 @@ def domain_commands() -> dict[str, Command]:
         if ep.name in commands:
             continue
         try:
-            command = ep.load()
-        except Exception as err:
-            command = Command("", f"(fails to load: {type(err).__name__}: {err})", _broken(ep))
-        commands[ep.name] = command
+            commands[ep.name] = load_plugin(
+                ep.load,
+                Command,
+                what=f"Command {ep.name!r}",
+                origin=entry_point_origin(ep),
+                public="rqst.registry.Command",
+                error=DomainRegistryError,
+            )
+        except DomainRegistryError as err:
+            commands[ep.name] = Command("", f"(fails to load: {err})", _broken(ep))
     return commands
 
 

@@ -1,5 +1,7 @@
 """Acquisition functions against independent numpy references (SPEC.md, 'Acquisition functions')."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,14 +23,10 @@ from rqst.acquisition import (
     uncertainty,
     unregister_acquisition,
 )
-from rqst.agent import MpcConfig
-from rqst.domains.nav.config import NavConfig
-from rqst.domains.nav.domain import NavDomain, NavEvalConfig
-from rqst.loop import LoopConfig, MethodConfig, run_loop
-from rqst.optimize import OptimConfig
+from rqst.configs import fingerprint
+from rqst.loop import MethodConfig
 from rqst.reward.ensemble import EnsembleConfig, RewardEnsemble, init_ensemble
 from rqst.store import LabelStore
-from rqst.synthesis import SynthesisConfig
 from rqst.types import ABSTAIN, LabelledSet
 
 CLASS_REWARDS = np.array([-10.0, 0.0, 1.0], np.float32)
@@ -320,29 +318,18 @@ def test_registration_refuses_a_taken_or_malformed_name_and_can_be_undone():
 
 
 def test_rqst_runs_on_nav_with_a_registered_af(toy, tmp_path):
-    """The README's recipe "Adding an acquisition function" end to end, on a budget of 2."""
-    mpc = MpcConfig(
-        horizon=50,
-        replan_every=50,
-        action_repeat=5,
-        n_restarts=1,
-        first=OptimConfig(lr=0.1, max_steps=5),
-        replan=OptimConfig(lr=0.1, max_steps=5),
-    )
-    domain = NavDomain(
-        NavConfig(max_steps=50), NavEvalConfig(n_episodes=1, train_env=False, mpc=mpc)
-    )
-    loop = LoopConfig(
-        budget=2,
-        eval_every=2,
-        ensemble=EnsembleConfig(n_steps=20, refit_steps=5, batch_size=0),
-        synthesis=SynthesisConfig(novelty_samples=0, optim=OptimConfig(max_steps=20)),
-    )
-    store = LabelStore(tmp_path / "labels.sqlite", "toy")
-    result = run_loop(
-        domain, MethodConfig(afs=("toy",), lam=0.0), loop, store=store, progress=False
-    )
+    """The README's recipe "Adding an acquisition function" end to end, on a budget of 2
+    (the suite's tiny nav run, whose agent and ensemble programs other tests compile too)."""
+    from tests.conftest import tiny_nav_config
+
+    from rqst.domains.nav.config import NavMethodConfig
+    from rqst.runner import execute
+
+    config = tiny_nav_config(tmp_path / "run", budget=2, eval_every=2)
+    config = dataclasses.replace(config, method=NavMethodConfig(afs=("toy",), lam=0.0))
+    result = execute(config)
     assert [r["n_queries"] for r in result.records] == [0, 2]
+    store = LabelStore(config.run_dir / "labels.sqlite", fingerprint(config))
     queries = [query for iteration, _, query, _ in store.records() if iteration >= 0]
     assert [q.source for q in queries] == ["toy", "toy"]
     for q in queries:  # each was synthesised on J_o: its value is J_o of its states

@@ -24,6 +24,7 @@ from typing import Any
 from rqst.domain import Domain
 from rqst.errors import ConfigError
 from rqst.loop import SimulatedUser, User
+from rqst.plugins import entry_point_origin, load_plugin
 from rqst.store import LabelStore
 
 ENTRY_POINT_GROUP = "rqst.users"
@@ -176,18 +177,12 @@ def get_user_kind(name: str) -> UserKind:
         return _EXTRA[name]
     check_user_kind(name)
     ep = _entry_points()[name]
-    origin = f"entry point {ep.name!r} = {ep.value!r}"
-    try:
-        kind = ep.load()
-        if not isinstance(kind, UserKind) and callable(kind):
-            kind = kind()
-    except Exception as err:
-        raise UserKindError(
-            f"User kind {name!r} ({origin}) failed to load: {type(err).__name__}: {err}"
-        ) from err
-    if not isinstance(kind, UserKind):
-        raise UserKindError(
-            f"User kind {name!r} ({origin}) gave a {type(kind).__name__}, not a "
-            "rqst.users.UserKind."
-        )
+    kind = load_plugin(
+        ep.load,
+        UserKind,
+        what=f"User kind {name!r}",
+        origin=entry_point_origin(ep),
+        public="rqst.users.UserKind",
+        error=UserKindError,
+    )
     return kind
