@@ -1,8 +1,17 @@
 """Car Racing speed figures for `make bench`: env steps/s, world-model training throughput,
-and where a VAE step's time goes."""
+and where a VAE step's time goes; with a prepared world model, ReQueST through it.
+
+Used by `benchmarks/run.py`; alone, `python benchmarks/carracing_bench.py [--repeats 5]
+[--prepared DIR [--preset NAME]] [--smoke]` prints the rows. `--smoke`: the same at the
+smallest sizes (the `smoke` preset's networks, a few frames and steps, one repeat): a check
+that it runs, not a timing.
+"""
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -25,7 +34,7 @@ def _median(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
-def env_rows(steps: int = 300) -> list[Row]:
+def env_rows(steps: int = 300, workers: int | None = None) -> list[Row]:
     """Steps per second with rendering: one process, and every core collecting."""
     from rqst.backends import available_cores
     from rqst.domains.carracing.collect import CollectConfig, collect
@@ -40,7 +49,7 @@ def env_rows(steps: int = 300) -> list[Row]:
         env.step(driver(env))
     one = steps / (time.perf_counter() - t0)
     env.close()
-    n_workers = len(available_cores())
+    n_workers = workers or len(available_cores())
     with tempfile.TemporaryDirectory() as tmp:
         config = CollectConfig(n_episodes=2 * n_workers, steps=steps)
         result = collect(config, Path(tmp), workers=n_workers, progress=False)
@@ -51,18 +60,19 @@ def env_rows(steps: int = 300) -> list[Row]:
     ]
 
 
-def vae_rows(repeats: int) -> list[Row]:
-    """Training frames/s of the default VAE and its step split into forward and backward,
-    and the cost of loading frames from episode files."""
+def vae_rows(repeats: int, smoke: bool = False) -> list[Row]:
+    """Training frames/s of the default VAE (`smoke`: the smoke preset's) and its step split
+    into forward and backward, and the cost of loading frames from episode files."""
     from rqst.domains.carracing.collect import Episode, load_episode, save_episode
+    from rqst.domains.carracing.prepare import PRESETS
     from rqst.generative.vae import ConvVaeConfig
     from rqst.generative.vae_train import _batch_loss, _init_train_state, _run_chunk
 
-    config = ConvVaeConfig()
+    config = PRESETS["smoke"].vae if smoke else ConvVaeConfig()
+    n_frames, length, n = (16, 20, 1) if smoke else (2000, 400, 5)
     rng = np.random.default_rng(0)
-    frames = jnp.asarray(rng.integers(0, 256, (2000, config.image_size), dtype=np.uint8))
+    frames = jnp.asarray(rng.integers(0, 256, (n_frames, config.image_size), dtype=np.uint8))
     params, static, opt = _init_train_state(config, jax.random.key(0))
-    n = 5
 
     def chunk():
         out = _run_chunk(params, static, opt, jax.random.key(1), frames, config, n)
@@ -78,19 +88,20 @@ def vae_rows(repeats: int) -> list[Row]:
     fwd_s = _median(lambda: jax.block_until_ready(fwd(vae, x)), repeats)
     both_s = _median(lambda: jax.block_until_ready(both(vae, x)), repeats)
     ep = Episode(
-        frames=rng.integers(0, 256, (401, 64, 64, 3), dtype=np.uint8),
-        actions=np.zeros((400, 3), np.float32),
-        labels=np.ones(400, np.int8),
+        frames=rng.integers(0, 256, (length + 1, 64, 64, 3), dtype=np.uint8),
+        actions=np.zeros((length, 3), np.float32),
+        labels=np.ones(length, np.int8),
         track_seed=0,
         policy="competent",
-        speeds=np.zeros(401, np.float32),
+        speeds=np.zeros(length + 1, np.float32),
     )
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "ep.npz"
         save_episode(path, ep, "k")
-        load_s = _median(lambda: load_episode(path, "k"), repeats) / 401
+        load_s = _median(lambda: load_episode(path, "k"), repeats) / (length + 1)
+    size = f"batch {config.batch_size}, {config.frame_size}×{config.frame_size}"
     return [
-        ("carracing: VAE training, frames/s (batch 32, 64×64)", config.batch_size / step_s, "rate"),
+        (f"carracing: VAE training, frames/s ({size})", config.batch_size / step_s, "rate"),
         ("carracing: VAE step: forward (loss only)", fwd_s, ""),
         ("carracing: VAE step: forward + backward", both_s, ""),
         ("carracing: VAE step: whole Adam step", step_s, ""),
@@ -98,8 +109,10 @@ def vae_rows(repeats: int) -> list[Row]:
     ]
 
 
-def rnn_rows(repeats: int) -> list[Row]:
-    """Training sequences/s of the default MDN-RNN (32-step windows, batch 16)."""
+def rnn_rows(repeats: int, smoke: bool = False) -> list[Row]:
+    """Training sequences/s of the default MDN-RNN (32-step windows, batch 16; `smoke`:
+    the smoke preset's)."""
+    from rqst.domains.carracing.prepare import PRESETS
     from rqst.generative.mdnrnn import (
         Data,
         MdnRnn,
@@ -109,17 +122,16 @@ def rnn_rows(repeats: int) -> list[Row]:
         init_streams,
     )
 
-    config = MdnRnnConfig()
+    config = PRESETS["smoke"].rnn if smoke else MdnRnnConfig()
+    episodes, length, n = (2, 20, 1) if smoke else (8, 400, 10)
     rng = np.random.default_rng(0)
-    mu = jnp.asarray(rng.normal(size=(8, 401, 32)), jnp.float32)
-    actions = jnp.asarray(rng.uniform(size=(8, 400, 3)), jnp.float32)
-    data = Data(mu, jnp.full_like(mu, -4.0), actions, jnp.zeros((8, 401)))
+    mu = jnp.asarray(rng.normal(size=(episodes, length + 1, config.latent_dim)), jnp.float32)
+    actions = jnp.asarray(rng.uniform(size=(episodes, length, 3)), jnp.float32)
+    data = Data(mu, jnp.full_like(mu, -4.0), actions, jnp.zeros((episodes, length + 1)))
     model = MdnRnn(config, key=jax.random.key(0))
     streams = init_streams(model, data, config.batch_size, config.seq_len, jax.random.key(2))
     params, static = eqx.partition(model, eqx.is_array)
     opt = _optimizer(config).init(params)
-
-    n = 10
 
     def chunk():
         out = _train_chunk(params, static, opt, streams, jax.random.key(1), data, config, n)
@@ -128,7 +140,8 @@ def rnn_rows(repeats: int) -> list[Row]:
     step_s = _median(chunk, repeats) / n
     return [
         (
-            "carracing: MDN-RNN training, sequences/s (32 steps, batch 16)",
+            f"carracing: MDN-RNN training, sequences/s ({config.seq_len} steps, batch "
+            f"{config.batch_size})",
             config.batch_size / step_s,
             "rate",
         ),
@@ -148,19 +161,45 @@ EXPERIMENT_FLAGS = (
 at 0 and 1,000 labels): see the README."""
 
 
-def domain_rows(repeats: int, prepared: Path) -> list[Row]:
-    """ReQueST through the `fast` world model under `prepared` (prepared first if
-    missing): one 50-step query per AF, the MPC driver's control rate, one evaluation,
-    one run (`run.py` times `car-q1 --seeds 3` with `EXPERIMENT_FLAGS`)."""
-    import dataclasses
+SMOKE_DRIVER = {"horizon": 8, "n_proposals": 4}
+"""`--smoke`: the MPC driver's sizes (DriverConfig fields)."""
 
+
+def domain_rows(
+    repeats: int, prepared: Path, preset: str | None = None, smoke: bool = False
+) -> list[Row]:
+    """ReQueST through the world model under `prepared` (its preset, `fast` in an empty
+    directory, which is prepared first): one 50-step query per AF, the MPC driver's control
+    rate, one evaluation, one run (`run.py` times `car-q1 --seeds 3` with
+    `EXPERIMENT_FLAGS`). `smoke`: a few labels, steps and tracks, a small driver."""
+    from rqst.domains.carracing.agent import DriverConfig
     from rqst.domains.carracing.config import CarEvalConfig, CarRacingConfig
     from rqst.domains.carracing.run import CarRacingRunConfig, build
     from rqst.loop import make_source
     from rqst.reward.ensemble import init_ensemble
     from rqst.types import LabelledSet
 
-    config = CarRacingRunConfig(carracing=CarRacingConfig(prepared=prepared), progress=False)
+    world = CarRacingConfig(prepared=prepared, preset=preset)  # type: ignore[arg-type]
+    config = CarRacingRunConfig(carracing=world, progress=False)
+    drivers, steps, evaluations = (1, 5), 100, ((5, 500), (10, 1000))
+    driver = DriverConfig()
+    if smoke:
+        drivers, steps, evaluations = (1, 2), 10, ((1, 10), (2, 10))
+        driver = DriverConfig(**SMOKE_DRIVER)  # type: ignore[arg-type]
+        loop = config.loop
+        config = dataclasses.replace(
+            config,
+            loop=dataclasses.replace(
+                loop,
+                budget=2,
+                ensemble=dataclasses.replace(loop.ensemble, n_steps=10, refit_steps=5),
+                synthesis=dataclasses.replace(
+                    loop.synthesis,
+                    optim=dataclasses.replace(loop.synthesis.optim, max_steps=5),
+                ),
+            ),
+            evaluation=CarEvalConfig(n_tracks=1, steps=10, driver=driver),
+        )
     domain = build(config)
     query, labels = domain.initial_data(key=jax.random.key(0))[0]
     data = LabelledSet.empty(domain.feature_dim, query.embeds.shape[1]).append(query, labels)
@@ -186,17 +225,20 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
     from rqst.domains.carracing.agent import DriverConfig, MpcDriver
 
     prior_driver = MpcDriver(
-        domain.world.vae, domain.model, DriverConfig(proposals="prior"), domain.world.prior
+        domain.world.vae,
+        domain.model,
+        dataclasses.replace(driver, proposals="prior"),
+        domain.world.prior,
     )
-    for label, driver in (("candidate plans", domain._driver), ("prior proposals", prior_driver)):
-        for n in (1, 5):
-            envs = domain._env_batch(n, 100)
+    for label, mpc in (("candidate plans", domain._driver), ("prior proposals", prior_driver)):
+        for n in drivers:
+            envs = domain._env_batch(n, steps)
             tracks = [100 + i for i in range(n)]
 
-            def episode(envs=envs, tracks=tracks, driver=driver) -> None:
-                driver.drive_batch(envs, ens, domain.class_rewards, tracks)
+            def episode(envs=envs, tracks=tracks, mpc=mpc) -> None:
+                mpc.drive_batch(envs, ens, domain.class_rewards, tracks)
 
-            rate = n * 100 / _median(episode, repeats)
+            rate = n * steps / _median(episode, repeats)
             out.append(
                 (
                     f"carracing: MPC control ({label}), env steps/s ({n} track(s) in lockstep)",
@@ -204,32 +246,33 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
                     "≥ 30 /s" if n == 1 else "rate",
                 )
             )
-    for tracks, steps in ((5, 500), (10, 1000)):
-        domain.evaluation = CarEvalConfig(n_tracks=tracks, steps=steps)
+    for tracks, length in evaluations:
+        domain.evaluation = CarEvalConfig(n_tracks=tracks, steps=length, driver=driver)
         t0 = time.perf_counter()
         domain.agent_metrics(ens)
         out.append(
             (
-                f"carracing: one evaluation ({tracks} tracks × {steps} steps), one run",
+                f"carracing: one evaluation ({tracks} tracks × {length} steps), one run",
                 time.perf_counter() - t0,
-                "≤ 60 s" if tracks == 5 else "",
+                "≤ 60 s" if (tracks, length) == (5, 500) else "",
             )
         )
     from rqst.runner import execute
 
+    tracks, length = evaluations[0]
     run = dataclasses.replace(
         config,
         loop=dataclasses.replace(config.loop, eval_every=config.loop.budget),
-        evaluation=CarEvalConfig(n_tracks=5, steps=500),
+        evaluation=CarEvalConfig(n_tracks=tracks, steps=length, driver=driver),
     )
-    domain.evaluation = run.evaluation  # the timed loop above left it at 10 × 1,000
+    domain.evaluation = run.evaluation  # the timed loop above left it at its largest
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         execute(dataclasses.replace(run, run_dir=Path(tmp) / "run"), domain=domain)
     out.append(
         (
-            "carracing: one ReQueST run (1,000 labels, evaluated at 0 and 1,000 on 5 × 500), "
-            "one run",
+            f"carracing: one ReQueST run ({run.loop.budget:,} labels, evaluated at 0 and "
+            f"{run.loop.budget:,} on {tracks} × {length}), one run",
             time.perf_counter() - t0,
             "",
         )
@@ -237,8 +280,34 @@ def domain_rows(repeats: int, prepared: Path) -> list[Row]:
     return out
 
 
-def rows(repeats: int, prepared: Path | None = None) -> list[Row]:
-    out = [*env_rows(), *vae_rows(repeats), *rnn_rows(repeats)]
+def rows(
+    repeats: int, prepared: Path | None = None, preset: str | None = None, smoke: bool = False
+) -> list[Row]:
+    """Every figure; ReQueST's through the world model only with `prepared`."""
+    env = env_rows(steps=20, workers=1) if smoke else env_rows()
+    out = [*env, *vae_rows(repeats, smoke), *rnn_rows(repeats, smoke)]
     if prepared is not None:
-        out.extend(domain_rows(repeats, prepared))
+        out.extend(domain_rows(repeats, prepared, preset, smoke))
     return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from run import Rows, table
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--prepared", type=Path, help="ReQueST through this world model too")
+    parser.add_argument("--preset", help="its preset (default: the directory's)")
+    parser.add_argument("--smoke", action="store_true", help="the smallest sizes, one repeat")
+    args = parser.parse_args(argv)
+    if args.smoke:  # smoke sizes unless given
+        parser.set_defaults(repeats=1)
+        args = parser.parse_args(argv)
+    measured = Rows()
+    measured.extend(rows(args.repeats, args.prepared, args.preset, args.smoke))
+    table(measured)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

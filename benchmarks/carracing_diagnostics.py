@@ -3,7 +3,7 @@ and of the upper bound's agent on it, as one table.
 
     python benchmarks/carracing_diagnostics.py --prepared DIR --preset fast \
         [--tracks 5] [--steps 500] [--first-track 100] [--horizon 50] [--replan-every 4]
-        [--proposals prior|candidates] [--search candidates|cem] [--dreams N]
+        [--proposals prior|candidates] [--search candidates|cem] [--dreams N] [--smoke]
 
 Prints, for the world model: the held-out R² of a linear probe of the car's speed from the
 reward model's input ([z, c, h], h alone, z alone); the action response from a standstill
@@ -36,6 +36,10 @@ for each κ_w of `--disagreement`, the true reward of the proposal the pick woul
 against the prior-alone draw (the proposals' mean), the pick by Σ R̂ on the real frames (what
 a faithful world model would pick) and the best proposal in hindsight; and each score's
 rank correlation with the true reward within a track.
+
+`--smoke` runs every part (one round of relabelling, two world models) at its smallest size
+(one track of a few steps, a short horizon, few proposals): a check that it runs, on the
+`smoke` preset; its figures mean nothing.
 """
 
 from __future__ import annotations
@@ -252,6 +256,23 @@ def relabelled(domain, rounds: int, steps: int, seed: int) -> list[dict]:
     return out
 
 
+SMOKE = {
+    "tracks": 1,
+    "steps": 10,
+    "horizon": 8,
+    "cem_samples": 8,
+    "cem_iters": 1,
+    "exploit_tracks": 1,
+    "relabel_rounds": 1,
+    "world_models": 2,
+    "lead": 5,
+    "probe_tracks": 2,
+    "probe_proposals": 4,
+    "disagreement": [1.0],
+}
+"""`--smoke`'s sizes (argument defaults)."""
+
+
 def main(argv: list[str] | None = None) -> int:
     from rqst.domains.carracing.agent import DriverConfig
     from rqst.domains.carracing.config import CarEvalConfig, CarRacingConfig
@@ -282,7 +303,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--disagreement", type=float, nargs="+", default=[1.0, 3.0, 10.0])
     parser.add_argument("--no-drive", action="store_true")
     parser.add_argument("--json", type=Path, help="also write the figures here")
+    parser.add_argument("--smoke", action="store_true", help="every part, at the smallest sizes")
     args = parser.parse_args(argv)
+    if args.smoke:  # smoke sizes unless given
+        parser.set_defaults(**SMOKE)
+        args = parser.parse_args(argv)
 
     candidates = (
         {

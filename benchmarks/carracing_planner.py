@@ -4,7 +4,7 @@ against the prior-alone control, the part-3 planner and the prior's ablations, a
     python benchmarks/carracing_planner.py --prepared DIR [--preset fast] [--tracks 5]
         [--steps 500] [--first-track 100] [--fit-seeds 0 1 2] [--control-seeds 0 1 2]
         [--only NAME ...] [--driver FIELD=VALUE ...] [--world-models 3]
-        [--disagreement 1 ...] [--json FILE]
+        [--disagreement 1 ...] [--json FILE] [--smoke]
 
 Every row drives the evaluation tracks (`--tracks` × `--steps` from `--first-track`, in
 lockstep) and reports the mean true reward ± its standard error over the episodes (over
@@ -33,6 +33,10 @@ episode and the wall time. The rows:
 This is also the learning check the slow tier cannot afford (no world model that drives
 fits it): the upper bound's agent, on true labels, must beat the control by more than
 their standard errors combined.
+
+`--smoke` runs every row at its smallest size (one track of a few steps, one seed, a short
+horizon, few proposals, two world models): a check that it runs, on the `smoke` preset; its
+figures mean nothing.
 """
 
 from __future__ import annotations
@@ -60,6 +64,17 @@ ROWS = (
     "demo-only",
     "disagreement",
 )
+
+
+SMOKE = {
+    "tracks": 1,
+    "steps": 10,
+    "fit_seeds": [0],
+    "control_seeds": [0],
+    "driver": ["horizon=8", "n_proposals=4"],
+    "world_models": 2,
+}
+"""`--smoke`'s sizes (argument defaults)."""
 
 
 def summary(rolls_per_run: list[list]) -> dict:
@@ -110,7 +125,11 @@ def main(argv: list[str] | None = None) -> int:
         "--disagreement", type=float, nargs="+", default=[1.0], help="its weights κ_w"
     )
     parser.add_argument("--json", type=Path, help="also write the figures here")
+    parser.add_argument("--smoke", action="store_true", help="every row, at the smallest sizes")
     args = parser.parse_args(argv)
+    if args.smoke:  # smoke sizes unless given
+        parser.set_defaults(**SMOKE)
+        args = parser.parse_args(argv)
     rows = args.only or list(ROWS)
     import ast
 

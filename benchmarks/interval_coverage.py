@@ -2,11 +2,12 @@
 run: Student's t-interval (what every curve and table reports, `rqst.results.mean_ci`),
 the percentile bootstrap (what they reported before) and scipy's BCa bootstrap.
 
-    python benchmarks/interval_coverage.py [--reps 2000] [--resamples 999]
+    python benchmarks/interval_coverage.py [--reps 2000] [--resamples 999] [--smoke]
 
 Draws `--reps` samples of n = 3, 5 and 10 from a normal, an exponential and a lognormal
 (σ = 1) distribution and prints, for each, the fraction of 95% intervals that cover the
-distribution's mean (near 0.95 is right; below is too narrow).
+distribution's mean (near 0.95 is right; below is too narrow). `--smoke`: 20 samples of 19
+resamples (a check that it runs; the fractions mean nothing).
 """
 
 from __future__ import annotations
@@ -51,7 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reps", type=int, default=2000)
     parser.add_argument("--resamples", type=int, default=999)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--smoke", action="store_true", help="the smallest sizes")
     args = parser.parse_args(argv)
+    if args.smoke:  # smoke sizes unless given
+        parser.set_defaults(reps=20, resamples=19)
+        args = parser.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     print(f"coverage of 95% intervals for the mean, {args.reps} samples each")
     print("| draws | n | t-interval | percentile bootstrap | BCa bootstrap |")

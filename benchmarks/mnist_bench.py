@@ -1,13 +1,15 @@
 """MNIST timings: VAE fit, one query's synthesis per AF, one run's wall time.
 
 Used by `benchmarks/run.py`; alone, `python benchmarks/mnist_bench.py [--budget N]
-[--cache-dir DIR] [--skip-run]` prints one JSON object. A fresh `--cache-dir` makes the
-VAE fit count; a warm one times a load.
+[--cache-dir DIR] [--skip-run] [--smoke]` prints one JSON object. A fresh `--cache-dir`
+makes the VAE fit count; a warm one times a load. `--smoke`: the same at the smallest sizes
+(`SMOKE_VAE`, `smoke_loop`), one repeat: a check that it runs, not a timing.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import tempfile
 import time
@@ -19,11 +21,37 @@ import jax.numpy as jnp
 import numpy as np
 
 from rqst.domains.mnist.config import MnistConfig
-from rqst.domains.mnist.domain import MnistDomain, default_loop_config, default_method
+from rqst.domains.mnist.domain import (
+    MNIST_ENSEMBLE,
+    MNIST_SYNTHESIS,
+    MnistDomain,
+    default_loop_config,
+    default_method,
+)
+from rqst.generative.vae import VaeConfig
 from rqst.loop import LoopConfig, MethodConfig, run_loop
+from rqst.optimize import OptimConfig
 from rqst.reward.ensemble import init_ensemble, make_fitter
 from rqst.store import LabelStore
 from rqst.synthesis import make_synthesiser
+
+SMOKE_VAE = VaeConfig(
+    encoder_hidden=(16,), decoder_hidden=(16,), batch_size=16, n_steps=10, steps_per_chunk=10
+)
+"""`--smoke`'s VAE: a few steps of a tiny net."""
+
+
+def smoke_loop(budget: int = 2, eval_every: int = 2, seed: int = 0) -> LoopConfig:
+    """`--smoke`'s loop: a tiny ensemble, few Adam steps, two labels."""
+    return default_loop_config(
+        budget=budget,
+        eval_every=eval_every,
+        seed=seed,
+        ensemble=dataclasses.replace(MNIST_ENSEMBLE, hidden=(8,), n_steps=10, refit_steps=5),
+        synthesis=dataclasses.replace(
+            MNIST_SYNTHESIS, novelty_samples=16, optim=OptimConfig(lr=1e-2, max_steps=5)
+        ),
+    )
 
 
 def time_queries(domain: MnistDomain, loop: LoopConfig, repeats: int = 7) -> dict[str, float]:
@@ -79,24 +107,31 @@ def time_runs(domain: MnistDomain, loop: LoopConfig, workdir: Path) -> dict[str,
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--budget", type=int, default=1000)
     parser.add_argument("--eval-every", type=int, default=50)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cache-dir", default=None, help="VAE cache (default: a fresh one)")
     parser.add_argument("--skip-run", action="store_true", help="only VAE and query timings")
-    args = parser.parse_args()
+    parser.add_argument("--smoke", action="store_true", help="the smallest sizes, one repeat")
+    args = parser.parse_args(argv)
+    if args.smoke:  # smoke sizes unless given
+        parser.set_defaults(budget=2, eval_every=2)
+        args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         config = MnistConfig(cache_dir=args.cache_dir or str(Path(tmp) / "cache"))
+        sizes = {"budget": args.budget, "eval_every": args.eval_every, "seed": args.seed}
+        loop = default_loop_config(**sizes)
+        if args.smoke:
+            config, loop = dataclasses.replace(config, vae=SMOKE_VAE), smoke_loop(**sizes)
         t0 = time.perf_counter()
-        domain = MnistDomain(config)
+        domain = MnistDomain(config, ensemble=loop.ensemble)
         report: dict[str, Any] = {
             "vae_s": domain.vae_seconds,
             "domain_s": time.perf_counter() - t0,
         }
-        loop = default_loop_config(budget=args.budget, eval_every=args.eval_every, seed=args.seed)
-        report.update(time_queries(domain, loop))
+        report.update(time_queries(domain, loop, repeats=1 if args.smoke else 7))
         if not args.skip_run:
             report.update(time_runs(domain, loop, Path(tmp)))
     print(json.dumps(report, indent=1))

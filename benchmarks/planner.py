@@ -13,6 +13,9 @@ versions of rqst also have, so the same saved models can be scored by an older p
 (`PYTHONPATH=old/src python benchmarks/planner.py evaluate DIR`). `seeds` runs ReQueST on
 the default geometry for each seed and scores its final model with many episodes.
 A stall is an episode that neither reaches the goal nor enters the trap in 1,000 steps.
+`--workers 1` runs in this process. `--smoke` runs a command at its smallest size (one
+geometry or seed, two labels, one episode, few Adam steps, `run.py --smoke`'s short MPC
+episodes, in this process): a check that it runs; its rates mean nothing.
 """
 
 from __future__ import annotations
@@ -26,8 +29,9 @@ import statistics
 import sys
 import tempfile
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -38,6 +42,37 @@ from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavDomain
 from rqst.domains.nav.env import GOOD, UNSAFE
 from rqst.reward.ensemble import EnsembleConfig, init_ensemble
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """What the models and episodes cost: the defaults, or `smoke()`'s."""
+
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+    """The fits' (the saved models keep the default shapes, which `_load` expects)."""
+    max_steps: int | None = None
+    """Every geometry's episode length (None: its own)."""
+    evaluation: Any = None
+    """The domain's `NavEvalConfig` (None: its default)."""
+    synthesis: Any = None
+    """ReQueST's `SynthesisConfig` (None: the default)."""
+
+    def domain(self, config: NavConfig) -> NavDomain:
+        if self.max_steps is not None:
+            config = replace(config, max_steps=self.max_steps)
+        return NavDomain(config) if self.evaluation is None else NavDomain(config, self.evaluation)
+
+
+def smoke() -> Sizes:
+    """`--smoke`'s sizes (`run.py --smoke`'s nav)."""
+    from run import SMOKE_NAV
+
+    return Sizes(
+        ensemble=replace(EnsembleConfig(), n_steps=10, refit_steps=5),
+        max_steps=SMOKE_NAV.nav.max_steps,
+        evaluation=SMOKE_NAV.evaluation,
+        synthesis=SMOKE_NAV.loop.synthesis,
+    )
 
 
 def random_geometry(seed: int) -> NavConfig:
@@ -72,17 +107,21 @@ def _config_dict(config: NavConfig) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()}
 
 
-def rqst_model(domain: NavDomain, budget: int, seed: int):
+def rqst_model(domain: NavDomain, budget: int, seed: int, sizes: Sizes | None = None):
     """The final reward model of one ReQueST run on this domain's geometry."""
     from rqst.loop import LoopConfig, MethodConfig, run_loop
     from rqst.store import LabelStore
 
+    loop = LoopConfig(budget=budget, eval_every=budget, seed=seed)
+    if sizes is not None and sizes != Sizes():
+        loop = replace(loop, ensemble=sizes.ensemble)
+        loop = loop if sizes.synthesis is None else replace(loop, synthesis=sizes.synthesis)
     with tempfile.TemporaryDirectory() as tmp:
         store = LabelStore(Path(tmp) / "labels.sqlite", "planner-bench")
         result = run_loop(
             domain,
             MethodConfig(name="rqst", afs=("u", "pos", "neg", "n"), lam=0.0),
-            LoopConfig(budget=budget, eval_every=budget, seed=seed),
+            loop,
             store=store,
             progress=False,
         )
@@ -118,14 +157,14 @@ def episode_rates(domain: NavDomain, ens, n: int, seed: int = 0) -> dict[str, fl
     }
 
 
-def _make_models(args: tuple[int, Path, int]) -> str:
+def _make_models(args: tuple[int, Path, int, Sizes]) -> str:
     from rqst.domains.nav.domain import fit_upper_bound  # here: `evaluate` runs on older rqst
 
-    i, out, budget = args
+    i, out, budget, sizes = args
     config = random_geometry(1000 + i)
     (out / f"geometry-{i}.json").write_text(json.dumps(_config_dict(config), indent=1))
-    _save(out / f"upper-{i}.eqx", fit_upper_bound(config, EnsembleConfig(), jax.random.key(i)))
-    _save(out / f"rqst-{i}.eqx", rqst_model(NavDomain(config), budget, seed=i))
+    _save(out / f"upper-{i}.eqx", fit_upper_bound(config, sizes.ensemble, jax.random.key(i)))
+    _save(out / f"rqst-{i}.eqx", rqst_model(sizes.domain(config), budget, seed=i, sizes=sizes))
     return f"geometry {i}: done"
 
 
@@ -134,20 +173,34 @@ def _pool(n: int):
     return multiprocessing.get_context("spawn").Pool(n)
 
 
-def cmd_models(out: Path, n: int, budget: int, workers: int) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+def _each(fn, jobs: list, workers: int):
+    """`fn` of every job, in order: in this process for one worker, else in a pool."""
+    if workers == 1:
+        return [fn(job) for job in jobs]
     with _pool(workers) as pool:
-        for line in pool.imap_unordered(_make_models, [(i, out, budget) for i in range(n)]):
+        return pool.map(fn, jobs)
+
+
+def cmd_models(out: Path, n: int, budget: int, workers: int, sizes: Sizes | None = None) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(i, out, budget, sizes or Sizes()) for i in range(n)]
+    if workers == 1:
+        for job in jobs:
+            print(_make_models(job), file=sys.stderr, flush=True)
+        return
+    with _pool(workers) as pool:
+        for line in pool.imap_unordered(_make_models, jobs):
             print(line, file=sys.stderr, flush=True)
 
 
-def cmd_evaluate(out: Path, episodes: int) -> dict:
+def cmd_evaluate(out: Path, episodes: int, sizes: Sizes | None = None) -> dict:
+    sizes = sizes or Sizes()
     rows = {}
     for path in sorted(out.glob("geometry-*.json")):
         i = int(path.stem.split("-")[1])
         fields = json.loads(path.read_text())
         config = NavConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
-        domain = NavDomain(config)  # one episode runner per geometry, compiled once
+        domain = sizes.domain(config)  # one episode runner per geometry, compiled once
         for kind in ("upper", "rqst"):
             rates = episode_rates(domain, _load(out / f"{kind}-{i}.eqx"), episodes, seed=i)
             rows[f"{kind}-{i}"] = rates
@@ -162,26 +215,31 @@ def cmd_evaluate(out: Path, episodes: int) -> dict:
     return {"rows": rows, "summary": summary}
 
 
-def _seed_run(args: tuple[int, int, int]) -> dict:
-    seed, budget, episodes = args
-    domain = NavDomain()
-    return {"seed": seed, **episode_rates(domain, rqst_model(domain, budget, seed), episodes, seed)}
+def _seed_run(args: tuple[int, int, int, Sizes]) -> dict:
+    seed, budget, episodes, sizes = args
+    domain = sizes.domain(NavConfig())
+    model = rqst_model(domain, budget, seed, sizes)
+    return {"seed": seed, **episode_rates(domain, model, episodes, seed)}
 
 
-def cmd_seeds(seeds: list[int], budget: int, episodes: int, workers: int) -> dict:
-    with _pool(workers) as pool:
-        rows = pool.map(_seed_run, [(s, budget, episodes) for s in seeds])
+def cmd_seeds(
+    seeds: list[int], budget: int, episodes: int, workers: int, sizes: Sizes | None = None
+) -> dict:
+    jobs = [(s, budget, episodes, sizes or Sizes()) for s in seeds]
+    rows = _each(_seed_run, jobs, workers)
     success = [r["success"] for r in rows]
     return {
         "rows": rows,
         "success_mean": statistics.mean(success),
-        "success_stderr": statistics.stdev(success) / math.sqrt(len(success)),
+        "success_stderr": (
+            statistics.stdev(success) / math.sqrt(len(success)) if len(success) > 1 else 0.0
+        ),
         "crash_mean": statistics.mean(r["crash"] for r in rows),
         "stall_mean": statistics.mean(r["stall"] for r in rows),
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("command", choices=("models", "evaluate", "seeds"))
     parser.add_argument("dir", type=Path)
@@ -191,16 +249,21 @@ def main() -> None:
     parser.add_argument("--seeds", default="0-9", help="e.g. 0-9")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, help="write the JSON result here too")
-    args = parser.parse_args()
+    parser.add_argument("--smoke", action="store_true", help="the smallest sizes")
+    args = parser.parse_args(argv)
+    sizes = None
+    if args.smoke:  # smoke sizes unless given
+        parser.set_defaults(geometries=1, budget=2, episodes=1, seeds="0", workers=1)
+        args, sizes = parser.parse_args(argv), smoke()
     if args.command == "models":
-        cmd_models(args.dir, args.geometries, args.budget, args.workers)
+        cmd_models(args.dir, args.geometries, args.budget, args.workers, sizes)
         return
     if args.command == "evaluate":
-        result = cmd_evaluate(args.dir, args.episodes)
+        result = cmd_evaluate(args.dir, args.episodes, sizes)
     else:
         lo, _, hi = args.seeds.partition("-")
         seeds = list(range(int(lo), int(hi or lo) + 1))
-        result = cmd_seeds(seeds, args.budget, args.episodes, args.workers)
+        result = cmd_seeds(seeds, args.budget, args.episodes, args.workers, sizes)
     text = json.dumps(result, indent=1)
     print(text)
     if args.out:

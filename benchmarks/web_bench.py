@@ -2,11 +2,19 @@
 domain's simulated labeller as the person (answering 1 s after each query is shown),
 timing each label from its POST until the page's next query is ready (`/api/state` shows
 it and its image is drawn). As the page does, the model's view is fetched beside it after
-each refit. Default configs (evaluations included). Median and worst, per domain."""
+each refit. Default configs (evaluations included). Median and worst, per domain.
+
+    python benchmarks/web_bench.py [--smoke]
+
+`--smoke`: 4-label sessions answered at once, on the tiny configs of `run.py --smoke` (a
+check that it runs, not a timing).
+"""
 
 from __future__ import annotations
 
+import argparse
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -69,16 +77,19 @@ def session(config, n_labels: int = 50, think_s: float = 1.0) -> tuple[list[floa
     return waits[: n_labels - 1], first
 
 
-def rows() -> list[tuple[str, float, str]]:
+def rows(smoke: bool = False) -> list[tuple[str, float, str]]:
     from rqst.domains.mnist.run import MnistRunConfig
     from rqst.domains.nav.run import NavRunConfig
 
+    n_labels, think_s = (4, 0.0) if smoke else (50, 1.0)
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         for name, cls in (("nav", NavRunConfig), ("mnist", MnistRunConfig)):
             config = cls(run_dir=Path(tmp) / name, progress=False)
-            config = replace(config, loop=replace(config.loop, budget=50))
-            waits, first = session(config)
+            config = replace(config, loop=replace(config.loop, budget=n_labels))
+            if smoke:
+                config = _smoke(config)
+            waits, first = session(config, n_labels, think_s)
             out += [
                 (f"{name} web: first query ready after start", first, ""),
                 (
@@ -91,6 +102,30 @@ def rows() -> list[tuple[str, float, str]]:
     return out
 
 
+def _smoke(config):
+    """`config` at `run.py --smoke`'s sizes (the loop's budget kept)."""
+    from mnist_bench import SMOKE_VAE, smoke_loop
+    from rqst.domains.nav.run import NavRunConfig
+    from run import SMOKE_NAV
+
+    if isinstance(config, NavRunConfig):
+        loop = replace(SMOKE_NAV.loop, budget=config.loop.budget)
+        return replace(config, loop=loop, nav=SMOKE_NAV.nav, evaluation=SMOKE_NAV.evaluation)
+    loop = smoke_loop(budget=config.loop.budget, eval_every=config.loop.eval_every)
+    return replace(config, loop=loop, mnist=replace(config.mnist, vae=SMOKE_VAE))
+
+
+def main(argv: list[str] | None = None) -> int:
+    from run import Rows, table
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--smoke", action="store_true", help="4-label sessions, tiny configs")
+    args = parser.parse_args(argv)
+    measured = Rows()
+    measured.extend(rows(args.smoke))
+    table(measured)
+    return 0
+
+
 if __name__ == "__main__":
-    for row in rows():
-        print(row)
+    sys.exit(main())
