@@ -191,7 +191,7 @@ def domain_rows(
             config,
             loop=dataclasses.replace(
                 loop,
-                budget=2,
+                budget=loop.synthesis.length,  # one query: labelled whole
                 ensemble=dataclasses.replace(loop.ensemble, n_steps=10, refit_steps=5),
                 synthesis=dataclasses.replace(
                     loop.synthesis,

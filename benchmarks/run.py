@@ -87,10 +87,6 @@ SMOKE_EXPERIMENT = (
     "1",
     "--workers",
     "1",
-    "--loop.budget",
-    "4",
-    "--loop.eval-every",
-    "4",
     "--loop.ensemble.n-members",
     "2",
     "--loop.ensemble.n-steps",
@@ -100,8 +96,13 @@ SMOKE_EXPERIMENT = (
     "--loop.synthesis.optim.max-steps",
     "5",
 )
-"""`--smoke`: the options that shrink every experiment's runs to one tiny run."""
+"""`--smoke`: the options that shrink every experiment's runs to one tiny run (with the
+budget each domain's adds)."""
 SMOKE_EXPERIMENT_NAV = (
+    "--loop.budget",
+    "4",
+    "--loop.eval-every",
+    "4",
     "--nav.max-steps",
     "50",
     "--evaluation.n-episodes",
@@ -117,6 +118,10 @@ SMOKE_EXPERIMENT_NAV = (
     "3",
 )
 SMOKE_EXPERIMENT_CAR = (
+    "--loop.budget",
+    "50",
+    "--loop.eval-every",
+    "50",
     "--evaluation.n-tracks",
     "1",
     "--evaluation.steps",
@@ -358,6 +363,10 @@ def table(rows: list[tuple[str, float, str]]) -> None:
 
 
 SMOKE_MNIST = (
+    "--loop.budget",
+    "2",
+    "--loop.eval-every",
+    "2",
     "--mnist.vae.encoder-hidden",
     "16",
     "--mnist.vae.decoder-hidden",

@@ -99,6 +99,8 @@ def _fixture_group(item: pytest.Item) -> str | None:
     defs = info.name2fixturedefs if info is not None else {}
     if "nav_q5" in defs:
         return "nav_q5"
+    if "smoke_prepared" in defs:  # made once, in the process of the Car Racing tests
+        return "carracing"
     shared = [n for n, d in defs.items() if d[-1].scope == "module" and not n.startswith("_")]
     return f"{path.parent.name}/{path.stem}" if shared else None
 
@@ -176,6 +178,20 @@ def nav_q5(tmp_path_factory):
     out = tmp / "q5"
     summary = run_experiment("nav-q5", seeds=2, out=out, workers=1, base=base)
     return out, base, summary, read_results(out / "results.csv")
+
+
+@pytest.fixture(scope="session")
+def smoke_prepared(tmp_path_factory):
+    """The smoke world model, prepared once per test session and shared by every test that
+    needs one (Car Racing's, the benchmarks'): read it; copy it before damaging it."""
+    from rqst.cli import main
+
+    root = tmp_path_factory.mktemp("smoke-world-model")
+    assert (
+        main(["carracing", "prepare", "--preset", "smoke", "--out", str(root), "--no-progress"])
+        == 0
+    )
+    return root
 
 
 @pytest.fixture
