@@ -37,8 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rqst.agent import MpcConfig
-from rqst.domains.nav.config import NavConfig
-from rqst.domains.nav.domain import NavEvalConfig
+from rqst.domains.nav.config import NavConfig, NavEvalConfig
 from rqst.loop import LoopConfig
 from rqst.optimize import OptimConfig
 from rqst.reward import EnsembleConfig

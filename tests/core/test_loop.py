@@ -285,7 +285,6 @@ def test_warm_refits_carry_the_optimiser_state_on(domain, tmp_path, monkeypatch)
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"name": "bogus"}, r"Unknown method 'bogus'.*rqst.*random-rollout"),
         ({"afs": ()}, "at least one acquisition function"),
         ({"afs": ("u", "zzz")}, r"'zzz'.*Valid names: u "),
         ({"lam": -1.0}, "λ must be >= 0"),
@@ -298,6 +297,19 @@ def test_warm_refits_carry_the_optimiser_state_on(domain, tmp_path, monkeypatch)
 def test_method_config_rejects(kwargs, match):
     with pytest.raises(ValueError, match=match):
         MethodConfig(**kwargs)
+
+
+def test_a_method_outside_the_domains_baselines_is_refused_by_its_run_config(tmp_path):
+    """The method names a domain offers are its Domain class's `baseline_names` and
+    `rqst`: its run config refuses any other, naming them, before anything is written."""
+    from rqst.domains.mnist.run import MnistRunConfig
+    from rqst.domains.nav.run import NavRunConfig
+
+    with pytest.raises(ValueError, match=r"Unknown method 'bogus'.*rqst.*random-rollout"):
+        NavRunConfig(run_dir=tmp_path / "r", method=MethodConfig(name="bogus"))
+    with pytest.raises(ValueError, match=r"'mpc-rollout'.*\['rqst', 'random-rollout'"):
+        MnistRunConfig(run_dir=tmp_path / "r", method=MethodConfig(name="mpc-rollout"))
+    assert not (tmp_path / "r").exists()
 
 
 def test_method_config_lambdas_and_label():

@@ -7,14 +7,9 @@ import pytest
 from tests.mnist.conftest import TEST_ENSEMBLE, TINY_VAE, loop_config
 
 from rqst.acquisition import parse_acquisition
-from rqst.domains.mnist.config import MnistConfig
+from rqst.domains.mnist.config import MnistConfig, default_loop_config, default_method
 from rqst.domains.mnist.data import load_mnist
-from rqst.domains.mnist.domain import (
-    MnistDomain,
-    balanced_subset,
-    default_loop_config,
-    default_method,
-)
+from rqst.domains.mnist.domain import MnistDomain, balanced_subset
 from rqst.domains.mnist.model import ShootingUnsupportedError
 from rqst.domains.mnist.plots import example_queries, mnist_query_figure
 from rqst.loop import MethodConfig, run_loop
