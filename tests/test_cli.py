@@ -28,6 +28,19 @@ def test_unknown_command_and_domain(capsys):
     assert "unknown command 'frobnicate'" in capsys.readouterr().err
     assert main(["run", "chess"]) == 2
     assert "expected a domain (" in capsys.readouterr().err
+    assert main(["sweep", "chess", "--out", "x"]) == 2
+    assert "unknown domain 'chess'" in capsys.readouterr().err
+
+
+def test_a_command_missing_what_it_works_on_says_so(capsys):
+    assert main(["plot"]) == 2
+    assert "at least one DIR" in capsys.readouterr().err
+    for argv in (["labels"], ["labels", "export"], ["sweep", "nav", "--grid", "loop.seed=0"]):
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        assert exit_.value.code == 2
+        err = " ".join(capsys.readouterr().err.replace("│", " ").split())
+        assert "Missing" in err or "required" in err, (argv, err)
 
 
 def test_unknown_method_is_rejected_with_the_choices(capsys):

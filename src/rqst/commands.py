@@ -5,6 +5,7 @@ parses its options with tyro from a dataclass and calls one library function.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import shlex
 import sys
@@ -313,7 +314,7 @@ def sweep(args: list[str]) -> int:
     from rqst.sweep import run_sweep
 
     prog = "rqst sweep DOMAIN"
-    description = f"{SweepOptions.__doc__}\ndomains:\n{domain_lines()}"
+    description = f"{inspect.cleandoc(SweepOptions.__doc__ or '')}\n\ndomains:\n{domain_lines()}"
     if not args or args[0].startswith("-"):
         tyro.cli(SweepOptions, args=["--help"], prog=prog, description=description)
     domain = args[0]
@@ -349,7 +350,7 @@ class PlotOptions:
     line per grid value, mean ± s.e. over seeds), a run's metrics.png and its domain's
     query figure; several runs are also overlaid in one figure."""
 
-    dirs: Annotated[tuple[Path, ...], tyro.conf.Positional]
+    dirs: Annotated[tuple[Path, ...], tyro.conf.Positional, tyro.conf.arg(metavar="DIR")]
     """Experiment, sweep or run directories."""
     out: Path | None = None
     """The overlay PNG when several runs are given (default: runs-overlay.png in their
@@ -363,7 +364,10 @@ def plot(args: list[str]) -> int:
     from rqst.registry import get_domain
     from rqst.results import is_sweep_results
 
-    opts = tyro.cli(PlotOptions, args=args or ["--help"], prog="rqst plot")
+    opts = tyro.cli(PlotOptions, args=args, prog="rqst plot")
+    if not opts.dirs:
+        print("rqst plot: name at least one DIR (`rqst plot --help`).", file=sys.stderr)
+        return 2
     status = 0
     run_dirs = []
     for path in opts.dirs:
@@ -406,7 +410,7 @@ class LabelsOptions:
 
     action: Annotated[Literal["export"], tyro.conf.Positional]
     """What to do with the labels."""
-    run_dir: Annotated[Path, tyro.conf.Positional]
+    run_dir: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR")]
     """The run."""
     format: Literal["csv", "jsonl"] = "csv"
     """CSV, a row per label; or JSON lines, an object per query."""
@@ -419,7 +423,7 @@ def labels(args: list[str]) -> int:
     from rqst.export import export_labels
     from rqst.progress import plural
 
-    opts = tyro.cli(LabelsOptions, args=args or ["--help"], prog="rqst labels")
+    opts = tyro.cli(LabelsOptions, args=args, prog="rqst labels")
     if opts.out is None:
         n = export_labels(opts.run_dir, opts.format, sys.stdout)
     else:
