@@ -146,10 +146,11 @@ def test_web_bench():
 
 
 @pytest.mark.slow
-def test_ray_bench(monkeypatch, capsys):
+def test_ray_bench():
+    """In its own process, as `make bench` runs it: Ray forks workers, which JAX's threads
+    in this process would warn of."""
     pytest.importorskip("ray")
-    assert _main("ray_bench", monkeypatch)(["--smoke"]) == 0
-    lines = capsys.readouterr().out.splitlines()
+    lines = _script("ray_bench.py", "--smoke").splitlines()
     assert len(lines) == 8
     for line in lines:
         assert line.endswith(" ms") and math.isfinite(float(line.split()[-2])), line
@@ -191,15 +192,15 @@ def test_carracing_planner(monkeypatch, capsys, prepared_copy, tmp_path):
 
 @pytest.mark.slow
 def test_run_whole(prepared_copy):
-    """All of `make bench` at smoke size: the experiments, Ray, the web sessions and Car
-    Racing (its domain's figures on the smoke world model)."""
-    pytest.importorskip("ray")
-    out = _script("run.py", "--smoke", "--carracing-prepared", str(prepared_copy))
+    """All of `make bench` at smoke size but Ray's and the web sessions' rows, which
+    `test_ray_bench` and `test_web_bench` run through the same functions: the runs, the
+    experiments (each a process) and Car Racing (its domain's figures and car-q1 on the
+    smoke world model)."""
+    out = _script(
+        "run.py", "--smoke", "--skip-ray", "--skip-web", "--carracing-prepared", str(prepared_copy)
+    )
     rows = _rows(out, "run")
     assert "nav: one ReQueST run (4 queries, eval every 4)" in rows
     assert "mnist: one ReQueST run (2 queries, eval every 2)" in rows
-    assert "`rqst experiment car-q1 (smoke) --prepared " + str(prepared_copy) + "` wall time" in (
-        rows
-    )
-    assert any(name.startswith("ray (local, 2 CPUs)") for name in rows)
+    assert "`rqst experiment car-q1 (smoke)` wall time" in rows
     assert any(name.startswith("carracing: one ReQueST run") for name in rows)

@@ -52,8 +52,9 @@ def test_unknown_domain_lists_every_registered_domain():
 def test_a_package_adds_a_domain_through_the_entry_point(line_package, tmp_path, capsys):
     assert "line" in domain_names()
     assert main(["--help"]) == 0
-    out = capsys.readouterr().out
-    assert "line" in out and "line-q4" in out
+    assert "line" in capsys.readouterr().out
+    assert main(["experiment", "--help"]) == 0
+    assert "line-q4" in capsys.readouterr().out
     run_dir = tmp_path / "run"
     flags = ["--loop.budget", "8", "--loop.eval-every", "4", "--no-progress"]
     assert main(["run", "line", "--run-dir", str(run_dir), *flags]) == 0
