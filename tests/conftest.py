@@ -128,6 +128,16 @@ class InterruptingUser(SimulatedUser):
         return super().label(queries)
 
 
+def install_entry_points(site: Path, monkeypatch, package: str, entry_points: str) -> None:
+    """A package named `package` installed as pip installs one (its dist-info in `site`,
+    on the path), declaring `entry_points` (the text of its entry_points.txt)."""
+    info = site / f"{package.replace('-', '_')}-0.1.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {package}\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(entry_points)
+    monkeypatch.syspath_prepend(str(site))
+
+
 TINY_MPC = MpcConfig(
     horizon=100,
     replan_every=50,

@@ -162,16 +162,25 @@ def prepared_copy(smoke_prepared, tmp_path):
     return Path(shutil.copytree(smoke_prepared, tmp_path / "prepared"))
 
 
+def _on_smoke_world_model(name, monkeypatch, capsys, prepared, tmp_path):
+    """Runs Car Racing benchmark `name` at smoke size on the smoke world model: (its
+    `main`, what it printed, its JSON report, every number of it checked finite)."""
+    main = _main(name, monkeypatch)
+    out = tmp_path / f"{name}.json"
+    argv = ["--prepared", str(prepared), "--preset", "smoke", "--smoke", "--json", str(out)]
+    assert main(argv) == 0
+    report = json.loads(out.read_text())
+    _finite(report)
+    return main, capsys.readouterr().out, report
+
+
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::scipy.stats.ConstantInputWarning")  # see `_finite`
 def test_carracing_diagnostics(monkeypatch, capsys, prepared_copy, tmp_path):
-    main = _main("carracing_diagnostics", monkeypatch)
-    out = tmp_path / "diagnostics.json"
-    argv = ["--prepared", str(prepared_copy), "--preset", "smoke", "--smoke", "--json", str(out)]
-    assert main(argv) == 0
-    assert "upper bound's agent on 1 tracks × 10 steps" in capsys.readouterr().out
-    report = json.loads(out.read_text())
-    _finite(report)
+    _, printed, report = _on_smoke_world_model(
+        "carracing_diagnostics", monkeypatch, capsys, prepared_copy, tmp_path
+    )
+    assert "upper bound's agent on 1 tracks × 10 steps" in printed
     for part in ("plan_against_world", "proposals_against_world", "relabelled"):
         assert report[part], part
     assert report["upper_bound_agent"]["seconds"] > 0
@@ -179,13 +188,10 @@ def test_carracing_diagnostics(monkeypatch, capsys, prepared_copy, tmp_path):
 
 @pytest.mark.slow
 def test_carracing_planner(monkeypatch, capsys, prepared_copy, tmp_path):
-    main = _main("carracing_planner", monkeypatch)
-    out = tmp_path / "planner.json"
-    argv = ["--prepared", str(prepared_copy), "--preset", "smoke", "--smoke", "--json", str(out)]
-    assert main(argv) == 0
-    assert "learning check" in capsys.readouterr().out
-    report = json.loads(out.read_text())
-    _finite(report)
+    main, printed, report = _on_smoke_world_model(
+        "carracing_planner", monkeypatch, capsys, prepared_copy, tmp_path
+    )
+    assert "learning check" in printed
     expected = {*main.__globals__["ROWS"]} - {"disagreement"} | {"disagreement-k1"}
     assert set(report["rows"]) == expected
 

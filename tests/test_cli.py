@@ -10,7 +10,8 @@ import pytest
 from rqst.cli import main
 from rqst.experiments.run import run_experiment
 from rqst.plotting import draw_experiment
-from tests.conftest import texts
+from rqst.registry import BUILTIN_COMMANDS, Command, domain_commands
+from tests.conftest import install_entry_points, texts
 
 
 def test_help_lists_commands_domains_and_experiments(capsys):
@@ -32,9 +33,39 @@ def test_unknown_command_and_domain(capsys):
     assert "unknown domain 'chess'" in capsys.readouterr().err
 
 
+HELLO = Command("[NAME]", "say hello", lambda argv: print("hello", *argv) or 0)
+"""A package's command, as the `rqst.commands` entry-point group names it."""
+
+
+def test_a_package_adds_a_command_and_one_that_fails_to_load_says_why(
+    tmp_path, monkeypatch, capsys
+):
+    install_entry_points(
+        tmp_path / "site",
+        monkeypatch,
+        "rqst-hello",
+        "[rqst.commands]\nhello = tests.test_cli:HELLO\nbroken = rqst_nowhere:COMMAND\n"
+        "vae = tests.test_cli:HELLO\n",  # rqst's own names win
+    )
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "hello [NAME]" in out and "say hello" in out
+    assert "broken" in out and "fails to load" in out
+    assert main(["hello", "you"]) == 0
+    assert capsys.readouterr().out == "hello you\n"
+    assert main(["broken"]) == 1
+    assert "Command 'broken' (entry point 'broken' = 'rqst_nowhere:COMMAND' of package" in (
+        capsys.readouterr().err
+    )
+    assert domain_commands()["vae"] is BUILTIN_COMMANDS["vae"]
+
+
 def test_a_command_missing_what_it_works_on_says_so(capsys):
     assert main(["plot"]) == 2
     assert "at least one DIR" in capsys.readouterr().err
+    for argv in (["run", "--resume"], ["run", "--resume", "--user", "web"]):
+        assert main(argv) == 2
+        assert "name the run directory first" in capsys.readouterr().err
     for argv in (["labels"], ["labels", "export"], ["sweep", "nav", "--grid", "loop.seed=0"]):
         with pytest.raises(SystemExit) as exit_:
             main(argv)

@@ -26,6 +26,7 @@ from rqst.users import (
     user_kind_names,
 )
 from rqst.users.registry import BUILTIN
+from tests.conftest import install_entry_points
 
 
 class Constant(User):
@@ -140,13 +141,12 @@ ENTRY_KIND = UserKind("a package's kind", lambda config, domain, store: Ones())
 def installed_kinds(tmp_path, monkeypatch):
     """A package declaring two kinds in the `rqst.users` group, as pip installs it: one
     that loads and one whose module is missing."""
-    info = tmp_path / "site" / "rqst_ones-0.1.dist-info"
-    info.mkdir(parents=True)
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: rqst-ones\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text(
-        "[rqst.users]\nones = tests.test_user_kinds:ENTRY_KIND\nbroken = rqst_nowhere:KIND\n"
+    install_entry_points(
+        tmp_path / "site",
+        monkeypatch,
+        "rqst-ones",
+        "[rqst.users]\nones = tests.test_user_kinds:ENTRY_KIND\nbroken = rqst_nowhere:KIND\n",
     )
-    monkeypatch.syspath_prepend(str(tmp_path / "site"))
 
 
 def test_a_package_adds_a_kind_through_the_entry_point(installed_kinds, tiny_config):

@@ -138,10 +138,17 @@ def resume(args: list[str]) -> int:
         "never asked again. Only options that do not change results may differ; each "
         "defaults to the run's own."
     )
-    if not args or args[0].startswith("-"):
+    if args and args[0] in ("-h", "--help"):
         # No run to read the defaults from: the options, at every run config's defaults.
         options = only_fields(RunConfig, keep=not_fingerprinted(RunConfig), drop=("run_dir",))
-        tyro.cli(options, args=args or ["--help"], prog=prog, description=description)
+        tyro.cli(options, args=["--help"], prog=prog, description=description)
+    if not args or args[0].startswith("-"):
+        got = f"; got {args[0]!r}" if args else ""
+        print(
+            f"rqst run --resume: name the run directory first, then its options "
+            f"(`{prog} [options]`, `rqst run --resume --help` lists them){got}.",
+            file=sys.stderr,
+        )
         return 2
     run_dir = Path(args[0])
     stored = load_config_file(run_dir / "config.json")
@@ -152,9 +159,8 @@ def resume(args: list[str]) -> int:
         options, args=args[1:], default=options(**values), prog=prog, description=description
     )
     changes = {k: getattr(given, k) for k in allowed if getattr(given, k) != values[k]}
-    progress = changes.pop("progress", None)
     try:
-        result = resume_run(run_dir, progress=progress, options=changes)
+        result = resume_run(run_dir, options=changes)
     except KeyboardInterrupt as stop:
         raise Interrupted(_resume_hint(run_dir, stop)) from None
     print(json.dumps(result.records[-1], indent=2))

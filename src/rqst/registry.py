@@ -259,14 +259,14 @@ def domain_commands() -> dict[str, Command]:
                 error=DomainRegistryError,
             )
         except DomainRegistryError as err:
-            commands[ep.name] = Command("", f"(fails to load: {err})", _broken(ep))
+            commands[ep.name] = Command("", f"(fails to load: {err})", _refuse(err))
     return commands
 
 
-def _broken(ep: Any) -> Callable[[list[str]], int]:
+def _refuse(err: DomainRegistryError) -> Callable[[list[str]], int]:
+    """A command that did not load: running it raises why (the command line prints it)."""
+
     def run(argv: list[str]) -> int:
-        del argv
-        ep.load()  # raises the loading error again, with its traceback
-        return 1
+        raise err
 
     return run

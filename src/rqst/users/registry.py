@@ -157,11 +157,15 @@ def check_user_kind(name: str) -> None:
     """Raises UserKindError, naming the kinds, unless `name` is one (nothing is loaded;
     installed packages are looked at only for a name that is not rqst's or registered)."""
     if name not in BUILTIN and name not in _EXTRA and name not in _entry_points():
-        raise UserKindError(
-            f"Unknown user {name!r}; choose one of {user_kind_names()}. A kind is added with "
-            f"rqst.users.register_user_kind or the {ENTRY_POINT_GROUP!r} entry-point group "
-            "(see the README, 'Add a kind of user')."
-        )
+        raise _unknown(name)
+
+
+def _unknown(name: str) -> UserKindError:
+    return UserKindError(
+        f"Unknown user {name!r}; choose one of {user_kind_names()}. A kind is added with "
+        f"rqst.users.register_user_kind or the {ENTRY_POINT_GROUP!r} entry-point group "
+        "(see the README, 'Add a kind of user')."
+    )
 
 
 def get_user_kind(name: str) -> UserKind:
@@ -175,8 +179,9 @@ def get_user_kind(name: str) -> UserKind:
         return BUILTIN[name]
     if name in _EXTRA:
         return _EXTRA[name]
-    check_user_kind(name)
-    ep = _entry_points()[name]
+    ep = _entry_points().get(name)
+    if ep is None:
+        raise _unknown(name)
     kind = load_plugin(
         ep.load,
         UserKind,
