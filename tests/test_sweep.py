@@ -6,6 +6,7 @@ import contextlib
 import csv
 import dataclasses
 import io
+import json
 import os
 import shutil
 import signal
@@ -21,10 +22,10 @@ import pytest
 
 from rqst.backends import BackendError
 from rqst.cli import main
-from rqst.configs import fingerprint, load_config_file
+from rqst.configs import config_to_dict, fingerprint, load_config_file
 from rqst.domains.nav.run import NavRunConfig
 from rqst.experiments.registry import get_experiment
-from rqst.experiments.run import ExperimentError, run_configs, run_experiment
+from rqst.experiments.run import ExperimentError, method_dir_name, run_configs, run_experiment
 from rqst.runner import execute
 from rqst.store import LabelStore
 from rqst.sweep import Axis, SweepError, check_keys, parse_grid, point_name, points, run_sweep
@@ -46,6 +47,44 @@ def test_a_grid_is_lists_and_integer_ranges():
     assert len(grid) == 9 and grid[0] == {"method.lam": "0", "loop.seed": "2"}
     assert point_name(grid[-1]) == "laminf-seed4"
     assert point_name({"method.name": "rqst", "loop.seed": "0"}) == "rqst-seed0"
+
+
+def test_every_method_of_every_experiment_runs_in_a_folder_of_its_own(tmp_path):
+    from rqst.experiments.registry import experiment_names
+    from rqst.experiments.run import experiment_base
+
+    for name in experiment_names():
+        exp = get_experiment(name)
+        configs = run_configs(exp, 1, tmp_path, experiment_base(exp))
+        folders = {label: Path(c.run_dir).parent.name for label, c in configs}
+        assert len(set(folders.values())) == len(exp.methods), (name, folders)
+        for label, folder in folders.items():
+            assert ("diverse" in label) == ("diversity1" in folder), (name, label, folder)
+    labels = dict(run_configs(get_experiment("nav-labels"), 1, tmp_path, NavRunConfig()))
+    diverse = labels["+ diverse rounds"]
+    assert Path(diverse.run_dir).parts[-2:] == ("rqst-u-pos-neg-n-lam0-diversity1", "seed0")
+    scaled = dataclasses.replace(diverse.method, scale=0.5, visit_every=3)
+    assert method_dir_name(scaled) == "rqst-u-pos-neg-n-lam0-diversity1-scale0.5-visit_every3"
+
+
+def test_an_experiment_keeps_a_run_found_under_its_earlier_folder_name(tmp_path):
+    exp = get_experiment("nav-labels")
+
+    def diverse_dirs() -> dict[int, Path]:
+        configs = run_configs(exp, 2, tmp_path, NavRunConfig())
+        return {c.loop.seed: Path(c.run_dir) for label, c in configs if label == "+ diverse rounds"}
+
+    new = tmp_path / "runs" / "rqst-u-pos-neg-n-lam0-diversity1"
+    assert diverse_dirs() == {0: new / "seed0", 1: new / "seed1"}
+    (config,) = [c for label, c in run_configs(exp, 1, tmp_path, NavRunConfig())
+                 if label == "+ diverse rounds"]  # fmt: skip
+    earlier = tmp_path / "runs" / "rqst-u-pos-neg-n-lam0-1" / "seed0"  # named before diversity was
+    earlier.mkdir(parents=True)
+    (earlier / "config.json").write_text(json.dumps(config_to_dict(config)))
+    assert diverse_dirs() == {0: earlier, 1: new / "seed1"}  # the run found is resumed there
+    other = dataclasses.replace(config, loop=dataclasses.replace(config.loop, budget=100))
+    (earlier / "config.json").write_text(json.dumps(config_to_dict(other)))  # another config's
+    assert diverse_dirs() == {0: new / "seed0", 1: new / "seed1"}
 
 
 @pytest.mark.parametrize(

@@ -3,15 +3,18 @@
 An experiment's runs run as any sweep's do (`rqst.sweep.run_points`, on the local process
 pool or Ray), with the same progress line, `sweep.log`, reuse of finished runs and resume of
 unfinished ones. Layout under `--out DIR`:
-`runs/<method>/seed<k>/` (one run directory each), `reference.json` (upper/lower reference
-lines), `results.csv` (one row per method × seed × query count × metric), `summary.json`
-(per method: mean and standard error of each metric at the final query count, and the
-full base config of the runs), `sweep.log` and one PNG per figure.
+`runs/<method>/seed<k>/` (one run directory each, named by `method_dir_name`),
+`reference.json` (upper/lower reference lines), `results.csv` (one row per method × seed
+× query count × metric), `summary.json` (per method: mean and standard error of each
+metric at the final query count, and the full base config of the runs), `sweep.log` and
+one PNG per figure.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import sys
 import time
 from dataclasses import replace
@@ -21,7 +24,13 @@ from typing import Any
 import numpy as np
 
 from rqst.backends import Backend, Workers, worker_count
-from rqst.configs import config_to_dict, fingerprint, run_config_class
+from rqst.configs import (
+    ConfigError,
+    config_to_dict,
+    fingerprint,
+    load_config_file,
+    run_config_class,
+)
 from rqst.experiments.registry import get_experiment
 from rqst.experiments.spec import Experiment
 from rqst.results import mean_ci, mean_stderr, write_results
@@ -64,8 +73,10 @@ def run_configs(
     Args:
         base: the run config the methods and seeds are applied to (`experiment_base`).
 
-    A run directory is named after the method's config (not its legend label), so
-    experiments sharing `runs` reuse identical runs.
+    A run directory is named after the method's config (`method_dir_name`, not its legend
+    label), so experiments sharing `runs` reuse identical runs. A run of this config found
+    under the name directories had before diversity and the options the method's label
+    leaves out were in it (`slug(method.label)`) is used where it is.
     """
     runs = runs or out / "runs"
     loop = base.loop
@@ -73,9 +84,52 @@ def run_configs(
     for label, method in exp.methods:
         for seed in range(loop.seed, loop.seed + seeds):
             config = replace(base, method=method, loop=replace(loop, seed=seed))
-            run_dir = runs / slug(config.method.label) / f"seed{seed}"
+            run_dir = runs / method_dir_name(config.method) / f"seed{seed}"
+            earlier = runs / slug(config.method.label) / f"seed{seed}" / "config.json"
+            if earlier.parent != run_dir and not run_dir.exists() and _holds(earlier, config):
+                run_dir = earlier.parent
             configs.append((label, replace(config, run_dir=run_dir)))
     return configs
+
+
+def _holds(config_path: Path, config: Any) -> bool:
+    """Whether `config_path` is the config.json of a run of `config`."""
+    try:
+        return config_path.exists() and fingerprint(load_config_file(config_path)) == fingerprint(
+            config
+        )
+    except ConfigError:
+        return False
+
+
+_LABELLED = ("name", "afs", "lam", "af_lams", "prior_scale", "bootstrap")
+"""The method options its label names (`MethodConfig.label`, but for diversity's `β`)."""
+
+
+def method_dir_name(method: Any) -> str:
+    """A run directory's name for a method (λ resolved): its label made safe for a path
+    (`rqst-u-pos-neg-n-lam0`, `mpc-rollout-prior1-boot`), then each other option set away
+    from its default, by name (`rqst-u-pos-neg-n-lam0-diversity1`), so two methods that
+    differ anywhere get different directories."""
+    parts = [slug(replace(method, diversity=0.0).label)]
+    for f in dataclasses.fields(method):
+        value = getattr(method, f.name)
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        if f.name in _LABELLED or value == default:
+            continue
+        if isinstance(value, bool):
+            parts.append(f.name if value else f"no-{f.name}")
+        elif isinstance(value, tuple):
+            parts.append(f.name + "-".join(_number(v) for v in value))
+        else:
+            parts.append(f.name + _number(value))
+    return slug("-".join(parts))
+
+
+def _number(value: Any) -> str:
+    if isinstance(value, float):
+        return "inf" if math.isinf(value) else f"{value:g}"
+    return str(value)
 
 
 def experiment_base(
