@@ -197,6 +197,17 @@ def test_labels_export_says_which_answers_are_the_initial_data(tmp_path, capsys)
     assert [r["iteration"] for r in rows] == ["-1", "-1", "-1", "0", "0"]
 
 
+@pytest.mark.parametrize("fmt", ["csv", "jsonl"])
+def test_labels_export_of_no_run_writes_nothing_before_its_error(tmp_path, capsys, fmt):
+    assert main(["labels", "export", str(tmp_path), "--format", fmt]) == 1
+    out, err = capsys.readouterr()
+    assert out == ""  # no header: a redirected stdout holds nothing
+    assert f"No config.json in {tmp_path}" in err
+    target = tmp_path / "labels.csv"
+    assert main(["labels", "export", str(tmp_path), "--format", fmt, "--out", str(target)]) == 1
+    assert list(tmp_path.iterdir()) == []  # neither the file nor its temporary
+
+
 def test_the_demo_table_prints_without_figures_and_curves_need_no_timings(capsys, tmp_path):
     import warnings
 

@@ -434,8 +434,12 @@ def labels(args: list[str]) -> int:
         n = export_labels(opts.run_dir, opts.format, sys.stdout)
     else:
         tmp = opts.out.with_name(opts.out.name + ".tmp")
-        with tmp.open("w", newline="") as f:
-            n = export_labels(opts.run_dir, opts.format, f)
+        try:
+            with tmp.open("w", newline="") as f:
+                n = export_labels(opts.run_dir, opts.format, f)
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # nothing half-written is left beside --out
+            raise
         tmp.replace(opts.out)
     print(
         f"exported {plural(n.answers, 'answer')} of {opts.run_dir} ({n.describe()})",

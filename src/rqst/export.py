@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TextIO
@@ -30,11 +30,18 @@ CSV_FIELDS = ("iteration", "slot", "source", "answered_by", "retracted", "t", "l
 
 
 def _rows(run_dir: Path) -> Iterator[dict[str, Any]]:
+    """The run's answers, one dict each; the run is opened and checked when this is called
+    (not when the first answer is read), so a bad run directory fails before anything is
+    written."""
     from rqst.registry import get_domain
 
     config = load_config_file(run_dir / "config.json")
     names = get_domain(config.domain_name).class_names
     store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
+    return _answers(store, names)
+
+
+def _answers(store: LabelStore, names: Sequence[str]) -> Iterator[dict[str, Any]]:
     who = store.answerers()
 
     def classes(labels: np.ndarray) -> list[str]:
@@ -118,22 +125,24 @@ def export_labels(run_dir: Path, fmt: ExportFormat, out: TextIO) -> Exported:
         How many answers were written, of queries, undone and of the initial data.
 
     Raises:
-        ConfigError / StoreError: not a run directory, or a store that is not this run's.
+        ConfigError / StoreError: not a run directory, or a store that is not this run's
+            (before anything is written to `out`).
     """
     written = Exported()
+    if fmt not in ("csv", "jsonl"):
+        raise ConfigError(f"Unknown export format {fmt!r}; choose csv or jsonl.")
+    rows = _rows(Path(run_dir))  # checked before the first line is written
     if fmt == "csv":
         writer = csv.DictWriter(out, fieldnames=CSV_FIELDS, lineterminator="\n")
         writer.writeheader()
-        for row in _rows(run_dir):
+        for row in rows:
             for t, (label, name) in enumerate(zip(row["labels"], row["classes"], strict=True)):
                 writer.writerow(
                     {**{k: row[k] for k in CSV_FIELDS[:5]}, "t": t, "label": label, "class": name}
                 )
             written.count(row)
-    elif fmt == "jsonl":
-        for row in _rows(run_dir):
+    else:
+        for row in rows:
             out.write(json.dumps(row) + "\n")
             written.count(row)
-    else:
-        raise ConfigError(f"Unknown export format {fmt!r}; choose csv or jsonl.")
     return written
