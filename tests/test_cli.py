@@ -235,6 +235,34 @@ def test_the_demo_table_prints_without_figures_and_curves_need_no_timings(capsys
     assert [p["mean"] for p in curves["curves"]["eval/success"]] == [0.0, 0.5]
 
 
+def test_tables_of_one_seed_print_the_value_alone_and_say_why(capsys, tmp_path):
+    from rqst.experiments.tables import print_demo_table, print_summary
+
+    def summary(seeds: int) -> dict:
+        stat = {"mean": 0.5625, "stderr": 0.0 if seeds == 1 else 0.01, "n_seeds": seeds}
+        hi = 0.5625 if seeds == 1 else 0.6
+        point = {"n": 25, "mean": 0.5625, "lo": 2 * 0.5625 - hi, "hi": hi, "n_seeds": seeds}
+        info = {"n_queries": 25, "metrics": {"eval/success": stat},
+                "curves": {"eval/success": [point]}}  # fmt: skip
+        return {
+            "experiment": "nav-labels", "title": "t", "plotted_metrics": ["eval/success"],
+            "interval": "t", "seeds": seeds, "methods": {"ReQueST": info}, "wall_time_s": 1.0,
+        }  # fmt: skip
+
+    print_summary(summary(1))
+    out = capsys.readouterr().out
+    assert "ReQueST | 25 | 0.562\n" in out and "±" not in out and "[" not in out
+    assert "nav-labels: t (one seed: no interval)" in out
+    assert "success: mean (one seed: no interval)" in out and "ReQueST | 0.562\n" in out
+    print_summary(summary(2))
+    out = capsys.readouterr().out
+    assert "0.562 ± 0.010" in out and "0.562 [0.525, 0.600]" in out and "one seed" not in out
+    rows = [{"method": "ReQueST", "metric": "eval/success", "n_queries": 25, "seed": 0,
+             "value": 0.5625}]  # fmt: skip
+    print_demo_table(rows, summary(1), tmp_path)
+    assert "nav-labels: t: one seed: no interval" in capsys.readouterr().out
+
+
 def test_the_command_line_prints_rqst_errors_and_keeps_other_tracebacks(monkeypatch, capsys):
     from rqst import cli
     from rqst.errors import ConfigError, NonFiniteError, RqstError

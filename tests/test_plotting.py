@@ -12,6 +12,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
+import pytest
 from matplotlib.colors import to_rgba
 
 from rqst import plotting
@@ -99,14 +100,14 @@ def test_a_run_s_figure_uses_its_domain_s_metric_names(tmp_path, monkeypatch):
     assert labels == ["test-env crash rate", "test-env crash"]
 
 
-def _experiment_dir(tmp_path: Path) -> Path:
+def _experiment_dir(tmp_path: Path, seeds: int = 2, kind: str = "curves") -> Path:
     out = tmp_path / "exp"
-    out.mkdir()
+    out.mkdir(parents=True)
     rows = []
     for method in ("A", "B", "C"):
-        for seed in (0, 1):
+        for seed in range(seeds):
             for n in (0, 10, 20):
-                value = 0.0 if method != "C" else n / 20  # A and B coincide at 0
+                value = 0.0 if method != "C" else n / 20 + seed / 100  # A and B coincide at 0
                 rows.append(
                     {
                         "experiment": "nav-q1",
@@ -122,8 +123,8 @@ def _experiment_dir(tmp_path: Path) -> Path:
     summary = {
         "experiment": "nav-q1",
         "title": "a title",
-        "seeds": 2,
-        "kind": "curves",
+        "seeds": seeds,
+        "kind": kind,
         "plotted_metrics": ["eval/test_success"],
         "methods": {m: {"config": m, "lambdas": [0.0]} for m in ("A", "B", "C")},
         "reference": {"upper": {"eval/test_success": 1.0}},
@@ -148,13 +149,14 @@ def test_experiment_figure_from_files_with_coincident_lines_visible(tmp_path, mo
     )  # ... yet differ
 
 
-def _sweep_dir(tmp_path: Path) -> Path:
+def _sweep_dir(tmp_path: Path, seeds: int = 2) -> Path:
     """A sweep's results.csv as `rqst sweep --grid method.lam=0,1,inf loop.seed=0..1`
     writes it: a column per grid key, then run, n_queries, metric, value."""
     out = tmp_path / "lam"
+    out.parent.mkdir(parents=True, exist_ok=True)
     lines = ["method.lam,loop.seed,run,n_queries,metric,value"]
     for i, lam in enumerate(("0", "1", "inf")):
-        for seed in (0, 1):
+        for seed in range(seeds):
             run = f"lam{lam}-seed{seed}"
             for n in (0, 4, 8):
                 value = i / 10 + n / 10 + seed / 100  # the seeds differ by 0.01
@@ -188,6 +190,37 @@ def test_plot_draws_a_sweep_a_line_per_grid_value_over_its_seeds(tmp_path, monke
     assert [t.get_text() for t in finals[0].get_xticklabels()] == ["0", "1", "inf"]
     assert finals[0].get_xlabel() == "method.lam (in grid order)"
     assert "over 2 seeds (loop.seed)" in fig.get_suptitle()
+
+
+def _bands(ax) -> int:
+    """The shaded bands (fill_between) and error bars an axes draws."""
+    from matplotlib.collections import LineCollection, PolyCollection
+
+    return sum(isinstance(c, PolyCollection | LineCollection) for c in ax.collections)
+
+
+@pytest.mark.parametrize("kind", ["curves", "lambda"])
+def test_a_figure_of_one_seed_draws_no_interval_and_says_why(tmp_path, monkeypatch, kind):
+    figures = []
+    monkeypatch.setattr(plt.Figure, "savefig", lambda self, *a, **k: figures.append(self))
+    for seeds in (2, 1):
+        figures.clear()
+        draw_experiment(_experiment_dir(tmp_path / str(seeds), seeds, kind))
+        (fig,) = figures
+        panels = [a for a in fig.axes if a.lines]
+        title = fig.get_suptitle()
+        if seeds == 2:
+            assert all(_bands(ax) for ax in panels) and "over 2 seeds" in title
+        else:
+            assert not any(_bands(ax) for ax in panels), [a.collections for a in panels]
+            assert "one seed: no interval" in title and "over 1 seed" not in title
+    for seeds in (2, 1):
+        figures.clear()
+        assert main(["plot", str(_sweep_dir(tmp_path / f"sweep{seeds}", seeds))]) == 0
+        (fig,) = figures
+        bands = [_bands(ax) for ax in fig.axes if ax.lines]
+        assert all(bands) if seeds == 2 else not any(bands)
+        assert ("one seed: no interval" in fig.get_suptitle()) == (seeds == 1)
 
 
 def test_several_runs_overlay_in_one_figure(tmp_path, saved_figures):

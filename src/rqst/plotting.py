@@ -25,6 +25,7 @@ from rqst.progress import plural
 from rqst.registry import DomainRegistryError, get_domain
 from rqst.results import (
     INTERVAL_NAMES,
+    NO_INTERVAL,
     mean_ci,
     mean_stderr,
     read_metrics,
@@ -52,8 +53,8 @@ def _run_domain(run_dir: Path) -> str | None:
 
 
 def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str, band: str = "stderr"):
-    """xs, means, and the band's lower and upper edges (mean ± s.e., or the mean's 95%
-    t-interval over seeds)."""
+    """xs, means, the band's lower and upper edges (mean ± s.e., or the mean's 95%
+    t-interval over seeds) and the number of seeds at each x (a band needs two)."""
     by_x: dict[int, list[float]] = {}
     for r in rows:
         if r["method"] == method and r["metric"] == metric:
@@ -61,11 +62,12 @@ def _stats(rows: Sequence[dict[str, Any]], method: str, metric: str, band: str =
     xs = np.asarray(sorted(by_x))
     vals = [np.asarray(by_x[x]) for x in xs]
     mean = np.asarray([v.mean() for v in vals])
+    counts = np.asarray([v.size for v in vals], int)
     if band == "t":
         cis = np.asarray([mean_ci(v.tolist())[1:] for v in vals]).reshape(-1, 2)
-        return xs, mean, cis[:, 0], cis[:, 1]
+        return xs, mean, cis[:, 0], cis[:, 1], counts
     se = np.asarray([mean_stderr(v.tolist())[1] for v in vals])
-    return xs, mean, mean - se, mean + se
+    return xs, mean, mean - se, mean + se, counts
 
 
 REFERENCE_STYLES = {
@@ -88,10 +90,11 @@ def plot_metric(
     band: str = "stderr",
 ) -> Axes:
     """Mean across seeds of `metric` vs labelled queries, one line a method, in a band of
-    ± standard error (`band="stderr"`) or the mean's 95% t-interval (`"t"`)."""
+    ± standard error (`band="stderr"`) or the mean's 95% t-interval (`"t"`); no band
+    where a method has fewer than two seeds."""
     ax = ax or plt.gca()
     for i, method in enumerate(methods):
-        xs, mean, lo, hi = _stats(rows, method, metric, band)
+        xs, mean, lo, hi, counts = _stats(rows, method, metric, band)
         if xs.size == 0:
             continue
         line = style(i)
@@ -105,7 +108,9 @@ def plot_metric(
             zorder=3 + i,  # later (thinner) lines on top of earlier (thicker) ones
             **line,
         )
-        ax.fill_between(xs, lo, hi, color=line["color"], alpha=0.2, lw=0)
+        if np.any(counts > 1):
+            spread = counts > 1
+            ax.fill_between(xs, lo, hi, where=spread, color=line["color"], alpha=0.2, lw=0)
     for name, lines in (reference or {}).items():
         value = lines.get(metric)
         if value is not None:
@@ -126,7 +131,8 @@ def plot_lambda(
     names: Mapping[str, str] | None = None,
     ax: Axes | None = None,
 ) -> Axes:
-    """Final `metric` (mean ± standard error) against λ, one tick per method in order.
+    """Final `metric` (mean ± standard error; no error bar over fewer than two seeds)
+    against λ, one tick per method in order.
 
     Args:
         methods: (legend label, λ per AF); a tick shows one λ, or the tuple when they differ.
@@ -140,15 +146,21 @@ def plot_lambda(
         final = max(r["n_queries"] for r in mine)
         vals = np.asarray([r["value"] for r in mine if r["n_queries"] == final])
         means.append(vals.mean())
-        ses.append(vals.std(ddof=1) / math.sqrt(vals.size) if vals.size > 1 else 0.0)
+        ses.append(vals.std(ddof=1) / math.sqrt(vals.size) if vals.size > 1 else np.nan)
         ticks.append(_lambda_tick(lam))
     x = np.arange(len(means))
-    ax.errorbar(x, means, yerr=ses, marker="o", color=COLORS[0], capsize=4, lw=2)
+    ax.errorbar(x, means, yerr=_bars(ses), marker="o", color=COLORS[0], capsize=4, lw=2)
     ax.set_xticks(x, ticks)
     ax.set_xlabel("λ (in order; 0 = unconstrained collocation, ∞ = shooting)")
     ax.set_ylabel(f"final {pretty(metric, names)}")
     ax.grid(alpha=0.3)
     return ax
+
+
+def _bars(ses: Sequence[float]) -> np.ndarray | None:
+    """Error bars of these standard errors (NaN: one seed, no bar); None when none has one."""
+    arr = np.asarray(ses, float)
+    return None if np.all(np.isnan(arr)) else np.nan_to_num(arr, nan=0.0)
 
 
 def _lambda_tick(lams: Sequence[float]) -> str:
@@ -188,11 +200,11 @@ def draw_experiment(out: Path) -> list[Path]:
                 plot_lambda(rows, metric, lams, names=names, ax=flat[len(metrics) + j])
         seeds = summary.get("seeds")
         spread = f", {INTERVAL_NAMES['t']}" if band == "t" else " ± s.e."
+        over = f"mean{spread} over {plural(seeds, 'seed')}"
+        if seeds is not None and seeds < 2:
+            over = f"mean of {NO_INTERVAL}"
         labeller = f"; labeller: {summary['labeller']}" if summary.get("labeller") else ""
-        fig.suptitle(
-            f"{summary['experiment']}: {summary['title']}\n"
-            f"mean{spread} over {plural(seeds, 'seed')}{labeller}"
-        )
+        fig.suptitle(f"{summary['experiment']}: {summary['title']}\n{over}{labeller}")
         _legend_below(fig, flat[0], ncol=4)
         path = out / f"{summary['experiment']}.png"
         fig.savefig(path, dpi=120)
@@ -240,9 +252,11 @@ def draw_sweep(out: Path) -> Path:
                 plot_final(
                     plotted, metric, labels, values, group_keys[0], names=names, ax=flat[n // 2 + j]
                 )
-        if seed_keys:
+        if seed_keys and len(seeds) > 1:
             spread = f"mean ± s.e. over {plural(len(seeds), 'seed')}"
             spread += f" ({', '.join(seed_keys)})"
+        elif seed_keys:
+            spread = f"{NO_INTERVAL} ({', '.join(seed_keys)})"
         else:
             spread = "one run a line (no seed axis)"
         fig.suptitle(f"sweep {out.name}: {' × '.join(keys)}\n{spread}")
@@ -263,18 +277,19 @@ def plot_final(
     names: Mapping[str, str] | None = None,
     ax: Axes | None = None,
 ) -> Axes:
-    """Final `metric` (mean ± standard error over seeds) of each method, one tick each in
-    order, named by `ticks` (the grid values of `axis`)."""
+    """Final `metric` (mean ± standard error over seeds; no error bar over fewer than
+    two) of each method, one tick each in order, named by `ticks` (the grid values of
+    `axis`)."""
     ax = ax or plt.gca()
     means, ses = [], []
     for method in methods:
-        xs, mean, _lo, hi = _stats(rows, method, metric)
+        xs, mean, _lo, hi, counts = _stats(rows, method, metric)
         means.append(mean[-1] if xs.size else np.nan)
-        ses.append(hi[-1] - mean[-1] if xs.size else 0.0)  # the standard error
+        ses.append(hi[-1] - mean[-1] if xs.size and counts[-1] > 1 else np.nan)
     x = np.arange(len(means))
     numbers = all(_is_number(t) for t in ticks)  # names (method.name) are not joined up
     ax.errorbar(
-        x, means, yerr=ses, marker="o", color=COLORS[0], capsize=4, lw=2,
+        x, means, yerr=_bars(ses), marker="o", color=COLORS[0], capsize=4, lw=2,
         ls="-" if numbers else "none",
     )  # fmt: skip
     ax.set_xticks(x, list(ticks))

@@ -174,3 +174,8 @@ def mean_ci(values: Sequence[float], *, level: float = 0.95) -> tuple[float, flo
 INTERVAL_NAMES = {"t": "95% t-interval", "bootstrap": "95% percentile bootstrap"}
 """What an experiment summary's `interval` names, as figures and tables say it
 (`bootstrap`: summaries written before the t-interval)."""
+
+
+NO_INTERVAL = "one seed: no interval"
+"""What tables and figures say in place of an interval over fewer than two seeds (a
+standard error or t-interval of one value is no measure of spread; none is shown)."""

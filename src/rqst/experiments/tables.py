@@ -6,20 +6,42 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from rqst.results import INTERVAL_NAMES
+from rqst.results import INTERVAL_NAMES, NO_INTERVAL
+
+
+def _seeds(point: dict, summary: dict) -> int:
+    """The seeds behind one mean (summaries written before they said: the experiment's)."""
+    return int(point.get("n_seeds", summary.get("seeds") or 2))
+
+
+def _one_seed(summary: dict) -> bool:
+    """Whether the summary's every mean is of one seed (its tables then show no interval)."""
+    counts = [
+        _seeds(stat, summary)
+        for info in summary["methods"].values()
+        for stat in info["metrics"].values()
+    ]
+    return bool(counts) and max(counts) < 2
 
 
 def print_summary(summary: dict) -> None:
-    """Prints the final mean ± s.e. of each plotted metric per method."""
+    """Prints the final mean ± s.e. of each plotted metric per method (the mean alone
+    over fewer than two seeds)."""
     metrics = summary["plotted_metrics"]
-    print(f"\n{summary['experiment']}: {summary['title']}")
+    note = f" ({NO_INTERVAL})" if _one_seed(summary) else ""
+    print(f"\n{summary['experiment']}: {summary['title']}{note}")
     header = ["method", "n"] + [m.removeprefix("eval/") for m in metrics]
     print(" | ".join(header))
     for label, info in summary["methods"].items():
         cells = [label, str(info["n_queries"])]
         for m in metrics:
             stat = info["metrics"].get(m)
-            cells.append("-" if stat is None else f"{stat['mean']:.3f} ± {stat['stderr']:.3f}")
+            if stat is None:
+                cells.append("-")
+            elif _seeds(stat, summary) < 2:
+                cells.append(f"{stat['mean']:.3f}")
+            else:
+                cells.append(f"{stat['mean']:.3f} ± {stat['stderr']:.3f}")
         print(" | ".join(cells))
     if summary.get("interval") in INTERVAL_NAMES:
         print_curves(summary)
@@ -30,8 +52,8 @@ def print_summary(summary: dict) -> None:
 
 
 def print_curves(summary: dict) -> None:
-    """Each plotted metric's mean [95% CI] per method at every evaluated label count, and
-    each method's median wall time per run."""
+    """Each plotted metric's mean [95% CI] per method at every evaluated label count (the
+    mean alone over fewer than two seeds), and each method's median loop time per run."""
     if summary.get("labeller"):
         print(f"labeller: {summary['labeller']}")
     for metric in summary["plotted_metrics"]:
@@ -39,12 +61,19 @@ def print_curves(summary: dict) -> None:
             {p["n"] for info in summary["methods"].values() for p in info["curves"].get(metric, [])}
         )
         name = INTERVAL_NAMES[summary["interval"]]
-        print(f"\n{metric.removeprefix('eval/')}: mean [{name} over seeds]")
+        points = [p for info in summary["methods"].values() for p in info["curves"].get(metric, [])]
+        single = bool(points) and max(_seeds(p, summary) for p in points) < 2
+        spread = f"({NO_INTERVAL})" if single else f"[{name} over seeds]"
+        print(f"\n{metric.removeprefix('eval/')}: mean {spread}")
         print(" | ".join(["method", *(str(n) for n in counts)]))
         for label, info in summary["methods"].items():
             at = {p["n"]: p for p in info["curves"].get(metric, [])}
             cells = [
-                f"{at[n]['mean']:.3f} [{at[n]['lo']:.3f}, {at[n]['hi']:.3f}]" if n in at else "-"
+                "-"
+                if n not in at
+                else f"{at[n]['mean']:.3f}"
+                if _seeds(at[n], summary) < 2
+                else f"{at[n]['mean']:.3f} [{at[n]['lo']:.3f}, {at[n]['hi']:.3f}]"
                 for n in counts
             ]
             print(" | ".join([label, *cells]))
@@ -58,7 +87,8 @@ def print_demo_table(rows: list[dict], summary: dict, out: Path) -> None:
     """The demo's table: per method and query count, the experiment's plotted metrics;
     then its figures (if it drew any) and where its results are (`out`)."""
     metrics = summary["plotted_metrics"]
-    print(f"\n{summary['experiment']}: {summary['title']}: mean over seeds")
+    over = NO_INTERVAL if len({r["seed"] for r in rows}) < 2 else "mean over seeds"
+    print(f"\n{summary['experiment']}: {summary['title']}: {over}")
     print(f"{'method':<28}{'queries':>8}" + "".join(f"{m[5:]:>20}" for m in metrics))
     for label in summary["methods"]:
         counts = sorted({r["n_queries"] for r in rows if r["method"] == label})
