@@ -178,10 +178,10 @@ def test_progress_line_never_shows_eta_nan(capsys):
 def test_reference_lines_are_keyed_by_the_base_config(tmp_path):
     from dataclasses import replace
 
-    from rqst.experiments.run import _reference, reference_key
+    from rqst.sweep import reference_key, reference_lines
 
     base = tiny_nav_config(tmp_path / "unused")
-    first = _reference(base, tmp_path)
+    first = reference_lines(base, tmp_path)
     assert json.loads((tmp_path / "reference.json").read_text())["config"] == reference_key(base)
     # The method does not change the bounds; the task does, and they are recomputed.
     from rqst.loop import MethodConfig
@@ -191,9 +191,9 @@ def test_reference_lines_are_keyed_by_the_base_config(tmp_path):
     )
     moved = replace(base, nav=replace(base.nav, test_start=(0.5, 0.99)))
     assert reference_key(moved) != reference_key(base)
-    _reference(moved, tmp_path)
+    reference_lines(moved, tmp_path)
     assert json.loads((tmp_path / "reference.json").read_text())["config"] == reference_key(moved)
-    assert _reference(base, tmp_path) == first  # recomputed for base again, identically
+    assert reference_lines(base, tmp_path) == first  # recomputed for base again, identically
 
 
 def test_input_that_ends_at_a_prompt_stops_the_run_as_ctrl_c_does(tmp_path, monkeypatch, capsys):

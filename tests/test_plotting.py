@@ -223,6 +223,65 @@ def test_a_figure_of_one_seed_draws_no_interval_and_says_why(tmp_path, monkeypat
         assert ("one seed: no interval" in fig.get_suptitle()) == (seeds == 1)
 
 
+def test_a_sweep_figure_leads_with_the_domain_s_headline_metrics(tmp_path, monkeypatch):
+    out = _sweep_dir(tmp_path)
+    table = (out / "results.csv").read_text().splitlines()
+    more = [line.replace("eval/unsafe_recall", "eval/balanced_accuracy") for line in table[1:]]
+    more += [line.replace("eval/unsafe_recall", "eval/train_crash") for line in table[1:]]
+    # results.csv lists the other metrics first: the panels still start with nav's
+    # headline metric, then the one its progress line shows.
+    (out / "results.csv").write_text("\n".join([table[0], *more, *table[1:]]) + "\n")
+    figures = []
+    monkeypatch.setattr(plt.Figure, "savefig", lambda self, *a, **k: figures.append(self))
+    assert main(["plot", str(out)]) == 0
+    assert main(["plot", str(out), "--all-metrics"]) == 0
+    headline, every = ([ax.get_ylabel() for ax in fig.axes if ax.lines] for fig in figures)
+    assert headline[:2] == ["test-env success rate", "unsafe recall"] and len(headline) == 4
+    assert every[:4] == [
+        "test-env success rate", "unsafe recall", "balanced accuracy", "train-env crash rate",
+    ]  # fmt: skip
+    assert "2 more metrics: `rqst plot --all-metrics`" in figures[0].get_suptitle()
+    assert "more metric" not in figures[1].get_suptitle()
+
+
+def test_a_sweep_figure_s_title_sits_above_every_panel(tmp_path, monkeypatch):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    out = _sweep_dir(tmp_path)
+    table = (out / "results.csv").read_text().splitlines()
+    more = [
+        line.replace("eval/unsafe_recall", f"eval/m{k}") for k in range(6) for line in table[1:]
+    ]
+    (out / "results.csv").write_text("\n".join([*table, *more]) + "\n")
+    figures = []
+    monkeypatch.setattr(plt.Figure, "savefig", lambda self, *a, **k: figures.append(self))
+    assert main(["plot", str(out), "--all-metrics"]) == 0
+    (fig,) = figures
+    assert len([ax for ax in fig.axes if ax.lines]) == 16  # 8 metrics, and their final values
+    canvas = FigureCanvasAgg(fig)  # a closed figure's canvas no longer draws
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    title = fig._suptitle.get_window_extent(renderer)
+    assert all(title.y0 >= ax.get_tightbbox(renderer).y1 for ax in fig.axes if ax.axison)
+
+
+def test_a_sweep_figure_draws_its_reference_lines_or_says_it_has_none(tmp_path, monkeypatch):
+    out = _sweep_dir(tmp_path)
+    figures = []
+    monkeypatch.setattr(plt.Figure, "savefig", lambda self, *a, **k: figures.append(self))
+    assert main(["plot", str(out)]) == 0
+    lines = {"upper": {"eval/test_success": 0.9}, "lower": {"eval/test_success": 0.1}}
+    (out / "reference.json").write_text(json.dumps({"config": "k", "lines": lines}))
+    assert main(["plot", str(out)]) == 0
+    without, drawn = figures
+    assert "no reference lines (`rqst sweep --reference` computes them)" in without.get_suptitle()
+    assert not any("bound" in str(line.get_label()) for ax in without.axes for line in ax.lines)
+    success = drawn.axes[0]
+    bounds = {line.get_label(): line.get_ydata()[0] for line in success.lines}
+    assert bounds["upper bound"] == 0.9 and bounds["lower bound"] == 0.1
+    assert "no reference lines" not in drawn.get_suptitle()
+
+
 def test_several_runs_overlay_in_one_figure(tmp_path, saved_figures):
     dirs = []
     for seed in (0, 1):

@@ -87,6 +87,25 @@ def test_an_experiment_keeps_a_run_found_under_its_earlier_folder_name(tmp_path)
     assert diverse_dirs() == {0: new / "seed0", 1: new / "seed1"}
 
 
+def test_a_sweep_computes_its_reference_lines_only_where_every_point_shares_them(
+    tmp_path, monkeypatch
+):
+    import rqst.sweep as sweep
+
+    asked = []
+    monkeypatch.setattr(sweep, "reference_lines", lambda base, out: asked.append((base, out)))
+    monkeypatch.setattr(sweep, "run_points", lambda labels, configs, *a: ({}, {}))
+    with pytest.raises(SweepError, match=r"varies nav\.trap_radius, which changes them"):
+        run_sweep("nav", ["nav.trap_radius=0.1,0.2"], tmp_path / "a", reference=True)
+    assert not (tmp_path / "a").exists() and not asked
+    grid = ["method.lam=0,inf", "loop.seed=0..1"]
+    run_sweep("nav", grid, tmp_path / "b", base_args=["--nav.max-steps", "120"], reference=True)
+    ((base, out),) = asked  # once, for the base config every point shares
+    assert out == tmp_path / "b" and base.nav.max_steps == 120 and base.loop.seed == 0
+    run_sweep("nav", grid, tmp_path / "c")
+    assert len(asked) == 1  # not asked for
+
+
 @pytest.mark.parametrize(
     ("grid", "message"),
     [

@@ -313,6 +313,10 @@ class SweepOptions(ExecutionOptions):
     by / (method.afs=u/n,u/pos/neg/n)."""
     out: Path
     """Where the runs, results.csv and sweep.log go."""
+    reference: bool = False
+    """Also compute the domain's reference lines (upper and lower bounds) of the base
+    config, as an experiment does, into OUT/reference.json; the figure draws them. Only
+    for a grid of method.* options and seeds (one set of lines fits every point)."""
 
 
 def sweep(args: list[str]) -> int:
@@ -335,7 +339,7 @@ def sweep(args: list[str]) -> int:
     try:
         rows = run_sweep(
             domain, list(opts.grid), opts.out, base_args=base_args, workers=opts.workers,
-            backend=opts.backend, ray_address=opts.ray_address,
+            backend=opts.backend, ray_address=opts.ray_address, reference=opts.reference,
         )  # fmt: skip
     except KeyboardInterrupt:
         raise Interrupted(RERUN_HINT.format(command="sweep")) from None
@@ -361,6 +365,9 @@ class PlotOptions:
     out: Path | None = None
     """The overlay PNG when several runs are given (default: runs-overlay.png in their
     common parent directory)."""
+    all_metrics: bool = False
+    """A sweep's figure: every metric, after the domain's headline ones (default: the
+    headline metric and those its progress line shows)."""
 
 
 def plot(args: list[str]) -> int:
@@ -381,7 +388,7 @@ def plot(args: list[str]) -> int:
             for fig in draw_experiment(path):
                 print(fig)
         elif is_sweep_results(path / "results.csv"):
-            print(draw_sweep(path))
+            print(draw_sweep(path, all_metrics=opts.all_metrics))
         elif (path / "metrics.jsonl").exists():
             run_dirs.append(path)
             print(draw_run(path))

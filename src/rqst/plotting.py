@@ -219,25 +219,49 @@ def sweep_groups(keys: Sequence[str]) -> tuple[list[str], list[str]]:
     return [k for k in keys if k not in seeds], seeds
 
 
-def draw_sweep(out: Path) -> Path:
+def headline_metrics(domain: str | None) -> tuple[str, ...]:
+    """The named domain's headline metrics: its `headline_metric`, then its
+    `progress_metrics` (none for a domain that does not load)."""
+    if not domain:
+        return ()
+    try:
+        cls = get_domain(domain).domain_class
+    except DomainRegistryError:
+        return ()
+    return (cls.headline_metric, *cls.progress_metrics)
+
+
+def draw_sweep(out: Path, *, all_metrics: bool = False) -> Path:
     """Draws a sweep's results.csv into `sweep.png`: a panel per metric against labelled
     queries, a line per grid value (per combination, with several axes) with mean ±
-    standard error over the seed axis (`loop.seed`; none: one run a line). With exactly
-    one axis besides the seeds, a second row shows each metric's final value against it,
-    in grid order."""
+    standard error over the seed axis (`loop.seed`; none: one run a line; one seed: no
+    band). With exactly one axis besides the seeds, a second row shows each metric's
+    final value against it, in grid order.
+
+    The panels are the domain's headline metrics (`headline_metrics`), the rest only
+    with `all_metrics` (after them); every metric where the domain names none or the
+    results hold none of them. The reference lines are drawn from `reference.json`
+    (`rqst sweep --reference`); without it, the title says there are none.
+    """
     out = Path(out)
     keys, rows = read_sweep_results(out / "results.csv")
     if not rows:
         raise ConfigError(f"{out / 'results.csv'} holds no results yet; run the sweep first.")
     group_keys, seed_keys = sweep_groups(keys)
     domains = (_run_domain(d) for d in sorted(out.glob("runs/*")))
-    names = metric_names(next((d for d in domains if d), None))
+    domain = next((d for d in domains if d), None)
+    names = metric_names(domain)
 
     def group(row: dict[str, Any]) -> str:
         return " ".join(f"{k}={row[k]}" for k in group_keys) or "every run"
 
     labels = list(dict.fromkeys(group(r) for r in rows))
-    metrics = list(dict.fromkeys(r["metric"] for r in rows))
+    found = list(dict.fromkeys(r["metric"] for r in rows))
+    first = [m for m in headline_metrics(domain) if m in found]
+    rest = [m for m in found if m not in first]
+    metrics = [*first, *rest] if all_metrics or not first else first
+    hidden = len(found) - len(metrics)
+    reference = _sweep_reference(out)
     plotted = [{**r, "method": group(r)} for r in rows]
     seeds = {tuple(r[k] for k in seed_keys) for r in rows} if seed_keys else set()
     final_panels = len(group_keys) == 1 and len(labels) > 1
@@ -245,7 +269,7 @@ def draw_sweep(out: Path) -> Path:
     with plt.rc_context({"font.size": 11, "axes.titlesize": 12, "legend.fontsize": 9}):
         fig, flat = _metric_grid(n, max_cols=3, panel=(5.4, 4.3))
         for i, metric in enumerate(metrics):
-            plot_metric(plotted, metric, labels, names=names, ax=flat[i])
+            plot_metric(plotted, metric, labels, reference=reference, names=names, ax=flat[i])
         if final_panels:
             values = list(dict.fromkeys(r[group_keys[0]] for r in rows))
             for j, metric in enumerate(metrics):
@@ -259,12 +283,26 @@ def draw_sweep(out: Path) -> Path:
             spread = f"{NO_INTERVAL} ({', '.join(seed_keys)})"
         else:
             spread = "one run a line (no seed axis)"
-        fig.suptitle(f"sweep {out.name}: {' × '.join(keys)}\n{spread}")
+        notes = [spread]
+        if reference is None:
+            notes.append("no reference lines (`rqst sweep --reference` computes them)")
+        if hidden:
+            notes.append(f"{plural(hidden, 'more metric')}: `rqst plot --all-metrics`")
+        fig.suptitle(f"sweep {out.name}: {' × '.join(keys)}\n{'; '.join(notes)}")
         _legend_below(fig, flat[0], ncol=4)
         path = out / "sweep.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)
     return path
+
+
+def _sweep_reference(out: Path) -> dict[str, dict[str, float]] | None:
+    """A sweep's reference lines (`rqst sweep --reference` wrote them), or None."""
+    try:
+        lines = json.loads((out / "reference.json").read_text()).get("lines")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return lines if isinstance(lines, dict) else None
 
 
 def plot_final(
@@ -326,25 +364,25 @@ def _eval_keys(records: Sequence[dict[str, Any]]) -> list[str]:
 
 
 def _metric_grid(n: int, max_cols: int = 4, panel: tuple[float, float] = (4.6, 3.7)):
-    """A figure of n panels, at most `max_cols` a row; unused panels are hidden."""
+    """A figure of n panels, at most `max_cols` a row; unused panels are hidden. Its
+    layout (constrained) keeps room for a suptitle above the panels and a legend below."""
     cols = min(n, max_cols)
     nrows = -(-n // cols)
     fig, axes = plt.subplots(
-        nrows, cols, figsize=(panel[0] * cols, panel[1] * nrows + 0.7), squeeze=False
-    )
+        nrows, cols, figsize=(panel[0] * cols, panel[1] * nrows + 0.7), squeeze=False,
+        layout="constrained",
+    )  # fmt: skip
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
     return fig, list(axes.flat)
 
 
 def _legend_below(fig: Any, ax: Axes, ncol: int) -> None:
-    """One legend for the whole figure (from `ax`'s lines) below the panels, with room
-    for its rows kept free by the layout."""
+    """One legend for the whole figure (from `ax`'s lines) below the panels, outside
+    them (the constrained layout keeps its rows free)."""
     handles, names = ax.get_legend_handles_labels()
     ncol = max(1, min(len(names), ncol))
-    fig.legend(handles, names, loc="lower center", ncol=ncol, frameon=False)
-    legend_inches = 0.3 * -(-len(names) // ncol) + 0.2
-    fig.tight_layout(rect=(0, legend_inches / fig.get_figheight(), 1, 1))
+    fig.legend(handles, names, loc="outside lower center", ncol=ncol, frameon=False)
 
 
 def draw_run(run_dir: Path, metrics: Sequence[str] | None = None) -> Path:
@@ -359,7 +397,6 @@ def draw_run(run_dir: Path, metrics: Sequence[str] | None = None) -> Path:
     for ax, key in zip(axes, keys, strict=False):
         plot_metric(rows, key, ["run"], names=names, ax=ax)
     fig.suptitle(f"{records[0].get('method', '')} seed {records[0].get('seed', '')}")
-    fig.tight_layout()
     path = Path(run_dir) / "metrics.png"
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -20,6 +20,7 @@ import contextlib
 import dataclasses
 import io
 import itertools
+import json
 import math
 import re
 import time
@@ -28,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from rqst.backends import Backend, Workers, worker_count
-from rqst.configs import RunConfig, config_to_dict, not_fingerprinted
+from rqst.configs import RunConfig, config_to_dict, fingerprint, not_fingerprinted
 from rqst.errors import RqstError
 from rqst.progress import Bar
 from rqst.results import write_sweep_results
@@ -219,6 +220,7 @@ def run_sweep(
     workers: int = 0,
     backend: Backend = "local",
     ray_address: str | None = None,
+    reference: bool = False,
 ) -> list[dict[str, Any]]:
     """Runs every point of `grid` on `domain` and writes `out/results.csv`.
 
@@ -228,13 +230,18 @@ def run_sweep(
         backend: `local` (this machine's processes) or `ray` (one Ray task per run;
             `ray_address` joins a running cluster: `auto`, `HOST:PORT` or `ray://...`).
             A cluster's workers must see `out` (a shared filesystem).
+        reference: also compute the domain's reference lines (upper/lower bounds) of the
+            base config into `out/reference.json`, as an experiment does, for the
+            figure; only for a grid of `method.*` options and seeds, whose points share
+            them.
 
     Returns:
         The results rows.
 
     Raises:
-        SweepError: a bad grid or value (before anything is written), or runs that
-            failed (after every other run has finished; their errors are in sweep.log).
+        SweepError: a bad grid or value, or `reference` with a grid key that changes
+            the reference lines (before anything is written), or runs that failed
+            (after every other run has finished; their errors are in sweep.log).
         BackendError: a backend that cannot be used (before anything is written).
     """
     from rqst.configs import run_config_class
@@ -251,12 +258,22 @@ def run_sweep(
         for p, name in zip(grid_points, names, strict=True)
     ]
     check_existing_runs(configs, out / "runs", "pass a new --out for this sweep")
+    if reference:
+        varied = [a.key for a in axes if not a.key.startswith("method.") and not _is_seed(a.key)]
+        if varied:
+            raise SweepError(
+                f"--reference draws one set of reference lines for the whole sweep, but its "
+                f"grid varies {', '.join(varied)}, which changes them; drop --reference, or "
+                "vary only method.* options and seeds. Nothing was run."
+            )
     workers = worker_count(workers, len(configs))
     with Workers(backend, workers, ray_address, cache=out / "runs" / ".xla-cache") as pool:
         out.mkdir(parents=True, exist_ok=True)
         records, failed = run_points(grid_points, configs, pool, out / "sweep.log", domain)
     rows = sweep_rows(axes, list(zip(grid_points, configs, strict=True)), records)
     write_sweep_results(out / "results.csv", [a.key for a in axes], rows)
+    if reference and not failed:
+        reference_lines(point_config(cls, base_args, {}, out / "runs"), out)
     if failed:
         kept = f"The others' results are in {out / 'results.csv'}."
         raise failure(grid_points, failed, out, kept, "rqst sweep")
@@ -363,10 +380,42 @@ def check_existing_runs(configs: Sequence[Any], where: Path, fix: str) -> None:
         )
 
 
+def _is_seed(key: str) -> bool:
+    """Whether a grid key is a seed (`loop.seed`): averaged over, never a line of its own."""
+    return key.replace("-", "_").split(".")[-1] == "seed"
+
+
 def slug(text: str) -> str:
     """A file-system-safe name for a legend label or a grid point."""
     text = text.replace("λ", "lam").replace("∞", "inf").replace("=", "")
     return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-").lower()
+
+
+def reference_key(base: Any) -> str:
+    """What the reference lines depend on: the base config, whatever its method."""
+    return fingerprint(dataclasses.replace(base, method=type(base)().method))
+
+
+def reference_lines(base: Any, out: Path) -> dict[str, dict[str, float]]:
+    """The upper/lower reference lines of `base` (an experiment's or a sweep's base run
+    config), cached in `out/reference.json` by `reference_key(base)`."""
+    path = out / "reference.json"
+    key = reference_key(base)
+    if path.exists():
+        try:
+            cached = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            cached = None
+        if isinstance(cached, dict) and cached.get("config") == key:
+            return cached["lines"]
+    import jax
+
+    from rqst.runner import build_domain
+
+    domain = build_domain(base)
+    reference = domain.reference_lines(key=jax.random.key(0))
+    path.write_text(json.dumps({"config": key, "lines": reference}, indent=2) + "\n")
+    return reference
 
 
 class SweepProgress:

@@ -34,7 +34,14 @@ from rqst.configs import (
 from rqst.experiments.registry import get_experiment
 from rqst.experiments.spec import Experiment
 from rqst.results import mean_ci, mean_stderr, write_results
-from rqst.sweep import SweepError, check_existing_runs, failure, run_points, slug
+from rqst.sweep import (
+    SweepError,
+    check_existing_runs,
+    failure,
+    reference_lines,
+    run_points,
+    slug,
+)
 
 ExperimentError = SweepError
 """An experiment that cannot run as asked (it is a sweep: e.g. its --out holds another
@@ -112,10 +119,10 @@ def method_dir_name(method: Any) -> str:
     from its default, by name (`rqst-u-pos-neg-n-lam0-diversity1`), so two methods that
     differ anywhere get different directories."""
     parts = [slug(replace(method, diversity=0.0).label)]
+    defaults = type(method)()
     for f in dataclasses.fields(method):
         value = getattr(method, f.name)
-        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
-        if f.name in _LABELLED or value == default:
+        if f.name in _LABELLED or value == getattr(defaults, f.name):
             continue
         if isinstance(value, bool):
             parts.append(f.name if value else f"no-{f.name}")
@@ -208,7 +215,7 @@ def run_experiment(
         kept = "No results or figures were written."
         raise failure(labels, failed, out, kept, "rqst experiment")
     records = [done[i] for i in range(len(configs))]
-    reference = _reference(base, out) if exp.reference else {}
+    reference = reference_lines(base, out) if exp.reference else {}
     rows = results_rows(exp, configs, records)
     write_results(out / "results.csv", rows)
     summary = summarise(exp, rows, reference, wall_s=wall, seeds=seeds, base=base)
@@ -249,32 +256,6 @@ def _curves(rows: list[dict[str, Any]], metrics: tuple[str, ...], final: int) ->
         "wall_s": float(np.median(wall)),
         "wall_s_without_eval": float(np.median(work)),
     }
-
-
-def reference_key(base: Any) -> str:
-    """What the reference lines depend on: the base config, whatever its method."""
-    return fingerprint(replace(base, method=type(base)().method))
-
-
-def _reference(base: Any, out: Path) -> dict[str, dict[str, float]]:
-    """The upper/lower reference lines of `base`, cached in reference.json by its config."""
-    path = out / "reference.json"
-    key = reference_key(base)
-    if path.exists():
-        try:
-            cached = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            cached = None
-        if isinstance(cached, dict) and cached.get("config") == key:
-            return cached["lines"]
-    import jax
-
-    from rqst.runner import build_domain
-
-    domain = build_domain(base)
-    reference = domain.reference_lines(key=jax.random.key(0))
-    path.write_text(json.dumps({"config": key, "lines": reference}, indent=2) + "\n")
-    return reference
 
 
 def results_rows(
