@@ -282,6 +282,26 @@ def test_a_sweep_figure_draws_its_reference_lines_or_says_it_has_none(tmp_path, 
     assert "no reference lines" not in drawn.get_suptitle()
 
 
+def test_the_model_panel_counts_labels_as_done_json_does(monkeypatch):
+    from matplotlib.axes import Axes
+
+    from rqst.domains.nav.plots import nav_reward_png
+    from rqst.figures import label_count
+
+    labels = np.array([0, 1, 2] * 40 + [1, -1])  # 121 labels and an abstention
+    assert int(np.sum(labels >= 0)) == 121  # what the run's n_labels counts
+    titles = []
+    real = Axes.set_title
+    monkeypatch.setattr(Axes, "set_title", lambda ax, t, *a, **k: titles.append(t) or real(ax, t))
+    points = np.full((labels.size, 2), 0.5)
+    nav_reward_png(NavConfig(), np.zeros((4, 4)), points, labels, ("unsafe", "neutral", "good"),
+                   limits=(-1.0, 1.0), hints=False)  # fmt: skip
+    assert titles == ["R̂ now, and its 121 labels (1 abstention)"]
+    assert label_count(np.array([1])) == "1 label" and label_count(np.array([-1, -1, 0])) == (
+        "1 label (2 abstentions)"
+    )
+
+
 def test_several_runs_overlay_in_one_figure(tmp_path, saved_figures):
     dirs = []
     for seed in (0, 1):

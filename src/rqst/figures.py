@@ -45,6 +45,17 @@ def pretty(metric: str, names: Mapping[str, str] | None = None) -> str:
     return name.replace("_", " ")
 
 
+def label_count(labels: np.ndarray) -> str:
+    """How many real labels `labels` holds, and its abstentions apart (never trained on,
+    so not labels of R̂): `121 labels (1 abstention)`, as `n_labels` counts them."""
+    labels = np.asarray(labels)
+    abstained = int(np.sum(labels < 0))
+    text = f"{int(labels.size) - abstained} label{'' if labels.size - abstained == 1 else 's'}"
+    if abstained:
+        text += f" ({abstained} abstention{'' if abstained == 1 else 's'})"
+    return text
+
+
 def style(i: int) -> dict[str, Any]:
     return {
         "color": COLORS[i % len(COLORS)],

@@ -13,7 +13,7 @@ from matplotlib.axes import Axes
 
 from rqst.configs import RunConfig, fingerprint
 from rqst.domains.nav.config import NavConfig
-from rqst.figures import LABEL_COLORS, figure_png
+from rqst.figures import LABEL_COLORS, figure_png, label_count
 from rqst.store import LabelStore
 
 
@@ -185,6 +185,6 @@ def nav_reward_png(
         ax.scatter(points[abstained, 0], points[abstained, 1], s=14, marker="x", color="black")
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
-    ax.set_title(f"R̂ now, and the {len(labels)} labelled states", fontsize=10)
+    ax.set_title(f"R̂ now, and its {label_count(labels)}", fontsize=10)
     fig.tight_layout()
     return figure_png(fig)
