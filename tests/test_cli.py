@@ -9,6 +9,7 @@ import pytest
 
 from rqst.cli import main
 from rqst.experiments.run import run_experiment
+from rqst.experiments.tables import print_curves
 from rqst.plotting import draw_experiment
 from rqst.registry import BUILTIN_COMMANDS, Command, domain_commands
 from tests.conftest import install_entry_points, texts
@@ -261,6 +262,37 @@ def test_tables_of_one_seed_print_the_value_alone_and_say_why(capsys, tmp_path):
              "value": 0.5625}]  # fmt: skip
     print_demo_table(rows, summary(1), tmp_path)
     assert "nav-labels: t: one seed: no interval" in capsys.readouterr().out
+
+
+def test_an_experiment_s_wall_time_counts_from_the_command_s_start(tmp_path, monkeypatch, capsys):
+    import re
+    import time
+
+    import rqst.experiments.run as run
+
+    def runs(labels, configs, *args):  # finished runs' records, at once
+        record = {"n_queries": 8, "eval/test_success": 0.5, "time/elapsed_s": 3.0,
+                  "time/eval_s": 1.0}  # fmt: skip
+        return {i: [record] for i in range(len(configs))}, {}
+
+    def reference(base, out):  # the upper bound's fit and evaluations, after the runs
+        time.sleep(0.3)
+        return {"upper": {"eval/test_success": 1.0}}
+
+    monkeypatch.setattr(run, "run_points", runs)
+    monkeypatch.setattr(run, "reference_lines", reference)
+    assert main(["demo", "--out", str(tmp_path), "--budget", "8", "--eval-every", "8"]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["wall_time_s"] >= 0.3 > summary["runs_time_s"]  # the reference lines too
+    out = capsys.readouterr().out
+    assert re.search(r"wall time: \d+ s from the command's start \(the runs \d+ s\)", out)
+    summary["interval"], summary["labeller"] = "t", None
+    for info in summary["methods"].values():
+        info.update(run._curves([], (), 8), wall_s=3.0, wall_s_without_eval=2.0)
+    print_curves(summary)
+    out = capsys.readouterr().out
+    assert "loop time per run (median; from the loop's start, building the domain" in out
+    assert "wall time per run" not in out
 
 
 def test_the_command_line_prints_rqst_errors_and_keeps_other_tracebacks(monkeypatch, capsys):

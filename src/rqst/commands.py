@@ -9,6 +9,7 @@ import inspect
 import json
 import shlex
 import sys
+import time
 import typing
 from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
@@ -206,6 +207,7 @@ def experiment_cli_class(run_config: type) -> type:
 
 def experiment(args: list[str]) -> int:
     """`rqst experiment NAME [options]`."""
+    started = time.perf_counter()  # the wall time printed counts from here
     from rqst.configs import run_config_class
     from rqst.experiments.registry import get_experiment
     from rqst.experiments.run import run_experiment
@@ -240,6 +242,7 @@ def experiment(args: list[str]) -> int:
             backend=opts.backend,
             ray_address=opts.ray_address,
             methods=opts.methods,
+            started=started,
         )
     except KeyboardInterrupt:
         raise Interrupted(RERUN_HINT.format(command="experiment")) from None
@@ -267,6 +270,7 @@ class DemoOptions(ExecutionOptions):
 
 def demo(args: list[str]) -> int:
     """`rqst demo [options]`."""
+    started = time.perf_counter()  # the wall time printed counts from here
     from rqst.experiments.run import run_experiment
     from rqst.experiments.tables import print_demo_table
     from rqst.results import read_results
@@ -282,6 +286,7 @@ def demo(args: list[str]) -> int:
             eval_every=opts.eval_every,
             backend=opts.backend,
             ray_address=opts.ray_address,
+            started=started,
         )
     except KeyboardInterrupt:
         raise Interrupted(

@@ -173,6 +173,7 @@ def run_experiment(
     backend: Backend = "local",
     ray_address: str | None = None,
     methods: tuple[str, ...] = (),
+    started: float | None = None,
 ) -> dict[str, Any]:
     """Runs a named experiment end to end and writes its results and figures.
 
@@ -189,10 +190,15 @@ def run_experiment(
             methods (nav-q1/q2/q3) can share it, and finished runs are reused.
         backend, ray_address: where the runs run (`rqst.backends.Workers`).
         methods: run only these methods, by 1-based number or legend label (empty: all).
+        started: when the command began (`time.perf_counter()`; default: this call), the
+            start of the summary's `wall_time_s`.
 
     Returns:
-        The summary (also written to summary.json).
+        The summary (also written to summary.json): `wall_time_s` from `started` to the
+        figures drawn (the reference lines and figures included), `runs_time_s` the
+        runs' part of it.
     """
+    started = time.perf_counter() if started is None else started
     exp = select_methods(get_experiment(name), methods)
     out = Path(out or Path("runs/experiments") / name)
     base = experiment_base(exp, base, budget=budget, eval_every=eval_every)
@@ -210,7 +216,7 @@ def run_experiment(
         print(f"{name}: {len(configs)} runs on {pool.describe()} → {out}", file=sys.stderr)
         done, failed = run_points(labels, [c for _, c in configs], pool, out / "sweep.log",
                                   exp.domain)  # fmt: skip
-    wall = time.perf_counter() - t0
+    runs_s = time.perf_counter() - t0
     if failed:
         kept = "No results or figures were written."
         raise failure(labels, failed, out, kept, "rqst experiment")
@@ -218,19 +224,24 @@ def run_experiment(
     reference = reference_lines(base, out) if exp.reference else {}
     rows = results_rows(exp, configs, records)
     write_results(out / "results.csv", rows)
-    summary = summarise(exp, rows, reference, wall_s=wall, seeds=seeds, base=base)
+    summary = summarise(exp, rows, reference, seeds=seeds, base=base)
+    summary["runs_time_s"] = runs_s
+    summary["wall_time_s"] = time.perf_counter() - started  # so far; redone after the figures
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     from rqst.plotting import draw_experiment
 
     figures = draw_experiment(out)
     summary["figures"] = [str(p) for p in figures]
+    summary["wall_time_s"] = time.perf_counter() - started
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
 def _curves(rows: list[dict[str, Any]], metrics: tuple[str, ...], final: int) -> dict[str, Any]:
     """A method's mean and 95% t-interval over seeds of each metric at every evaluated
-    label count, and its wall time per run (median over seeds; without evaluations too)."""
+    label count, and its loop time per run (median over seeds of `time/elapsed_s` at the
+    end, from the loop's start, the domain's build before it not counted; without
+    evaluations too)."""
     curves: dict[str, list[dict[str, float]]] = {}
     for metric in metrics:
         points = []

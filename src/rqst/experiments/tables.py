@@ -48,7 +48,7 @@ def print_summary(summary: dict) -> None:
     for p in summary.get("figures", []):
         print(f"figure: {p}")
     if summary.get("wall_time_s") is not None:
-        print(f"wall time: {summary['wall_time_s']:.0f} s")
+        print(wall_time(summary))
 
 
 def print_curves(summary: dict) -> None:
@@ -77,10 +77,22 @@ def print_curves(summary: dict) -> None:
                 for n in counts
             ]
             print(" | ".join([label, *cells]))
-    print("\nwall time per run (median): method | total s | without evaluations s")
+    print(
+        "\nloop time per run (median; from the loop's start, building the domain before it "
+        "not counted): method | total s | without evaluations s"
+    )
     for label, info in summary["methods"].items():
         if "wall_s" in info:
             print(f"{label} | {info['wall_s']:.0f} | {info['wall_s_without_eval']:.0f}")
+
+
+def wall_time(summary: dict) -> str:
+    """`wall time: 332 s from the command's start (the runs 289 s)`: the whole experiment,
+    the base domain's reference lines and the figures included, and its runs' part."""
+    text = f"wall time: {summary['wall_time_s']:.0f} s from the command's start"
+    if summary.get("runs_time_s") is not None:
+        text += f" (the runs {summary['runs_time_s']:.0f} s)"
+    return text
 
 
 def print_demo_table(rows: list[dict], summary: dict, out: Path) -> None:
@@ -105,4 +117,4 @@ def print_demo_table(rows: list[dict], summary: dict, out: Path) -> None:
     for figure in summary.get("figures", []):
         print(f"figure: {figure}")
     print(f"results: {Path(out) / 'results.csv'}, summary.json beside it")
-    print(f"wall time: {summary['wall_time_s']:.0f} s")
+    print(wall_time(summary))
