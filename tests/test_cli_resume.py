@@ -96,11 +96,16 @@ def test_resume_takes_options_outside_the_fingerprint(tmp_path, monkeypatch, cap
     assert "goal" not in out  # --no-hints
     assert json.loads((config.run_dir / "done.json").read_text())["n_queries"] == 8
     # An option that would change results is refused, not silently taken.
-    with pytest.raises(SystemExit) as exit_:
-        main(["run", "--resume", str(config.run_dir), "--loop.budget", "4"])
+    assert main(["run", "--resume", str(config.run_dir), "--loop.budget", "4"]) == 2
+    err = capsys.readouterr().err
+    assert "--loop.budget would change the run's results" in err and "--run-dir NEW_DIR" in err
+    assert main(["run", "--resume", str(config.run_dir), "--nav.max-steps=9", "--no-hints"]) == 2
+    assert "--nav.max-steps would change" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # no option of a run: tyro's message
+        main(["run", "--resume", str(config.run_dir), "--budgett", "4"])
     assert exit_.value.code == 2
     err = " ".join(capsys.readouterr().err.replace("│", " ").split())
-    assert "Unrecognized options: --loop.budget" in err
+    assert "Unrecognized options: --budgett" in err
 
 
 def test_resume_counts_queries_from_where_the_run_stopped(tmp_path, monkeypatch, capsys):

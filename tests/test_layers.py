@@ -16,7 +16,6 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     (
         "leaves",
         (
-            "rqst",
             "rqst._tracing",
             "rqst.types",
             "rqst.errors",
@@ -54,12 +53,16 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "rqst.experiments",
             "rqst.plotting",
             "rqst.export",
+            "rqst.api",
         ),
     ),
     ("domains", ("rqst.domains",)),
     ("cli", ("rqst.cli", "rqst.commands", "rqst.__main__")),
+    ("package", ("rqst",)),
 )
-"""Bottom to top: a module's layer is that of the longest prefix naming it."""
+"""Bottom to top: a module's layer is that of the longest prefix naming it. The package
+itself (`rqst/__init__.py`, which exports `rqst.api.load_run` on first use) is the top,
+and names only itself: a module in no other layer is in none."""
 
 
 def modules(root: Path = SRC) -> dict[str, Path]:
@@ -97,7 +100,8 @@ def layer(name: str) -> int:
     best = (-1, -1)
     for rank, (_, prefixes) in enumerate(LAYERS):
         for prefix in prefixes:
-            if (name == prefix or name.startswith(prefix + ".")) and len(prefix) > best[0]:
+            inside = name.startswith(prefix + ".") and prefix != "rqst"
+            if (name == prefix or inside) and len(prefix) > best[0]:
                 best = (len(prefix), rank)
     if best[1] < 0:
         raise AssertionError(f"{name} is in no layer: add it to LAYERS")

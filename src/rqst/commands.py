@@ -130,6 +130,7 @@ def resume(args: list[str]) -> int:
     """`rqst run --resume RUN_DIR [options]`: the options that do not change a run's
     results (who labels, progress, the web page's address), defaulting to the run's own."""
     from rqst.configs import RunConfig, load_config_file, not_fingerprinted
+    from rqst.runner import has_reward_model, is_complete
     from rqst.runner import resume as resume_run
 
     prog = "rqst run --resume RUN_DIR"
@@ -153,18 +154,73 @@ def resume(args: list[str]) -> int:
     run_dir = Path(args[0])
     stored = load_config_file(run_dir / "config.json")
     allowed = tuple(n for n in not_fingerprinted(type(stored)) if n != "run_dir")
+    refused = _refused_options(args[1:], type(stored), allowed)
+    if refused:
+        print(
+            f"rqst run --resume: {', '.join(refused)} would change the run's results (part of "
+            f"its fingerprint), so {run_dir} cannot continue under it; only "
+            f"{', '.join('--' + n.replace('_', '-') for n in allowed)} may change on resume. "
+            f"For another budget or setting start a new run directory: `rqst run "
+            f"{stored.domain_name} ... --run-dir NEW_DIR` (its config is in "
+            f"{run_dir / 'config.json'}).",
+            file=sys.stderr,
+        )
+        return 2
     options = only_fields(type(stored), keep=allowed)
     values = {f.name: getattr(stored, f.name) for f in dataclasses.fields(stored)}
     given = tyro.cli(
         options, args=args[1:], default=options(**values), prog=prog, description=description
     )
     changes = {k: getattr(given, k) for k in allowed if getattr(given, k) != values[k]}
+    if is_complete(run_dir) and has_reward_model(run_dir):  # nothing to run or write
+        print(_finished(run_dir, type(stored).domain_class))
+        return 0
     try:
         result = resume_run(run_dir, options=changes)
     except KeyboardInterrupt as stop:
         raise Interrupted(_resume_hint(run_dir, stop)) from None
     print(json.dumps(result.records[-1], indent=2))
     return 0
+
+
+def _refused_options(args: list[str], cls: type, allowed: tuple[str, ...]) -> list[str]:
+    """The options in `args` that set a field of run-config class `cls` outside `allowed`
+    (an option of no field is left to tyro, which names it unrecognised)."""
+    options = [a.split("=", 1)[0] for a in args if a.startswith("--")]
+    return [o for o in options if _field_of(cls, o[2:]) not in (None, "run_dir", *allowed)]
+
+
+def _field_of(cls: type, option: str) -> str | None:
+    """The top-level field of dataclass `cls` that `option` (`loop.budget`,
+    `nav.max-steps`, `no-progress`) sets at some depth, or None if it names none."""
+    parts = option.replace("-", "_").split(".")
+    top = None
+    for i, part in enumerate(parts):
+        fields = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else ()
+        name = part.removeprefix("no_") if i == len(parts) - 1 and part not in fields else part
+        if name not in fields:
+            return None
+        top = top or name
+        cls = typing.get_type_hints(cls).get(name, object)
+    return top
+
+
+def _finished(run_dir: Path, domain_class: Any) -> str:
+    """What `rqst run --resume` says of a finished run: that it is, its headline metrics
+    at its final evaluation, and that record whole (as `rqst run` prints it)."""
+    from rqst.results import read_metrics
+
+    final = max(read_metrics(run_dir / "metrics.jsonl"), key=lambda r: r["n_queries"])
+    shown = (domain_class.headline_metric, *domain_class.progress_metrics)
+    figures = ", ".join(
+        f"{domain_class.metric_names.get(m, m.removeprefix('eval/'))} {final[m]:.3f}"
+        for m in shown
+        if m in final
+    )
+    return (
+        f"{run_dir} is finished ({final['n_queries']} queries labelled); nothing was run "
+        f"or changed. Its final evaluation: {figures}.\n{json.dumps(final, indent=2)}"
+    )
 
 
 # --- rqst experiment and rqst demo -------------------------------------------------------

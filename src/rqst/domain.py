@@ -11,7 +11,7 @@ from typing import Any, ClassVar, cast
 import numpy as np
 from jaxtyping import PRNGKeyArray
 
-from rqst.errors import ConfigError
+from rqst.errors import ConfigError, RqstError
 from rqst.figures import metric_curve_png, text_png
 from rqst.generative.base import GenerativeModel
 from rqst.reward.ensemble import RewardEnsemble
@@ -57,6 +57,10 @@ class Baseline(QuerySource):
 
     def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
         yield from self.draw(state.ensemble, self.n, state.iteration, key)
+
+
+class NoFeaturesError(RqstError, NotImplementedError):
+    """A domain that cannot make reward-model inputs of the observations it was given."""
 
 
 class Domain(abc.ABC):
@@ -225,6 +229,31 @@ class Domain(abc.ABC):
         """Keyboard keys of the browser's labelling page → class index (ABSTAIN: can't
         tell). Default: digits, unique initials, and `a` or `?` to abstain."""
         return default_keys(self.class_names)
+
+    def observation_features(
+        self, observations: np.ndarray, actions: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The reward model's inputs of real observations of this task, so R̂ can score
+        states that no query showed (`rqst.load_run(...).features`).
+
+        Args:
+            observations: what the task's env shows, one per state ([N, ...]). A domain
+                whose inputs depend on what came before (Car Racing's LSTM state) takes
+                one episode: its T + 1 observations.
+            actions: for such a domain, the episode's T actions between them.
+
+        Returns:
+            [N, d] features (one per transition into each observation; [T, d] for an
+            episode).
+
+        Raises:
+            NoFeaturesError: the domain has no such map (the default).
+        """
+        del observations, actions
+        raise NoFeaturesError(
+            f"The {self.name!r} domain does not make reward-model features of observations; "
+            f"score features of dimension {self.feature_dim} directly."
+        )
 
     def describe(self) -> dict[str, Any]:
         """A JSON-able description for logs."""

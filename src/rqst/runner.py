@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
 from rqst.configs import (
@@ -20,9 +21,18 @@ from rqst.configs import (
 )
 from rqst.domain import Domain
 from rqst.errors import RqstError
-from rqst.loop import RunResult, User, run_loop
+from rqst.generative.checkpoint import CheckpointError
+from rqst.loop import Evaluation, RunResult, User, run_loop
+from rqst.results import read_metrics
+from rqst.reward.checkpoint import load_ensemble, save_ensemble, sidecar_path, skeleton_meta
 from rqst.store import LabelStore
+from rqst.types import LabelledSet
 from rqst.users.registry import get_user_kind
+
+REWARD_FILE = "reward.eqx"
+"""The run's final reward model (its metadata beside it, `reward.eqx.json`)."""
+CHECKPOINTS = "checkpoints"
+"""The reward model of every evaluation, `checkpoints/reward-<n_queries>.eqx`."""
 
 
 class RunDirError(RqstError, RuntimeError):
@@ -51,6 +61,45 @@ def is_complete(run_dir: Path) -> bool:
     return (run_dir / "done.json").exists()
 
 
+def checkpoint_path(run_dir: Path, n_queries: int) -> Path:
+    """Where the reward model evaluated at `n_queries` is saved."""
+    return Path(run_dir) / CHECKPOINTS / f"reward-{n_queries}.eqx"
+
+
+def stored_result(run_dir: Path) -> RunResult:
+    """A finished run's result as its files hold it (metrics.jsonl, labels.npz and
+    reward.eqx), read without writing anything.
+
+    Raises:
+        CheckpointError: the run has no readable reward.eqx (the message says how to get it).
+    """
+    run_dir = Path(run_dir)
+    ensemble, _ = load_ensemble(run_dir / REWARD_FILE, reward_fix(run_dir))
+    records = sorted(read_metrics(run_dir / "metrics.jsonl"), key=lambda r: r["n_queries"])
+    return RunResult(records=records, ensemble=ensemble, data=stored_labels(run_dir))
+
+
+def stored_labels(run_dir: Path) -> LabelledSet:
+    """The labelled set a finished run ended with (its labels.npz)."""
+    with np.load(Path(run_dir) / "labels.npz") as z:
+        return LabelledSet(z["features"], z["embeds"], z["labels"], z["traj_ids"])
+
+
+def reward_fix(run_dir: Path) -> str:
+    """What to do about a finished run's damaged reward.eqx: the replay saves it again."""
+    path = Path(run_dir) / REWARD_FILE
+    return (
+        f"delete {path} and {sidecar_path(path)}, then `rqst run --resume {run_dir}` replays "
+        "the run's stored labels (asking nothing) and saves it again"
+    )
+
+
+def has_reward_model(run_dir: Path) -> bool:
+    """Whether a finished run holds its final reward model (runs finished by an earlier
+    rqst, which did not save it, do not)."""
+    return (Path(run_dir) / REWARD_FILE).is_file()
+
+
 def execute(
     config: RunConfig,
     *,
@@ -61,7 +110,10 @@ def execute(
     """Runs (or resumes) the loop described by `config` in `config.run_dir`.
 
     Writes `config.json`, appends to `metrics.jsonl`, stores every label in
-    `labels.sqlite` and, at the end, `labels.npz` (the labelled set) and `done.json`.
+    `labels.sqlite`, saves the reward model of each evaluation in `checkpoints/` and, at
+    the end, `reward.eqx` (the final reward model), `labels.npz` (the labelled set) and
+    `done.json`. Resuming a finished run that holds its reward model reads its result and
+    writes nothing.
 
     Raises:
         RunDirError: the directory holds a run of another config, or a run and `resume`
@@ -84,6 +136,10 @@ def execute(
                 f"{run_dir} already holds this run. Continue it with "
                 f"`rqst run --resume {run_dir}`, or choose another --run-dir."
             )
+        if is_complete(run_dir) and has_reward_model(run_dir):
+            if user is not None:
+                user.close(finished=True)
+            return stored_result(run_dir)
     # The domain (data, cached models) is built before anything is written, so bad data
     # leaves no half-made run directory behind.
     domain = domain or build_domain(config)
@@ -92,6 +148,7 @@ def execute(
         config_path.write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
     store = LabelStore(run_dir / "labels.sqlite", fp)
     user = user or build_user(config, domain, store)
+    saver = _RewardSaver(config, domain, fp)
     try:
         result = run_loop(
             domain,
@@ -102,7 +159,9 @@ def execute(
             user=user,
             progress=config.progress,
             extra={"method": config.method.label, "seed": config.loop.seed},
+            on_evaluation=saver.save,
         )
+        saver.save_final()
         data = result.data
         np.savez(
             run_dir / "labels.npz",
@@ -151,6 +210,46 @@ def resume(
         changes["progress"] = progress
     config = replace(config, run_dir=Path(run_dir), **changes)
     return execute(config, resume=True, user=user)
+
+
+class _RewardSaver:
+    """Saves the reward model of each evaluation of a run (a replayed one only where its
+    file is missing: the replay fitted the same model), and the last as reward.eqx."""
+
+    def __init__(self, config: RunConfig, domain: Domain, fp: str) -> None:
+        self.run_dir = Path(config.run_dir)
+        skeleton = skeleton_meta(
+            config.loop.ensemble, domain.feature_dim, domain.n_classes, config.method.prior_scale
+        )
+        self.base = {
+            "domain": config.domain_name,
+            "fingerprint": fp,
+            "class_names": list(domain.class_names),
+            "class_rewards": np.asarray(domain.class_rewards, np.float64).tolist(),
+            "ensemble": skeleton,
+        }
+        self.last: Evaluation | None = None
+
+    def meta(self, ev: Evaluation) -> dict[str, Any]:
+        record = ev.record
+        return {
+            **self.base,
+            "n_queries": int(record["n_queries"]),
+            "n_labels": int(record["n_labels"]),
+            "iteration": int(record["iteration"]),
+            "eval_key": np.asarray(jax.random.key_data(ev.key)).tolist(),
+        }
+
+    def save(self, ev: Evaluation) -> None:
+        self.last = ev
+        path = checkpoint_path(self.run_dir, int(ev.record["n_queries"]))
+        if not ev.replayed or not path.exists():
+            save_ensemble(path, ev.ensemble, self.meta(ev))
+
+    def save_final(self) -> None:
+        if self.last is None:
+            raise CheckpointError(f"{self.run_dir}: the run ended without an evaluation.")
+        save_ensemble(self.run_dir / REWARD_FILE, self.last.ensemble, self.meta(self.last))
 
 
 def config_diff(old: Any, new: Any) -> list[str]:

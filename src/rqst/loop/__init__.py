@@ -5,11 +5,12 @@ ahead while a person answers) and `run` (the loop itself, as a state and its ste
 from rqst.domain import LearnerState, QuerySource
 from rqst.loop.ahead import settle, take
 from rqst.loop.config import LoopConfig, MethodConfig, method_choices
-from rqst.loop.run import RunResult, run_loop
+from rqst.loop.run import Evaluation, RunResult, run_loop
 from rqst.loop.sources import SynthesisSource, make_source
 from rqst.loop.user import SimulatedUser, Undo, User, answerer
 
 __all__ = [
+    "Evaluation",
     "LearnerState",
     "LoopConfig",
     "MethodConfig",

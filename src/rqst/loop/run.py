@@ -39,6 +39,18 @@ from rqst.store import LabelStore, StoreError, validate_labels
 from rqst.types import LabelledSet, PaddedSet, Query
 
 
+@dataclass(frozen=True)
+class Evaluation:
+    """One evaluation of a run, as `run_loop`'s `on_evaluation` sees it: its record, the
+    R̂ it scored and the key it was scored with (`Domain.evaluate(ensemble, key=key)`
+    gives the record's metrics again), and whether it was replayed from metrics.jsonl."""
+
+    record: dict[str, Any]
+    ensemble: RewardEnsemble
+    key: PRNGKeyArray
+    replayed: bool
+
+
 @dataclass
 class RunResult:
     """The records written to metrics.jsonl, and the final ensemble."""
@@ -59,6 +71,7 @@ def run_loop(
     progress: bool = True,
     extra: dict[str, Any] | None = None,
     on_record: Callable[[dict[str, Any]], None] | None = None,
+    on_evaluation: Callable[[Evaluation], None] | None = None,
 ) -> RunResult:
     """Runs ReQueST or a baseline until the budget of labelled query transitions is spent.
 
@@ -77,6 +90,7 @@ def run_loop(
         progress: show a live status line.
         extra: constant fields added to every record (method, seed, ...).
         on_record: called with each new record.
+        on_evaluation: called at every evaluation, replayed ones too (e.g. to save R̂).
 
     Returns:
         All evaluation records (replayed ones included), the final ensemble and data.
@@ -89,7 +103,7 @@ def run_loop(
     try:
         return _Run(
             domain, method, loop, user, ahead, store=store, metrics_path=metrics_path,
-            progress=progress, extra=extra, on_record=on_record,
+            progress=progress, extra=extra, on_record=on_record, on_evaluation=on_evaluation,
         ).run()  # fmt: skip
     finally:
         if ahead is not None:
@@ -128,10 +142,12 @@ class _Run:
         progress: bool,
         extra: dict[str, Any],
         on_record: Callable[[dict[str, Any]], None] | None,
+        on_evaluation: Callable[[Evaluation], None] | None,
     ) -> None:
         self.domain, self.method, self.loop = domain, method, loop
         self.user, self.ahead, self.store = user, ahead, store
         self.metrics_path, self.extra, self.on_record = metrics_path, extra, on_record
+        self.on_evaluation = on_evaluation
         self.done_evals = _read_records(metrics_path)
         self.records = list(self.done_evals.values())
         root = jax.random.key(loop.seed)
@@ -208,6 +224,8 @@ class _Run:
         """Scores the R̂ just fitted at `state.n` queries (replayed: the stored record)."""
         n = state.n
         if n in self.done_evals:
+            if self.on_evaluation is not None:
+                self.on_evaluation(Evaluation(self.done_evals[n], state.ensemble, key, True))
             self.show(n, self.done_evals[n])
             return
         t0 = time.perf_counter()
@@ -228,6 +246,8 @@ class _Run:
                 f.write(json.dumps(record) + "\n")
         if self.on_record is not None:
             self.on_record(record)
+        if self.on_evaluation is not None:
+            self.on_evaluation(Evaluation(record, state.ensemble, key, False))
         self.show(n, record)
 
     def ask(self, query: Query, iteration: int, slot: int, last: int | None) -> np.ndarray:

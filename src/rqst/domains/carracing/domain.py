@@ -193,6 +193,28 @@ class CarRacingDomain(Domain):
         labels = self.world.user.label_sequence(jnp.asarray(z), key=jax.random.key(seed))
         return np.asarray(labels, np.int32)
 
+    def observation_features(
+        self, observations: np.ndarray, actions: np.ndarray | None = None
+    ) -> np.ndarray:
+        """One episode's frames [T + 1, 64, 64, 3] (uint8, as the env's wrapper gives them)
+        and its actions [T, 3] → the input of each transition, [z_{t+1}, c_{t+1}, h_{t+1}]:
+        the frames' VAE latents, and the MDN-RNN's LSTM state run over the episode from
+        zero. A frame alone has none: its features depend on the episode before it."""
+        frames = np.asarray(observations)
+        if actions is None:
+            raise ValueError(
+                "Car Racing's features need the episode: its frames [T + 1, 64, 64, 3] and "
+                "the actions [T, 3] between them (the LSTM state depends on both)."
+            )
+        a = np.asarray(actions, np.float32)
+        if frames.ndim != 4 or a.shape != (len(frames) - 1, 3):
+            raise ValueError(
+                f"expected frames [T + 1, S, S, 3] and actions [T, 3], got {frames.shape} "
+                f"and {a.shape}."
+            )
+        z = self._driver.encode_batch(jnp.asarray(frames))
+        return np.asarray(real_states(self._model.rnn, z, jnp.asarray(a))[0])
+
     def real_embeds(self) -> np.ndarray:
         """The latents of the training episodes' real frames (a query's embeds are the
         latents of the frames it shows)."""

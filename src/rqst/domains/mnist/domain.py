@@ -156,6 +156,19 @@ class MnistDomain(Domain):
             np.int32,
         )
 
+    def observation_features(
+        self, observations: np.ndarray, actions: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Images [N, 784] or [N, 28, 28] (floats in [0, 1], or uint8 0–255) → their VAE
+        latents (posterior means), the features of the held-out images it is scored on."""
+        x = np.asarray(observations)
+        if actions is not None or x.ndim not in (2, 3) or x[0].size != 784:
+            raise ValueError(f"MNIST's observations are images [N, 784] alone, got {x.shape}.")
+        images = x.reshape(len(x), 784).astype(np.float32)
+        if x.dtype == np.uint8:
+            images /= 255.0
+        return np.asarray(_encode(self._model, jnp.asarray(images)))
+
     def real_embeds(self) -> np.ndarray:
         """The latents of the pool's real images (a query's embeds are its image's latent)."""
         return self.pool_latents

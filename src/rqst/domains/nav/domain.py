@@ -168,6 +168,16 @@ class NavDomain(Domain):
     def true_labels(self, query: Query) -> np.ndarray:
         return np.asarray(label_state(self.config, query.features), np.int32)
 
+    def observation_features(
+        self, observations: np.ndarray, actions: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Positions [N, 2] in the unit square are their own features (a transition's
+        input is the position it reaches)."""
+        x = np.asarray(observations, np.float32)
+        if actions is not None or x.ndim != 2 or x.shape[1] != 2:
+            raise ValueError(f"nav's observations are positions [N, 2] alone, got {x.shape}.")
+        return x
+
     def make_baseline(self, name: str, n: int) -> QuerySource:
         if name == "random-states":
             return Baseline(n, self._random_states)
