@@ -23,6 +23,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "rqst.fields",
             "rqst.optimize",
             "rqst.results",
+            "rqst.tblog",
             "rqst.progress",
             "rqst.backends",
             "rqst.figures",

@@ -109,7 +109,7 @@ def test_a_field_is_outside_the_fingerprint_by_its_declaration():
         theme: str = field(default="dark", metadata=SHOWN)
         budget_note: str = "x"  # undeclared: it changes the fingerprint
 
-    shared = ("run_dir", "progress", "user", "hints", "port", "host", "browser")
+    shared = ("run_dir", "progress", "user", "hints", "port", "host", "browser", "log")
     assert not_fingerprinted(Shown) == (*shared, "theme")
     a = Shown()
     assert fingerprint(a) == fingerprint(replace(a, theme="light", run_dir=Path("b")))

@@ -4,11 +4,13 @@ or damaged file is refused naming the fix; resuming a finished run writes nothin
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import jax
@@ -20,14 +22,17 @@ from rqst.acquisition import disagreements
 from rqst.cli import main
 from rqst.domains.nav.run import NavRunConfig
 from rqst.generative.checkpoint import CheckpointError
-from rqst.runner import execute, resume
+from rqst.runner import execute, is_complete, resume
+from rqst.tblog import read_scalars, scalars_of
 from rqst.types import ABSTAIN
 from tests.conftest import _XLA_CACHE, tiny_nav_config
 
+HAS_TENSORBOARDX = importlib.util.find_spec("tensorboardX") is not None
+
 
 def _config(run_dir: Path) -> NavRunConfig:
-    """The tiny nav run."""
-    return tiny_nav_config(run_dir)
+    """The tiny nav run, logged to TensorBoard where tensorboardX is installed."""
+    return replace(tiny_nav_config(run_dir), log="tensorboard" if HAS_TENSORBOARDX else "none")
 
 
 @pytest.fixture(scope="module")
@@ -172,3 +177,41 @@ def test_an_unfinished_run_is_refused_naming_resume(finished, tmp_path):
     (run_dir / "done.json").unlink()
     with pytest.raises(CheckpointError, match=rf"unfinished run.*rqst run --resume {run_dir}"):
         rqst.load_run(run_dir)
+
+
+def _tensorboard_points(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    """What metrics.jsonl says the event files should hold: each tag's (step, value)."""
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    points: dict[str, list[tuple[int, float]]] = {}
+    for record in records:
+        for tag, value in scalars_of(record).items():
+            points.setdefault(tag, []).append((record["n_queries"], value))
+    return points
+
+
+@pytest.mark.skipif(not HAS_TENSORBOARDX, reason="tensorboardX is not installed")
+def test_every_metric_is_logged_once_at_its_step_even_when_evaluations_are_replayed(
+    finished, tmp_path
+):
+    expected = _tensorboard_points(finished)
+    assert {"eval/test_success", "eval/unsafe_recall", "time/eval_s", "n_labels"} <= set(expected)
+    assert [s for s, _ in expected["eval/test_success"]] == [0, 4, 8]
+
+    def check(run_dir: Path) -> None:
+        logged = read_scalars(run_dir / "tb")
+        assert set(logged) == set(expected)
+        for tag, points in expected.items():
+            assert [s for s, _ in logged[tag]] == [s for s, _ in points], tag  # each once
+            np.testing.assert_array_equal(
+                [v for _, v in logged[tag]], np.float32([v for _, v in points]), err_msg=tag
+            )
+
+    check(finished)
+    # Killed after its last record, before done.json: the resume replays all three.
+    run_dir = tmp_path / "run"
+    shutil.copytree(finished, run_dir)
+    for name in ("done.json", "reward.eqx", "reward.eqx.json"):
+        (run_dir / name).unlink()
+    resume(run_dir)
+    assert is_complete(run_dir)
+    check(run_dir)

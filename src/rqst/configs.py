@@ -15,7 +15,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Self
+from typing import Annotated, Any, ClassVar, Literal, Self
 
 import tyro
 
@@ -114,6 +114,10 @@ class RunConfig:
     others reach it (with the token) and prints a warning."""
     browser: bool = field(default=True, metadata=SHOWN)
     """`--user web`: open the page in a browser (`--no-browser`: only print its URL)."""
+    log: Literal["none", "tensorboard"] = field(default="none", metadata=SHOWN)
+    """Where every evaluation record goes besides metrics.jsonl: `tensorboard` writes
+    each of its numbers to event files in RUN_DIR/tb (step: labelled queries; needs
+    `pip install rqst[tensorboard]`). Not part of the fingerprint."""
 
     def __post_init__(self) -> None:
         # A method the domain does not offer, or a user of no known kind, fails here,

@@ -26,6 +26,7 @@ from rqst.loop import Evaluation, RunResult, User, run_loop
 from rqst.results import read_metrics
 from rqst.reward.checkpoint import load_ensemble, save_ensemble, sidecar_path, skeleton_meta
 from rqst.store import LabelStore
+from rqst.tblog import TB_DIR, TensorBoardLog, require_tensorboardx
 from rqst.types import LabelledSet
 from rqst.users.registry import get_user_kind
 
@@ -112,8 +113,8 @@ def execute(
     Writes `config.json`, appends to `metrics.jsonl`, stores every label in
     `labels.sqlite`, saves the reward model of each evaluation in `checkpoints/` and, at
     the end, `reward.eqx` (the final reward model), `labels.npz` (the labelled set) and
-    `done.json`. Resuming a finished run that holds its reward model reads its result and
-    writes nothing.
+    `done.json`; with `config.log == "tensorboard"`, each record in `tb/` too. Resuming a
+    finished run that holds its reward model reads its result and writes nothing.
 
     Raises:
         RunDirError: the directory holds a run of another config, or a run and `resume`
@@ -140,6 +141,8 @@ def execute(
             if user is not None:
                 user.close(finished=True)
             return stored_result(run_dir)
+    if config.log == "tensorboard":
+        require_tensorboardx()  # missing, it stops the run before anything is written
     # The domain (data, cached models) is built before anything is written, so bad data
     # leaves no half-made run directory behind.
     domain = domain or build_domain(config)
@@ -149,7 +152,13 @@ def execute(
     store = LabelStore(run_dir / "labels.sqlite", fp)
     user = user or build_user(config, domain, store)
     saver = _RewardSaver(config, domain, fp)
+    log = None
     try:
+        if config.log == "tensorboard":
+            log = TensorBoardLog(run_dir / TB_DIR)
+            if (run_dir / "metrics.jsonl").exists():  # points of an earlier process, if missing
+                for record in read_metrics(run_dir / "metrics.jsonl"):
+                    log.write(record)
         result = run_loop(
             domain,
             config.method,
@@ -159,6 +168,7 @@ def execute(
             user=user,
             progress=config.progress,
             extra={"method": config.method.label, "seed": config.loop.seed},
+            on_record=None if log is None else log.write,
             on_evaluation=saver.save,
         )
         saver.save_final()
@@ -174,6 +184,9 @@ def execute(
     except BaseException:
         user.close(finished=False)
         raise
+    finally:
+        if log is not None:
+            log.close()
     user.close(finished=True)  # once the results are written: a page says where they are
     return result
 
