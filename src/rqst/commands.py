@@ -130,7 +130,7 @@ def resume(args: list[str]) -> int:
     """`rqst run --resume RUN_DIR [options]`: the options that do not change a run's
     results (who labels, progress, the web page's address), defaulting to the run's own."""
     from rqst.configs import RunConfig, load_config_file, not_fingerprinted
-    from rqst.runner import has_reward_model, is_complete
+    from rqst.runner import check_finished, has_reward_model, is_complete
     from rqst.runner import resume as resume_run
 
     prog = "rqst run --resume RUN_DIR"
@@ -173,7 +173,8 @@ def resume(args: list[str]) -> int:
     )
     changes = {k: getattr(given, k) for k in allowed if getattr(given, k) != values[k]}
     if is_complete(run_dir) and has_reward_model(run_dir):  # nothing to run or write
-        print(_finished(run_dir, type(stored).domain_class))
+        final = check_finished(dataclasses.replace(stored, run_dir=run_dir))
+        print(_finished(run_dir, final, type(stored).domain_class))
         return 0
     try:
         result = resume_run(run_dir, options=changes)
@@ -205,12 +206,9 @@ def _field_of(cls: type, option: str) -> str | None:
     return top
 
 
-def _finished(run_dir: Path, domain_class: Any) -> str:
-    """What `rqst run --resume` says of a finished run: that it is, its headline metrics
-    at its final evaluation, and that record whole (as `rqst run` prints it)."""
-    from rqst.results import read_metrics
-
-    final = max(read_metrics(run_dir / "metrics.jsonl"), key=lambda r: r["n_queries"])
+def _finished(run_dir: Path, final: dict[str, Any], domain_class: Any) -> str:
+    """What `rqst run --resume` says of a finished run: that it is, the headline metrics
+    of its final record, and that record whole (as `rqst run` prints it)."""
     shown = (domain_class.headline_metric, *domain_class.progress_metrics)
     figures = ", ".join(
         f"{domain_class.metric_names.get(m, m.removeprefix('eval/'))} {final[m]:.3f}"

@@ -80,6 +80,21 @@ def stored_result(run_dir: Path) -> RunResult:
     return RunResult(records=records, ensemble=ensemble, data=stored_labels(run_dir))
 
 
+def check_finished(config: RunConfig) -> dict[str, Any]:
+    """The final record of the finished run in `config.run_dir`, once its label store and
+    metrics.jsonl read whole (a damaged run is refused as a resume would refuse it);
+    nothing is written.
+
+    Raises:
+        StoreError: a damaged label store, or one of another run.
+        ResultsError: a damaged metrics.jsonl.
+    """
+    run_dir = Path(config.run_dir)
+    store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
+    store.verify(len(config.domain_class.class_names))
+    return max(read_metrics(run_dir / "metrics.jsonl"), key=lambda r: r["n_queries"])
+
+
 def stored_labels(run_dir: Path) -> LabelledSet:
     """The labelled set a finished run ended with (its labels.npz)."""
     with np.load(Path(run_dir) / "labels.npz") as z:
@@ -138,6 +153,7 @@ def execute(
                 f"`rqst run --resume {run_dir}`, or choose another --run-dir."
             )
         if is_complete(run_dir) and has_reward_model(run_dir):
+            check_finished(config)
             if user is not None:
                 user.close(finished=True)
             return stored_result(run_dir)

@@ -320,3 +320,13 @@ def test_further_world_models_are_fitted_at_their_seeds_beside_the_presets(
     assert again.reused
     model = domain.world_model_of(other.model)
     assert model.rnn is other.model and model.starts is domain.model.starts
+
+
+def test_the_features_of_an_episode_are_those_the_domain_trains_on(domain):
+    episode = next(iter(domain.world.collection.episodes([0])))
+    t = 20
+    features = domain.observation_features(episode.frames[: t + 1], episode.actions[:t])
+    assert features.shape == (t, domain.feature_dim)
+    np.testing.assert_allclose(features, domain._real_features[0][:t], rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="need the episode"):
+        domain.observation_features(episode.frames[:1])

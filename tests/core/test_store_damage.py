@@ -32,7 +32,7 @@ def run_dir(finished, tmp_path) -> Path:
 
 
 def _snapshot(run_dir: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted(run_dir.iterdir())}
+    return {str(p): p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
 
 
 def _sql(run_dir: Path, *statements: str, params=()) -> None:

@@ -299,3 +299,17 @@ def test_a_baseline_asks_as_many_queries_per_refit_as_the_domains_default_afs():
     told = MnistMethodConfig(name="random-states", queries_per_iter=3)
     make_source(Recorder(), told, loop)  # type: ignore[arg-type]
     assert asked == [("random-rollout", 2), ("random-rollout", 4), ("random-states", 3)]
+
+
+def test_the_features_of_real_images_are_their_vae_latents(domain):
+    images, _ = load_mnist(domain.config.data_path)
+    pool = images[domain.splits.pool_idx[:5]]
+    np.testing.assert_allclose(
+        domain.observation_features(pool), domain.pool_latents[:5], rtol=1e-5, atol=1e-6
+    )
+    as_bytes = np.round(pool * 255).astype(np.uint8).reshape(5, 28, 28)  # as a camera gives
+    np.testing.assert_allclose(
+        domain.observation_features(as_bytes), domain.pool_latents[:5], rtol=1e-4, atol=1e-5
+    )
+    with pytest.raises(ValueError, match=r"images \[N, 784\]"):
+        domain.observation_features(pool[:, :100])
