@@ -40,6 +40,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "rqst.agent",
             "rqst.synthesis",
             "rqst.domain",
+            "rqst.contract",
         ),
     ),
     ("loop", ("rqst.loop",)),

@@ -18,6 +18,7 @@ from rqst.configs import (
     load_config_file,
     not_fingerprinted,
 )
+from rqst.contract import check_domain
 from rqst.domain import Domain
 from rqst.errors import RqstError
 from rqst.loop import RunResult, User, run_loop
@@ -66,6 +67,8 @@ def execute(
     Raises:
         RunDirError: the directory holds a run of another config, or a run and `resume`
             is False. Nothing in it is modified.
+        DomainContractError: a member of the domain breaks its contract
+            (`rqst.contract.check_domain`); nothing is written.
     """
     run_dir = Path(config.run_dir)
     config_path = run_dir / "config.json"
@@ -84,9 +87,11 @@ def execute(
                 f"{run_dir} already holds this run. Continue it with "
                 f"`rqst run --resume {run_dir}`, or choose another --run-dir."
             )
-    # The domain (data, cached models) is built before anything is written, so bad data
-    # leaves no half-made run directory behind.
+    # The domain (data, cached models) is built and its contract checked before anything
+    # is written, so bad data or a member of the wrong shape leaves no half-made run
+    # directory behind.
     domain = domain or build_domain(config)
+    check_domain(domain, length=config.loop.synthesis.length, seed=config.loop.seed)
     if not config_path.exists():
         run_dir.mkdir(parents=True, exist_ok=True)
         config_path.write_text(json.dumps(config_to_dict(config), indent=2) + "\n")

@@ -17,6 +17,7 @@ from tests.web_helpers import ARTIFACTS, AskedQuery, browser_page, needs_chromiu
 from rqst._tracing import TRACES
 from rqst.acquisition import parse_acquisition
 from rqst.configs import ConfigError
+from rqst.contract import check_domain
 from rqst.domains.carracing.agent import DriverConfig
 from rqst.domains.carracing.config import CarEvalConfig, CarMethodConfig, CarRacingConfig
 from rqst.domains.carracing.domain import CarRacingDomain, query_starts
@@ -85,6 +86,10 @@ def test_query_starts_mix_reset_states_and_states_along_the_episodes():
     assert starts.shape == (10, 2)
     np.testing.assert_array_equal(starts[:4, 0], [0, 1, 2, 0])  # the first states, in turn
     assert starts[4, 0] == 0 and starts[-1, 0] == 2 + 4  # first and last of all states
+
+
+def test_the_domain_keeps_its_contract(domain):
+    check_domain(domain, length=T)  # shooting and collocation both
 
 
 @pytest.mark.parametrize("lam", [0.0, 1.0, math.inf])

@@ -7,6 +7,7 @@ import pytest
 from tests.mnist.conftest import TEST_ENSEMBLE, TINY_VAE, loop_config
 
 from rqst.acquisition import parse_acquisition
+from rqst.contract import check_domain
 from rqst.domains.mnist.config import MnistConfig, default_loop_config, default_method
 from rqst.domains.mnist.data import load_mnist
 from rqst.domains.mnist.domain import MnistDomain, balanced_subset
@@ -36,6 +37,10 @@ def strip_times(records):
 def test_config_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
         MnistConfig(**kwargs)
+
+
+def test_the_domain_keeps_its_contract(domain):
+    check_domain(domain, length=default_loop_config().synthesis.length)
 
 
 def test_config_canonicalises_digits():
