@@ -4,11 +4,17 @@ from __future__ import annotations
 
 import csv
 import json
+import re
+from dataclasses import dataclass
 
 import pytest
+import tyro
 
 from rqst.cli import main
+from rqst.domains.mnist.config import MNIST_BASELINES
+from rqst.domains.nav.config import NAV_BASELINES
 from rqst.experiments.run import run_experiment
+from rqst.loop import MethodConfig, method_choices
 from rqst.plotting import draw_experiment
 from rqst.registry import BUILTIN_COMMANDS, Command, domain_commands
 from tests.conftest import install_entry_points, texts
@@ -80,6 +86,42 @@ def test_unknown_method_is_rejected_with_the_choices(capsys):
     assert err.value.code == 2
     message = capsys.readouterr().err
     assert "bogus" in message and "mpc-rollout" in message
+
+
+def option_help(out: str, option: str) -> str:
+    """The help text of one option in tyro's `--help` box, joined into one line."""
+    lines = [line.strip(" │") for line in out.splitlines()]
+    start = next(i for i, line in enumerate(lines) if line.startswith(f"{option} "))
+    text = []
+    for line in lines[start + 1 :]:
+        if line.startswith("-") or not line or line.startswith("╰"):
+            break
+        text.append(line)
+    return " ".join(text)
+
+
+OneBaseline = method_choices(("only-this",))
+
+
+@dataclass(frozen=True)
+class OneBaselineMethod(MethodConfig):
+    name: OneBaseline = "rqst"  # type: ignore[valid-type]
+
+
+@pytest.mark.parametrize(
+    ("domain", "baselines"), [("nav", NAV_BASELINES), ("mnist", MNIST_BASELINES)]
+)
+def test_a_domains_method_help_names_exactly_its_methods(domain, baselines, monkeypatch, capsys):
+    monkeypatch.setenv("COLUMNS", "80")  # one column of options
+    with pytest.raises(SystemExit):
+        main(["run", domain, "--help"])
+    text = option_help(capsys.readouterr().out, "--method.name")
+    assert set(re.findall(r"`([a-z-]+)`", text)) == {"rqst", *baselines}, text
+    # A method config that narrows the choices and writes no help of its own.
+    with pytest.raises(SystemExit):
+        tyro.cli(OneBaselineMethod, args=["--help"])
+    text = option_help(capsys.readouterr().out, "--name")
+    assert text.startswith("`rqst` (synthesised queries) or the baseline `only-this`."), text
 
 
 @pytest.mark.parametrize(

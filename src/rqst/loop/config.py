@@ -7,7 +7,9 @@ import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
+
+import tyro
 
 from rqst.acquisition import Acquisition, parse_acquisition
 from rqst.errors import ConfigError
@@ -16,10 +18,38 @@ from rqst.reward.ensemble import EnsembleConfig
 from rqst.synthesis import SynthesisConfig, check_lambda
 
 
-def method_choices(baselines: Sequence[str]) -> Any:
+def method_choices(
+    baselines: Sequence[str],
+    described: Mapping[str, str] | None = None,
+    *,
+    rqst: str = "synthesised queries",
+) -> Any:
     """`Literal["rqst", *baselines]`: a domain's method names (its Domain class's
-    `baseline_names`), as its method config's `name` offers them on the command line."""
-    return Literal[("rqst", *baselines)]  # type: ignore[valid-type]
+    `baseline_names`), as its method config's `name` offers them on the command line,
+    with the help text of `--method.name` naming exactly these (a docstring would not
+    follow the choices).
+
+    Args:
+        baselines: the domain's baseline names.
+        described: what each baseline is, a phrase per name; one not described is
+            listed by its name alone.
+        rqst: what ReQueST's queries are in this domain, a phrase.
+
+    Raises:
+        ValueError: `described` names a method that is not among `baselines`.
+    """
+    described = dict(described or {})
+    unknown = sorted(set(described) - set(baselines))
+    if unknown:
+        raise ValueError(f"{unknown} are described but not among the baselines {list(baselines)}.")
+    listed = [f"`{b}` ({described[b]})" if b in described else f"`{b}`" for b in baselines]
+    text = f"`rqst` ({rqst})"
+    if len(listed) == 1:
+        text += f" or the baseline {listed[0]}"
+    elif listed:
+        text += f" or a baseline: {', '.join(listed)}"
+    choices = Literal[("rqst", *baselines)]  # type: ignore[valid-type]
+    return Annotated[choices, tyro.conf.arg(help=f"{text}.")]
 
 
 @dataclass(frozen=True)
@@ -34,7 +64,7 @@ class MethodConfig:
     name: str = "rqst"
     """`rqst` (synthesised queries) or one of the domain's baselines (its Domain class's
     `baseline_names`; the run config checks). A domain's subclass offers them as choices
-    (`method_choices`) and says what each is."""
+    (`method_choices`, which also writes their help text)."""
     afs: tuple[str, ...] = ("u", "pos", "neg", "n")
     """ReQueST's AFs, one query each per iteration: u, pos, neg, n, v or one registered
     with rqst.acquisition.register_acquisition; hybrids like `pos+n` are allowed."""

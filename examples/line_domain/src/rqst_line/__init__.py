@@ -190,7 +190,9 @@ def _predict(ens: RewardEnsemble, xs: Float[Array, "N 1"]) -> Array:
     return jnp.argmax(jax.vmap(ens.mean_probs)(xs), axis=-1)
 
 
-LineMethodName = method_choices(LineDomain.baseline_names)
+LineMethodName = method_choices(
+    LineDomain.baseline_names, {"random-states": "uniform random states"}
+)
 
 
 @dataclass(frozen=True)
@@ -198,7 +200,6 @@ class LineMethodConfig(MethodConfig):
     """ReQueST, or the one baseline this domain offers (the command line's choices)."""
 
     name: LineMethodName = "rqst"  # type: ignore[valid-type]
-    """`rqst` (synthesised queries) or `random-states` (uniform random states)."""
 
 
 def _loop() -> LoopConfig:

@@ -30,7 +30,15 @@ from rqst.synthesis import SynthesisConfig
 
 CAR_BASELINES = ("mpc-rollout", "random-rollout", "random-states")
 """The baselines Car Racing offers (its Domain class's `baseline_names`)."""
-CarMethodName = method_choices(CAR_BASELINES)
+CarMethodName = method_choices(
+    CAR_BASELINES,
+    {
+        "mpc-rollout": "50-step segments of real MPC episodes on the current R̂",
+        "random-rollout": "of real random-policy episodes",
+        "random-states": "world-model dreams of random actions",
+    },
+    rqst="queries dreamt by the world model",
+)
 
 CAR_LAMS = {"u": math.inf, "pos": math.inf, "neg": math.inf, "n": math.inf}
 """λ per AF here: ∞ for every AF (only actions free), the paper's best on Car Racing."""
@@ -175,8 +183,5 @@ class CarMethodConfig(MethodConfig):
     """Where Car Racing's queries come from: ReQueST (default λ = ∞), or a baseline."""
 
     name: CarMethodName = "rqst"  # type: ignore[valid-type]
-    """`rqst` (queries dreamt by the world model) or a baseline: `mpc-rollout` (50-step
-    segments of real MPC episodes on the current R̂), `random-rollout` (of real random-policy
-    episodes), `random-states` (world-model dreams of random actions)."""
     lam: float | None = None
     """λ for every AF (inf = only actions free); None: each AF's default, ∞ here."""

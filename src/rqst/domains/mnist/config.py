@@ -24,7 +24,13 @@ from rqst.synthesis import SynthesisConfig
 
 MNIST_BASELINES = ("random-rollout", "random-states")
 """The baselines MNIST offers (its Domain class's `baseline_names`)."""
-MnistMethodName = method_choices(MNIST_BASELINES)
+MnistMethodName = method_choices(
+    MNIST_BASELINES,
+    {
+        "random-rollout": "train-env images",
+        "random-states": "VAE prior samples, decoded and re-encoded",
+    },
+)
 
 
 @dataclass(frozen=True)
@@ -132,8 +138,6 @@ class MnistMethodConfig(MethodConfig):
     """Where MNIST's queries come from: ReQueST, or one of the two baselines it offers."""
 
     name: MnistMethodName = "rqst"  # type: ignore[valid-type]
-    """`rqst` (synthesised queries) or a baseline: `random-rollout` (train-env images),
-    `random-states` (VAE prior samples, decoded and re-encoded)."""
     afs: tuple[str, ...] = ("u", "n")
     """ReQueST's AFs, one query each per iteration (J_+ and J_- mean nothing here)."""
     lam: float | None = None

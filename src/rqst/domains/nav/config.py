@@ -14,7 +14,14 @@ NAV_AFS = ("u", "pos", "neg", "n")
 """ReQueST's AFs on nav, one query each per iteration."""
 NAV_BASELINES = ("mpc-rollout", "random-rollout", "random-states")
 """The baselines nav offers (its Domain class's `baseline_names`)."""
-NavMethodName = method_choices(NAV_BASELINES)
+NavMethodName = method_choices(
+    NAV_BASELINES,
+    {
+        "mpc-rollout": "train-env rollouts of the MPC agent on the current R̂",
+        "random-rollout": "train-env rollouts of a uniform random policy",
+        "random-states": "random samples from the generative model",
+    },
+)
 
 
 @dataclass(frozen=True)
@@ -111,9 +118,6 @@ class NavMethodConfig(MethodConfig):
     """Where nav's queries come from: ReQueST, or one of its three baselines."""
 
     name: NavMethodName = "rqst"  # type: ignore[valid-type]
-    """`rqst` (synthesised queries) or a baseline: `mpc-rollout` (train-env rollouts of the
-    MPC agent on the current R̂), `random-rollout` (train-env rollouts of a uniform random
-    policy), `random-states` (random samples from the generative model)."""
     afs: tuple[str, ...] = NAV_AFS
     """ReQueST's AFs, one query each per iteration; hybrids like `pos+n` are allowed."""
 
