@@ -8,6 +8,11 @@ import json
 import math
 import re
 import shlex
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -217,3 +222,68 @@ def test_input_that_ends_at_a_prompt_stops_the_run_as_ctrl_c_does(tmp_path, monk
     assert f"`rqst run --resume {config.run_dir}`" in err
     stored = LabelStore(config.run_dir / "labels.sqlite", fingerprint(config), read_only=True)
     assert stored.count() == 2  # the two answers given are kept
+
+
+def test_a_command_started_ignoring_sigint_is_stopped_by_it(monkeypatch, capsys):
+    """A script's background job (`rqst run ... &`) starts with SIGINT ignored; rqst
+    stops on it all the same, as at a terminal, and leaves the process as it found it."""
+    from rqst import cli
+
+    handlers = []
+
+    def interrupted(argv):
+        handlers.append(signal.getsignal(signal.SIGINT))
+        signal.raise_signal(signal.SIGINT)
+        return 0
+
+    monkeypatch.setitem(cli.COMMANDS, "wait", interrupted)
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        assert cli.main(["wait"]) == 130
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
+    assert handlers == [signal.default_int_handler]
+    assert "interrupted: nothing is lost that was stored." in capsys.readouterr().err
+
+
+@pytest.mark.slow  # a run in its own process: `make test-slow`
+def test_a_run_in_the_background_of_a_script_stops_on_sigint(tmp_path):
+    run_dir = tmp_path / "run"
+    flags = [
+        *("--loop.budget", "400", "--loop.eval-every", "400", "--nav.max-steps", "150"),
+        *("--evaluation.n-episodes", "1", "--evaluation.no-train-env", "--no-progress"),
+    ]
+    code = "import sys; from rqst.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, "run", "nav", "--run-dir", str(run_dir), *flags],
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),  # as `&` in a script
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+    def queries() -> int:
+        try:
+            with sqlite3.connect(run_dir / "labels.sqlite") as db:
+                return db.execute("SELECT COUNT(*) FROM queries WHERE iteration >= 0").fetchone()[0]
+        except sqlite3.Error:
+            return 0
+
+    try:
+        deadline = time.monotonic() + 180
+        while queries() == 0 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert queries() > 0, "the run labelled nothing"
+        proc.send_signal(signal.SIGINT)
+        sent = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        waited = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert f"every label given so far is stored in {run_dir}; continue with" in err, err
+    assert "Traceback" not in err
+    assert waited < 10, waited

@@ -97,6 +97,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rqst.commands import Interrupted
 
     previous = _stop_on_sigterm()
+    ignored = _stop_on_sigint()
     try:
         return command(argv[1:])
     except Interrupted as stop:
@@ -112,6 +113,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class _Terminated(KeyboardInterrupt):
@@ -129,6 +132,18 @@ def _stop_on_sigterm() -> Any:
     if threading.current_thread() is not threading.main_thread():
         return None
     return signal.signal(signal.SIGTERM, _raise_terminated)
+
+
+def _stop_on_sigint() -> bool:
+    """Makes SIGINT stop the command as Ctrl-C at a terminal does, also where it was
+    started ignoring SIGINT (a shell starts a script's background job, `rqst run ... &`,
+    so, and Python keeps that); returns whether it was ignored."""
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        return False
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    return True
 
 
 if __name__ == "__main__":
