@@ -255,9 +255,15 @@ def test_a_run_in_the_background_of_a_script_stops_on_sigint(tmp_path):
         *("--evaluation.n-episodes", "1", "--evaluation.no-train-env", "--no-progress"),
     ]
     code = "import sys; from rqst.cli import main; sys.exit(main(sys.argv[1:]))"
+    # As `&` in a script starts it: SIGINT ignored, which exec keeps (not a preexec_fn,
+    # whose fork of this process, JAX's threads running, would warn).
+    ignoring = (
+        "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+        "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])"
+    )
+    argv = ["-c", code, "run", "nav", "--run-dir", str(run_dir), *flags]
     proc = subprocess.Popen(
-        [sys.executable, "-c", code, "run", "nav", "--run-dir", str(run_dir), *flags],
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),  # as `&` in a script
+        [sys.executable, "-c", ignoring, *argv],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
