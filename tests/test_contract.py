@@ -5,7 +5,7 @@ and the actual shape, and the domain's class and file; rqst's own domains pass."
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import ClassVar
 
@@ -126,6 +126,24 @@ def test_declared_members_are_checked_as_declared():
 
     with pytest.raises(DomainContractError, match=r"baseline_names is .*other than 'rqst'"):
         check_domain(ClaimsRqst())
+
+    class NanStart(BrokenLine):
+        def initial_data(self, *, key):
+            (query, labels), *rest = super().initial_data(key=key)
+            features = query.features.copy()
+            features[0] = np.nan
+            return [(replace(query, features=features), labels), *rest]
+
+    with pytest.raises(DomainContractError, match=r"\[0\]\.features holds non-finite values"):
+        check_domain(NanStart())
+
+    class WideEmbeds(rqst_line.LineModel):
+        def embed(self, z_next):
+            return jnp.concatenate([z_next, z_next])
+
+    wide = r"embeds is \[1, 2\] float32; declared \[T, e\] \(e as in the initial data\) = \[1, 1\]"
+    with pytest.raises(DomainContractError, match=wide):
+        check_domain(BrokenLine(WideEmbeds))
 
 
 def test_the_line_example_and_nav_keep_their_contract():

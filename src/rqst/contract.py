@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any, NoReturn
 
@@ -104,7 +105,7 @@ def check_domain(domain: Domain, *, length: int = 1, seed: int = 0) -> None:
             length=length,
         )  # fmt: skip
         _expect(fail, f"{where}.log_prob", traj.log_prob, (), "[] (a scalar)")
-        _float(fail, f"{where}.log_prob", traj.log_prob)
+        _numbers(fail, f"{where}.log_prob", traj.log_prob, floats=True)
 
 
 class _Failer:
@@ -169,7 +170,7 @@ def _check_declarations(domain: Domain, fail: _Failer) -> int:
     if unknown:
         fail("class_meanings", f"names {unknown}, which are not in class_names {list(names)}")
     for af, lam in domain.default_lams.items():
-        if not isinstance(lam, int | float) or math.isnan(lam) or lam < 0:
+        if not isinstance(lam, numbers.Real) or math.isnan(lam) or lam < 0:
             fail(f"default_lams[{af!r}]", f"is {lam!r}; declared a λ >= 0 (or inf)")
     return n_classes
 
@@ -186,7 +187,9 @@ def _check_arrays(
     length: int | None = None,
 ) -> int:
     """A query's features [T, d], embeds [T, e] (e as before, if known) and states
-    (T or T + 1 rows); finite where they are concrete. Returns e."""
+    (T or T + 1 rows), all numbers, finite where they are concrete; a traced query's
+    features and embeds are floats (they are differentiated). Returns e."""
+    traced = length is not None
     features, embeds, states = (_array(x) for x in (features, embeds, states))
     if length is None:
         if features.ndim != 2 or features.shape[0] < 1:
@@ -196,7 +199,7 @@ def _check_arrays(
         length = int(features.shape[0])
     t = length
     _expect(fail, f"{where}.features", features, (t, feature_dim), "[T, feature_dim]")
-    _float(fail, f"{where}.features", features)
+    _numbers(fail, f"{where}.features", features, floats=traced)
     if embeds.ndim != 2 or embeds.shape[0] != t:
         fail(f"{where}.embeds", f"is {_describe(embeds)}; declared [T, e] = [{t}, e]")
     e = embeds.shape[1]
@@ -204,13 +207,13 @@ def _check_arrays(
         _expect(
             fail, f"{where}.embeds", embeds, (t, embed_dim), "[T, e] (e as in the initial data)"
         )
-    _float(fail, f"{where}.embeds", embeds)
+    _numbers(fail, f"{where}.embeds", embeds, floats=traced)
     rows = states.shape[0] if states.ndim else None
     if rows not in (t, t + 1):
         fail(
             f"{where}.states", f"is {_describe(states)}; declared T or T + 1 = {t} or {t + 1} rows"
         )
-    _float(fail, f"{where}.states", states)
+    _numbers(fail, f"{where}.states", states)
     return e
 
 
@@ -241,10 +244,10 @@ def _expect(fail: _Failer, where: str, x: Any, shape: tuple[Any, ...], declared:
         fail(where, f"is {_describe(x)}; declared {declared}" + (f" = {shown}" if shape else ""))
 
 
-def _float(fail: _Failer, where: str, x: Any) -> None:
-    """`x` holds floats (finite, if concrete)."""
-    if np.dtype(x.dtype).kind != "f":
-        fail(where, f"is {_describe(x)}; declared floats")
+def _numbers(fail: _Failer, where: str, x: Any, *, floats: bool = False) -> None:
+    """`x` holds numbers, or floats if `floats` (finite, if concrete)."""
+    if np.dtype(x.dtype).kind not in ("f" if floats else "fiu"):
+        fail(where, f"is {_describe(x)}; declared {'floats' if floats else 'numbers'}")
     if isinstance(x, np.ndarray) and not np.all(np.isfinite(x)):
         fail(where, "holds non-finite values; declared finite floats")
 
