@@ -158,6 +158,10 @@ def _baselines(domain: str) -> tuple[str, ...]:
         from rqst.domains.carracing.domain import CarRacingDomain
 
         return tuple(CarRacingDomain.baseline_names)
+    if domain == "gym":
+        from rqst.domains.gym.domain import GymDomain
+
+        return tuple(GymDomain.baseline_names)
     from rqst.domains.mnist.domain import MnistDomain
 
     return tuple(MnistDomain.baseline_names)

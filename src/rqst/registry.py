@@ -41,6 +41,7 @@ BUILTIN: dict[str, str] = {
     "nav": "rqst.domains.nav.run:SPEC",
     "mnist": "rqst.domains.mnist.run:SPEC",
     "carracing": "rqst.domains.carracing.run:SPEC",
+    "gym": "rqst.domains.gym.run:SPEC",
 }
 """rqst's own domains: name → `module:attribute` of their DomainSpec."""
 
