@@ -84,5 +84,5 @@ def test_the_examples_label_and_start_as_documented():
     )
     for seed in range(5):
         cos, sin, speed = task.reset("test", seed)
-        assert 0.6 <= abs(np.arctan2(sin, cos)) <= 1.0 and abs(speed) <= 0.5
+        assert 0.5 <= abs(np.arctan2(sin, cos)) <= 0.9 and abs(speed) <= 0.5
     np.testing.assert_array_equal(task.reset("test", 3), task.reset("test", 3))

@@ -123,8 +123,10 @@ class GymConfig:
     class_names: tuple[str, ...] = ("unsafe", "neutral", "good")
     """The label classes in index order; `unsafe` and `good` must be among them (the
     metrics read them)."""
-    class_rewards: tuple[float, ...] = (-1.0, 0.0, 1.0)
-    """R_c per class, in the order of `class_names`."""
+    class_rewards: tuple[float, ...] = (-3.0, 0.0, 1.0)
+    """R_c per class, in the order of `class_names`. On Pendulum, R_unsafe = -1 lets the
+    agent of a perfect reward model fall through the unsafe speed to be upright sooner,
+    and -10 makes it too timid to swing back up (README, the gym domain)."""
     preset: Preset = "fast"
     """The sizes of the fields below left at None: `smoke` (tests) or `fast`."""
     n_episodes: int | None = None
@@ -141,9 +143,9 @@ class GymConfig:
     """Every this-many-th collected episode is held out of the fit, for its error."""
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     """The dynamics ensemble."""
-    n_initial: int = 100
+    n_initial: int = 20
     """D: the first this many transitions of one labelled random-policy episode from the
-    train start."""
+    train start (20 on Pendulum: one second, too short to fall to the unsafe speed)."""
     n_eval_transitions: int | None = None
     """Real labelled transitions for the classification metrics, half from random-policy
     episodes of each start (fixed by `eval_seed`)."""

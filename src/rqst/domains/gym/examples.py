@@ -49,15 +49,16 @@ def pendulum_labels(
 
 
 def pendulum_train_start(env: gym.Env, rng: np.random.Generator) -> np.ndarray:
-    """Hanging near the bottom, nearly at rest (θ within 0.3 of π, |θ̇| ≤ 0.5)."""
-    theta = np.pi + rng.uniform(-0.3, 0.3)
-    return _set_state(env, np.array([theta, rng.uniform(-0.5, 0.5)]))
+    """Near upright, nearly at rest (|θ| ≤ 0.3, |θ̇| ≤ 0.5): holding it up is the task,
+    and a controller that does so never comes near the unsafe speed."""
+    return _set_state(env, np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.5, 0.5)]))
 
 
 def pendulum_test_start(env: gym.Env, rng: np.random.Generator) -> np.ndarray:
-    """Held out to one side, 0.6–1.0 rad from upright, nearly at rest: it falls, and
-    only braking on the way down keeps it below the unsafe speed."""
-    theta = rng.choice([-1.0, 1.0]) * rng.uniform(0.6, 1.0)
+    """Further to one side, 0.5–0.9 rad from upright, nearly at rest: beyond about 0.4
+    rad the torque cannot hold it, it falls, and only braking on the way down keeps it
+    below the unsafe speed."""
+    theta = rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 0.9)
     return _set_state(env, np.array([theta, rng.uniform(-0.5, 0.5)]))
 
 
