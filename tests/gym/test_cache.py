@@ -1,6 +1,7 @@
 """The gym domain's cache of data and fitted dynamics: reused, not refitted, and a
 damaged or foreign file is a clear error naming it."""
 
+import importlib
 import json
 from dataclasses import replace
 
@@ -87,3 +88,15 @@ def test_a_cache_file_of_another_key_or_format_is_refused(tmp_path):
         np.savez(cache_path(config), meta=np.asarray(json.dumps(meta)), metrics=np.asarray("{}"))
         with pytest.raises(GymCacheError, match="not this config's"):
             prepare(config, task_of(config))
+
+
+def test_an_edited_start_function_changes_the_key(tmp_path, monkeypatch):
+    module = tmp_path / "my_starts.py"
+    module.write_text("def start(env, rng):\n    return env.reset()[0]\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    config = replace(tiny(tmp_path), train_start="my_starts:start")
+    before = cache_path(config)
+    assert cache_path(config) == before
+    module.write_text("def start(env, rng):\n    return env.reset()[0] * 0\n")
+    importlib.reload(importlib.import_module("my_starts"))
+    assert cache_path(config) != before

@@ -22,6 +22,7 @@ import numpy as np
 from rqst.domains.gym.config import GymConfig
 from rqst.domains.gym.env import Task, Transitions
 from rqst.domains.gym.model import Dynamics, Stats, fit_dynamics, held_out_metrics, init_dynamics
+from rqst.domains.gym.targets import source_fingerprint
 from rqst.errors import ConfigError
 
 CACHE_FORMAT = "rqst-gym-dynamics-v1"
@@ -50,13 +51,14 @@ def seed_of(*parts: int) -> int:
 
 
 def cache_key(config: GymConfig) -> str:
-    """A hash of everything that determines the data and the fitted dynamics."""
+    """A hash of everything that determines the data and the fitted dynamics (the start
+    functions by their source code; the labelling function plays no part)."""
     what = {
         "format": CACHE_FORMAT,
         "gymnasium": gymnasium.__version__,
         "env": config.env,
-        "train_start": config.train_start,
-        "broad_start": config.broad_start,
+        "train_start": source_fingerprint(config.train_start),
+        "broad_start": source_fingerprint(config.broad_start),
         "n_episodes": config.n_episodes,
         "n_broad_episodes": config.n_broad_episodes,
         "episode_steps": config.episode_steps,

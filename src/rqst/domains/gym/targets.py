@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import inspect
 from collections.abc import Callable
 from typing import Any
 
@@ -38,3 +40,17 @@ def load_function(target: str, what: str) -> Callable[..., Any]:
     if not callable(fn):
         raise ConfigError(f"{what} {target!r} is a {type(fn).__name__}, not a function.")
     return fn
+
+
+def source_fingerprint(target: str) -> str:
+    """A hash of the source of the function `target` names (empty target: empty), so a
+    cache keyed by it notices an edited function, not only a renamed one. Where the
+    source cannot be read (a builtin), the target's name alone."""
+    if not target:
+        return ""
+    fn = load_function(target, "a start function")
+    try:
+        source = inspect.getsource(fn)
+    except (OSError, TypeError):
+        source = target
+    return hashlib.sha256(f"{target}\n{source}".encode()).hexdigest()
