@@ -41,7 +41,8 @@ def line_package(tmp_path, monkeypatch):
 
 def test_unknown_domain_lists_every_registered_domain():
     with pytest.raises(
-        ConfigError, match=r"Unknown domain 'chess'; choose one of \['carracing', 'gym', 'mnist', 'nav'"
+        ConfigError,
+        match=r"Unknown domain 'chess'; choose one of \['carracing', 'gym', 'mnist', 'nav'",
     ):
         config_from_dict({"domain": "chess"})
     with pytest.raises(ConfigError, match="must name its domain"):
