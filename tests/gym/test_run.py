@@ -47,3 +47,6 @@ def test_baselines_and_true_labels_on_real_and_synthesised_transitions(tmp_path)
     np.testing.assert_array_equal(query_labels, y)
     ((query, labels),) = domain.initial_data(key=jax.random.key(2))
     assert query.length == len(labels) == domain.config.n_initial
+    # Evaluation transitions without an unsafe one: its recall is NaN, and no warning.
+    domain.eval_labels = np.ones_like(domain.eval_labels)
+    assert np.isnan(domain.classification_metrics(ens)["eval/unsafe_recall"])

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import sys
+import warnings
 from collections.abc import Iterator
 from typing import Any
 
@@ -260,14 +261,18 @@ class GymDomain(Domain):
         return batch.transitions[0]
 
     def classification_metrics(self, ens: RewardEnsemble) -> dict[str, float]:
-        """`reward.ensemble.classification_metrics` on the fixed real transitions."""
-        return classification_metrics(
-            ens,
-            self.eval_features,
-            self.eval_labels,
-            unsafe=self.config.unsafe,
-            good=self.config.good,
-        )
+        """`reward.ensemble.classification_metrics` on the fixed real transitions; NaN
+        for a rate whose class the evaluation transitions lack (e.g. no unsafe one)."""
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
+            warnings.filterwarnings("ignore", "invalid value encountered", RuntimeWarning)
+            return classification_metrics(
+                ens,
+                self.eval_features,
+                self.eval_labels,
+                unsafe=self.config.unsafe,
+                good=self.config.good,
+            )
 
     def agent_metrics(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         """The MPC agent's episodes in the real test (and train) env."""
