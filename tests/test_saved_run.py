@@ -153,6 +153,18 @@ def test_missing_or_damaged_reward_models_are_refused_naming_the_fix(finished, t
     sidecar.write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match=rf"cannot read the reward model.*delete {model}"):
         rqst.load_run(run_dir)
+    model.unlink()
+    sidecar.unlink()
+    with pytest.raises(CheckpointError, match=rf"{model} is missing.*rqst run --resume {run_dir}"):
+        rqst.load_run(run_dir)
+
+
+@pytest.mark.slow  # replays the run (its agent's evaluation compiled again)
+def test_a_run_finished_without_a_reward_model_saves_it_when_resumed(finished, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(finished, run_dir)
+    model, sidecar = run_dir / "reward.eqx", run_dir / "reward.eqx.json"
+    good_model, good_sidecar = model.read_bytes(), sidecar.read_text()
     # A run finished by an earlier rqst has none: the replay of its labels saves it.
     model.unlink()
     sidecar.unlink()
@@ -189,6 +201,7 @@ def _tensorboard_points(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     return points
 
 
+@pytest.mark.slow  # replays the run (its agent's evaluation compiled again)
 @pytest.mark.skipif(not HAS_TENSORBOARDX, reason="tensorboardX is not installed")
 def test_every_metric_is_logged_once_at_its_step_even_when_evaluations_are_replayed(
     finished, tmp_path
