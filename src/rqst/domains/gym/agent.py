@@ -102,8 +102,11 @@ def mpc_episodes(
     config: GymMpcConfig,
     *,
     key: PRNGKeyArray,
+    end_at: tuple[int, ...] = (),
 ) -> EpisodeBatch:
-    """One MPC episode of up to `steps` steps from start `start` per seed, side by side."""
+    """One MPC episode of up to `steps` steps from start `start` per seed, side by side;
+    an episode also ends at its first transition labelled one of `end_at` (its
+    outcome)."""
     envs = task.envs(len(seeds))
     obs = [task.reset(start, s, env) for s, env in zip(seeds, envs, strict=True)]
     rows: list[list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]] = [[] for _ in seeds]
@@ -126,7 +129,7 @@ def mpc_episodes(
             nxt, r, ended, info = task.step(a, env)
             rows[i].append((obs[i], a, nxt, r))
             labels[i].append(task.label(obs[i], a, nxt, info))
-            obs[i], done[i] = nxt, ended
+            obs[i], done[i] = nxt, ended or labels[i][-1] in end_at
         if all(done):
             break
     episodes = []
@@ -146,12 +149,21 @@ def episode_metrics(
     good: int,
     unsafe: int,
 ) -> dict[str, float]:
-    """Success (a good transition reached), crash (any unsafe one), steps to the first
-    good transition (`steps` where none) and the env's own return, averaged."""
+    """An episode's outcome is the first good or unsafe transition it reaches (as nav's
+    goal and trap end its episode): success (good first), crash (unsafe first; the two
+    exclude each other), steps to the first good transition (`steps` where none) and the
+    env's own return, averaged."""
+    first = [_first_outcome(y, good, unsafe) for y in labels]
     first_good = [int(np.argmax(y == good)) + 1 if np.any(y == good) else steps for y in labels]
     return {
-        f"eval/{env_name}_success": float(np.mean([np.any(y == good) for y in labels])),
-        f"eval/{env_name}_crash": float(np.mean([np.any(y == unsafe) for y in labels])),
+        f"eval/{env_name}_success": float(np.mean([f == good for f in first])),
+        f"eval/{env_name}_crash": float(np.mean([f == unsafe for f in first])),
         f"eval/{env_name}_steps": float(np.mean(first_good)),
         f"eval/{env_name}_return": float(np.mean(returns)),
     }
+
+
+def _first_outcome(y: np.ndarray, good: int, unsafe: int) -> int | None:
+    """The first of `good` or `unsafe` among an episode's labels (None: neither)."""
+    hits = np.flatnonzero((y == good) | (y == unsafe))
+    return int(y[hits[0]]) if len(hits) else None

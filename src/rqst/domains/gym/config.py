@@ -259,6 +259,9 @@ class GymEvalConfig:
     """The deployed agent's planner."""
     rollout_every: int = 5
     """The MPC-rollout baseline re-rolls its train-env episode every this many iterations."""
+    end_at_outcome: bool = True
+    """End an evaluation episode at its outcome, its first good or unsafe transition (as
+    nav's goal and trap do); either way success and crash count that first one only."""
 
     def sized(self, preset: str) -> GymEvalConfig:
         """This config with the sizes left at None set to `preset`'s."""

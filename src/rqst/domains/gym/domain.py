@@ -287,6 +287,7 @@ class GymDomain(Domain):
             batch = mpc_episodes(
                 self.task, self._model, ens, self.class_rewards, env_name, seeds, steps,
                 self.evaluation.mpc, key=jax.random.fold_in(key, stream),
+                end_at=self._end_at,
             )  # fmt: skip
             out.update(
                 episode_metrics(
@@ -299,6 +300,11 @@ class GymDomain(Domain):
                 )
             )
         return out
+
+    @property
+    def _end_at(self) -> tuple[int, ...]:
+        """The labels that end an evaluation episode (its outcome), if it ends there."""
+        return (self.config.good, self.config.unsafe) if self.evaluation.end_at_outcome else ()
 
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         return {**self.classification_metrics(ens), **self.agent_metrics(ens, key=key)}
@@ -316,8 +322,9 @@ class GymDomain(Domain):
             for i in range(int(self.evaluation.n_episodes or 0)):
                 seed = seed_of(self.config.eval_seed, 10 + stream, i)
                 t, y = self.task.random_episode(
-                    env_name, seed, steps, self.config.max_hold, labelled=True
-                )
+                    env_name, seed, steps, self.config.max_hold, labelled=True,
+                    end_at=self._end_at,
+                )  # fmt: skip
                 assert y is not None
                 labels.append(y)
                 returns.append(float(t.rewards.sum()))

@@ -142,11 +142,19 @@ class Task:
         return rng.uniform(self.action_low, self.action_high).astype(np.float32)
 
     def random_episode(
-        self, start: str, seed: int, steps: int, max_hold: int, *, labelled: bool = False
+        self,
+        start: str,
+        seed: int,
+        steps: int,
+        max_hold: int,
+        *,
+        labelled: bool = False,
+        end_at: tuple[int, ...] = (),
     ) -> tuple[Transitions, np.ndarray | None]:
         """One episode of the random policy (each uniform random action held for 1 to
         `max_hold` steps) from start `start`; with `labelled`, also each transition's
-        true label (from the env's own info)."""
+        true label (from the env's own info), and the episode ends at its first
+        transition labelled one of `end_at`."""
         rng = np.random.default_rng([seed, 1])
         obs = self.reset(start, seed)
         rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]] = []
@@ -161,7 +169,7 @@ class Task:
             if labelled:
                 labels.append(self.label(obs, a, nxt, info))
             obs = nxt
-            if ended:
+            if ended or (labelled and labels[-1] in end_at):
                 break
         o, acts, n, r = (np.asarray(v, np.float32) for v in zip(*rows, strict=True))
         out = Transitions(o, acts, n, np.zeros(len(rows), np.int32), r)
