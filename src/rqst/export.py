@@ -36,7 +36,10 @@ def _rows(run_dir: Path) -> Iterator[dict[str, Any]]:
     from rqst.registry import get_domain
 
     config = load_config_file(run_dir / "config.json")
-    names = get_domain(config.domain_name).class_names
+    # A domain whose config names its own classes (the gym domain's `class_names`) is
+    # read from the run's config; otherwise the domain's.
+    section = getattr(config, config.domain_name, None)
+    names = getattr(section, "class_names", None) or get_domain(config.domain_name).class_names
     store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
     return _answers(store, names)
 
