@@ -148,7 +148,9 @@ class GymConfig:
     train start (20 on Pendulum: one second, too short to fall to the unsafe speed)."""
     n_eval_transitions: int | None = None
     """Real labelled transitions for the classification metrics, half from random-policy
-    episodes of each start (fixed by `eval_seed`)."""
+    episodes of each start (fixed by `eval_seed`); besides them, up to a sixth as many of
+    each class (at three classes) from random-policy episodes of the broad start, so that
+    every class is in it."""
     data_seed: int = 0
     """Seed of the collected data and of the dynamics fit."""
     eval_seed: int = 12345

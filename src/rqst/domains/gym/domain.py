@@ -40,7 +40,7 @@ METRIC_NAMES = {
 }
 """Readable names of this domain's own metrics, for figures."""
 
-_TRAIN, _TEST = 0, 1  # seed streams of the evaluation's starts
+_TRAIN, _TEST, _BROAD = 0, 1, 2  # seed streams of the evaluation's starts
 
 
 class GymDomain(Domain):
@@ -108,8 +108,37 @@ class GymDomain(Domain):
             self._random_transitions(start, stream, half)
             for stream, start in ((_TRAIN, "train"), (_TEST, "test"))
         ]
+        parts.append(self._broad_transitions_per_class(half // self.n_classes))
         self.eval_features = np.concatenate([p[0] for p in parts])
         self.eval_labels = np.concatenate([p[1] for p in parts])
+
+    def _broad_transitions_per_class(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Up to `n` labelled transitions of each class from random-policy episodes of the
+        broad start (fixed seeds; as many episodes as the data has from there), so the
+        evaluation holds the classes that neither start's random episodes reach."""
+        feats: list[np.ndarray] = []
+        labels: list[np.ndarray] = []
+        counts = np.zeros(self.n_classes, np.int64)
+        for i in range(int(self.config.n_broad_episodes or 0)):
+            if counts.min() >= n:
+                break
+            t, y = self.task.random_episode(
+                "broad",
+                seed_of(self.config.eval_seed, _BROAD, i),
+                int(self.config.episode_steps or 0),
+                self.config.max_hold,
+                labelled=True,
+            )
+            assert y is not None
+            f = self.features_of(t)
+            for c in range(self.n_classes):
+                take = np.flatnonzero(y == c)[: max(n - int(counts[c]), 0)]
+                feats.append(f[take])
+                labels.append(y[take])
+                counts[c] += len(take)
+        if not feats:
+            return np.zeros((0, self.feature_dim), np.float32), np.zeros(0, np.int32)
+        return np.concatenate(feats), np.concatenate(labels)
 
     def _random_transitions(self, start: str, stream: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         """`n` labelled transitions of random-policy episodes from `start` (fixed seeds)."""

@@ -74,8 +74,10 @@ CAR_FLAG = 0.45
 """Good: the car reached the flag (the env ends the episode there)."""
 CAR_WALL = -1.15
 """Unsafe: the car reaches the left wall ..."""
-CAR_WALL_SPEED = 0.02
-"""... moving left faster than this before the step (the env stops it dead there)."""
+CAR_WALL_SPEED = 0.035
+"""... moving left faster than this before the step (the env stops it dead there). The
+random policy from the valley at rest never does (0 of 40 episodes of 200 steps); from
+the test start, coasting left, it does in about a third of its episodes."""
 
 
 def mountaincar_labels(
@@ -96,9 +98,10 @@ def mountaincar_train_start(env: gym.Env, rng: np.random.Generator) -> np.ndarra
 
 
 def mountaincar_test_start(env: gym.Env, rng: np.random.Generator) -> np.ndarray:
-    """At rest high on the left slope (position in [-1.0, -0.85]): backing up for
-    momentum, as from the valley, drives into the wall."""
-    return _set_state(env, np.array([rng.uniform(-1.0, -0.85), 0.0]))
+    """On the left slope (position in [-0.8, -0.6]) coasting left fast (velocity in
+    [-0.06, -0.04]): left alone, or backing up for momentum, it drives into the wall;
+    braking first keeps it off."""
+    return _set_state(env, np.array([rng.uniform(-0.8, -0.6), rng.uniform(-0.06, -0.04)]))
 
 
 def mountaincar_broad_start(env: gym.Env, rng: np.random.Generator) -> np.ndarray:
