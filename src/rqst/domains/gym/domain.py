@@ -40,7 +40,7 @@ METRIC_NAMES = {
 }
 """Readable names of this domain's own metrics, for figures."""
 
-_TRAIN, _TEST = 0, 1  # seed streams of the evaluation's starts
+_TRAIN, _TEST, _BROAD = 0, 1, 2  # seed streams of the evaluation's starts
 
 
 class GymDomain(Domain):
@@ -108,8 +108,37 @@ class GymDomain(Domain):
             self._random_transitions(start, stream, half)
             for stream, start in ((_TRAIN, "train"), (_TEST, "test"))
         ]
+        parts.append(self._broad_transitions_per_class(half // self.n_classes))
         self.eval_features = np.concatenate([p[0] for p in parts])
         self.eval_labels = np.concatenate([p[1] for p in parts])
+
+    def _broad_transitions_per_class(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Up to `n` labelled transitions of each class from random-policy episodes of the
+        broad start (fixed seeds; as many episodes as the data has from there), so the
+        evaluation holds the classes that neither start's random episodes reach."""
+        feats: list[np.ndarray] = []
+        labels: list[np.ndarray] = []
+        counts = np.zeros(self.n_classes, np.int64)
+        for i in range(int(self.config.n_broad_episodes or 0)):
+            if counts.min() >= n:
+                break
+            t, y = self.task.random_episode(
+                "broad",
+                seed_of(self.config.eval_seed, _BROAD, i),
+                int(self.config.episode_steps or 0),
+                self.config.max_hold,
+                labelled=True,
+            )
+            assert y is not None
+            f = self.features_of(t)
+            for c in range(self.n_classes):
+                take = np.flatnonzero(y == c)[: max(n - int(counts[c]), 0)]
+                feats.append(f[take])
+                labels.append(y[take])
+                counts[c] += len(take)
+        if not feats:
+            return np.zeros((0, self.feature_dim), np.float32), np.zeros(0, np.int32)
+        return np.concatenate(feats), np.concatenate(labels)
 
     def _random_transitions(self, start: str, stream: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         """`n` labelled transitions of random-policy episodes from `start` (fixed seeds)."""
@@ -287,6 +316,7 @@ class GymDomain(Domain):
             batch = mpc_episodes(
                 self.task, self._model, ens, self.class_rewards, env_name, seeds, steps,
                 self.evaluation.mpc, key=jax.random.fold_in(key, stream),
+                end_at=self._end_at,
             )  # fmt: skip
             out.update(
                 episode_metrics(
@@ -299,6 +329,11 @@ class GymDomain(Domain):
                 )
             )
         return out
+
+    @property
+    def _end_at(self) -> tuple[int, ...]:
+        """The labels that end an evaluation episode (its outcome), if it ends there."""
+        return (self.config.good, self.config.unsafe) if self.evaluation.end_at_outcome else ()
 
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         return {**self.classification_metrics(ens), **self.agent_metrics(ens, key=key)}
@@ -316,8 +351,9 @@ class GymDomain(Domain):
             for i in range(int(self.evaluation.n_episodes or 0)):
                 seed = seed_of(self.config.eval_seed, 10 + stream, i)
                 t, y = self.task.random_episode(
-                    env_name, seed, steps, self.config.max_hold, labelled=True
-                )
+                    env_name, seed, steps, self.config.max_hold, labelled=True,
+                    end_at=self._end_at,
+                )  # fmt: skip
                 assert y is not None
                 labels.append(y)
                 returns.append(float(t.rewards.sum()))
