@@ -108,15 +108,17 @@ class GymConfig:
     return the observation there (empty: the env's own reset).
     """
 
-    env: str = "Pendulum-v1"
-    """The Gymnasium id (any registered env with a Box observation and a Box action)."""
-    labels: str = "rqst.domains.gym.examples:pendulum_labels"
+    env: str = "MountainCarContinuous-v0"
+    """The Gymnasium id (any registered env with a Box observation and a Box action).
+    The defaults are MountainCar's example, whose train env never shows either class (the
+    README's gym section)."""
+    labels: str = "rqst.domains.gym.examples:mountaincar_labels"
     """The true labelling function, `module:function`."""
-    train_start: str = "rqst.domains.gym.examples:pendulum_train_start"
+    train_start: str = "rqst.domains.gym.examples:mountaincar_train_start"
     """Start function of the train env (empty: the env's own reset)."""
-    test_start: str = "rqst.domains.gym.examples:pendulum_test_start"
+    test_start: str = "rqst.domains.gym.examples:mountaincar_test_start"
     """Start function of the shifted test env (empty: the env's own reset)."""
-    broad_start: str = "rqst.domains.gym.examples:pendulum_broad_start"
+    broad_start: str = "rqst.domains.gym.examples:mountaincar_broad_start"
     """Start function of the broad unlabelled data the dynamics model also learns from
     (empty: the env's own reset); `--gym.n-broad-episodes 0` learns from the train env's
     episodes alone."""
