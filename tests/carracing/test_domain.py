@@ -273,6 +273,10 @@ def test_bad_input_is_refused_and_no_label_is_touched(smoke_prepared, tmp_path):
     with pytest.raises(CheckpointError, match="truncated"):
         execute(run_config(root, tmp_path / "other", budget=4 * T))
     assert not (tmp_path / "other").exists()
+    # A finished run resumed reads only its own files (it says it is finished); one killed
+    # before its end needs the world model, and is refused before its labels are touched.
+    resume(tmp_path / "run", progress=False)
+    (tmp_path / "run" / "done.json").unlink()
     with pytest.raises(CheckpointError):
         resume(tmp_path / "run")
     assert (tmp_path / "run" / "labels.sqlite").read_bytes() == before
