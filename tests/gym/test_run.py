@@ -45,6 +45,18 @@ def test_baselines_and_true_labels_on_real_and_synthesised_transitions(tmp_path)
     t, y = domain.task.random_episode("test", 7, 20, 5, labelled=True)
     query_labels = [domain.true_labels(q)[0] for q in domain.queries_of(t, np.arange(len(y)), "x")]
     np.testing.assert_array_equal(query_labels, y)
+    # An episode's observations and actions make the features its queries have
+    # (`rqst.load_run(...).features`); an observation alone has none.
+    first = t.episode == t.episode[0]
+    episode_obs = np.concatenate([t.obs[first], t.next_obs[first][-1:]])
+    np.testing.assert_allclose(
+        domain.observation_features(episode_obs, t.actions[first]),
+        domain.features_of(t)[first],
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    with pytest.raises(ValueError, match="give one episode's observations"):
+        domain.observation_features(episode_obs)
     ((query, labels),) = domain.initial_data(key=jax.random.key(2))
     assert query.length == len(labels) == domain.config.n_initial
     # Evaluation transitions without an unsafe one: its recall is NaN, and no warning.

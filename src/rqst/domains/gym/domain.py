@@ -192,6 +192,30 @@ class GymDomain(Domain):
     def model(self) -> GymModel:
         return self._model
 
+    def observation_features(
+        self, observations: np.ndarray, actions: np.ndarray | None = None
+    ) -> np.ndarray:
+        """One episode's observations [T + 1, o] and its actions [T, a] (in the env's
+        units) → each transition's input, the normalised (s, a, s') [T, d]: a transition's
+        features need the action taken, so an observation alone has none."""
+        obs = np.asarray(observations, np.float32)
+        o, n_a = self.task.obs_dim, self.task.action_dim
+        if actions is None:
+            raise ValueError(
+                "The gym domain's features are transitions: give one episode's observations "
+                f"[T + 1, {o}] and the actions [T, {n_a}] between them."
+            )
+        a = np.asarray(actions, np.float32)
+        if obs.ndim != 2 or obs.shape[1] != o or a.shape != (len(obs) - 1, n_a):
+            raise ValueError(
+                f"expected observations [T + 1, {o}] and actions [T, {n_a}], got {obs.shape} "
+                f"and {a.shape}."
+            )
+        feats = jax.vmap(self._model.features)(
+            jnp.asarray(obs[:-1]), jnp.asarray(a), jnp.asarray(obs[1:])
+        )
+        return np.asarray(feats)
+
     @property
     def max_initial_transitions(self) -> int:
         return self.config.n_initial
