@@ -16,27 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, PRNGKeyArray
 
-from rqst.agent import shift
+from rqst.agent import plan_return, shift
 from rqst.domains.gym.config import GymMpcConfig
 from rqst.domains.gym.env import Task, Transitions
 from rqst.domains.gym.model import GymModel
 from rqst.planner import plan
 from rqst.reward.ensemble import RewardEnsemble
-
-
-def plan_return(
-    model: GymModel,
-    ens: RewardEnsemble,
-    class_rewards: Float[Array, " C"],
-    z0: Float[Array, " o"],
-    free: Float[Array, "H a"],
-) -> Float[Array, ""]:
-    """Σ_t R̂ (at the data's class frequencies) along the plan's predicted path."""
-    actions = jax.vmap(model.action_from_free)(free)
-    nexts = model.rollout_mean(z0, actions)
-    prevs = jnp.concatenate([z0[None], nexts[:-1]], axis=0)
-    feats = jax.vmap(model.features)(prevs, actions, nexts)
-    return jnp.sum(jax.vmap(lambda x: ens.planning_reward(x, class_rewards))(feats))
 
 
 def plan_one(
@@ -55,7 +40,7 @@ def plan_one(
     )
     optim = config.first if warm is None else config.replan
     result = plan(
-        lambda free: plan_return(model, ens, class_rewards, z0, free),
+        lambda free: plan_return(model, ens, class_rewards, z0, free, 1),
         candidates,
         warm=warm,
         refine=optim,
