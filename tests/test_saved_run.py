@@ -29,6 +29,10 @@ from tests.conftest import _XLA_CACHE, tiny_nav_config
 
 HAS_TENSORBOARDX = importlib.util.find_spec("tensorboardX") is not None
 
+# Every test here reads a finished run (a fitted model and its agent's evaluation compiled):
+# the second tier, since the first is near its time limit.
+pytestmark = pytest.mark.slow
+
 
 def _config(run_dir: Path) -> NavRunConfig:
     """The tiny nav run, logged to TensorBoard where tensorboardX is installed."""
@@ -71,7 +75,7 @@ def test_a_run_saves_the_reward_model_of_every_evaluation(finished):
     assert not list(finished.rglob("*.tmp*"))
 
 
-@pytest.mark.slow  # a second process (JAX started, the domain built, its agent compiled)
+# A second process (JAX started, the domain built, its agent compiled).
 def test_the_model_loaded_in_a_fresh_process_reproduces_the_final_evaluation(finished):
     code = (
         "import json, sys; import jax; "
@@ -159,7 +163,7 @@ def test_missing_or_damaged_reward_models_are_refused_naming_the_fix(finished, t
         rqst.load_run(run_dir)
 
 
-@pytest.mark.slow  # replays the run (its agent's evaluation compiled again)
+# Replays the run (its agent's evaluation compiled again).
 def test_a_run_finished_without_a_reward_model_saves_it_when_resumed(finished, tmp_path):
     run_dir = tmp_path / "run"
     shutil.copytree(finished, run_dir)
@@ -201,7 +205,7 @@ def _tensorboard_points(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     return points
 
 
-@pytest.mark.slow  # replays the run (its agent's evaluation compiled again)
+# Replays the run (its agent's evaluation compiled again).
 @pytest.mark.skipif(not HAS_TENSORBOARDX, reason="tensorboardX is not installed")
 def test_every_metric_is_logged_once_at_its_step_even_when_evaluations_are_replayed(
     finished, tmp_path
