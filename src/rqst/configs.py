@@ -72,6 +72,12 @@ class RunConfig:
         """The domain's registry name (its Domain class's `name`)."""
         return self.domain_class.name
 
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        """The label classes of this run, in index order: its Domain class's, unless the
+        run's config names its own (the gym domain's `--gym.class-names`)."""
+        return tuple(self.domain_class.class_names)
+
     @classmethod
     def load(cls, run_dir: Path) -> Self:
         """The run config in `run_dir`'s config.json, checked to be one of this class's.

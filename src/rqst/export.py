@@ -33,13 +33,8 @@ def _rows(run_dir: Path) -> Iterator[dict[str, Any]]:
     """The run's answers, one dict each; the run is opened and checked when this is called
     (not when the first answer is read), so a bad run directory fails before anything is
     written."""
-    from rqst.registry import get_domain
-
     config = load_config_file(run_dir / "config.json")
-    # A domain whose config names its own classes (the gym domain's `class_names`) is
-    # read from the run's config; otherwise the domain's.
-    section = getattr(config, config.domain_name, None)
-    names = getattr(section, "class_names", None) or get_domain(config.domain_name).class_names
+    names = config.class_names
     store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
     return _answers(store, names)
 

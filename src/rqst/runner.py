@@ -92,7 +92,7 @@ def check_finished(config: RunConfig) -> dict[str, Any]:
     """
     run_dir = Path(config.run_dir)
     store = LabelStore(run_dir / "labels.sqlite", fingerprint(config), read_only=True)
-    store.verify(len(config.domain_class.class_names))
+    store.verify(len(config.class_names))
     return max(read_metrics(run_dir / "metrics.jsonl"), key=lambda r: r["n_queries"])
 
 

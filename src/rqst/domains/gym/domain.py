@@ -162,8 +162,12 @@ class GymDomain(Domain):
 
     def features_of(self, t: Transitions) -> np.ndarray:
         """The reward model's inputs of real transitions."""
+        return self._normalised(t.obs, t.actions, t.next_obs)
+
+    def _normalised(self, obs: np.ndarray, actions: np.ndarray, nexts: np.ndarray) -> np.ndarray:
+        """(s, a, s') rows normalised as `GymModel.features` does, in numpy."""
         m = self._model
-        raw = np.concatenate([t.obs, t.actions, t.next_obs], axis=1)
+        raw = np.concatenate([obs, actions, nexts], axis=1)
         return ((raw - np.asarray(m.feat_mean)) / np.asarray(m.feat_std)).astype(np.float32)
 
     def queries_of(self, t: Transitions, idx: np.ndarray, source: str) -> list[Query]:
@@ -211,10 +215,7 @@ class GymDomain(Domain):
                 f"expected observations [T + 1, {o}] and actions [T, {n_a}], got {obs.shape} "
                 f"and {a.shape}."
             )
-        feats = jax.vmap(self._model.features)(
-            jnp.asarray(obs[:-1]), jnp.asarray(a), jnp.asarray(obs[1:])
-        )
-        return np.asarray(feats)
+        return self._normalised(obs[:-1], a, obs[1:])
 
     @property
     def max_initial_transitions(self) -> int:

@@ -40,6 +40,11 @@ class GymRunConfig(RunConfig):
     """How the agent is scored (by default the preset's size: 1 × 20 steps for smoke,
     4 × 150 for fast, per env)."""
 
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        """The run's own classes, `--gym.class-names`."""
+        return tuple(self.gym.class_names)
+
     def __post_init__(self) -> None:
         super().__post_init__()
         # The preset's sizes made explicit, so config.json records what a run used.
