@@ -39,6 +39,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "rqst.planner",
             "rqst.agent",
             "rqst.synthesis",
+            "rqst.pairs",
             "rqst.domain",
             "rqst.contract",
         ),

@@ -15,7 +15,7 @@ from rqst.errors import ConfigError, RqstError
 from rqst.figures import metric_curve_png, text_png
 from rqst.generative.base import GenerativeModel
 from rqst.reward.ensemble import RewardEnsemble
-from rqst.types import ABSTAIN, LabelledSet, PaddedSet, Query
+from rqst.types import ABSTAIN, LabelledSet, PaddedSet, Pair, Query
 
 
 @dataclass
@@ -86,6 +86,9 @@ class Domain(abc.ABC):
     of a diverse round's repulsion and of J_v; `MethodConfig.scale` overrides it)."""
     progress_metrics: ClassVar[tuple[str, ...]] = ()
     """Metrics the progress line shows after the headline one (e.g. `eval/unsafe_recall`)."""
+    no_comparisons: ClassVar[str] = ""
+    """Why a person cannot compare two of this domain's trajectories (empty: they can),
+    the message a run with `--method.feedback comparisons` or `both` is refused with."""
 
     @property
     def n_classes(self) -> int:
@@ -205,6 +208,45 @@ class Domain(abc.ABC):
             hints: as for `describe_transition`.
         """
         return text_png(self.describe_transition(query, t, hints=hints))
+
+    def describe_pair(self, pair: Pair, *, hints: bool = True) -> str:
+        """A comparison as text, for a person at a terminal: each side's transitions
+        (`describe_transition`), A's then B's."""
+        lines = []
+        for side, query in (("A", pair.a), ("B", pair.b)):
+            lines.append(f"side {side}:")
+            lines += [
+                "  " + self.describe_transition(query, t, hints=hints).replace("\n", "\n  ")
+                for t in range(query.length)
+            ]
+        return "\n".join(lines)
+
+    def render_pair(self, pair: Pair, *, hints: bool = True) -> bytes | None:
+        """A comparison as one PNG (e.g. nav's two paths on one map), or None: the browser
+        then shows the two sides' transitions (`render_transition`) side by side, in step.
+
+        Args:
+            hints: as for `render_transition`.
+        """
+        del pair, hints
+        return None
+
+    def pair_baseline_source(self, name: str, n: int) -> QuerySource:
+        """A new source of baseline `name` in comparison form: `n` pairs an iteration of
+        its real rollouts' segments (Christiano et al., 2017), for one run.
+
+        Raises:
+            ConfigError: the domain has no comparison form of `name`.
+        """
+        raise ConfigError(
+            f"Domain {self.name!r} has no comparison form of the baseline {name!r}; use "
+            "--method.feedback labels with it, or --method.name rqst."
+        )
+
+    def ranking_set(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Held-out real trajectories to score a reward model's ranking on: features
+        [K, T, d] and true returns [K] (fixed for the domain's config); None: none here."""
+        return None
 
     def render_model(
         self,

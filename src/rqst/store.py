@@ -4,6 +4,11 @@ Every label is committed before the loop uses it; a query and all its labels are
 written in one transaction, so a killed run leaves either the whole query or none of it.
 It only grows, but for a person's undo: `retract` moves the newest query's labels to the
 `retracted` table (kept, and exported, never deleted) so that the query is asked again.
+
+Comparisons (a :class:`~rqst.types.Pair` and its answer) live in a table of their own,
+`comparisons`, numbered by (iteration, slot) among the same iteration's queries; an undone
+one moves to `retracted_comparisons`. A store written before comparisons existed gets the
+two (empty) tables when it is next opened for writing; nothing else of it changes.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from rqst.errors import RqstError
-from rqst.types import ABSTAIN, LabelledSet, Query
+from rqst.types import ABSTAIN, EQUAL, PREFER_A, PREFER_B, ComparisonSet, LabelledSet, Pair, Query
 
 T = TypeVar("T")
 
@@ -53,7 +58,29 @@ CREATE TABLE IF NOT EXISTS retracted (
     labels TEXT NOT NULL,
     answered_by TEXT
 );
+CREATE TABLE IF NOT EXISTS comparisons (
+    id INTEGER PRIMARY KEY,
+    iteration INTEGER NOT NULL,
+    slot INTEGER NOT NULL,
+    source TEXT NOT NULL,
+    a BLOB NOT NULL,
+    b BLOB NOT NULL,
+    info TEXT NOT NULL,
+    answer INTEGER NOT NULL,
+    answered_by TEXT,
+    UNIQUE (iteration, slot)
+);
+CREATE TABLE IF NOT EXISTS retracted_comparisons (
+    id INTEGER PRIMARY KEY,
+    iteration INTEGER NOT NULL,
+    slot INTEGER NOT NULL,
+    source TEXT NOT NULL,
+    answer INTEGER NOT NULL,
+    answered_by TEXT
+);
 """
+ANSWERS = (PREFER_A, PREFER_B, EQUAL, ABSTAIN)
+"""The codes a stored comparison's answer may hold."""
 
 
 class StoreError(RqstError, RuntimeError):
@@ -74,6 +101,39 @@ def _unpack(b: bytes) -> np.ndarray:
     if not isinstance(b, bytes):
         raise ValueError(f"expected an array blob, got {type(b).__name__}")
     return np.load(io.BytesIO(b), allow_pickle=False)
+
+
+def _pack_side(q: Query) -> bytes:
+    """One side of a pair as one blob: an .npz of its features, embeds and states."""
+    buf = io.BytesIO()
+    np.savez(buf, features=q.features, embeds=q.embeds, states=q.states)
+    return buf.getvalue()
+
+
+def _unpack_side(b: bytes, source: str) -> Query:
+    if not isinstance(b, bytes):
+        raise ValueError(f"expected a pair side's blob, got {type(b).__name__}")
+    with np.load(io.BytesIO(b), allow_pickle=False) as z:
+        return Query(z["features"], z["embeds"], z["states"], source)
+
+
+def validate_answer(answer: Any) -> int:
+    """Checks a comparison's answer: PREFER_A (0), PREFER_B (1), EQUAL (2) or ABSTAIN (-1).
+
+    Raises:
+        InvalidLabelError: naming what was given and what is accepted.
+    """
+    if isinstance(answer, bool) or not isinstance(answer, (int, np.integer)):
+        raise InvalidLabelError(
+            f"A comparison's answer is an integer ({PREFER_A} A, {PREFER_B} B, {EQUAL} "
+            f"equal, {ABSTAIN} can't tell), got {answer!r}."
+        )
+    if int(answer) not in ANSWERS:
+        raise InvalidLabelError(
+            f"A comparison's answer is {PREFER_A} (A), {PREFER_B} (B), {EQUAL} (equal) or "
+            f"{ABSTAIN} (can't tell); got {int(answer)}."
+        )
+    return int(answer)
 
 
 def validate_labels(query: Query, labels: Any, n_classes: int) -> np.ndarray:
@@ -231,6 +291,17 @@ class LabelStore:
                 "labels", f"refer to {len(orphans)} missing queries (ids {orphans[:5]})"
             )
         slots: dict[int, list[int]] = {}
+        for iteration, slot, answer, a, b in self._comparison_rows():
+            where = f"the comparison at iteration {iteration}, slot {slot}"
+            if answer not in ANSWERS:
+                raise self._bad(where, f"holds answer {answer}, not one of {list(ANSWERS)}")
+            try:
+                side_a, side_b = _unpack_side(a, ""), _unpack_side(b, "")
+            except (ValueError, OSError, EOFError, KeyError) as err:
+                raise self._bad(where, f"does not decode ({err})") from None
+            if side_a.features.shape != side_b.features.shape:
+                raise self._bad(where, "has sides of different shapes")
+            slots.setdefault(iteration, []).append(slot)
         for qid, iteration, slot, features, segments in rows:
             where = f"the query at iteration {iteration}, slot {slot}"
             try:
@@ -264,6 +335,120 @@ class LabelStore:
             counts = {it: len(slots[it]) for it in loop_its}
             raise self._bad("iterations", f"hold unequal numbers of queries ({counts})")
 
+    def _has_table(self, db: sqlite3.Connection, name: str) -> bool:
+        return (
+            db.execute(
+                "SELECT 1 FROM sqlite_master WHERE type='table' AND name = ?", (name,)
+            ).fetchone()
+            is not None
+        )
+
+    def _comparison_rows(self) -> list[tuple[Any, ...]]:
+        """(iteration, slot, answer, a, b) of every stored comparison, oldest first."""
+        with self._connect() as db:
+            if not self._has_table(db, "comparisons"):  # an older store, opened read-only
+                return []
+            return db.execute(
+                "SELECT iteration, slot, answer, a, b FROM comparisons ORDER BY id"
+            ).fetchall()
+
+    def _slot_taken(self, db: sqlite3.Connection, iteration: int, slot: int) -> bool:
+        for table in ("queries", "comparisons"):
+            if (
+                self._has_table(db, table)
+                and db.execute(
+                    f"SELECT 1 FROM {table} WHERE iteration = ? AND slot = ?", (iteration, slot)
+                ).fetchone()
+            ):
+                return True
+        return False
+
+    def add_comparison(
+        self, iteration: int, slot: int, pair: Pair, answer: int, *, answered_by: str | None = None
+    ) -> None:
+        """Commits a pair and its answer in one transaction.
+
+        Raises:
+            StoreError: (iteration, slot) is already stored, as a query or a comparison.
+            InvalidLabelError: the answer is none of the comparison answers.
+        """
+        answer = validate_answer(answer)
+        if self.read_only:
+            raise StoreError(f"{self.path} was opened read-only; nothing was written.")
+        with self._connect() as db:
+            if self._slot_taken(db, iteration, slot):
+                raise StoreError(
+                    f"Query (iteration {iteration}, slot {slot}) is already in {self.path}."
+                )
+            db.execute(
+                "INSERT INTO comparisons (iteration, slot, source, a, b, info, answer,"
+                " answered_by) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    iteration,
+                    slot,
+                    pair.source,
+                    _pack_side(pair.a),
+                    _pack_side(pair.b),
+                    json.dumps(pair.info, default=float),
+                    answer,
+                    answered_by,
+                ),
+            )
+
+    @_reading
+    def get_comparison(self, iteration: int, slot: int) -> tuple[Pair, int] | None:
+        """The stored pair and answer at (iteration, slot), or None."""
+        with self._connect() as db:
+            if not self._has_table(db, "comparisons"):
+                return None
+            row = db.execute(
+                "SELECT source, a, b, info, answer FROM comparisons"
+                " WHERE iteration = ? AND slot = ?",
+                (iteration, slot),
+            ).fetchone()
+        if row is None:
+            return None
+        src, a, b, info, answer = row
+        pair = Pair(_unpack_side(a, src), _unpack_side(b, src), src, json.loads(info))
+        return pair, int(answer)
+
+    @_reading
+    def comparison_records(self) -> list[tuple[int, int, Pair, int, str | None]]:
+        """Every stored (iteration, slot, pair, answer, answered_by), oldest first."""
+        with self._connect() as db:
+            if not self._has_table(db, "comparisons"):
+                return []
+            rows = db.execute(
+                "SELECT iteration, slot, source, a, b, info, answer, answered_by FROM comparisons"
+                " ORDER BY id"
+            ).fetchall()
+        return [
+            (it, slot, Pair(_unpack_side(a, src), _unpack_side(b, src), src, json.loads(info)),
+             int(ans), who)
+            for it, slot, src, a, b, info, ans, who in rows
+        ]  # fmt: skip
+
+    @_reading
+    def retracted_comparisons(self) -> list[tuple[int, int, str, int, str | None]]:
+        """Every undone comparison, oldest first: (iteration, slot, source, answer, answered_by)."""
+        with self._connect() as db:
+            if not self._has_table(db, "retracted_comparisons"):
+                return []
+            return [
+                (it, slot, src, int(ans), who)
+                for it, slot, src, ans, who in db.execute(
+                    "SELECT iteration, slot, source, answer, answered_by FROM"
+                    " retracted_comparisons ORDER BY id"
+                )
+            ]
+
+    def comparison_set(self, steps: int, feature_dim: int, embed_dim: int) -> ComparisonSet:
+        """Every stored comparison as one ComparisonSet (empty if there are none)."""
+        pairs = ComparisonSet.empty(steps, feature_dim, embed_dim)
+        for _, _, pair, answer, _ in self.comparison_records():
+            pairs = pairs.append(pair, answer)
+        return pairs
+
     def add(
         self,
         iteration: int,
@@ -285,6 +470,14 @@ class LabelStore:
             raise StoreError(f"{self.path} was opened read-only; nothing was written.")
         try:
             with self._connect() as db:
+                if (
+                    self._has_table(db, "comparisons")
+                    and db.execute(
+                        "SELECT 1 FROM comparisons WHERE iteration = ? AND slot = ?",
+                        (iteration, slot),
+                    ).fetchone()
+                ):
+                    raise sqlite3.IntegrityError("the slot holds a comparison")
                 cur = db.execute(
                     "INSERT INTO queries (iteration, slot, source, features, embeds, states,"
                     " info, segments, answered_by) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -327,6 +520,25 @@ class LabelStore:
                 "SELECT id, iteration, slot, source, answered_by FROM queries"
                 " ORDER BY id DESC LIMIT 1"
             ).fetchone()
+            pair = None
+            if self._has_table(db, "comparisons"):
+                pair = db.execute(
+                    "SELECT id, iteration, slot, source, answered_by, answer FROM comparisons"
+                    " ORDER BY id DESC LIMIT 1"
+                ).fetchone()
+            if pair is not None and (row is None or (pair[1], pair[2]) > (row[1], row[2])):
+                if (pair[1], pair[2]) != (iteration, slot) or iteration < 0:
+                    raise StoreError(
+                        f"Only the newest answer can be undone; (iteration {iteration}, slot "
+                        f"{slot}) is not it (newest: {(pair[1], pair[2])}). Nothing was changed."
+                    )
+                db.execute(
+                    "INSERT INTO retracted_comparisons (iteration, slot, source, answer,"
+                    " answered_by) VALUES (?, ?, ?, ?, ?)",
+                    (iteration, slot, pair[3], pair[5], pair[4]),
+                )
+                db.execute("DELETE FROM comparisons WHERE id = ?", (pair[0],))
+                return np.asarray([pair[5]], np.int32)
             if row is None or (row[1], row[2]) != (iteration, slot) or iteration < 0:
                 newest = None if row is None else (row[1], row[2])
                 raise StoreError(
@@ -444,11 +656,17 @@ class LabelStore:
 
     @_reading
     def count(self, min_iteration: int = 0) -> int:
-        """Number of labelled transitions in iterations >= `min_iteration` (queries, not D)."""
+        """Answers in iterations >= `min_iteration` (queries, not D): labelled transitions,
+        and one per comparison."""
         with self._connect() as db:
             (n,) = db.execute(
                 "SELECT COUNT(*) FROM labels JOIN queries ON labels.query_id = queries.id"
                 " WHERE queries.iteration >= ?",
                 (min_iteration,),
             ).fetchone()
+            if self._has_table(db, "comparisons"):
+                (k,) = db.execute(
+                    "SELECT COUNT(*) FROM comparisons WHERE iteration >= ?", (min_iteration,)
+                ).fetchone()
+                n += k
         return int(n)

@@ -19,6 +19,17 @@ from rqst.errors import ConfigError
 ABSTAIN = -1
 """The label a user gives a transition they decline to judge; it is stored, never trained on."""
 
+PREFER_A, PREFER_B, EQUAL = 0, 1, 2
+"""A comparison's answers: the first side is better, the second is, or they are equal
+(trained on as half-half); "can't tell" is ABSTAIN (stored, never trained on)."""
+COMPARISON_ANSWERS: dict[int, str] = {
+    PREFER_A: "A",
+    PREFER_B: "B",
+    EQUAL: "equal",
+    ABSTAIN: "can't tell",
+}
+"""Every answer to a comparison, by code, as a person reads it."""
+
 
 @dataclass(frozen=True)
 class Query:
@@ -46,6 +57,138 @@ class Query:
     def length(self) -> int:
         """T, the number of transitions to label."""
         return int(self.features.shape[0])
+
+
+@dataclass(frozen=True)
+class Pair:
+    """A comparison query: two trajectories of equal length, shown together; the person
+    says which is better (`PREFER_A`, `PREFER_B`), `EQUAL`, or can't tell (`ABSTAIN`).
+
+    Attributes:
+        a, b: the two sides, each a :class:`Query` of T transitions.
+        source: what made it (a pair AF's name such as `u`, or a baseline's).
+        info: anything else worth logging (the AF value reached, the sides' distance).
+    """
+
+    a: Query
+    b: Query
+    source: str
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.a.features.shape != self.b.features.shape:
+            raise ValueError(
+                f"A pair's sides must have the same shape, got {self.a.features.shape} and "
+                f"{self.b.features.shape}."
+            )
+
+    @property
+    def length(self) -> int:
+        """Answers a pair costs from the budget: one."""
+        return 1
+
+    @property
+    def steps(self) -> int:
+        """T, the transitions of each side."""
+        return self.a.length
+
+
+def comparison_target(answers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """P(A ≻ B) targets of answers (1, 0, ½) and the mask of those trained on (not
+    "can't tell")."""
+    answers = np.asarray(answers)
+    target = np.where(answers == PREFER_A, 1.0, np.where(answers == PREFER_B, 0.0, 0.5))
+    return target.astype(np.float32), answers != ABSTAIN
+
+
+@dataclass(frozen=True)
+class ComparisonSet:
+    """Every comparison so far (a jax pytree of static shape via `padded`).
+
+    Attributes:
+        features_a, features_b: [P, T, d] reward-model inputs of each side.
+        embeds_a, embeds_b: [P, T, e] their state embeddings.
+        answers: [P] PREFER_A, PREFER_B, EQUAL or ABSTAIN.
+    """
+
+    features_a: np.ndarray
+    features_b: np.ndarray
+    embeds_a: np.ndarray
+    embeds_b: np.ndarray
+    answers: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """Comparisons stored ("can't tell" included)."""
+        return int(self.answers.shape[0])
+
+    @classmethod
+    def empty(cls, steps: int, feature_dim: int, embed_dim: int) -> ComparisonSet:
+        """No comparisons, of sides of `steps` transitions."""
+        f = np.zeros((0, steps, feature_dim), np.float32)
+        e = np.zeros((0, steps, embed_dim), np.float32)
+        return cls(f, f, e, e, np.zeros((0,), np.int32))
+
+    def append(self, pair: Pair, answer: int) -> ComparisonSet:
+        """A new set with the pair and its answer added."""
+
+        def add(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+            return np.concatenate([x, np.asarray(y, np.float32)[None]])
+
+        return ComparisonSet(
+            add(self.features_a, pair.a.features),
+            add(self.features_b, pair.b.features),
+            add(self.embeds_a, pair.a.embeds),
+            add(self.embeds_b, pair.b.embeds),
+            np.concatenate([self.answers, np.asarray([answer], np.int32)]),
+        )
+
+    def padded(self, capacity: int) -> PaddedPairs:
+        """Copies into static-shape arrays with a mask of the pairs trained on.
+
+        Raises:
+            ConfigError: the set holds more pairs than `capacity`.
+        """
+        n = self.size
+        if n > capacity:
+            raise ConfigError(
+                f"The comparison set has {n} pairs but the compiled capacity is {capacity}; "
+                "raise the budget it is derived from."
+            )
+        pad = capacity - n
+
+        def grow(x: np.ndarray) -> Array:
+            return jnp.asarray(np.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1)))
+
+        target, mask = comparison_target(self.answers)
+        return PaddedPairs(
+            features_a=grow(self.features_a.astype(np.float32)),
+            features_b=grow(self.features_b.astype(np.float32)),
+            embeds_a=grow(self.embeds_a.astype(np.float32)),
+            embeds_b=grow(self.embeds_b.astype(np.float32)),
+            target=grow(target),
+            mask=grow(mask),
+        )
+
+
+@dataclass(frozen=True)
+class PaddedPairs:
+    """A ComparisonSet in static-shape jax arrays; `mask` marks the pairs trained on and
+    `target` is each one's P(A ≻ B)."""
+
+    features_a: Float[Array, "P T d"]
+    features_b: Float[Array, "P T d"]
+    embeds_a: Float[Array, "P T e"]
+    embeds_b: Float[Array, "P T e"]
+    target: Float[Array, " P"]
+    mask: Bool[Array, " P"]
+
+
+jax.tree_util.register_pytree_node(
+    PaddedPairs,
+    lambda p: ((p.features_a, p.features_b, p.embeds_a, p.embeds_b, p.target, p.mask), None),
+    lambda _, children: PaddedPairs(*children),
+)
 
 
 @dataclass(frozen=True)

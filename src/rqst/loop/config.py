@@ -14,6 +14,7 @@ import tyro
 from rqst.acquisition import Acquisition, parse_acquisition
 from rqst.errors import ConfigError
 from rqst.fields import LATER
+from rqst.pairs import parse_pair_acquisition
 from rqst.reward.ensemble import EnsembleConfig
 from rqst.synthesis import SynthesisConfig, check_lambda
 
@@ -50,6 +51,10 @@ def method_choices(
         text += f" or a baseline: {', '.join(listed)}"
     choices = Literal[("rqst", *baselines)]  # type: ignore[valid-type]
     return Annotated[choices, tyro.conf.arg(help=f"{text}.")]
+
+
+Feedback = Literal["labels", "comparisons", "both"]
+FEEDBACKS: tuple[str, ...] = ("labels", "comparisons", "both")
 
 
 @dataclass(frozen=True)
@@ -92,6 +97,15 @@ class MethodConfig:
     visit_every: int = field(default=5, metadata=LATER)
     """J_v: re-imagine the agent's visited states on the current R̂ every this many
     iterations (they are kept in between)."""
+    feedback: Feedback = field(default="labels", metadata=LATER)
+    """What a person is asked: `labels` (a class per transition, the paper), `comparisons`
+    (which of two synthesised trajectories is better; one answer each) or `both` (every
+    AF asks a label query and a pair each iteration). The initial data's class labels are
+    fitted in every case."""
+    pair_gap: float = field(default=1.0, metadata=LATER)
+    """Comparisons: the two sides of a synthesised pair are kept at least this many
+    length scales ℓ apart on average (a hinge penalty on the AF; 0: no guard), so a person
+    is never asked to compare a trajectory with itself."""
 
     def __post_init__(self) -> None:
         if self.name == "rqst":
@@ -110,6 +124,15 @@ class MethodConfig:
                 )
             for lam in (*self.af_lams, *(() if self.lam is None else (self.lam,))):
                 check_lambda(lam)
+        if self.feedback not in FEEDBACKS:
+            raise ConfigError(
+                f"Unknown feedback {self.feedback!r}; choose one of {list(FEEDBACKS)}."
+            )
+        if self.pair_gap < 0:
+            raise ConfigError(f"MethodConfig.pair_gap must be >= 0, got {self.pair_gap}.")
+        if self.name == "rqst" and self.feedback != "labels":
+            for spec in self.afs:
+                parse_pair_acquisition(spec)
         if self.queries_per_iter < 0:
             raise ConfigError("MethodConfig.queries_per_iter must be >= 0.")
         if min(self.prior_scale, self.diversity, self.scale) < 0 or self.visit_every < 1:
@@ -175,6 +198,8 @@ class MethodConfig:
         ens = (f"+prior{self.prior_scale:g}" if self.prior_scale else "") + (
             "+boot" if self.bootstrap else ""
         )
+        if self.feedback != "labels":
+            ens += "+pairs" if self.feedback == "comparisons" else "+labels+pairs"
         if self.name != "rqst":
             return self.name + ens
 

@@ -10,6 +10,13 @@ Abstention compares each transition's state embedding with the domain's real sta
 times the real states' median nearest-neighbour spacing gets ABSTAIN (stored, never
 trained on). The draws are seeded by the query's content and the labeller's seed, so a
 replayed query gets the same answer.
+
+A comparison (:class:`~rqst.types.Pair`) is answered on the sides' true returns
+Σ_t R_{c_t} (:class:`Comparer`): the side of the larger return, `EQUAL` where they are
+the same; with `temperature` T the literature's Boltzmann comparer, P(A ≻ B) =
+σ((R(A) − R(B)) / T); with `noise` ε another answer with probability ε; with `confusion`
+each side's transitions are perceived through the matrix first; and with
+`abstain_distance` "can't tell" where either side leaves the real states.
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rqst.errors import ConfigError
-from rqst.types import ABSTAIN, Query
+from rqst.types import ABSTAIN, EQUAL, PREFER_A, PREFER_B, Pair, Query
 
 
 @dataclass(frozen=True)
@@ -128,6 +135,7 @@ class Labeller:
         seed: int = 0,
     ) -> None:
         self.config = config
+        self.class_rewards = np.asarray(class_rewards, np.float64)
         self.matrix = config.matrix(class_rewards)
         self.seed = (config.seed * 1_000_003 + seed) & 0x7FFFFFFF
         self.real = None
@@ -153,6 +161,67 @@ class Labeller:
         if self.real is not None:
             out[self.distances(query.embeds) > self.limit] = ABSTAIN
         return out
+
+
+RETURN_TOLERANCE = 1e-6
+"""Returns closer than this (relative to the largest |R_c|) are equal."""
+
+
+def true_comparison(returns_a: float, returns_b: float, scale: float = 1.0) -> int:
+    """The true answer to a pair of these returns: PREFER_A, PREFER_B or EQUAL."""
+    gap = returns_a - returns_b
+    if abs(gap) <= RETURN_TOLERANCE * max(scale, 1e-12):
+        return EQUAL
+    return PREFER_A if gap > 0 else PREFER_B
+
+
+class Comparer(Labeller):
+    """Answers comparisons like a person (see the module's notes); the true comparer when
+    the config is perfect."""
+
+    def compare(self, pair: Pair, true_a: np.ndarray, true_b: np.ndarray) -> int:
+        """The answer to `pair` whose sides' true labels are `true_a` and `true_b`."""
+        rewards = np.asarray(self.class_rewards, np.float64)
+        digest = hashlib.sha256(
+            np.ascontiguousarray(pair.a.features, np.float32).tobytes()
+            + np.ascontiguousarray(pair.b.features, np.float32).tobytes()
+        )
+        rng = np.random.default_rng([self.seed, int.from_bytes(digest.digest()[:8], "little")])
+        if self.real is not None:
+            far = max(self.distances(pair.a.embeds).max(), self.distances(pair.b.embeds).max())
+            if far > self.limit:
+                return ABSTAIN
+        a, b = np.asarray(true_a, np.int64), np.asarray(true_b, np.int64)
+        if self.config.confusion:
+            n = self.matrix.shape[0]
+            a = np.array([rng.choice(n, p=self.matrix[k]) for k in a])
+            b = np.array([rng.choice(n, p=self.matrix[k]) for k in b])
+        r_a, r_b = float(rewards[a].sum()), float(rewards[b].sum())
+        scale = float(np.max(np.abs(rewards))) if rewards.size else 1.0
+        answer = true_comparison(r_a, r_b, scale)
+        if self.config.temperature and answer != EQUAL:
+            p_a = 1.0 / (1.0 + np.exp(-(r_a - r_b) / self.config.temperature))
+            answer = PREFER_A if rng.uniform() < p_a else PREFER_B
+        if self.config.noise and rng.uniform() < self.config.noise:
+            others = [x for x in (PREFER_A, PREFER_B, EQUAL) if x != answer]
+            answer = int(rng.choice(others))
+        return answer
+
+
+def make_comparer(
+    config: LabellerConfig, class_rewards: np.ndarray, real_embeds: np.ndarray | None, seed: int
+) -> Comparer:
+    """A :class:`Comparer` of `config`, answering on the true returns under `class_rewards`.
+
+    Raises:
+        ConfigError: the classes carry no rewards, so no return tells two sides apart.
+    """
+    if not np.any(class_rewards):
+        raise ConfigError(
+            "Comparisons are answered on the sides' returns, and this domain's classes carry "
+            "no rewards (all R_c are 0); use --method.feedback labels."
+        )
+    return Comparer(config, class_rewards, real_embeds, seed)
 
 
 def typical_spacing(points: np.ndarray, sample: int = 2000) -> float:

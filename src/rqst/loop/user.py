@@ -10,9 +10,10 @@ from typing import ClassVar
 import numpy as np
 
 from rqst.domain import Domain
-from rqst.loop.labeller import Labeller, LabellerConfig
+from rqst.errors import ConfigError
+from rqst.loop.labeller import Comparer, Labeller, LabellerConfig, make_comparer
 from rqst.reward.ensemble import RewardEnsemble
-from rqst.types import LabelledSet, Query
+from rqst.types import LabelledSet, Pair, Query
 
 
 class User(abc.ABC):
@@ -32,6 +33,19 @@ class User(abc.ABC):
     @abc.abstractmethod
     def label(self, queries: Sequence[Query]) -> list[np.ndarray]:
         """The labels of each query, in order."""
+
+    def compare(self, pairs: Sequence[Pair]) -> list[int]:
+        """The answer to each pair, in order: PREFER_A, PREFER_B, EQUAL or ABSTAIN
+        (`rqst.types`). Default: this user cannot compare.
+
+        Raises:
+            ConfigError: this kind of user answers labels only.
+        """
+        del pairs
+        raise ConfigError(
+            f"The {answerer(self)!r} user labels transitions but cannot compare two "
+            "trajectories; use --method.feedback labels, or a user that compares."
+        )
 
     def stored(self) -> None:
         """The last answer is stored durably (a browser confirms it to the person only
@@ -78,9 +92,21 @@ class SimulatedUser(User):
     ) -> None:
         self.domain = domain
         self.labeller = None
+        self.config = labeller or LabellerConfig()
+        self.seed = seed
+        self._comparer: Comparer | None = None
         if labeller is not None and not labeller.perfect:
             real = domain.real_embeds() if labeller.abstain_distance else None
             self.labeller = Labeller(labeller, domain.class_rewards, real, seed)
+
+    def compare(self, pairs: Sequence[Pair]) -> list[int]:
+        """Each pair answered on its sides' true returns (the domain's true labels times
+        R_c), with the labeller's noise (:class:`~rqst.loop.labeller.Comparer`)."""
+        if self._comparer is None:
+            real = self.domain.real_embeds() if self.config.abstain_distance else None
+            self._comparer = make_comparer(self.config, self.domain.class_rewards, real, self.seed)
+        true = self.domain.true_labels
+        return [self._comparer.compare(p, true(p.a), true(p.b)) for p in pairs]
 
     def label(self, queries: Sequence[Query]) -> list[np.ndarray]:
         true = [self.domain.true_labels(q) for q in queries]

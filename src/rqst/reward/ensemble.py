@@ -33,7 +33,7 @@ import optax
 from jaxtyping import Array, Float, Int, PRNGKeyArray
 
 from rqst.errors import ConfigError
-from rqst.types import PaddedSet
+from rqst.types import PaddedPairs, PaddedSet
 
 Activation = Literal["relu", "tanh", "swish"]
 _ACTIVATIONS: dict[str, Callable[[Array], Array]] = {
@@ -98,6 +98,10 @@ class RewardEnsemble(eqx.Module):
     """Each member's fixed random prior network (never trained), or None."""
     prior_scale: float = eqx.field(static=True, default=0.0)
     """β, the prior networks' weight in the logits."""
+    bt_log_scale: Float[Array, " m"] | None = None
+    """Fitted on comparisons: each member's log s_i, the Bradley–Terry scale of its return
+    differences, P_i(A ≻ B) = σ(s_i (Σ R̂_i(A) − Σ R̂_i(B))) (`rqst.reward.preference`);
+    None for a model fitted on labels alone."""
 
     def logits(self, x: Float[Array, " d"]) -> Float[Array, "m C"]:
         """Per-member class logits for one input (with the prior networks, if any)."""
@@ -185,9 +189,11 @@ def init_ensemble(
     *,
     key: PRNGKeyArray,
     prior_scale: float = 0.0,
+    comparisons: bool = False,
 ) -> RewardEnsemble:
     """Initialises m members, each from its own key (jitted: one compile per shape); with
-    `prior_scale` β > 0 each also gets a fixed random prior network, weighted β."""
+    `prior_scale` β > 0 each also gets a fixed random prior network, weighted β; with
+    `comparisons`, each a Bradley–Terry scale (s_i = 1 to start)."""
     act = _ACTIVATIONS[config.activation]
 
     @eqx.filter_vmap
@@ -196,15 +202,19 @@ def init_ensemble(
 
     members = make(jax.random.split(key, config.n_members))
     log_prior = jnp.zeros((config.n_members, n_classes))
+    scale = jnp.zeros((config.n_members,)) if comparisons else None
     if not prior_scale:
-        return RewardEnsemble(members=members, log_prior=log_prior)
+        return RewardEnsemble(members=members, log_prior=log_prior, bt_log_scale=scale)
     priors = make(jax.random.split(jax.random.fold_in(key, 0x5EED), config.n_members))
-    return RewardEnsemble(members, log_prior, priors, float(prior_scale))
+    return RewardEnsemble(members, log_prior, priors, float(prior_scale), scale)
 
 
 def trainable(ens: RewardEnsemble) -> Any:
-    """The filter of the leaves a fit trains: every float array but the prior networks."""
+    """The filter of the leaves a fit trains: every float array but the prior networks
+    and the log-prior (which the fit sets from the labels' class frequencies)."""
     spec = jax.tree.map(eqx.is_inexact_array, ens)
+    if ens.bt_log_scale is not None:
+        spec = eqx.tree_at(lambda e: e.log_prior, spec, False)
     if ens.prior_nets is None:
         return spec
     frozen = jax.tree.map(lambda _: False, ens.prior_nets)
@@ -263,6 +273,46 @@ def ensemble_loss(
     return jnp.mean(losses)
 
 
+def bt_log_likelihood(logit: Array, target: Array) -> Array:
+    """log P(answer) of a Bradley–Terry logit l = s (G(A) − G(B)) and target y = P(A ≻ B)
+    (1 for A, 0 for B, ½ for equal): y log σ(l) + (1 − y) log σ(−l)."""
+    return target * jax.nn.log_sigmoid(logit) + (1.0 - target) * jax.nn.log_sigmoid(-logit)
+
+
+def pair_loss(
+    ens: RewardEnsemble,
+    features_a: Float[Array, "m B T d"],
+    features_b: Float[Array, "m B T d"],
+    target: Float[Array, "m B"],
+    weight: Float[Array, "m B"],
+    class_rewards: Float[Array, " C"],
+) -> Array:
+    """Mean over members of each member's weighted Bradley–Terry negative log-likelihood
+    on its own batch of pairs (0 where no pair has weight)."""
+    log_scale = ens.bt_log_scale
+    if log_scale is None:
+        log_scale = jnp.zeros(ens.log_prior.shape[0])
+    beta = ens.prior_scale
+
+    def member(mlp, prior, log_prior, s, fa, fb, y, w):  # one member, its own batch
+        def ret(f: Array) -> Array:  # [T, d] → the member's return
+            logits = jax.vmap(mlp)(f)
+            if prior is not None:
+                logits = logits + beta * jax.lax.stop_gradient(jax.vmap(prior)(f))
+            p = jax.nn.softmax(logits + jax.lax.stop_gradient(log_prior), axis=-1)
+            return jnp.sum(p @ class_rewards)
+
+        logit = jnp.exp(s) * (jax.vmap(ret)(fa) - jax.vmap(ret)(fb))
+        nll = -bt_log_likelihood(logit, y)
+        return jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1e-8)
+
+    losses = eqx.filter_vmap(member)(
+        ens.members, ens.prior_nets, ens.log_prior, log_scale,
+        features_a, features_b, target, weight,
+    )  # fmt: skip
+    return jnp.mean(losses)
+
+
 Fitter = Callable[..., tuple[RewardEnsemble, Array]]
 Trainer = Callable[..., tuple[RewardEnsemble, optax.OptState, Array]]
 
@@ -286,9 +336,11 @@ def make_trainer(
     *,
     bootstrap: bool = False,
     bootstrap_key: PRNGKeyArray | None = None,
+    class_rewards: Array | np.ndarray | None = None,
 ) -> Trainer:
     """Builds the jitted training run that carries the optimiser's state:
-    `train(ensemble, opt_state, data, *, key) -> (fitted, opt_state, final_loss)`.
+    `train(ensemble, opt_state, data, pairs=None, *, key) -> (fitted, opt_state,
+    final_loss)`.
 
     Warm-started refits continue one optimisation this way: restarting Adam at every
     refit (moments at zero) makes its first steps about lr in size in every weight,
@@ -311,15 +363,30 @@ def make_trainer(
         n_steps: Adam steps per call (static).
         bootstrap: train each member on its own bootstrap of the labels.
         bootstrap_key: the run's key of the bootstrap counts (default: a fixed key).
+        class_rewards: R_c; given, `train` also takes the comparisons (`PaddedPairs`)
+            and adds their Bradley–Terry loss (`rqst.reward.preference.pair_loss`) on
+            minibatches of pairs drawn per member, as the labels' are.
     """
     opt = optimizer(config)
+    rewards = None if class_rewards is None else jnp.asarray(class_rewards, jnp.float32)
     m = config.n_members
     boot_key = jax.random.key(0) if bootstrap_key is None else bootstrap_key
 
     @eqx.filter_jit
     def train(
-        ens: RewardEnsemble, opt_state: optax.OptState, data: PaddedSet, *, key: PRNGKeyArray
+        ens: RewardEnsemble,
+        opt_state: optax.OptState,
+        data: PaddedSet,
+        pairs: PaddedPairs | None = None,
+        *,
+        key: PRNGKeyArray,
     ) -> tuple[RewardEnsemble, optax.OptState, Array]:
+        # With comparisons the agent plans on the R̂ the pairs were fitted on, uncorrected:
+        # a class absent from the labels (unsafe, before any is labelled) would otherwise
+        # be a log-prior of −30 that no comparison could move.
+        correct = config.class_balanced and config.prior_correction and rewards is None
+        if rewards is not None:
+            ens = ens.with_prior(None)
         per_example = class_weights(data, n_classes, config.class_balanced)[data.labels]
         per_example = per_example * data.mask
         params, static = eqx.partition(ens, trainable(ens))
@@ -343,12 +410,29 @@ def make_trainer(
                 idx = jax.random.choice(k, p.shape[0], (m, config.batch_size), p=p)
             return data.features[idx], data.labels[idx], jnp.ones((m, config.batch_size))
 
+        def pair_batch(k: PRNGKeyArray) -> tuple[Array, Array, Array, Array]:
+            assert pairs is not None
+            valid = pairs.mask.astype(jnp.float32)
+            n_pairs = valid.shape[0]
+            size = config.batch_size or n_pairs
+            p = jnp.where(
+                jnp.sum(valid) > 0, valid / jnp.maximum(jnp.sum(valid), 1.0), 1.0 / n_pairs
+            )
+            idx = jax.random.choice(k, n_pairs, (m, size), p=p)
+            return pairs.features_a[idx], pairs.features_b[idx], pairs.target[idx], valid[idx]
+
+        def loss_of(q: Any, x: Array, y: Array, w: Array, k: PRNGKeyArray) -> Array:
+            model = eqx.combine(q, static)
+            loss = ensemble_loss(model, x, y, w)
+            if rewards is None:
+                return loss
+            return loss + pair_loss(model, *pair_batch(k), rewards)
+
         def step(carry, k):
             p, state = carry
-            x, y, w = batch(k)
-            loss, grads = jax.value_and_grad(
-                lambda q: ensemble_loss(eqx.combine(q, static), x, y, w)
-            )(p)
+            k_lab, k_pair = jax.random.split(k) if rewards is not None else (k, k)
+            x, y, w = batch(k_lab)
+            loss, grads = jax.value_and_grad(lambda q: loss_of(q, x, y, w, k_pair))(p)
             updates, state = opt.update(grads, state, p)
             return (optax.apply_updates(p, updates), state), loss
 
@@ -356,7 +440,6 @@ def make_trainer(
             step, (params, opt_state), jax.random.split(key, n_steps)
         )
         fitted = eqx.combine(params, static)
-        correct = config.class_balanced and config.prior_correction
         fitted = fitted.with_prior(class_counts(data, n_classes) if correct else None)
         return fitted, opt_state, losses[-1]
 
