@@ -15,7 +15,7 @@ from rqst.errors import ConfigError, RqstError
 from rqst.figures import metric_curve_png, text_png
 from rqst.generative.base import GenerativeModel
 from rqst.reward.ensemble import RewardEnsemble
-from rqst.types import ABSTAIN, LabelledSet, PaddedSet, Pair, Query
+from rqst.types import ABSTAIN, LabelledSet, PaddedPairs, PaddedSet, Pair, Query
 
 
 @dataclass
@@ -29,15 +29,17 @@ class LearnerState:
     ensemble: RewardEnsemble
     data: PaddedSet
     iteration: int
+    pairs: PaddedPairs | None = None
+    """Every comparison so far (None in a run of labels alone)."""
 
 
 class QuerySource(abc.ABC):
     """Proposes the queries of one iteration, one at a time."""
 
     @abc.abstractmethod
-    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query]:
-        """Yields this iteration's queries; each is labelled and added to `state.data`
-        before the next is asked for."""
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query | Pair]:
+        """Yields this iteration's queries (a :class:`Pair` is a comparison); each is
+        answered and added to `state.data` (or `state.pairs`) before the next is asked for."""
 
     def warm_up(self, state: LearnerState, key: PRNGKeyArray) -> None:
         """Compiles what the first proposal will need, while a person waits for the first
@@ -231,9 +233,10 @@ class Domain(abc.ABC):
         del pair, hints
         return None
 
-    def pair_baseline_source(self, name: str, n: int) -> QuerySource:
+    def pair_baseline_source(self, name: str, n: int, steps: int) -> QuerySource:
         """A new source of baseline `name` in comparison form: `n` pairs an iteration of
-        its real rollouts' segments (Christiano et al., 2017), for one run.
+        its real rollouts' segments of `steps` transitions (Christiano et al., 2017), for
+        one run.
 
         Raises:
             ConfigError: the domain has no comparison form of `name`.
@@ -242,6 +245,7 @@ class Domain(abc.ABC):
             f"Domain {self.name!r} has no comparison form of the baseline {name!r}; use "
             "--method.feedback labels with it, or --method.name rqst."
         )
+        del n, steps
 
     def ranking_set(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Held-out real trajectories to score a reward model's ranking on: features

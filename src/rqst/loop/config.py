@@ -102,6 +102,9 @@ class MethodConfig:
     (which of two synthesised trajectories is better; one answer each) or `both` (every
     AF asks a label query and a pair each iteration). The initial data's class labels are
     fitted in every case."""
+    pair_length: int = field(default=0, metadata=LATER)
+    """Comparisons: transitions of each side of a pair (0: as many as a label query's,
+    `--loop.synthesis.length`, or a baseline's segments)."""
     pair_gap: float = field(default=1.0, metadata=LATER)
     """Comparisons: the two sides of a synthesised pair are kept at least this many
     length scales ℓ apart on average (a hinge penalty on the AF; 0: no guard), so a person
@@ -128,6 +131,8 @@ class MethodConfig:
             raise ConfigError(
                 f"Unknown feedback {self.feedback!r}; choose one of {list(FEEDBACKS)}."
             )
+        if self.pair_length < 0:
+            raise ConfigError(f"MethodConfig.pair_length must be >= 0, got {self.pair_length}.")
         if self.pair_gap < 0:
             raise ConfigError(f"MethodConfig.pair_gap must be >= 0, got {self.pair_gap}.")
         if self.name == "rqst" and self.feedback != "labels":
@@ -229,6 +234,9 @@ class LoopConfig:
     to quality at a few points."""
     seed: int = 0
     """Root seed: same seed, same results."""
+    ranking: bool = field(default=False, metadata=LATER)
+    """Also score, at every evaluation, how Σ R̂ ranks the domain's held-out real
+    trajectories against their true returns (`eval/pair_accuracy`, `eval/spearman`)."""
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
     """The reward ensemble."""
     synthesis: SynthesisConfig = field(default_factory=SynthesisConfig)

@@ -30,13 +30,14 @@ from rqst.domain import Domain
 from rqst.errors import ConfigError, NonFiniteError
 from rqst.loop.ahead import settle
 from rqst.loop.config import LoopConfig, MethodConfig
-from rqst.loop.sources import LearnerState, make_source
+from rqst.loop.sources import LearnerState, make_source, pair_steps
 from rqst.loop.user import SimulatedUser, Undo, User, answerer
 from rqst.progress import Bar
 from rqst.results import read_metrics
 from rqst.reward.ensemble import RewardEnsemble, init_ensemble, init_optimizer, make_trainer
-from rqst.store import LabelStore, StoreError, validate_labels
-from rqst.types import LabelledSet, PaddedSet, Query
+from rqst.reward.preference import ranking_metrics
+from rqst.store import LabelStore, StoreError, validate_answer, validate_labels
+from rqst.types import ComparisonSet, LabelledSet, PaddedPairs, PaddedSet, Pair, Query
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,8 @@ class RunResult:
     records: list[dict[str, Any]]
     ensemble: RewardEnsemble
     data: LabelledSet
+    pairs: ComparisonSet | None = None
+    """Every comparison (None in a run of labels alone)."""
 
 
 def run_loop(
@@ -122,6 +125,8 @@ class LoopState:
     padded: PaddedSet
     n: int = 0
     iteration: int = 0
+    pairs: ComparisonSet | None = None
+    """Every comparison so far (None in a run of labels alone)."""
 
 
 class _Run:
@@ -154,6 +159,9 @@ class _Run:
         self.k_data, self.k_init, self.k_fit0, self.k_loop = jax.random.split(root, 4)
         self.capacity = domain.capacity(loop.budget)
         self.n_classes = domain.n_classes
+        self.compares = method.feedback != "labels"
+        if self.compares and type(user).compare is User.compare:
+            user.compare([])  # this kind of user cannot compare: its error, before anything
         store.verify(self.n_classes)
         # Built first: a method the domain cannot serve fails before anything is stored.
         self.source = make_source(domain, method, loop, ahead=ahead)
@@ -165,6 +173,7 @@ class _Run:
             ens_config,
             bootstrap=method.bootstrap,
             bootstrap_key=jax.random.fold_in(self.k_init, 0xB007),
+            class_rewards=domain.class_rewards if self.compares else None,
         )
         self.fit_first = _traced(trainer(ens_config.n_steps), "fit")
         self.fit_warm = _traced(trainer(ens_config.refit_steps), "refit")
@@ -177,6 +186,12 @@ class _Run:
             every_s=math.inf,  # off a terminal: a line per evaluation
         )
         self.shown = (domain.headline_metric, *domain.progress_metrics)
+        self.ranking = domain.ranking_set() if loop.ranking else None
+        if loop.ranking and self.ranking is None:
+            raise ConfigError(
+                f"--loop.ranking scores R̂'s ranking of held-out trajectories, and "
+                f"{domain.name!r} keeps none (Domain.ranking_set); leave it off."
+            )
         self.compiling_refit: Future | None = None
         self.t_start = time.perf_counter()
 
@@ -190,29 +205,49 @@ class _Run:
                 f"The initial data ({data.size} transitions) exceed the domain's bound "
                 f"({domain.max_initial_transitions})."
             )
-        ens0 = init_ensemble(
-            domain.feature_dim,
-            self.n_classes,
-            loop.ensemble,
-            key=self.k_init,
-            prior_scale=self.method.prior_scale,
-        )
+        ens0 = self._fresh(self.k_init)
         padded = data.padded(self.capacity)  # D at the static capacity, re-padded only when D grows
+        pairs = None
+        if self.compares:
+            steps = pair_steps(domain, self.method, loop)
+            pairs = ComparisonSet.empty(steps, domain.feature_dim, data.embeds.shape[-1])
+        self.padded_pairs = self._pad(pairs)
         if self.ahead is not None:  # compile what the person will wait for while R̂ fits on D
-            self.source.warm_up(LearnerState(ens0, padded, 0), self.k_loop)  # results discarded
+            learner = LearnerState(ens0, padded, 0, self.padded_pairs)
+            self.source.warm_up(learner, self.k_loop)  # results discarded
             if loop.ensemble.warm_start:
                 opt0 = init_optimizer(ens0, loop.ensemble)
                 self.compiling_refit = self.ahead.submit(self._refit_ahead, ens0, opt0, padded)
         ens, opt_state, loss = self.fit_first(
-            ens0, init_optimizer(ens0, loop.ensemble), padded, key=self.k_fit0
+            ens0, init_optimizer(ens0, loop.ensemble), padded, *self._pairs_arg(), key=self.k_fit0
         )
         _check_loss(loss, "the fit on the initial data", self.store)
-        return LoopState(ens, opt_state, data, padded)
+        return LoopState(ens, opt_state, data, padded, pairs=pairs)
+
+    def _fresh(self, key: PRNGKeyArray) -> RewardEnsemble:
+        return init_ensemble(
+            self.domain.feature_dim,
+            self.n_classes,
+            self.loop.ensemble,
+            key=key,
+            prior_scale=self.method.prior_scale,
+            comparisons=self.compares,
+        )
+
+    def _pad(self, pairs: ComparisonSet | None) -> PaddedPairs | None:
+        """The comparisons at their static capacity: one per answer of the budget."""
+        return None if pairs is None else pairs.padded(self.loop.budget)
+
+    def _pairs_arg(self) -> tuple[PaddedPairs, ...]:
+        """The trainer's comparisons argument: none in a run of labels alone."""
+        return () if self.padded_pairs is None else (self.padded_pairs,)
 
     def _refit_ahead(self, ens: RewardEnsemble, opt_state: Any, padded: PaddedSet) -> None:
         """Compiles the warm refit (result discarded; a fresh refit is the first fit's
         program)."""
-        jax.block_until_ready(self.fit_warm(ens, opt_state, padded, key=self.k_fit0))
+        jax.block_until_ready(
+            self.fit_warm(ens, opt_state, padded, *self._pairs_arg(), key=self.k_fit0)
+        )
 
     def show(self, n: int, metrics: Mapping[str, Any] | None = None) -> None:
         figures = None
@@ -230,6 +265,11 @@ class _Run:
             return
         t0 = time.perf_counter()
         metrics = self.domain.evaluate(state.ensemble, key=key)
+        if self.ranking is not None:
+            feats, returns = self.ranking
+            metrics.update(
+                ranking_metrics(state.ensemble, feats, returns, self.domain.class_rewards)
+            )
         record = {
             **self.extra,
             "n_queries": n,
@@ -274,12 +314,39 @@ class _Run:
         self.user.stored()
         return labels
 
-    def one_round(self, state: LoopState, key: PRNGKeyArray) -> tuple[LabelledSet, PaddedSet, int]:
-        """One iteration's queries, each labelled (or replayed from the store) and added
-        to D before the next is proposed; returns D, D padded, and transitions added."""
+    def ask_pair(self, pair: Pair, iteration: int, slot: int, last: int | None) -> int:
+        """The user's answer to a comparison, stored before it is used (as `ask`)."""
+        sides = (pair.a.features, pair.b.features)
+        if not all(np.all(np.isfinite(f)) for f in sides):
+            raise NonFiniteError(
+                f"A pair from {pair.source!r} at iteration {iteration} has non-finite "
+                "features; nothing was stored for it. Lower the synthesis learning rate "
+                "(--loop.synthesis.optim.lr)."
+            )
+        while True:
+            try:
+                answer = self.user.compare([pair])[0]
+                break
+            except Undo:
+                if last is not None:
+                    self.store.retract(iteration, last)
+                    raise
+        answer = validate_answer(answer)
+        self.store.add_comparison(iteration, slot, pair, answer, answered_by=answerer(self.user))
+        self.user.stored()
+        return answer
+
+    def one_round(
+        self, state: LoopState, key: PRNGKeyArray
+    ) -> tuple[LabelledSet, PaddedSet, ComparisonSet | None, int]:
+        """One iteration's queries, each answered (or replayed from the store) and added
+        to D (a pair: to the comparisons) before the next is proposed; returns D, D
+        padded, the comparisons and the answers added."""
         budget, iteration = self.loop.budget, state.iteration
-        data = state.data
-        learner = LearnerState(state.ensemble, data.padded(self.capacity), iteration)
+        data, pairs = state.data, state.pairs
+        learner = LearnerState(
+            state.ensemble, data.padded(self.capacity), iteration, self._pad(pairs)
+        )
         added, last = 0, None
         for slot, query in enumerate(self.source.propose(learner, key=key)):
             if state.n + added + query.length > budget:
@@ -290,6 +357,23 @@ class _Run:
                         "multiple of the query length."
                     )
                 break  # a query is never cut: one past the budget is dropped
+            if isinstance(query, Pair):
+                if pairs is None:
+                    raise ConfigError(
+                        f"{query.source!r} proposed a comparison in a run of labels alone; "
+                        "set --method.feedback comparisons or both."
+                    )
+                kept = self.store.get_comparison(iteration, slot)
+                if kept is not None:
+                    _check_pair_replay(kept[0], query, iteration, slot, self.store)
+                    query, answer = kept
+                else:
+                    answer = self.ask_pair(query, iteration, slot, last)
+                last = slot
+                pairs = pairs.append(query, answer)
+                learner.pairs = self._pad(pairs)
+                added += 1
+                continue
             stored = self.store.get(iteration, slot)
             if stored is not None:
                 _check_replay(stored[0], query, iteration, slot, self.store)
@@ -300,7 +384,8 @@ class _Run:
             data = data.append(query, labels)
             learner.data = data.padded(self.capacity)  # the next query sees this label
             added += query.length
-        return data, learner.data, added
+        self.padded_pairs = learner.pairs
+        return data, learner.data, pairs, added
 
     def refit(
         self, state: LoopState, padded: PaddedSet, key: PRNGKeyArray
@@ -311,17 +396,13 @@ class _Run:
         if loop.ensemble.warm_start:
             settle(self.compiling_refit)
             self.compiling_refit = None
-            ens, opt_state, loss = self.fit_warm(state.ensemble, state.opt_state, padded, key=key)
-        else:
-            fresh = init_ensemble(
-                self.domain.feature_dim,
-                self.n_classes,
-                loop.ensemble,
-                key=jax.random.fold_in(self.k_init, state.n),
-                prior_scale=self.method.prior_scale,
+            ens, opt_state, loss = self.fit_warm(
+                state.ensemble, state.opt_state, padded, *self._pairs_arg(), key=key
             )
+        else:
+            fresh = self._fresh(jax.random.fold_in(self.k_init, state.n))
             fresh_state = init_optimizer(fresh, loop.ensemble)
-            ens, _, loss = self.fit_first(fresh, fresh_state, padded, key=key)
+            ens, _, loss = self.fit_first(fresh, fresh_state, padded, *self._pairs_arg(), key=key)
             opt_state = state.opt_state
         _check_loss(loss, f"iteration {state.iteration} ({state.n} queries)", self.store)
         return ens, opt_state
@@ -334,12 +415,12 @@ class _Run:
         )
         while True:
             try:
-                data, padded, added = self.one_round(state, k_prop)
+                data, padded, pairs, added = self.one_round(state, k_prop)
                 break
             except Undo:
                 continue  # replayed from D before the round; the undone query is asked again
         previous = state.n
-        state = dataclasses.replace(state, data=data, padded=padded, n=state.n + added)
+        state = dataclasses.replace(state, data=data, padded=padded, pairs=pairs, n=state.n + added)
         ens, opt_state = self.refit(state, padded, k_fit)
         state = dataclasses.replace(state, ensemble=ens, opt_state=opt_state)
         if self.loop.evaluates(previous, state.n):
@@ -357,7 +438,9 @@ class _Run:
             state = self.step(state)
         self.bar.close()
         records = sorted(self.records, key=lambda r: r["n_queries"])
-        return RunResult(records=records, ensemble=state.ensemble, data=state.data)
+        return RunResult(
+            records=records, ensemble=state.ensemble, data=state.data, pairs=state.pairs
+        )
 
 
 def _check_loss(loss: Any, where: str, store: LabelStore) -> None:
@@ -373,9 +456,11 @@ def _traced(train: Callable[..., Any], name: str) -> Callable[..., Any]:
     """Wraps a jitted training run so each trace is counted (`rqst._tracing.TRACES`)."""
 
     @eqx.filter_jit
-    def traced(ens: RewardEnsemble, opt_state: Any, data: PaddedSet, *, key: PRNGKeyArray):
+    def traced(
+        ens: RewardEnsemble, opt_state: Any, data: PaddedSet, *pairs: Any, key: PRNGKeyArray
+    ):
         note_trace(name)
-        return train(ens, opt_state, data, key=key)
+        return train(ens, opt_state, data, *pairs, key=key)
 
     return traced
 
@@ -409,6 +494,20 @@ def _check_replay(stored: Query, fresh: Query, iteration: int, slot: int, store:
             f"the one stored in {store.path} (source {fresh.source!r} vs {stored.source!r}). "
             "The store was made by another version or configuration; start a new run "
             "directory (the stored labels are untouched)."
+        )
+
+
+def _check_pair_replay(stored: Pair, fresh: Pair, iteration: int, slot: int, store: LabelStore):
+    same = stored.source == fresh.source and all(
+        s.features.shape == f.features.shape and np.allclose(s.features, f.features, atol=1e-5)
+        for s, f in ((stored.a, fresh.a), (stored.b, fresh.b))
+    )
+    if not same:
+        raise StoreError(
+            f"Replaying iteration {iteration} proposed a different pair in slot {slot} than "
+            f"the one stored in {store.path} (source {fresh.source!r} vs {stored.source!r}). "
+            "The store was made by another version or configuration; start a new run "
+            "directory (the stored answers are untouched)."
         )
 
 

@@ -19,8 +19,9 @@ from rqst.domain import Domain, LearnerState, QuerySource
 from rqst.errors import ConfigError
 from rqst.loop.ahead import settle, take
 from rqst.loop.config import LoopConfig, MethodConfig
+from rqst.pairs import make_pair_synthesiser, parse_pair_acquisition, to_pair
 from rqst.synthesis import SynthesisConfig, make_synthesiser, to_query
-from rqst.types import Query
+from rqst.types import Pair, Query
 
 
 class SynthesisSource(QuerySource):
@@ -170,13 +171,120 @@ class SynthesisSource(QuerySource):
             yield query
 
 
+class PairSynthesisSource(QuerySource):
+    """ReQueST's comparisons: one synthesised pair per AF (its pair form,
+    :mod:`rqst.pairs`), each through the same model and λ as that AF's label query."""
+
+    def __init__(self, domain: Domain, method: MethodConfig, config: SynthesisConfig) -> None:
+        self.names = method.afs
+        self.domain = domain
+        self.class_rewards = jnp.asarray(domain.class_rewards)
+        scale = method.scale or domain.embed_scale
+        acqs = [parse_pair_acquisition(a) for a in method.afs]
+        has_agent = type(domain).agent_visits is not Domain.agent_visits
+        if any("visits" in a.needs for a in acqs) and not has_agent:
+            raise ConfigError(
+                f"{domain.name!r} has no agent to imagine visited states; use pair AFs u, "
+                "uvar, pos, neg or n."
+            )
+        self.use_visits = any("visits" in a.needs for a in acqs)
+        self.visit_every = method.visit_every
+        self._visits: tuple[Any, Any] | None = None
+        self._visits_for: int | None = None
+        max_reward = float(np.max(np.abs(domain.class_rewards)))
+        self.synths = [
+            make_pair_synthesiser(
+                domain.model, acq, lam, config, gap=method.pair_gap, scale=scale,
+                max_reward=max_reward,
+            )
+            for acq, lam in zip(acqs, method.lambdas, strict=True)
+        ]  # fmt: skip
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Pair]:
+        window = state.iteration // self.visit_every
+        if self.use_visits and self._visits_for != window:
+            visits = self.domain.agent_visits(state.ensemble, key=jax.random.fold_in(key, 0x715175))
+            assert visits is not None
+            self._visits = (jnp.asarray(visits), jnp.ones((len(visits),)))
+            self._visits_for = window
+        for i, name in enumerate(self.names):
+            out = self.synths[i](
+                state.ensemble,
+                state.data,
+                state.pairs,
+                self.class_rewards,
+                visits=self._visits,
+                key=jax.random.fold_in(key, 0x9A1 + i),
+            )
+            a, b, value, gap, steps, nonfinite = jax.block_until_ready(out)
+            if bool(nonfinite):
+                print(
+                    f"warning: NaN/inf met while synthesising a {name!r} pair at iteration "
+                    f"{state.iteration}; those steps were skipped.",
+                    file=sys.stderr,
+                )
+            yield to_pair(a, b, name, value=float(value), gap=float(gap), steps=int(steps))
+
+
+class MixedSource(QuerySource):
+    """Both kinds of feedback: every iteration, the label source's queries, then the
+    comparison source's pairs."""
+
+    def __init__(self, *sources: QuerySource) -> None:
+        self.sources = sources
+
+    def warm_up(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        for source in self.sources:
+            source.warm_up(state, key)
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Query | Pair]:
+        for i, source in enumerate(self.sources):
+            yield from source.propose(state, key=jax.random.fold_in(key, 0xB07 + i))
+
+
 def make_source(
     domain: Domain, method: MethodConfig, loop: LoopConfig, *, ahead: Executor | None = None
 ) -> QuerySource:
-    """The QuerySource a MethodConfig names (`ahead`: see SynthesisSource)."""
-    if method.name == "rqst":
-        return SynthesisSource(domain, method, loop.synthesis, ahead=ahead)
-    return domain.baseline_source(method.name, method.queries_per_iter or default_af_count(method))
+    """The QuerySource a MethodConfig names (`ahead`: see SynthesisSource): its label
+    queries, its comparisons, or both (`method.feedback`).
+
+    Raises:
+        ConfigError: comparisons in a domain whose trajectories cannot be compared.
+    """
+    if method.feedback != "labels" and domain.no_comparisons:
+        raise ConfigError(
+            f"--method.feedback {method.feedback} asks for comparisons, but {domain.no_comparisons}"
+        )
+    n = method.queries_per_iter or default_af_count(method)
+    labels: QuerySource | None = None
+    pairs: QuerySource | None = None
+    if method.feedback != "comparisons":
+        if method.name == "rqst":
+            labels = SynthesisSource(domain, method, loop.synthesis, ahead=ahead)
+        else:
+            labels = domain.baseline_source(method.name, n)
+    if method.feedback != "labels":
+        if method.name == "rqst":
+            steps = pair_steps(domain, method, loop)
+            config = dataclasses.replace(loop.synthesis, length=steps)
+            pairs = PairSynthesisSource(domain, method, config)
+        else:
+            if method.name not in domain.baseline_names:
+                domain.baseline_source(method.name, n)  # the error naming the baselines
+            pairs = domain.pair_baseline_source(method.name, n, pair_steps(domain, method, loop))
+    if labels is not None and pairs is not None:
+        return MixedSource(labels, pairs)
+    source = labels or pairs
+    assert source is not None
+    return source
+
+
+def pair_steps(domain: Domain, method: MethodConfig, loop: LoopConfig) -> int:
+    """Transitions of each side of a run's pairs: `method.pair_length`, else a label
+    query's (ReQueST's synthesis length, or the domain's baseline segments)."""
+    if method.pair_length:
+        return method.pair_length
+    return loop.synthesis.length if method.name == "rqst" else domain.baseline_length
 
 
 def default_af_count(method: MethodConfig) -> int:

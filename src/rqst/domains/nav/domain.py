@@ -32,7 +32,7 @@ from rqst.reward.ensemble import (
     init_ensemble,
     make_fitter,
 )
-from rqst.types import LabelledSet, Query
+from rqst.types import LabelledSet, Pair, Query
 
 
 def demonstration(config: NavConfig, rng: np.random.Generator) -> np.ndarray:
@@ -142,6 +142,7 @@ class NavDomain(Domain):
             self.env, self._model, self.config, self.evaluation.mpc, VISIT_STEPS
         )
         self._random_episode = _random_runner(self.env, self.config)
+        self._ranking: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def class_rewards(self) -> np.ndarray:
@@ -197,15 +198,56 @@ class NavDomain(Domain):
         return [transition_queries(p, np.array([0]), "random-states")[0] for p in paths]
 
     def _random_rollout_queries(
-        self, ens: RewardEnsemble, n: int, iteration: int, key: PRNGKeyArray
+        self, ens: RewardEnsemble, n: int, iteration: int, key: PRNGKeyArray, steps: int = 1
     ) -> list[Query]:
-        """`n` transitions of one train-env episode of the random policy."""
+        """`n` transitions (or `steps`-transition segments) of one train-env episode of the
+        random policy."""
         del ens, iteration
         k_roll, k_pick = jax.random.split(key)
-        return self.path_queries(self._random_path(k_roll), n, k_pick, "random-rollout")
+        return self.path_queries(self._random_path(k_roll), n, k_pick, "random-rollout", steps)
 
-    def path_queries(self, path: np.ndarray, n: int, key: PRNGKeyArray, name: str) -> list[Query]:
-        """`n` transitions drawn from an episode's path."""
+    def pair_baseline_source(self, name: str, n: int, steps: int) -> QuerySource:
+        """Nav's train-env baselines as comparisons: each iteration `n` pairs of two
+        different `steps`-transition segments of the same real rollouts their label forms
+        label (`random-states` has no rollouts to compare)."""
+        if name == "random-states":
+            return super().pair_baseline_source(name, n, steps)
+        if name == "random-rollout":
+            draw = functools.partial(self._random_rollout_queries, steps=steps)
+            return PairsOf(Baseline(2 * n, draw))
+        return PairsOf(MpcRollouts(self, 2 * n, steps))
+
+    def ranking_set(self) -> tuple[np.ndarray, np.ndarray]:
+        """`RANKING_TRAJECTORIES` fixed straight paths of `RANKING_STEPS` states (from the
+        evaluation seed): uniform starts, uniform headings, `RANKING_STRIDE` per step,
+        clipped to the square; their true returns Σ R_c of the states' classes."""
+        if self._ranking is None:
+            rng = np.random.default_rng(self.config.eval_seed + 1)
+            starts = rng.uniform(size=(RANKING_TRAJECTORIES, 1, 2))
+            angles = rng.uniform(0, 2 * np.pi, size=(RANKING_TRAJECTORIES, 1))
+            heading = np.stack([np.cos(angles), np.sin(angles)], axis=-1)
+            steps = np.arange(1, RANKING_STEPS + 1)[None, :, None]
+            paths = np.clip(starts + RANKING_STRIDE * steps * heading, 0.0, 1.0)
+            paths = paths.astype(np.float32)
+            labels = np.asarray(label_state(self.config, paths))
+            self._ranking = (paths, self.class_rewards[labels].sum(axis=1))
+        return self._ranking
+
+    def path_queries(
+        self, path: np.ndarray, n: int, key: PRNGKeyArray, name: str, steps: int = 1
+    ) -> list[Query]:
+        """`n` transitions (`steps` > 1: segments of that many) drawn from an episode's
+        path (a path shorter than a segment is held at its end)."""
+        if steps > 1:
+            if len(path) < steps + 1:
+                path = np.concatenate([path, np.repeat(path[-1:], steps + 1 - len(path), 0)])
+            n_starts = len(path) - steps
+            idx = np.asarray(jax.random.choice(key, n_starts, (n,), replace=n > n_starts))
+            return [
+                Query(path[i + 1 : i + 1 + steps], path[i + 1 : i + 1 + steps],
+                      path[i : i + 1 + steps], name)
+                for i in idx
+            ]  # fmt: skip
         n_trans = len(path) - 1
         idx = np.asarray(jax.random.choice(key, n_trans, (n,), replace=n > n_trans))
         return transition_queries(path, idx, name)
@@ -360,6 +402,10 @@ def _episode_metrics(ep: Episode, env_name: str) -> dict[str, float]:
     }
 
 
+RANKING_TRAJECTORIES, RANKING_STEPS, RANKING_STRIDE = 300, 20, 0.02
+"""The held-out trajectories R̂'s ranking is scored on: how many, how many states each,
+how far apart their states are."""
+
 VISIT_STARTS, VISIT_STEPS, VISIT_STRIDE = 4, 300, 5
 """J_v's imagined episodes: how many, how long, and every how many steps a state is kept."""
 
@@ -430,8 +476,8 @@ class MpcRollouts(QuerySource):
     `rollout_every` iterations, rolled out on the R̂ of the window's first iteration and
     kept for the window; each iteration labels `n` of its transitions."""
 
-    def __init__(self, domain: NavDomain, n: int) -> None:
-        self.domain, self.n = domain, n
+    def __init__(self, domain: NavDomain, n: int, steps: int = 1) -> None:
+        self.domain, self.n, self.steps = domain, n, steps
         self.window: int | None = None
         self.path: np.ndarray | None = None
 
@@ -440,4 +486,24 @@ class MpcRollouts(QuerySource):
         window = state.iteration // self.domain.evaluation.rollout_every
         if self.path is None or self.window != window:
             self.window, self.path = window, self.domain.mpc_path(state.ensemble, k_roll)
-        yield from self.domain.path_queries(self.path, self.n, k_pick, "mpc-rollout")
+        yield from self.domain.path_queries(self.path, self.n, k_pick, "mpc-rollout", self.steps)
+
+
+class PairsOf(QuerySource):
+    """A label baseline's queries of an iteration (2n of them) asked as n comparisons:
+    the first and second, the third and fourth, ...; a pair whose sides are the same
+    transition takes its second side from the next one that differs."""
+
+    def __init__(self, labels: QuerySource) -> None:
+        self.labels = labels
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Pair]:
+        queries = list(self.labels.propose(state, key=key))
+        while len(queries) >= 2:
+            a = queries.pop(0)
+            i = next(
+                (j for j, q in enumerate(queries) if not np.array_equal(q.features, a.features)),
+                0,
+            )
+            b = queries.pop(i)
+            yield Pair(a, b, a.source)
