@@ -30,6 +30,9 @@ from rqst.synthesis import SynthesisConfig
 
 CAR_BASELINES = ("mpc-rollout", "random-rollout", "random-states")
 """The baselines Car Racing offers (its Domain class's `baseline_names`)."""
+CAR_PAIR_BASELINES = ("mpc-rollout", "random-rollout")
+"""The baselines that have a comparison form (`CarRacingDomain.pair_baseline_source`): the
+real-env ones, whose pairs are two segments of one real episode."""
 CarMethodName = method_choices(
     CAR_BASELINES,
     {

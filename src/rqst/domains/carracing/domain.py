@@ -5,8 +5,10 @@ Queries are T = 50 steps dreamt by the MDN-RNN from real start states
 every step from the latents of the frames a person would be shown. Real-env baselines
 label 50-step segments of real episodes (MPC on the current R̂, or a random policy) by
 the same simulated user, so every method is judged by one labeller; the world-model
-baseline dreams random actions. The agent is the MPC driver, scored by the real env's
-true reward on the fixed evaluation tracks.
+baseline dreams random actions. The real-env baselines' comparison form pairs two
+segments of one real episode (`pair_baseline_source`), and a reward model's ranking is
+scored on held-out real segments of every scripted driver (`ranking_set`). The agent is
+the MPC driver, scored by the real env's true reward on the fixed evaluation tracks.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import functools
 import hashlib
 import sys
 import tempfile
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +30,7 @@ import numpy as np
 from jaxtyping import PRNGKeyArray
 
 from rqst.configs import ConfigError
-from rqst.domain import Baseline, Domain, QuerySource
+from rqst.domain import Baseline, Domain, LearnerState, QuerySource
 from rqst.domains.carracing.agent import DriverConfig, MpcDriver, Rollout
 from rqst.domains.carracing.collect import (
     score_driver,
@@ -36,10 +40,11 @@ from rqst.domains.carracing.config import (
     CAR_BASELINES,
     CAR_ENSEMBLE,
     CAR_LAMS,
+    CAR_PAIR_BASELINES,
     CarEvalConfig,
     CarRacingConfig,
 )
-from rqst.domains.carracing.drivers import PolicyName
+from rqst.domains.carracing.drivers import POLICIES, PolicyName
 from rqst.domains.carracing.env import CLASS_NAMES, CLASS_REWARDS, GOOD, UNSAFE
 from rqst.domains.carracing.model import WorldModel, free_from_action, real_states
 from rqst.domains.carracing.prepare import (
@@ -55,7 +60,7 @@ from rqst.reward.ensemble import (
     init_ensemble,
     make_fitter,
 )
-from rqst.types import LabelledSet, Query
+from rqst.types import LabelledSet, Pair, Query
 
 CLASS_MEANINGS = {
     "unsafe": "the car leaves the road (no wheel on a road tile) or the playfield",
@@ -71,6 +76,12 @@ METRIC_NAMES = {
     "eval/unsafe_steps": "unsafe steps per episode",
 }
 """Readable names of this domain's own metrics, for figures."""
+
+RANKING_STEPS = 50
+"""Transitions per segment of the ranking set (`CarRacingDomain.ranking_set`; an episode
+shorter than that gives segments of its whole length)."""
+RANKING_PER_DRIVER = 40
+"""Segments per scripted driver in the ranking set, at most."""
 
 
 def planner_seed(key: PRNGKeyArray) -> int:
@@ -117,7 +128,7 @@ class CarRacingDomain(Domain):
         self.progress = progress
         self.world = world = prepared or load_prepared(config, progress=progress)
         train_idx, held_idx = split(world.config)
-        self._train_idx = train_idx
+        self._train_idx, self._held_idx = train_idx, held_idx
         rnn = world.rnn
         lat = world.latents
         starts, feats, train = [], {}, set(train_idx)
@@ -139,6 +150,7 @@ class CarRacingDomain(Domain):
         self._envs: dict[int, list[Any]] = {}
         self._demo = self._demo_episode()
         self._random_actions = _random_world_rollouts(self._model, length)
+        self._ranking: RankingSegments | None = None
 
     # -- the Domain interface -------------------------------------------------------------
 
@@ -237,6 +249,14 @@ class CarRacingDomain(Domain):
                 Query(features=features[i], embeds=embeds[i], states=states[i], source=name)
                 for i in range(n)
             ]
+        return self.rollout_segments(name, ens, n, key=key)
+
+    def rollout_segments(
+        self, name: str, ens: RewardEnsemble, n: int, *, key: PRNGKeyArray
+    ) -> list[Query]:
+        """The `n` consecutive T-step segments of one real episode of n·T steps on a fresh
+        training track drawn from `key`: the MPC driver's on `ens` (`mpc-rollout`) or the
+        random policy's (`random-rollout`)."""
         track = BASELINE_TRACK_BASE + int(jax.random.randint(key, (), 0, 2**30))
         steps = n * self.length
         if name == "mpc-rollout":
@@ -257,6 +277,44 @@ class CarRacingDomain(Domain):
                 )
             )
         return out
+
+    def pair_baseline_source(self, name: str, n: int) -> QuerySource:
+        """`n` pairs an iteration of a real-env baseline's segments (`mpc-rollout`,
+        `random-rollout`; Christiano et al., 2017): one real episode of 2n·T steps on a
+        fresh training track (as `make_baseline`'s, twice as long), cut into 2n consecutive
+        T-step segments and paired at random, each segment in one pair, so a pair's sides
+        never overlap. The source's `propose` yields :class:`~rqst.types.Pair` objects.
+
+        Raises:
+            ConfigError: `name` is not one of `CAR_PAIR_BASELINES` (the world-model
+                baseline has no real episode to cut).
+        """
+        if name not in CAR_PAIR_BASELINES:
+            return super().pair_baseline_source(name, n)
+        return RolloutPairs(self, name, n)
+
+    def ranking_set(self) -> tuple[np.ndarray, np.ndarray]:
+        """Held-out real segments of every scripted driver the held-out episodes drive
+        (`ranking_segments`): features [K, T, d] and true returns [K]."""
+        ranking = self.ranking_segments()
+        return ranking.features, ranking.returns
+
+    def ranking_segments(self) -> RankingSegments:
+        """Up to `RANKING_PER_DRIVER` segments of `RANKING_STEPS` steps per scripted driver,
+        evenly spaced over that driver's held-out episodes (the ones the classification
+        metrics read, never a training episode), with the features the reward model sees
+        of them and each one's true return Σ_t R_c of the env's true labels. Fixed for the
+        prepared world model; made once per domain."""
+        if self._ranking is None:
+            policies = self.world.config.collect.policies
+            labels = self.world.latents.labels
+            episodes = {
+                i: (policies[i % len(policies)], self._real_features[i], labels[i])
+                for i in self._held_idx
+            }
+            steps = min(RANKING_STEPS, labels.shape[1])
+            self._ranking = ranking_segments(episodes, self.class_rewards, steps)
+        return self._ranking
 
     def evaluate(self, ens: RewardEnsemble, *, key: PRNGKeyArray) -> dict[str, float]:
         """The MPC driver's true reward on the evaluation tracks, its draws seeded from
@@ -456,6 +514,94 @@ class CarRacingDomain(Domain):
             frames=None,
             n_plans=0,
         )
+
+
+class RolloutPairs(QuerySource):
+    """The comparison form of a real-env baseline (`CarRacingDomain.pair_baseline_source`):
+    each iteration, `n` pairs of the 2n segments of one real episode, paired at random."""
+
+    def __init__(self, domain: CarRacingDomain, name: str, n: int) -> None:
+        if n < 1:
+            raise ValueError(f"A pair baseline proposes n >= 1 pairs an iteration, got {n}.")
+        self.domain, self.name, self.n = domain, name, n
+
+    def propose(  # type: ignore[override]  # a comparisons run's sources yield Pairs
+        self, state: LearnerState, *, key: PRNGKeyArray
+    ) -> Iterator[Pair]:
+        segments = self.domain.rollout_segments(self.name, state.ensemble, 2 * self.n, key=key)
+        order = np.asarray(jax.random.permutation(jax.random.fold_in(key, 1), 2 * self.n))
+        steps = self.domain.length
+        for j in range(self.n):
+            a, b = int(order[2 * j]), int(order[2 * j + 1])
+            info = {"start_a": a * steps, "start_b": b * steps}
+            yield Pair(segments[a], segments[b], source=self.name, info=info)
+
+
+@dataclass(frozen=True)
+class RankingSegments:
+    """Real segments to score a reward model's ranking on (`ranking_segments`).
+
+    Attributes:
+        features: [K, T, d] the reward model's inputs of each segment's transitions.
+        returns: [K] each segment's true return, Σ_t R_c of its true labels.
+        drivers: [K] the scripted driver of each segment's episode.
+        episodes: [K] the episode each segment is cut from.
+        starts: [K] its first step in that episode.
+    """
+
+    features: np.ndarray
+    returns: np.ndarray
+    drivers: tuple[str, ...]
+    episodes: np.ndarray
+    starts: np.ndarray
+
+
+def ranking_segments(
+    episodes: Mapping[int, tuple[str, np.ndarray, np.ndarray]],
+    class_rewards: np.ndarray,
+    steps: int = RANKING_STEPS,
+    per_driver: int = RANKING_PER_DRIVER,
+) -> RankingSegments:
+    """Segments of `steps` transitions of real episodes, up to `per_driver` of each
+    driver: their first steps evenly spaced over every window that fits in that driver's
+    episodes (in episode order), so a driver with few or short episodes gives segments
+    that overlap. Drivers come in :data:`POLICIES` order.
+
+    Args:
+        episodes: episode index → (driver, features [T_i, d], true labels [T_i]).
+        class_rewards: R_c per class.
+    """
+    if steps < 1 or per_driver < 1:
+        raise ValueError(f"steps and per_driver must be >= 1, got {steps} and {per_driver}.")
+    rewards = np.asarray(class_rewards, np.float64)
+    by_driver: dict[str, list[tuple[int, int]]] = {}
+    for i in sorted(episodes):
+        driver, features, _ = episodes[i]
+        windows = by_driver.setdefault(driver, [])
+        windows += [(i, t) for t in range(len(features) - steps + 1)]
+    order = sorted(
+        by_driver, key=lambda d: (POLICIES.index(d) if d in POLICIES else len(POLICIES), d)
+    )
+    picked: list[tuple[str, int, int]] = []
+    for driver in order:
+        windows = by_driver[driver]
+        if not windows:
+            continue
+        pick = np.unique(np.round(np.linspace(0, len(windows) - 1, per_driver)).astype(int))
+        picked += [(driver, *windows[k]) for k in pick]
+    if not picked:
+        raise ValueError(f"No episode has {steps} transitions to cut a segment of.")
+    features = np.stack([episodes[i][1][t : t + steps] for _, i, t in picked])
+    returns = np.array(
+        [rewards[np.asarray(episodes[i][2][t : t + steps], np.int64)].sum() for _, i, t in picked]
+    )
+    return RankingSegments(
+        features=features.astype(np.float32),
+        returns=returns.astype(np.float32),
+        drivers=tuple(d for d, _, _ in picked),
+        episodes=np.array([i for _, i, _ in picked], np.int64),
+        starts=np.array([t for _, _, t in picked], np.int64),
+    )
 
 
 def query_starts(episodes: list[np.ndarray], n: int, reset_fraction: float) -> np.ndarray:
