@@ -131,7 +131,7 @@ def test_the_pair_baseline_pairs_distinct_segments_of_one_real_episode(domain, n
     state = LearnerState(ens, None, 0)  # type: ignore[arg-type]  # a baseline reads no labels
     key = jax.random.key(3)
     n = 2
-    pairs = list(domain.pair_baseline_source(name, n).propose(state, key=key))
+    pairs = list(domain.pair_baseline_source(name, n, domain.length).propose(state, key=key))
     assert len(pairs) == n and all(isinstance(p, Pair) for p in pairs)
     e = domain.model.latent_dim
     starts = []
@@ -157,8 +157,8 @@ def test_the_pair_baseline_pairs_distinct_segments_of_one_real_episode(domain, n
 
 def test_only_the_real_env_baselines_have_a_comparison_form(domain):
     with pytest.raises(ConfigError, match="no comparison form of the baseline 'random-states'"):
-        domain.pair_baseline_source("random-states", 2)
+        domain.pair_baseline_source("random-states", 2, domain.length)
     with pytest.raises(ConfigError, match="no comparison form"):
-        domain.pair_baseline_source("no-such-baseline", 2)
+        domain.pair_baseline_source("no-such-baseline", 2, domain.length)
     with pytest.raises(ValueError, match="n >= 1"):
-        domain.pair_baseline_source("random-rollout", 0)
+        domain.pair_baseline_source("random-rollout", 0, domain.length)

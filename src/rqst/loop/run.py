@@ -160,6 +160,10 @@ class _Run:
         self.capacity = domain.capacity(loop.budget)
         self.n_classes = domain.n_classes
         self.compares = method.feedback != "labels"
+        # Comparisons refit fresh: a warm refit of R̂ saturated on the demonstration barely
+        # moves under the Bradley–Terry loss (through a saturated softmax its gradients
+        # vanish; nav, 100 comparisons: held-out pair accuracy 0.41 warm, 0.91 fresh at 60).
+        self.warm = loop.ensemble.warm_start and not self.compares
         if self.compares and type(user).compare is User.compare:
             user.compare([])  # this kind of user cannot compare: its error, before anything
         store.verify(self.n_classes)
@@ -215,7 +219,7 @@ class _Run:
         if self.ahead is not None:  # compile what the person will wait for while R̂ fits on D
             learner = LearnerState(ens0, padded, 0, self.padded_pairs)
             self.source.warm_up(learner, self.k_loop)  # results discarded
-            if loop.ensemble.warm_start:
+            if self.warm:
                 opt0 = init_optimizer(ens0, loop.ensemble)
                 self.compiling_refit = self.ahead.submit(self._refit_ahead, ens0, opt0, padded)
         ens, opt_state, loss = self.fit_first(
@@ -393,7 +397,7 @@ class _Run:
         """R̂ refitted on `padded` at `state.n` queries: warm (carrying Adam's state on)
         or fresh (a new ensemble from the run's key and `state.n`)."""
         loop = self.loop
-        if loop.ensemble.warm_start:
+        if self.warm:
             settle(self.compiling_refit)
             self.compiling_refit = None
             ens, opt_state, loss = self.fit_warm(

@@ -278,7 +278,7 @@ class CarRacingDomain(Domain):
             )
         return out
 
-    def pair_baseline_source(self, name: str, n: int) -> QuerySource:
+    def pair_baseline_source(self, name: str, n: int, steps: int) -> QuerySource:
         """`n` pairs an iteration of a real-env baseline's segments (`mpc-rollout`,
         `random-rollout`; Christiano et al., 2017): one real episode of 2n·T steps on a
         fresh training track (as `make_baseline`'s, twice as long), cut into 2n consecutive
@@ -290,7 +290,12 @@ class CarRacingDomain(Domain):
                 baseline has no real episode to cut).
         """
         if name not in CAR_PAIR_BASELINES:
-            return super().pair_baseline_source(name, n)
+            return super().pair_baseline_source(name, n, steps)
+        if steps != self.length:
+            raise ConfigError(
+                f"Car Racing's real pairs are segments of its queries' {self.length} steps; "
+                f"leave --method.pair-length at 0 (or give {self.length}), not {steps}."
+            )
         return RolloutPairs(self, name, n)
 
     def ranking_set(self) -> tuple[np.ndarray, np.ndarray]:
@@ -525,9 +530,7 @@ class RolloutPairs(QuerySource):
             raise ValueError(f"A pair baseline proposes n >= 1 pairs an iteration, got {n}.")
         self.domain, self.name, self.n = domain, name, n
 
-    def propose(  # type: ignore[override]  # a comparisons run's sources yield Pairs
-        self, state: LearnerState, *, key: PRNGKeyArray
-    ) -> Iterator[Pair]:
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Pair]:
         segments = self.domain.rollout_segments(self.name, state.ensemble, 2 * self.n, key=key)
         order = np.asarray(jax.random.permutation(jax.random.fold_in(key, 1), 2 * self.n))
         steps = self.domain.length
