@@ -26,6 +26,7 @@ from rqst.errors import ConfigError
 from rqst.loop import SimulatedUser, User
 from rqst.plugins import entry_point_origin, load_plugin
 from rqst.store import LabelStore
+from rqst.types import COMPARISON_ANSWERS
 
 ENTRY_POINT_GROUP = "rqst.users"
 
@@ -54,10 +55,21 @@ def _simulated(config: Any, domain: Domain, store: LabelStore | None) -> User:
     return SimulatedUser(domain, config.labeller, seed=config.loop.seed)
 
 
-def _counts(config: Any, domain: Domain, store: LabelStore | None) -> tuple[int, int]:
-    """(queries already answered in `store`, queries in the whole run), for `query k of N`."""
+def _counts(config: Any, domain: Domain, store: LabelStore | None) -> tuple[int, int | None]:
+    """(queries already answered in `store`, queries in the whole run), for `query k of N`.
+
+    A comparison is one query and costs one answer of the budget; with both kinds of
+    feedback the run's number of queries is not shown (None)."""
+    feedback = config.method.feedback
+    if feedback == "comparisons":
+        return (store.count() if store is not None else 0), config.loop.budget
     rqst = config.method.name == "rqst"
     length = config.loop.synthesis.length if rqst else domain.baseline_length
+    if feedback == "both":
+        if store is None:
+            return 0, None
+        queries = sum(1 for it, _, _, _ in store.records() if it >= 0)
+        return queries + len(store.comparison_records()), None
     done = store.count() // length if store is not None else 0
     return done, config.loop.budget // length
 
@@ -79,6 +91,7 @@ def _terminal(config: Any, domain: Domain, store: LabelStore | None) -> User:
     return TerminalUser(
         domain.class_names,
         lambda query, t: domain.describe_transition(query, t, hints=config.hints),
+        describe_pair=lambda pair: domain.describe_pair(pair, hints=config.hints),
         first=first,
         total=total,
     )
@@ -89,7 +102,13 @@ def _web(config: Any, domain: Domain, store: LabelStore | None) -> User:
 
     _note_labeller(config)
     first, total = _counts(config, domain, store)
-    asked = [] if store is None else [lab for it, _, _, lab in store.records() if it >= 0]
+    asked: list[tuple[tuple[int, int], list[int] | str]] = []
+    if store is not None:
+        asked = [((it, slot), lab.tolist()) for it, slot, _, lab in store.records() if it >= 0]
+        compared = store.comparison_records()
+        if compared:  # a comparison's answer is shown as a word (`A`, `equal`, ...)
+            asked += [((it, slot), COMPARISON_ANSWERS[a]) for it, slot, _, a, _ in compared]
+            asked.sort(key=lambda answer: answer[0])
     return WebUser(
         View.of(domain, hints=config.hints),
         first=first,
@@ -98,7 +117,7 @@ def _web(config: Any, domain: Domain, store: LabelStore | None) -> User:
         port=config.port,
         browser=config.browser,
         run_dir=config.run_dir,
-        history=[(n, lab.tolist()) for n, lab in enumerate(asked, 1)][-HISTORY:],
+        history=[(n, answer) for n, (_, answer) in enumerate(asked, 1)][-HISTORY:],
     )
 
 
