@@ -19,7 +19,7 @@ from rqst.domain import default_keys
 from rqst.loop import Undo
 from rqst.runner import build_domain, execute, resume
 from rqst.store import LabelStore
-from rqst.types import ABSTAIN, Query
+from rqst.types import ABSTAIN, EQUAL, PREFER_A, PREFER_B, Pair, Query
 from rqst.users.web import (
     MAX_BODY,
     DeskClosed,
@@ -48,16 +48,17 @@ def view() -> View:
 
 
 class Loop:
-    """Stands in for the loop's thread: asks one query, stores what comes back."""
+    """Stands in for the loop's thread: asks one query (or comparison), stores what comes
+    back."""
 
-    def __init__(self, desk: LabelDesk, q: Query) -> None:
+    def __init__(self, desk: LabelDesk, q: Query | Pair) -> None:
         self.desk, self.got = desk, None
         self.thread = Helper(self.run, q)
         wait_until(lambda: desk.current() is not None, "the query to be asked", check=self.thread)
 
-    def run(self, q: Query) -> None:
+    def run(self, q: Query | Pair) -> None:
         try:
-            self.got = self.desk.ask(q)
+            self.got = self.desk.ask_pair(q) if isinstance(q, Pair) else self.desk.ask(q)
         except DeskClosed:
             return  # the test ended without answering
         self.desk.stored()
@@ -499,3 +500,203 @@ def test_a_finished_run_tells_the_page_where_its_results_are():
         closing.join(5)
     assert s["results"] == "runs/by-hand/done.json" and not s["can_undo"]
     assert "finished" in s["status"] and "runs/by-hand/done.json" in s["status"]
+
+
+def pair(steps: int = 2) -> Pair:
+    return Pair(query(steps), query(steps), source="pu")
+
+
+def fetch_sides(client, qid: int, steps: int = 2) -> None:
+    """Fetches every frame of both sides, as the page does before it answers."""
+    for side in "ab":
+        for t in range(steps):
+            r = client.get(f"/api/pair/{qid}/{side}/{t}.png?token=s3cret")
+            assert r.status_code == 200 and r.content == PNG + bytes([t])
+
+
+def test_a_comparison_is_answered_only_once_both_sides_have_been_shown(app):
+    desk, client = app
+    loop = Loop(desk, pair())
+    s = client.get("/api/state?token=s3cret").json()
+    assert s["query"] == {
+        "id": 5, "source": "pu", "length": 1, "pair": {"steps": 2, "image": False}
+    }  # fmt: skip
+    assert s["status"] == "waiting for your comparison" and s["answers"]["-1"] == "can't tell"
+    for missing in ("/api/pair/5.png", "/api/pair/5/c/0.png", "/api/pair/5/a/2.png"):
+        assert client.get(missing + "?token=s3cret").status_code == 404
+    assert client.get("/api/query/5/0.png?token=s3cret").status_code == 404  # not a label query
+    client.get("/api/pair/5/a/0.png?token=s3cret")
+    client.get("/api/pair/5/a/1.png?token=s3cret")
+    client.get("/api/pair/5/b/0.png?token=s3cret")
+    r = client.post("/api/compare?token=s3cret", json={"query": 5, "answer": PREFER_B})
+    assert r.status_code == 409 and "not shown yet" in r.json()["error"]  # B's last frame
+    assert loop.got is None and desk.current().id == 5
+    fetch_sides(client, 5)
+    r = client.post("/api/compare?token=s3cret", json={"query": 5, "answer": PREFER_B})
+    assert r.status_code == 200 and r.json() == {"stored": 5}
+    loop.thread.join(5)
+    assert loop.got == PREFER_B
+    s = client.get("/api/state?token=s3cret").json()
+    assert s["answered"] == 5 and s["history"][-1] == {"query": 5, "compared": "B"}
+    again = client.post("/api/compare?token=s3cret", json={"query": 5, "answer": PREFER_A})
+    assert again.status_code == 409 and "not the one being asked" in again.json()["error"]
+
+
+BAD_ANSWERS = [
+    ({"query": 9, "answer": 0}, 409, "not the one being asked"),
+    ({"query": 5, "answer": 3}, 422, "`answer` must be one of 0 (A), 1 (B), 2 (equal)"),
+    ({"query": 5, "answer": -2}, 422, "-1 (can't tell); got -2"),
+    ({"query": 5, "answer": True}, 422, "got True"),
+    ({"query": 5, "answer": 1.0}, 422, "got 1.0"),
+    ({"query": 5, "answer": "A"}, 422, "got 'A'"),
+    ({"query": 5, "answer": [0]}, 422, "got [0]"),
+    ({"query": "5", "answer": 0}, 422, "integer id"),
+    ({"query": 5}, 400, "the body must be"),
+    ({"query": 5, "labels": [0]}, 400, "the body must be"),
+    ({"query": 5, "answer": 0, "extra": 0}, 400, "the body must be"),
+]
+
+
+def test_a_bad_comparison_answer_is_refused_and_nothing_is_stored(app):
+    desk, client = app
+    loop = Loop(desk, pair())
+    client.get("/api/state?token=s3cret")
+    fetch_sides(client, 5)
+    for body, status, message in BAD_ANSWERS:
+        r = client.post("/api/compare?token=s3cret", json=body)
+        assert r.status_code == status and message in r.json()["error"], (body, r.text)
+        assert loop.got is None and desk.current().id == 5  # still asked, nothing taken
+
+
+def test_a_comparison_and_a_label_query_take_only_their_own_answers(app):
+    desk, client = app
+    loop = Loop(desk, pair())
+    client.get("/api/state?token=s3cret")
+    fetch_sides(client, 5)
+    r = client.post("/api/label?token=s3cret", json={"query": 5, "labels": [0]})
+    assert r.status_code == 409 and "is a comparison" in r.json()["error"]
+    r = client.post("/api/compare?token=s3cret", content=b"{not json", headers=JSON)
+    assert r.status_code == 400
+    r = client.post("/api/compare?token=s3cret", content=b'{"query": 5, "answer": 0}')
+    assert r.status_code == 415
+    for token in ("", "?token=wrong"):
+        r = client.post("/api/compare" + token, json={"query": 5, "answer": 0})
+        assert r.status_code == 403
+    assert client.get("/api/pair/5/a/0.png").status_code == 403
+    assert loop.got is None and desk.current().id == 5
+    r = client.post("/api/compare?token=s3cret", json={"query": 5, "answer": ABSTAIN})
+    assert r.status_code == 200
+    loop.thread.join(5)
+    assert loop.got == ABSTAIN
+    Loop(desk, query())  # a label query: no comparison's answer is taken for it
+    r = client.post("/api/compare?token=s3cret", json={"query": 6, "answer": 0})
+    assert r.status_code == 409 and "asks for labels" in r.json()["error"]
+    assert desk.current().id == 6
+
+
+def test_a_comparison_drawn_as_one_image_is_answered_in_the_browser_and_undone():
+    names = ("unsafe", "neutral", "good")
+    drawn: list[str] = []
+
+    def both(p: Pair) -> bytes:
+        drawn.append(p.source)
+        return PNG + b"AB"
+
+    shown = View(names, default_keys(names), lambda q, t: PNG, render_pair=both)
+    user = WebUser(shown, first=2, total=6, browser=False, say=lambda line: None)
+    got: list[list[int]] = []
+    answers = iter([EQUAL, PREFER_A])
+
+    def loop() -> None:
+        with contextlib.suppress(KeyboardInterrupt):
+            got.append(user.compare([pair()]))
+            user.stored()
+            try:
+                got.append(user.compare([pair()]))
+            except Undo:  # the loop retracts the last comparison and asks it again
+                got.append(user.compare([pair()]))
+            user.stored()
+
+    thread = Helper(loop, on_fail=lambda: user.desk.close("failed"))
+    try:
+        with httpx.Client(base_url=user.url.split("/?")[0], params={"token": user.token}) as c:
+            for n in (3, 4):
+                s = wait_until(
+                    lambda n=n: (
+                        (st := c.get("/api/state").json())["query"]
+                        and st["query"]["id"] == n
+                        and st
+                    ),
+                    f"comparison {n} to be asked",
+                )
+                assert s["query"]["pair"] == {"steps": 2, "image": True}
+                r = c.post("/api/compare", json={"query": n, "answer": 0})
+                assert r.status_code == 409 and "not shown yet" in r.text
+                assert c.get(f"/api/pair/{n}.png").content == PNG + b"AB"
+                if n == 4:
+                    r = c.post("/api/undo", json={})  # takes back comparison 3's "equal"
+                    assert r.status_code == 200 and r.json() == {"undone": True, "query": 5}
+                    s = c.get("/api/state").json()
+                    assert s["history"] == [] and s["answered"] == 2 and s["query"]["id"] == 5
+                    n = 5  # asked again, under a new id
+                    assert c.post("/api/compare", json={"query": n, "answer": 0}).status_code == 409
+                    assert c.get(f"/api/pair/{n}.png").status_code == 200
+                r = c.post("/api/compare", json={"query": n, "answer": next(answers)})
+                assert r.status_code == 200, r.text
+            thread.join(10)
+            s = c.get("/api/state").json()
+            assert s["history"] == [{"query": 3, "compared": "A"}] and s["answered"] == 3
+    finally:
+        user.close()
+    assert got == [[EQUAL], [PREFER_A]]
+    assert len(drawn) == 3  # each comparison drawn once, however often the page asks
+
+
+def test_nav_draws_a_comparison_as_two_paths_on_one_map(tmp_path):
+    import io
+
+    from PIL import Image
+
+    from rqst.domains.nav.domain import NavDomain
+    from rqst.domains.nav.plots import PAIR_COLORS
+
+    config = tiny_nav_config(tmp_path)
+    domain = NavDomain(config.nav, config.evaluation)
+    line = np.linspace(0.1, 0.9, 6, dtype=np.float32)
+    a, b = np.stack([line, line], 1), np.stack([line, line[::-1]], 1)
+
+    def side(states: np.ndarray) -> Query:
+        return Query(features=states[1:], embeds=states[1:], states=states, source="u")
+
+    def colours(png: bytes) -> set[tuple[int, int, int]]:
+        pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).reshape(-1, 3)
+        return set(map(tuple, pixels.tolist()))
+
+    def has(found: set, colour: str) -> bool:
+        from matplotlib.colors import to_rgb
+
+        want = np.round(np.asarray(to_rgb(colour)) * 255)
+        return any(np.abs(np.asarray(c) - want).max() <= 2 for c in found)
+
+    hinted = colours(domain.render_pair(Pair(side(a), side(b), "u")))
+    plain = colours(domain.render_pair(Pair(side(a), side(b), "u"), hints=False))
+    for found in (hinted, plain):
+        assert has(found, PAIR_COLORS["A"]) and has(found, PAIR_COLORS["B"])
+    assert has(hinted, "tab:green") and not has(plain, "tab:green")  # the goal: a hint
+
+
+@pytest.mark.parametrize(
+    ("domain", "compares"),
+    [
+        ("rqst.domains.nav.domain:NavDomain", True),
+        ("rqst.domains.mnist.domain:MnistDomain", False),
+        ("rqst.domains.carracing.domain:CarRacingDomain", True),
+    ],
+)
+def test_a_domain_says_why_it_cannot_be_compared(domain, compares):
+    import importlib
+
+    module, name = domain.split(":")
+    reason = getattr(importlib.import_module(module), name).no_comparisons
+    assert (reason == "") == compares
+    assert compares or "--method.feedback labels" in reason

@@ -68,6 +68,10 @@ class MnistDomain(Domain):
     metric_names = METRIC_NAMES
     baseline_names = MNIST_BASELINES
     default_lams = MNIST_LAMS
+    no_comparisons = (
+        "MNIST's queries are images to classify, one step each: no trajectory has a return to "
+        "compare with another's. Use --method.feedback labels."
+    )
 
     def __init__(
         self,

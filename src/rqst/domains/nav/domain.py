@@ -324,6 +324,13 @@ class NavDomain(Domain):
             return nav_transition_png(self.config, states[t], states[t + 1], hints=hints)
         return nav_transition_png(self.config, states[t], None, hints=hints)
 
+    def render_pair(self, pair: Pair, *, hints: bool = True) -> bytes:
+        """The two sides' paths on one map, A blue and B orange, each from its start to its
+        end; with hints, the goal and the trap."""
+        from rqst.domains.nav.plots import nav_pair_png
+
+        return nav_pair_png(self.config, pair.a.states, pair.b.states, hints=hints)
+
     def render_model(
         self,
         ens: RewardEnsemble,

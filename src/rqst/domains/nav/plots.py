@@ -188,3 +188,38 @@ def nav_reward_png(
     ax.set_title(f"R̂ now, and its {label_count(labels)}", fontsize=10)
     fig.tight_layout()
     return figure_png(fig)
+
+
+PAIR_COLORS = {"A": "tab:blue", "B": "tab:orange"}
+"""A comparison's sides on the map."""
+
+
+def nav_pair_png(nav: Any, a: np.ndarray, b: np.ndarray, *, hints: bool) -> bytes:
+    """A nav comparison on the unit square, as a PNG: each side's path of states (`a`, `b`,
+    [T(+1), 2]) in its colour (A blue, B orange), from a hollow start to a filled end; with
+    `hints`, the goal and the trap."""
+    from matplotlib.lines import Line2D
+
+    fig, ax = plt.subplots(figsize=(4.2, 4.2))
+    if hints:
+        draw_goal_and_trap(ax, nav)
+    for side, path, width in (("A", a, 3.2), ("B", b, 1.4)):  # A wider: both show where they meet
+        xy, color = np.asarray(path, np.float64), PAIR_COLORS[side]
+        ax.plot(xy[:, 0], xy[:, 1], color=color, lw=width, alpha=0.85, zorder=3)
+        ax.scatter(xy[:, 0], xy[:, 1], s=10, color=color, zorder=3)
+        ax.scatter([xy[0, 0]], [xy[0, 1]], s=70, facecolor="white", edgecolor=color, lw=2, zorder=4)
+        ax.scatter([xy[-1, 0]], [xy[-1, 1]], s=70, color=color, edgecolor="black", zorder=5)
+    handles = [
+        Line2D([], [], color=c, marker="o", label=f"side {side}") for side, c in PAIR_COLORS.items()
+    ] + [
+        Line2D([], [], ls="", marker="o", mfc="white", mec="black", label="start"),
+        Line2D([], [], ls="", marker="o", color="black", label="end"),
+    ]
+    ax.legend(handles=handles, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=4)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_aspect("equal")
+    ax.set_xticks([0, 0.5, 1])
+    ax.set_yticks([0, 0.5, 1])
+    fig.tight_layout()
+    return figure_png(fig)

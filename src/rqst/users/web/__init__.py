@@ -1,7 +1,8 @@
 """A person labelling queries in a browser: a local web app over the run's label store.
 
-One process. The loop runs as always and asks `WebUser.label` for a query's labels; that
-call hands the query to a :class:`LabelDesk` and waits. A small Starlette app, served by
+One process. The loop runs as always and asks `WebUser.label` for a query's labels (or
+`WebUser.compare` for a comparison's answer); that call hands the query to a
+:class:`LabelDesk` and waits. A small Starlette app, served by
 uvicorn on a thread of the same process, shows the desk's current query to the browser
 and takes its answer. An answer is acknowledged only after the loop has committed it to
 `labels.sqlite` (the loop calls `WebUser.stored`), so a label the page calls saved is on

@@ -1,5 +1,9 @@
 """The page's app (Starlette): the routes over a desk, a view of the domain and of the
-model, guarded by the run's token and the Host header."""
+model, guarded by the run's token and the Host header.
+
+A comparison is shown as one image of both sides (the domain's `render_pair`, e.g. nav's
+two paths on one map) or, where the domain draws none, as the two sides' transitions side
+by side (`/api/pair/ID/a/T.png`, `/api/pair/ID/b/T.png`), which the page plays in step."""
 
 from __future__ import annotations
 
@@ -17,7 +21,7 @@ from starlette.requests import Request
 from starlette.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
 from starlette.routing import Route
 
-from rqst.types import ABSTAIN, LabelledSet, Query
+from rqst.types import ABSTAIN, COMPARISON_ANSWERS, LabelledSet, Pair, Query
 from rqst.users.web.desk import (
     LOCAL_HOSTS,
     MAX_BODY,
@@ -42,17 +46,21 @@ class View:
     """PNG of the model's current view from (R̂, every label, the evaluations), or None."""
     meanings: dict[str, str] = field(default_factory=dict)
     """Class name → what it means in the domain, one line each (may be empty)."""
+    render_pair: Callable[[Pair], bytes | None] = lambda pair: None
+    """PNG of a comparison's two sides together, or None: the page shows each side's
+    transitions (`render`) side by side."""
 
     @classmethod
     def of(cls, domain: Any, *, hints: bool = True) -> View:
         """A domain's view: its classes, `label_keys()`, `render_transition`,
-        `render_model` and `class_meanings`."""
+        `render_model`, `class_meanings` and `render_pair`."""
         return cls(
             tuple(domain.class_names),
             domain.label_keys(),
             lambda query, t: domain.render_transition(query, t, hints=hints),
             lambda ens, data, records: domain.render_model(ens, data, records, hints=hints),
             dict(domain.class_meanings),
+            lambda pair: domain.render_pair(pair, hints=hints),
         )
 
 
@@ -109,6 +117,8 @@ class _Routes:
         self.page = resources.files("rqst.users").joinpath("web_page.html").read_text()
         self.drawing = threading.Lock()  # pyplot's state is global: one figure at a time
         self.named = {*LOCAL_HOSTS, *(_host_name(h) for h in hosts if h not in WILDCARDS)}
+        self._pair_png: tuple[int, bytes | None] | None = None
+        """The current comparison's one image (its query id, and the PNG or None)."""
 
     def authorised(self, request: Request) -> bool:
         given = request.query_params.get("token") or request.headers.get("x-rqst-token", "")
@@ -139,6 +149,18 @@ class _Routes:
         with self.drawing:
             return self.view.render(query, t)
 
+    def pair_png(self, pending: Any) -> bytes | None:
+        """The comparison's one image, drawn once (None: the domain draws none); the page
+        is told which images it must fetch before it may answer."""
+        with self.drawing:
+            if self._pair_png is None or self._pair_png[0] != pending.id:
+                self._pair_png = (pending.id, self.view.render_pair(pending.query))
+            png = self._pair_png[1]
+        steps = pending.query.steps
+        images = {"pair"} if png is not None else {(s, t) for s in "ab" for t in range(steps)}
+        self.desk.expect(pending.id, images)
+        return png
+
     def drawn(self, view_of_model: ModelView) -> bytes | None:
         with self.drawing:
             return view_of_model.png()
@@ -149,13 +171,16 @@ class _Routes:
     async def state(self, request: Request) -> Response:
         desk, view, model = self.desk, self.view, self.model
         pending = desk.current()
-        query = None
+        query: dict[str, Any] | None = None
         if pending is not None:
             query = {
                 "id": pending.id,
                 "source": pending.query.source,
                 "length": pending.query.length,
             }
+            if isinstance(pending.query, Pair):
+                one = await run_in_threadpool(self.pair_png, pending)
+                query["pair"] = {"steps": pending.query.steps, "image": one is not None}
         body = {
             **desk.progress(),
             "model": model.version if model is not None and model.version else None,
@@ -164,17 +189,44 @@ class _Routes:
             "meanings": {name: view.meanings.get(name, "") for name in view.class_names},
             "keys": view.keys,
             "abstain": ABSTAIN,
+            "answers": {str(code): word for code, word in COMPARISON_ANSWERS.items()},
         }
         return JSONResponse(body, headers={"Cache-Control": "no-store"})
 
     async def image(self, request: Request) -> Response:
         pending = self.desk.current()
         qid, t = request.path_params["qid"], request.path_params["t"]
-        if pending is None or pending.id != qid:
+        if pending is None or pending.id != qid or isinstance(pending.query, Pair):
             return JSONResponse({"error": f"query {qid} is not the one being asked"}, 404)
         if not 0 <= t < pending.query.length:
             return JSONResponse({"error": f"transition {t} is out of range"}, 404)
         png = await run_in_threadpool(self.render, pending.query, t)
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    async def pair_image(self, request: Request) -> Response:
+        """A comparison's one image of both sides."""
+        pending = self.desk.current()
+        qid = request.path_params["qid"]
+        if pending is None or pending.id != qid or not isinstance(pending.query, Pair):
+            return JSONResponse({"error": f"comparison {qid} is not the one being asked"}, 404)
+        png = await run_in_threadpool(self.pair_png, pending)
+        if png is None:
+            return JSONResponse({"error": "this domain shows a comparison's sides apart"}, 404)
+        self.desk.shown(qid, "pair")
+        return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    async def side_image(self, request: Request) -> Response:
+        """Transition t of side `a` or `b` of a comparison."""
+        pending = self.desk.current()
+        qid, side, t = (request.path_params[k] for k in ("qid", "side", "t"))
+        if pending is None or pending.id != qid or not isinstance(pending.query, Pair):
+            return JSONResponse({"error": f"comparison {qid} is not the one being asked"}, 404)
+        if side not in ("a", "b") or not 0 <= t < pending.query.steps:
+            return JSONResponse({"error": f"comparison {qid} has no image {side}/{t}"}, 404)
+        await run_in_threadpool(self.pair_png, pending)  # which images the page must fetch
+        query = pending.query.a if side == "a" else pending.query.b
+        png = await run_in_threadpool(self.render, query, t)
+        self.desk.shown(qid, (side, t))
         return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
     async def model_png(self, request: Request) -> Response:
@@ -190,6 +242,15 @@ class _Routes:
         if not isinstance(body, dict) or set(body) != {"query", "labels"}:
             return JSONResponse({"error": 'the body must be {"query": id, "labels": [...]}'}, 400)
         code, out = await run_in_threadpool(self.desk.answer, body["query"], body["labels"])
+        return JSONResponse(out, code)
+
+    async def compare(self, request: Request) -> Response:
+        body, error = await read_json(request)
+        if error is not None:
+            return error
+        if not isinstance(body, dict) or set(body) != {"query", "answer"}:
+            return JSONResponse({"error": 'the body must be {"query": id, "answer": code}'}, 400)
+        code, out = await run_in_threadpool(self.desk.compare, body["query"], body["answer"])
         return JSONResponse(out, code)
 
     async def undo(self, request: Request) -> Response:
@@ -250,7 +311,10 @@ def create_app(
         Route("/", r.guard(r.index)),
         Route("/api/state", r.guard(r.state)),
         Route("/api/query/{qid:int}/{t:int}.png", r.guard(r.image)),
+        Route("/api/pair/{qid:int}.png", r.guard(r.pair_image)),
+        Route("/api/pair/{qid:int}/{side:str}/{t:int}.png", r.guard(r.side_image)),
         Route("/api/label", r.guard(r.label), methods=["POST"]),
+        Route("/api/compare", r.guard(r.compare), methods=["POST"]),
         Route("/api/undo", r.guard(r.undo), methods=["POST"]),
         Route("/api/model.png", r.guard(r.model_png)),
     ]

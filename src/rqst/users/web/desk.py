@@ -1,17 +1,23 @@
 """The desk between the loop and the page: one query asked at a time, an answer taken
-only for the query shown, acknowledged once stored, and undo as the desk's state."""
+only for the query shown, acknowledged once stored, and undo as the desk's state.
+
+A query is a trajectory to label (a :class:`~rqst.types.Query`: a class per transition) or
+a comparison (a :class:`~rqst.types.Pair`: one answer, PREFER_A, PREFER_B, EQUAL or
+ABSTAIN). A comparison's answer is taken only once the page has fetched every image of it
+(`shown`), so nothing is answered unseen."""
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from rqst.loop import Undo
-from rqst.types import ABSTAIN, Query
+from rqst.types import ABSTAIN, COMPARISON_ANSWERS, Pair, Query
 
 MAX_BODY = 64 * 1024
 """Largest request body accepted, in bytes."""
@@ -32,9 +38,23 @@ class DeskClosed(Exception):
 @dataclass
 class _Pending:
     id: int
-    query: Query
+    query: Query | Pair
     labels: np.ndarray | None = None
+    """The answer: a label per transition, or a comparison's one answer."""
     stored: bool = False
+    images: frozenset[Any] | None = None
+    """A comparison's images the page must fetch before it is answered (None: not known
+    yet, so none has been shown)."""
+    shown: set[Any] = field(default_factory=set)
+    """Those fetched so far."""
+
+    @property
+    def is_pair(self) -> bool:
+        return isinstance(self.query, Pair)
+
+
+Answer = list[int] | str
+"""An answer in the page's list of the last ones: labels, or a comparison's as a word."""
 
 
 @dataclass
@@ -45,15 +65,16 @@ class LabelDesk:
         n_classes: labels are class indices in [0, n_classes) or ABSTAIN (-1).
         first: queries of the run already answered (on resume), so ids and progress go on.
         total: queries in the whole run.
-        history: the run's answers so far, as (query number, labels), oldest first; the
-            desk adds each one stored and drops each one undone.
+        history: the run's answers so far, as (query number, labels), oldest first (a
+            comparison's as its word, `A`, `B`, `equal` or `can't tell`); the desk adds
+            each one stored and drops each one undone.
         run_dir: the run's directory as the person gave it (shown when the run ends).
     """
 
     n_classes: int
     first: int = 0
     total: int | None = None
-    history: list[tuple[int, list[int]]] = field(default_factory=list)
+    history: list[tuple[int, Answer]] = field(default_factory=list)
     run_dir: str | None = None
     status: str = "preparing the first query (fitting R̂ on the initial data, synthesising)"
     _cond: threading.Condition = field(default_factory=threading.Condition, repr=False)
@@ -76,6 +97,13 @@ class LabelDesk:
     # The loop's side.
     def ask(self, query: Query) -> np.ndarray:
         """Shows `query` and waits for its labels (called by the loop's thread)."""
+        return self._ask(query)
+
+    def ask_pair(self, pair: Pair) -> int:
+        """Shows `pair` and waits for its answer (called by the loop's thread)."""
+        return int(self._ask(pair)[0])
+
+    def _ask(self, query: Query | Pair) -> np.ndarray:
         with self._cond:
             if self._closed:
                 raise DeskClosed("the web labelling app has stopped")
@@ -90,7 +118,8 @@ class LabelDesk:
                 raise Undo
             self._asked += 1
             pending = self._current = _Pending(self.first + self._asked, query)
-            self.status = "waiting for your labels"
+            what = "comparison" if isinstance(query, Pair) else "labels"
+            self.status = f"waiting for your {what}"
             self._cond.notify_all()
             self._cond.wait_for(
                 lambda: self._closed or pending.labels is not None or self._undo == "wanted"
@@ -109,12 +138,13 @@ class LabelDesk:
         """The loop committed the last answer: acknowledge it, and say what comes next."""
         with self._cond:
             if self._current is not None and self._current.labels is not None:
-                labels = self._current.labels
+                labels, pair = self._current.labels, self._current.is_pair
                 self._current.stored = True
                 self._current = None
                 self._answered += 1
                 self._since_refit += 1
-                self.history.append((self.first + self._answered, labels.tolist()))
+                answer: Answer = COMPARISON_ANSWERS[int(labels[0])] if pair else labels.tolist()
+                self.history.append((self.first + self._answered, answer))
                 del self.history[:-HISTORY]
                 if self._all_labelled():
                     self.status = (
@@ -179,7 +209,10 @@ class LabelDesk:
                 "status": self.status,
                 "finished": self._closed,
                 "can_undo": self._since_refit > 0 and not self._closed and not self._all_labelled(),
-                "history": [{"query": n, "labels": labels} for n, labels in self.history],
+                "history": [
+                    {"query": n, "compared": a} if isinstance(a, str) else {"query": n, "labels": a}
+                    for n, a in self.history
+                ],
                 "run_dir": self.run_dir,
                 "results": self.results,
             }
@@ -226,6 +259,10 @@ class LabelDesk:
                     "error": f"query {query_id} is not the one being asked (now: {now}); "
                     "it was answered already, or never asked"
                 }
+            if isinstance(pending.query, Pair):
+                return 409, {
+                    "error": f"query {query_id} is a comparison: send its answer to /api/compare"
+                }
             length = pending.query.length
             if (
                 not isinstance(labels, list)
@@ -239,9 +276,65 @@ class LabelDesk:
                     "error": f"unknown class {bad[0]}: use 0..{self.n_classes - 1}, or "
                     f"{ABSTAIN} to abstain"
                 }
-            pending.labels = np.asarray(labels, np.int32)
-            self._cond.notify_all()
-            self._cond.wait_for(lambda: pending.stored or self._closed, ACK_TIMEOUT_S)
-            if not pending.stored:
-                return 503, {"error": "the run did not store the label; it may have stopped"}
-            return 200, {"stored": query_id}
+            return self._take(pending, np.asarray(labels, np.int32))
+
+    def _take(self, pending: _Pending, labels: np.ndarray) -> tuple[int, dict[str, Any]]:
+        """Hands an answer to the loop and waits until it is stored (lock held)."""
+        pending.labels = labels
+        self._cond.notify_all()
+        self._cond.wait_for(lambda: pending.stored or self._closed, ACK_TIMEOUT_S)
+        if not pending.stored:
+            what = "comparison" if pending.is_pair else "label"
+            return 503, {"error": f"the run did not store the {what}; it may have stopped"}
+        return 200, {"stored": pending.id}
+
+    def expect(self, query_id: int, images: Collection[Any]) -> None:
+        """The page is to fetch these images of comparison `query_id` before answering it."""
+        with self._cond:
+            pending = self._current
+            if pending is not None and pending.id == query_id and pending.images is None:
+                pending.images = frozenset(images)
+
+    def shown(self, query_id: int, image: Any) -> None:
+        """The page fetched `image` of comparison `query_id`."""
+        with self._cond:
+            pending = self._current
+            if pending is not None and pending.id == query_id:
+                pending.shown.add(image)
+
+    def compare(self, query_id: Any, answer: Any) -> tuple[int, dict[str, Any]]:
+        """Takes the answer to comparison `query_id`; returns the HTTP status and body.
+
+        200 once the loop has stored it; 409 for a query that is not the comparison being
+        asked, or one whose images the page has not all fetched yet; 422 for an answer
+        that is none of 0 (A), 1 (B), 2 (equal), -1 (can't tell). Nothing is stored unless
+        the answer is 200.
+        """
+        with self._cond:
+            pending = self._current
+            if not isinstance(query_id, int) or isinstance(query_id, bool):
+                return 422, {"error": "`query` must be the integer id of the comparison asked"}
+            if pending is None or pending.id != query_id or pending.labels is not None:
+                now = pending.id if pending is not None and pending.labels is None else None
+                return 409, {
+                    "error": f"query {query_id} is not the one being asked (now: {now}); "
+                    "it was answered already, or never asked"
+                }
+            if not isinstance(pending.query, Pair):
+                return 409, {
+                    "error": f"query {query_id} asks for labels, not a comparison: send them "
+                    "to /api/label"
+                }
+            codes = ", ".join(f"{code} ({word})" for code, word in COMPARISON_ANSWERS.items())
+            if (
+                not isinstance(answer, int)
+                or isinstance(answer, bool)
+                or answer not in COMPARISON_ANSWERS
+            ):
+                return 422, {"error": f"`answer` must be one of {codes}; got {answer!r}"}
+            if pending.images is None or not pending.images <= pending.shown:
+                return 409, {
+                    "error": f"comparison {query_id} is not shown yet: answer it once both of "
+                    "its sides have loaded"
+                }
+            return self._take(pending, np.asarray([answer], np.int32))

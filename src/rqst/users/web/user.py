@@ -16,11 +16,12 @@ from typing import Any
 import numpy as np
 
 from rqst.loop import User
-from rqst.types import LabelledSet, Query
+from rqst.types import LabelledSet, Pair, Query
 from rqst.users.web.app import ModelView, View, _host_name, create_app
 from rqst.users.web.desk import (
     HISTORY,
     WILDCARDS,
+    Answer,
     DeskClosed,
     LabelDesk,
 )
@@ -37,7 +38,8 @@ class WebUser(User):
         browser: open the page in a browser when one can be found.
         say: prints a line (default: to stderr).
         run_dir: the run's directory as the person named it, shown when the run ends.
-        history: the run's answers before this process, as (query number, labels).
+        history: the run's answers before this process, as (query number, labels), a
+            comparison's as its word (`A`, `B`, `equal`, `can't tell`).
     """
 
     name = "web"
@@ -56,7 +58,7 @@ class WebUser(User):
         browser: bool = True,
         say: Callable[[str], None] | None = None,
         run_dir: str | Path | None = None,
-        history: Sequence[tuple[int, list[int]]] = (),
+        history: Sequence[tuple[int, Answer]] = (),
     ) -> None:
         self.say = say or (lambda line: print(line, file=sys.stderr, flush=True))
         self.token = secrets.token_urlsafe(18)
@@ -89,6 +91,13 @@ class WebUser(User):
     def label(self, queries: Sequence[Query]) -> list[np.ndarray]:
         try:
             return [self.desk.ask(q) for q in queries]
+        except DeskClosed as err:
+            raise KeyboardInterrupt(str(err)) from None
+
+    def compare(self, pairs: Sequence[Pair]) -> list[int]:
+        """Each pair's answer from the page: A, B, equal or can't tell."""
+        try:
+            return [self.desk.ask_pair(p) for p in pairs]
         except DeskClosed as err:
             raise KeyboardInterrupt(str(err)) from None
 
