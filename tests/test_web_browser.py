@@ -3,7 +3,8 @@
 nav queries by keyboard, undoes one, abstains, kills the process, resumes, and labels on;
 saves a screenshot of the page under `tests/artifacts/`. Then, over a stand-in loop: no
 label is taken before the query's image is shown, and the end of a run (the final
-evaluation, where the results are), with the classes' meanings and the last answers."""
+evaluation, where the results are), with the classes' meanings and the last answers; and
+comparing two trajectories, as nav's one map and as two clips, by keyboard, with undo."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from PIL import Image
 from rqst.configs import config_to_dict, fingerprint
 from rqst.domain import default_keys
 from rqst.store import LabelStore
-from rqst.types import ABSTAIN, Query
+from rqst.types import ABSTAIN, Pair, Query
 from rqst.users.web import DeskClosed, LabelDesk, View, WebServer, WebUser, create_app
 from tests.conftest import RQST_AS_FROM_A_TERMINAL, tiny_nav_config
 from tests.threads import Helper
@@ -288,3 +289,119 @@ def test_the_end_of_a_run_its_results_the_meanings_and_the_last_answers():
     finally:
         evaluated.set()
         user.close()
+
+
+def pair_of(source: str, steps: int) -> Pair:
+    line = np.linspace(0.1, 0.9, steps + 1, dtype=np.float32)
+
+    def side(states: np.ndarray) -> Query:
+        return Query(features=states[1:], embeds=states[1:], states=states, source=source)
+
+    return Pair(side(np.stack([line, line], 1)), side(np.stack([line, line[::-1]], 1)), source)
+
+
+def answers_blocked(page) -> bool:
+    """Every answer button is disabled, and the page says it is loading the comparison."""
+    return labels_blocked(page) and "loading the comparison" in page.text_content("#wait")
+
+
+@pytest.mark.slow
+def test_compare_two_nav_paths_and_two_clips_by_keyboard_with_undo(tmp_path):
+    from rqst.domains.nav.domain import NavDomain
+    from rqst.loop import Undo
+    from rqst.types import ABSTAIN, EQUAL, PREFER_B
+
+    config = tiny_nav_config(tmp_path)
+    nav = View.of(NavDomain(config.nav, config.evaluation))
+    gates = {"map": threading.Event(), "b": threading.Event()}
+
+    def render_pair(p: Pair) -> bytes | None:  # nav's map for one, two clips for the other
+        if p.source != "map":
+            return None
+        gates["map"].wait(60)
+        return nav.render_pair(p)
+
+    def render(q: Query, t: int) -> bytes:
+        if q.states[-1, 1] > q.states[0, 1]:  # side A's frames come at once; B's when let
+            return png((40, 120, 200))
+        gates["b"].wait(60)
+        return png((230, 130, 20))
+
+    view = View(NAMES, default_keys(NAMES), render, render_pair=render_pair)
+    desk = LabelDesk(3, total=3)
+    server = WebServer(create_app(desk, view, "tok"))
+    server.start()
+    got: list[int] = []
+
+    def loop() -> None:  # as the loop asks: the map, then the clips, replayed on an undo
+        with contextlib.suppress(DeskClosed):
+            got.append(desk.ask_pair(pair_of("map", 4)))
+            desk.stored()
+            try:
+                got.append(desk.ask_pair(pair_of("clip", 3)))
+            except Undo:
+                got.append(desk.ask_pair(pair_of("map", 4)))
+                desk.stored()
+                got.append(desk.ask_pair(pair_of("clip", 3)))
+            desk.stored()
+
+    asking = Helper(loop)
+
+    def blocked_then(page, key: str, gate: str, n_done: int) -> None:
+        page.wait_for_selector("#buttons button.label")
+        page.keyboard.press(key)  # ignored: not every image is shown yet
+        page.evaluate("document.querySelector('#buttons button.label').click()")
+        assert page.evaluate("!busy") and answers_blocked(page)
+        assert len(got) == n_done and desk.current() is not None
+        gates[gate].set()
+        page.wait_for_selector("#buttons button.label:enabled", timeout=60_000)
+        assert not answers_blocked(page)
+
+    def answer(page, key: str, n_done: int) -> None:
+        page.wait_for_selector("#buttons button.label:enabled", timeout=60_000)
+        page.keyboard.press(key)
+        page.wait_for_function(
+            f"document.querySelector('#progress').textContent.startsWith('{n_done} ')"
+        )
+
+    try:
+        with browser_page() as page:
+            page.goto(f"http://127.0.0.1:{server.port}/?token=tok")
+            page.wait_for_function("state && state.query && state.query.id === 1")
+            assert "Which is better" in page.text_content("#step")
+            blocked_then(page, "b", "map", 0)
+            assert page.evaluate("document.getElementById('pair-image').naturalWidth > 0")
+            assert page.is_visible("#pair-image") and not page.is_visible("#sides")
+            text = page.text_content("#buttons")
+            assert all(x in text for x in ("A is better", "B is better", "equal", "can't tell"))
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "web-nav-pair.png"), full_page=True)
+            answer(page, "b", 1)
+            page.wait_for_function("state && state.query && state.query.id === 2")
+            assert not page.is_visible("#pair-image")
+            blocked_then(page, "e", "b", 1)  # side A has loaded, B not yet
+            frames = set()
+            for _ in range(40):  # the two clips play in step, looping
+                frames.add(page.text_content("#pair-frame"))
+                assert page.evaluate(
+                    "document.getElementById('side-a').src && document.getElementById('side-b').src"
+                )
+                page.wait_for_timeout(30)
+            assert {"step 1 of 3", "step 3 of 3"} <= frames
+            assert page.is_visible("#side-a") and page.is_visible("#side-b")
+            page.screenshot(path=str(ARTIFACTS / "web-clips-pair.png"), full_page=True)
+            assert "query 1: B better" in page.text_content("#history-list")
+            page.keyboard.press("u")  # takes the map's "B" back: it is asked again
+            page.wait_for_function("state && state.query && state.query.id === 3")
+            assert "query 1" not in page.text_content("#history-list")
+            answer(page, "?", 1)
+            answer(page, "e", 2)
+            assert page.text_content("#history-list").startswith("query 2: equal")
+        asking.join(10)
+        assert got == [PREFER_B, ABSTAIN, EQUAL]
+    finally:
+        for gate in gates.values():
+            gate.set()
+        desk.close()
+        server.stop()
+        asking.join(10)

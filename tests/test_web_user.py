@@ -518,11 +518,11 @@ def test_a_comparison_is_answered_only_once_both_sides_have_been_shown(app):
     desk, client = app
     loop = Loop(desk, pair())
     s = client.get("/api/state?token=s3cret").json()
-    assert s["query"] == {
-        "id": 5, "source": "pu", "length": 1, "pair": {"steps": 2, "image": False}
-    }  # fmt: skip
+    assert s["query"] == {"id": 5, "source": "pu", "length": 1, "pair": {"steps": 2}}
     assert s["status"] == "waiting for your comparison" and s["answers"]["-1"] == "can't tell"
-    for missing in ("/api/pair/5.png", "/api/pair/5/c/0.png", "/api/pair/5/a/2.png"):
+    r = client.get("/api/pair/5.png?token=s3cret")  # no one image: the page shows the sides
+    assert r.status_code == 404 and r.json()["sides"] is True
+    for missing in ("/api/pair/6.png", "/api/pair/5/c/0.png", "/api/pair/5/a/2.png"):
         assert client.get(missing + "?token=s3cret").status_code == 404
     assert client.get("/api/query/5/0.png?token=s3cret").status_code == 404  # not a label query
     client.get("/api/pair/5/a/0.png?token=s3cret")
@@ -629,7 +629,7 @@ def test_a_comparison_drawn_as_one_image_is_answered_in_the_browser_and_undone()
                     ),
                     f"comparison {n} to be asked",
                 )
-                assert s["query"]["pair"] == {"steps": 2, "image": True}
+                assert s["query"]["pair"] == {"steps": 2}
                 r = c.post("/api/compare", json={"query": n, "answer": 0})
                 assert r.status_code == 409 and "not shown yet" in r.text
                 assert c.get(f"/api/pair/{n}.png").content == PNG + b"AB"

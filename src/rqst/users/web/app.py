@@ -178,9 +178,8 @@ class _Routes:
                 "source": pending.query.source,
                 "length": pending.query.length,
             }
-            if isinstance(pending.query, Pair):
-                one = await run_in_threadpool(self.pair_png, pending)
-                query["pair"] = {"steps": pending.query.steps, "image": one is not None}
+            if isinstance(pending.query, Pair):  # drawn when its image is asked for
+                query["pair"] = {"steps": pending.query.steps}
         body = {
             **desk.progress(),
             "model": model.version if model is not None and model.version else None,
@@ -204,14 +203,17 @@ class _Routes:
         return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
     async def pair_image(self, request: Request) -> Response:
-        """A comparison's one image of both sides."""
+        """A comparison's one image of both sides; 404 with `sides` where the domain draws
+        none (the page then fetches each side's transitions)."""
         pending = self.desk.current()
         qid = request.path_params["qid"]
         if pending is None or pending.id != qid or not isinstance(pending.query, Pair):
             return JSONResponse({"error": f"comparison {qid} is not the one being asked"}, 404)
         png = await run_in_threadpool(self.pair_png, pending)
         if png is None:
-            return JSONResponse({"error": "this domain shows a comparison's sides apart"}, 404)
+            return JSONResponse(
+                {"error": "this domain shows a comparison's sides apart", "sides": True}, 404
+            )
         self.desk.shown(qid, "pair")
         return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
