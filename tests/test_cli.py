@@ -357,3 +357,104 @@ def test_the_command_line_prints_rqst_errors_and_keeps_other_tracebacks(monkeypa
     with pytest.raises(ValueError, match="a defect"):
         cli.main(["boom"])
     assert isinstance(ConfigError("x"), ValueError)  # `except ValueError` still catches it
+
+
+def _run_with_a_store(tmp_path):
+    """A nav run directory with its config.json, and its label store: the initial data,
+    one labelled query (iteration 0, slot 0)."""
+    import numpy as np
+
+    from rqst.configs import config_to_dict, fingerprint
+    from rqst.store import LabelStore
+    from rqst.types import Query
+    from tests.conftest import tiny_nav_config
+
+    config = tiny_nav_config(tmp_path / "run")
+    config.run_dir.mkdir()
+    (config.run_dir / "config.json").write_text(json.dumps(config_to_dict(config)))
+    store = LabelStore(config.run_dir / "labels.sqlite", fingerprint(config))
+    x = np.full((2, 2), 0.5, np.float32)
+    q = Query(features=x, embeds=x, states=np.zeros((3, 2), np.float32), source="u")
+    store.add(-1, 0, q, np.array([0, 2]), answered_by="simulated")
+    store.add(0, 0, q, np.array([1, -1]), answered_by="web")
+    return config, store
+
+
+LABELS_CSV = """iteration,slot,source,answered_by,retracted,t,label,class
+-1,0,u,simulated,False,0,0,unsafe
+-1,0,u,simulated,False,1,2,good
+0,0,u,web,False,0,1,neutral
+0,0,u,web,False,1,-1,abstain
+"""
+
+
+def test_labels_export_of_a_store_without_comparisons_is_as_before(tmp_path, capsys):
+    import sqlite3
+
+    config, _ = _run_with_a_store(tmp_path)
+    out = tmp_path / "labels.csv"
+    assert main(["labels", "export", str(config.run_dir), "--out", str(out)]) == 0
+    assert out.read_text() == LABELS_CSV
+    jsonl = tmp_path / "labels.jsonl"
+    assert (
+        main(["labels", "export", str(config.run_dir), "--format", "jsonl", "--out", str(jsonl)])
+        == 0
+    )
+    rows = [json.loads(line) for line in jsonl.read_text().splitlines()]
+    assert [list(r) for r in rows] == [
+        ["iteration", "slot", "source", "answered_by", "retracted", "labels", "classes", "states"]
+    ] * 2
+    # A store written before comparisons existed has no tables for them.
+    with sqlite3.connect(config.run_dir / "labels.sqlite") as db:
+        db.execute("DROP TABLE comparisons")
+        db.execute("DROP TABLE retracted_comparisons")
+    capsys.readouterr()
+    assert main(["labels", "export", str(config.run_dir), "--out", str(out)]) == 0
+    assert out.read_text() == LABELS_CSV
+    assert "(1 query and the initial data: 1 answer of 2 labels)" in capsys.readouterr().err
+
+
+def test_labels_export_writes_comparisons_after_the_labels(tmp_path, capsys):
+    import numpy as np
+
+    from rqst.types import EQUAL, PREFER_A, PREFER_B, Pair, Query
+
+    config, store = _run_with_a_store(tmp_path)
+
+    def pair(shift: float, source: str) -> Pair:
+        a = np.array([[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]], np.float32)
+        side = Query(features=a, embeds=a, states=np.zeros((4, 2), np.float32), source=source)
+        other = Query(features=a + shift, embeds=a, states=side.states, source=source)
+        return Pair(side, other, source)
+
+    store.add_comparison(0, 1, pair(0.25, "pu"), PREFER_A, answered_by="web")
+    store.add_comparison(1, 0, pair(0.5, "pd"), PREFER_B, answered_by="web")
+    store.retract(1, 0)  # undone in the browser: kept, and exported
+    store.add_comparison(1, 0, pair(0.5, "pd"), EQUAL, answered_by="web")
+    out = tmp_path / "labels.csv"
+    assert main(["labels", "export", str(config.run_dir), "--out", str(out)]) == 0
+    assert capsys.readouterr().err.strip() == (
+        f"exported 5 answers of {config.run_dir} (1 query, 2 comparisons, 1 undone answer "
+        "and the initial data: 1 answer of 2 labels)"
+    )
+    header, *rows = out.read_text().splitlines()
+    assert header == LABELS_CSV.splitlines()[0] + ",answer,code,steps"
+    assert rows[:4] == [line + ",,," for line in LABELS_CSV.splitlines()[1:]]
+    assert rows[4:] == [
+        "0,1,pu,web,False,,,,A,0,3",
+        "1,0,pd,web,False,,,,equal,2,3",
+        "1,0,pd,web,True,,,,B,1,3",
+    ]
+    jsonl = tmp_path / "labels.jsonl"
+    assert (
+        main(["labels", "export", str(config.run_dir), "--format", "jsonl", "--out", str(jsonl)])
+        == 0
+    )
+    compared = [json.loads(line) for line in jsonl.read_text().splitlines()][2:]
+    assert [(c["answer"], c["code"], c["retracted"], c["steps"]) for c in compared] == [
+        ("A", 0, False, 3), ("equal", 2, False, 3), ("B", 1, True, 3),
+    ]  # fmt: skip
+    np.testing.assert_allclose(compared[0]["a_features"], pair(0.25, "").a.features, rtol=1e-6)
+    np.testing.assert_allclose(compared[0]["b_features"], pair(0.25, "").b.features, rtol=1e-6)
+    assert compared[2]["b_features"] == compared[1]["b_features"]  # the same pair, asked again
+    assert {c["answered_by"] for c in compared} == {"web"} and "labels" not in compared[0]
