@@ -700,3 +700,23 @@ def test_a_domain_says_why_it_cannot_be_compared(domain, compares):
     reason = getattr(importlib.import_module(module), name).no_comparisons
     assert (reason == "") == compares
     assert compares or "--method.feedback labels" in reason
+
+
+def test_a_resumed_web_user_counts_comparisons_and_shows_the_last_ones(tmp_path):
+    from rqst.runner import build_user
+
+    config = tiny_nav_config(tmp_path)
+    config = replace(
+        config, user="web", browser=False, method=replace(config.method, feedback="comparisons")
+    )
+    domain = build_domain(config)
+    store = LabelStore(tmp_path / "labels.sqlite", fingerprint(config))
+    store.add(-1, 0, query(1), np.array([2]), answered_by="simulated")  # D: not counted
+    store.add_comparison(0, 0, pair(), PREFER_A, answered_by="web")
+    store.add_comparison(0, 1, pair(), ABSTAIN, answered_by="web")
+    user = build_user(config, domain, store)
+    try:
+        assert (user.desk.first, user.desk.total) == (2, config.loop.budget)
+        assert user.desk.history == [(1, "A"), (2, "can't tell")]
+    finally:
+        user.close()
