@@ -133,6 +133,12 @@ class RunConfig:
         offered = ("rqst", *self.domain_class.baseline_names)
         method = self.method_class.coerce(self.method, offered)
         method = method.resolve(self.domain_class.default_lams)
+        refusal = self.domain_class.no_comparisons
+        if method.feedback != "labels" and refusal:
+            raise ConfigError(
+                f"--method.feedback {method.feedback} asks a person to compare two "
+                f"trajectories, but {refusal}"
+            )
         object.__setattr__(self, "method", method)
 
 

@@ -164,7 +164,8 @@ class Domain(abc.ABC):
         looking at a baseline outside a run)."""
         source = self.baseline_source(name, n)
         no_labels = cast(PaddedSet, None)  # a baseline reads no labels
-        return list(source.propose(LearnerState(ens, no_labels, iteration), key=key))
+        out = list(source.propose(LearnerState(ens, no_labels, iteration), key=key))
+        return [q for q in out if isinstance(q, Query)]
 
     baseline_names: ClassVar[Sequence[str]]
 

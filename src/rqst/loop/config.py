@@ -111,6 +111,10 @@ class MethodConfig:
     is never asked to compare a trajectory with itself."""
 
     def __post_init__(self) -> None:
+        if self.feedback not in FEEDBACKS:
+            raise ConfigError(
+                f"Unknown feedback {self.feedback!r}; choose one of {list(FEEDBACKS)}."
+            )
         if self.name == "rqst":
             if not self.afs:
                 raise ConfigError(
@@ -118,7 +122,10 @@ class MethodConfig:
                     "--method.afs u pos neg n."
                 )
             for spec in self.afs:
-                parse_acquisition(spec)
+                if self.feedback != "comparisons":
+                    parse_acquisition(spec)
+                if self.feedback != "labels":
+                    parse_pair_acquisition(spec)
             if self.af_lams and len(self.af_lams) != len(self.afs):
                 raise ConfigError(
                     f"--method.af-lams has {len(self.af_lams)} values for "
@@ -127,17 +134,10 @@ class MethodConfig:
                 )
             for lam in (*self.af_lams, *(() if self.lam is None else (self.lam,))):
                 check_lambda(lam)
-        if self.feedback not in FEEDBACKS:
-            raise ConfigError(
-                f"Unknown feedback {self.feedback!r}; choose one of {list(FEEDBACKS)}."
-            )
         if self.pair_length < 0:
             raise ConfigError(f"MethodConfig.pair_length must be >= 0, got {self.pair_length}.")
         if self.pair_gap < 0:
             raise ConfigError(f"MethodConfig.pair_gap must be >= 0, got {self.pair_gap}.")
-        if self.name == "rqst" and self.feedback != "labels":
-            for spec in self.afs:
-                parse_pair_acquisition(spec)
         if self.queries_per_iter < 0:
             raise ConfigError("MethodConfig.queries_per_iter must be >= 0.")
         if min(self.prior_scale, self.diversity, self.scale) < 0 or self.visit_every < 1:

@@ -505,7 +505,7 @@ class PairsOf(QuerySource):
         self.labels = labels
 
     def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Pair]:
-        queries = list(self.labels.propose(state, key=key))
+        queries = [q for q in self.labels.propose(state, key=key) if isinstance(q, Query)]
         while len(queries) >= 2:
             a = queries.pop(0)
             i = next(
