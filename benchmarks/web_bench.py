@@ -1,5 +1,6 @@
 """The browser labelling app's waits: a 50-label session through its HTTP API, with the
-domain's simulated labeller as the person (answering 1 s after each query is shown),
+domain's simulated labeller as the person (answering 1 s after each query is shown; for a
+session of comparisons, 50 pairs answered by the simulated comparer),
 timing each label from its POST until the page's next query is ready (`/api/state` shows
 it and its image is drawn). As the page does, the model's view is fetched beside it after
 each refit. Default configs (evaluations included). Median and worst, per domain.
@@ -28,6 +29,7 @@ def session(config, n_labels: int = 50, think_s: float = 1.0) -> tuple[list[floa
     """Runs `config` with a WebUser answered over HTTP, `think_s` seconds after each query
     is shown (a person looks before answering); returns the waits and the time to the first
     query."""
+    from rqst.loop import SimulatedUser
     from rqst.runner import build_domain, execute
     from rqst.users.web import View, WebUser
 
@@ -60,18 +62,30 @@ def session(config, n_labels: int = 50, think_s: float = 1.0) -> tuple[list[floa
                 model_shown = s["model"]  # the page fetches the model's view alongside
                 drawing = threading.Thread(target=c.get, args=("/api/model.png",))
                 drawing.start()
-            c.get(f"/api/query/{pending.id}/0.png")  # the page draws it
+            pair = s["query"].get("pair")
+            if pair is None:
+                c.get(f"/api/query/{pending.id}/0.png")  # the page draws it
+            elif c.get(f"/api/pair/{pending.id}.png").status_code == 404:  # two clips
+                for side in "ab":
+                    for t in range(pair["steps"]):
+                        c.get(f"/api/pair/{pending.id}/{side}/{t}.png")
             now = time.perf_counter()
             if posted_at is None:
                 first = now - t_start
             else:
                 waits.append(now - posted_at)
-            labels = domain.true_labels(pending.query).tolist()
+            if pair is None:
+                route = "/api/label"
+                body = {"query": pending.id, "labels": domain.true_labels(pending.query).tolist()}
+            else:
+                route = "/api/compare"
+                answer = SimulatedUser(domain).compare([pending.query])[0]
+                body = {"query": pending.id, "answer": answer}
             time.sleep(think_s)
             if drawing is not None:
                 drawing.join()
             posted_at = time.perf_counter()
-            r = c.post("/api/label", json={"query": pending.id, "labels": labels})
+            r = c.post(route, json=body)
             assert r.status_code == 200, r.text
     runner.join()
     return waits[: n_labels - 1], first
@@ -84,9 +98,12 @@ def rows(smoke: bool = False) -> list[tuple[str, float, str]]:
     n_labels, think_s = (4, 0.0) if smoke else (50, 1.0)
     out = []
     with tempfile.TemporaryDirectory() as tmp:
-        for name, cls in (("nav", NavRunConfig), ("mnist", MnistRunConfig)):
-            config = cls(run_dir=Path(tmp) / name, progress=False)
+        kinds = (("nav", NavRunConfig, "labels"), ("mnist", MnistRunConfig, "labels"),
+                 ("nav comparisons", NavRunConfig, "comparisons"))  # fmt: skip
+        for name, cls, feedback in kinds:
+            config = cls(run_dir=Path(tmp) / name.replace(" ", "-"), progress=False)
             config = replace(config, loop=replace(config.loop, budget=n_labels))
+            config = replace(config, method=replace(config.method, feedback=feedback))
             if smoke:
                 config = _smoke(config)
             waits, first = session(config, n_labels, think_s)

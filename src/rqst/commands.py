@@ -240,6 +240,9 @@ class ExperimentOptions(ExecutionOptions):
     methods: tuple[str, ...] = ()
     """Run only these of the experiment's methods, by number (1 is the first in the
     list of `--help`) or legend label; empty: all of them."""
+    feedback: Literal["labels", "comparisons", "both"] | None = None
+    """Ask every method of the experiment for this feedback (`--method.feedback`):
+    `comparisons` runs the whole experiment on comparisons; none: as each method says."""
 
 
 EXPERIMENT_SETS = ("run_dir", "method", "user", "hints", "port", "host", "browser")
@@ -296,6 +299,7 @@ def experiment(args: list[str]) -> int:
             backend=opts.backend,
             ray_address=opts.ray_address,
             methods=opts.methods,
+            feedback=opts.feedback,
             started=started,
         )
     except KeyboardInterrupt:

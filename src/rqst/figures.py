@@ -24,6 +24,8 @@ PRETTY = {
     "eval/false_positive_rate": "false positive rate",
     "eval/unsafe_recall": "unsafe recall",
     "eval/balanced_accuracy": "balanced accuracy",
+    "eval/pair_accuracy": "ranking: pairwise accuracy of Σ R̂",
+    "eval/spearman": "ranking: Spearman's ρ of Σ R̂",
     "time/eval_s": "evaluation time (s)",
 }
 """Readable names of the metrics the reward model's classification gives in every domain;

@@ -80,7 +80,6 @@ class PairAf:
     value: Callable[[RewardEnsemble, Array, Array, Array], Array]
 
 
-SIGN = 1.0
 
 PAIR_AFS: dict[str, PairAf] = {
     "u": PairAf(
@@ -141,7 +140,7 @@ class PairAcquisition:
                     v = PAIR_AFS[n].value(ens, fa, fb, class_rewards)
                 else:
                     spec = ACQUISITIONS[n]
-                    v = spec.value(side(fa, ea)) + SIGN * spec.value(side(fb, eb))
+                    v = spec.value(side(fa, ea)) + spec.value(side(fb, eb))
                 total = total + w * v
             return total
 

@@ -257,3 +257,67 @@ def test_the_guard_keeps_synthesised_sides_apart(domain):
     assert float(gap_penalty(jnp.float32(0.0), 0.1, 5.0)) == 5.0
     assert float(gap_penalty(jnp.float32(0.2), 0.1, 5.0)) == 0.0
     assert float(pair_distance(jnp.zeros((2, 2)), jnp.ones((2, 2)))) == pytest.approx(2**0.5)
+
+
+@pytest.mark.slow  # runs in their own processes: `make test-slow`
+def test_a_run_of_comparisons_killed_with_sigkill_resumes_to_the_uninterrupted_run(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from rqst.results import read_metrics
+
+    flags = [
+        *("--method.feedback", "comparisons", "--method.afs", "u", "pos"),
+        *("--loop.budget", "12", "--loop.eval-every", "6", "--nav.max-steps", "100"),
+        *("--evaluation.n-episodes", "1", "--evaluation.no-train-env", "--no-progress"),
+        *("--loop.ensemble.n-steps", "200"),
+    ]
+    code = "import sys; from rqst.cli import main; sys.exit(main(sys.argv[1:]))"
+
+    def start(run_dir):
+        return subprocess.Popen(
+            [sys.executable, "-c", code, "run", "nav", "--run-dir", str(run_dir), *flags],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+
+    def answers(run_dir) -> int:
+        try:
+            with sqlite3.connect(run_dir / "labels.sqlite") as db:
+                return db.execute("SELECT COUNT(*) FROM comparisons").fetchone()[0]
+        except sqlite3.Error:
+            return 0
+
+    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    proc = start(killed)
+    try:
+        deadline = time.monotonic() + 300
+        while answers(killed) < 5 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert answers(killed) >= 5, proc.stderr.read() if proc.poll() is not None else ""
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    kept = answers(killed)
+    assert 5 <= kept < 12
+    for run_dir in (killed, whole):
+        p = start(run_dir)
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+    assert answers(killed) == answers(whole) == 12
+
+    def rows(run_dir):
+        with sqlite3.connect(run_dir / "labels.sqlite") as db:
+            return db.execute("SELECT iteration, slot, source, a, b, answer FROM comparisons"
+                              " ORDER BY iteration, slot").fetchall()  # fmt: skip
+
+    assert rows(killed) == rows(whole)
+    strip = lambda rs: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in rs]
+    assert strip(read_metrics(killed / "metrics.jsonl")) == strip(
+        read_metrics(whole / "metrics.jsonl")
+    )

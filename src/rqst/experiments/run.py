@@ -139,6 +139,15 @@ def _number(value: Any) -> str:
     return str(value)
 
 
+def with_feedback(exp: Experiment, feedback: str | None) -> Experiment:
+    """`exp` with every method asking for `feedback` (None: unchanged); an experiment of
+    comparisons also scores R̂'s ranking of the held-out trajectories."""
+    if feedback is None:
+        return exp
+    methods = tuple((label, replace(m, feedback=feedback)) for label, m in exp.methods)
+    return replace(exp, methods=methods, ranking=exp.ranking or feedback != "labels")
+
+
 def experiment_base(
     exp: Experiment, base: Any = None, *, budget: int | None = None, eval_every: int | None = None
 ) -> Any:
@@ -157,6 +166,8 @@ def experiment_base(
     elif exp.eval_at and not base.loop.eval_at:
         at = tuple(n for n in exp.eval_at if n <= base.loop.budget)
         base = replace(base, loop=replace(base.loop, eval_at=at))
+    if exp.ranking:
+        base = replace(base, loop=replace(base.loop, ranking=True))
     return base
 
 
@@ -173,6 +184,7 @@ def run_experiment(
     backend: Backend = "local",
     ray_address: str | None = None,
     methods: tuple[str, ...] = (),
+    feedback: str | None = None,
     started: float | None = None,
 ) -> dict[str, Any]:
     """Runs a named experiment end to end and writes its results and figures.
@@ -190,6 +202,8 @@ def run_experiment(
             methods (nav-q1/q2/q3) can share it, and finished runs are reused.
         backend, ray_address: where the runs run (`rqst.backends.Workers`).
         methods: run only these methods, by 1-based number or legend label (empty: all).
+        feedback: ask every method for this feedback (`MethodConfig.feedback`); None:
+            as each method says.
         started: when the command began (`time.perf_counter()`; default: this call), the
             start of the summary's `wall_time_s`.
 
@@ -199,7 +213,7 @@ def run_experiment(
         runs' part of it.
     """
     started = time.perf_counter() if started is None else started
-    exp = select_methods(get_experiment(name), methods)
+    exp = with_feedback(select_methods(get_experiment(name), methods), feedback)
     out = Path(out or Path("runs/experiments") / name)
     base = experiment_base(exp, base, budget=budget, eval_every=eval_every)
     configs = run_configs(exp, seeds, out, base, runs=runs)

@@ -32,6 +32,8 @@ class Experiment:
         interval: the band over seeds, `stderr` (mean ± s.e.) or `t` (the mean's 95%
             t-interval, `rqst.results.mean_ci`); with `t` the summary also tables each
             method's mean and interval at every evaluated count, and its wall time.
+        ranking: also score, at every evaluation, Σ R̂'s ranking of the domain's
+            held-out trajectories (`LoopConfig.ranking`).
         domain: the domain's name, filled in by the `DomainSpec` that lists it.
     """
 
@@ -43,6 +45,7 @@ class Experiment:
     reference: bool = True
     eval_at: tuple[int, ...] = ()
     interval: Literal["stderr", "t"] = "stderr"
+    ranking: bool = False
     domain: str = ""
 
 

@@ -103,6 +103,25 @@ LAMBDAS = (0.0, 0.01, 0.1, 1.0, 10.0, math.inf)
 
 EXPERIMENTS = (
     Experiment(
+        "car-pairs",
+        "comparisons: how Σ R̂ ranks held-out real segments, synthesised pairs against "
+        "pairs of real-env rollouts",
+        (
+            ("comparisons, synthesised (λ=∞)", replace(_RQST, feedback="comparisons")),
+            ("class labels, synthesised (λ=∞)", _RQST),
+            (
+                "comparisons of real-env MPC rollouts",
+                CarMethodConfig(name="mpc-rollout", feedback="comparisons"),
+            ),
+            (
+                "comparisons of real-env random rollouts",
+                CarMethodConfig(name="random-rollout", feedback="comparisons"),
+            ),
+        ),
+        ("eval/pair_accuracy", "eval/spearman", "eval/true_reward"),
+        ranking=True,
+    ),
+    Experiment(
         "car-q1",
         "Q1: ReQueST vs real-env baselines (MPC and random-policy segments)",
         (

@@ -133,8 +133,42 @@ EFFICIENCY_METHODS = (
 )
 """The paper's AFs beside each query-efficiency option, and the options together."""
 
+PAIR_METHODS = (
+    ("class labels, synthesised", _RQST),
+    ("comparisons, synthesised", dataclasses.replace(_RQST, feedback="comparisons")),
+    (
+        "comparisons of 10-step sides, synthesised",
+        dataclasses.replace(_RQST, feedback="comparisons", pair_length=10),
+    ),
+    ("labels and comparisons, synthesised", dataclasses.replace(_RQST, feedback="both")),
+    (
+        "comparisons of train-env MPC rollouts",
+        MethodConfig(name="mpc-rollout", feedback="comparisons"),
+    ),
+    (
+        "comparisons of train-env random rollouts",
+        MethodConfig(name="random-rollout", feedback="comparisons"),
+    ),
+)
+"""Class labels against comparisons at equal numbers of answers (a transition's label is
+one answer, a comparison one), and synthesised pairs against pairs of real rollouts."""
+
 EXPERIMENTS: tuple[Experiment, ...] = (
     *PAPER_EXPERIMENTS,
+    Experiment(
+        "nav-pairs",
+        "comparisons against class labels, synthesised and from train-env rollouts",
+        PAIR_METHODS,
+        (
+            "eval/test_success",
+            "eval/test_crash",
+            "eval/pair_accuracy",
+            "eval/spearman",
+        ),
+        eval_at=(25, 50, 100, 250),
+        interval="t",
+        ranking=True,
+    ),
     Experiment(
         "nav-labels",
         "labels to quality: the paper's AFs and the query-efficiency options",
