@@ -287,7 +287,10 @@ def experiment(args: list[str]) -> int:
         prog=f"rqst experiment {exp.name}",
         description=f"{exp.name}: {exp.title}. Methods: {methods}.",
     )
-    base = cls(**{f.name: getattr(opts.base, f.name) for f in dataclasses.fields(cls)})
+    given = {f.name: getattr(opts.base, f.name) for f in dataclasses.fields(cls)}
+    if opts.feedback is not None:  # the base is checked as the methods will run
+        given["method"] = dataclasses.replace(given["method"], feedback=opts.feedback)
+    base = cls(**given)
     try:
         summary = run_experiment(
             exp.name,

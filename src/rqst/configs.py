@@ -139,6 +139,7 @@ class RunConfig:
                 f"--method.feedback {method.feedback} asks a person to compare two "
                 f"trajectories, but {refusal}"
             )
+        self.loop.check_budget(method)
         object.__setattr__(self, "method", method)
 
 

@@ -253,7 +253,11 @@ class _RewardSaver:
     def __init__(self, config: RunConfig, domain: Domain, fp: str) -> None:
         self.run_dir = Path(config.run_dir)
         skeleton = skeleton_meta(
-            config.loop.ensemble, domain.feature_dim, domain.n_classes, config.method.prior_scale
+            config.loop.ensemble,
+            domain.feature_dim,
+            domain.n_classes,
+            config.method.prior_scale,
+            comparisons=config.method.feedback != "labels",
         )
         self.base = {
             "domain": config.domain_name,

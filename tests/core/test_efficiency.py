@@ -249,8 +249,10 @@ def test_visit_uncertainty_counts_only_where_the_agent_goes():
 
 def test_a_budget_that_would_cut_a_query_is_refused():
     with pytest.raises(ValueError, match="multiple of the query length"):
-        LoopConfig(budget=5, synthesis=SynthesisConfig(length=2))
-    assert LoopConfig(budget=6, synthesis=SynthesisConfig(length=2)).budget == 6
+        LoopConfig(budget=5, synthesis=SynthesisConfig(length=2)).check_budget(MethodConfig())
+    LoopConfig(budget=6, synthesis=SynthesisConfig(length=2)).check_budget(MethodConfig())
+    comparisons = MethodConfig(feedback="comparisons")  # one answer per pair: any budget
+    LoopConfig(budget=5, synthesis=SynthesisConfig(length=2)).check_budget(comparisons)
 
 
 def test_evaluations_at_chosen_label_counts():

@@ -321,3 +321,27 @@ def test_a_run_of_comparisons_killed_with_sigkill_resumes_to_the_uninterrupted_r
     assert strip(read_metrics(killed / "metrics.jsonl")) == strip(
         read_metrics(whole / "metrics.jsonl")
     )
+
+
+@pytest.mark.slow  # two runs of 24 comparisons with a full evaluation each
+def test_synthesised_comparisons_rank_trajectories_better_than_real_rollout_pairs(tmp_path):
+    """On a small budget, comparisons alone teach R̂ the ranking of held-out trajectories
+    (the trap's among them) far better than comparisons of train-env rollouts, which
+    never go near the trap. Ranking, not the agent's success: see the README's results
+    for why an agent on R̂ from comparisons alone does not reliably finish."""
+    nav = NavDomain(NavConfig(max_steps=150), NavEvalConfig(n_episodes=1, train_env=False, mpc=MPC))
+    loop = LoopConfig(budget=24, eval_every=24, ranking=True, seed=0)
+    scores = {}
+    for name, method in (
+        (
+            "synthesised",
+            MethodConfig(afs=("u", "pos", "neg", "n"), lam=0.0, feedback="comparisons"),
+        ),
+        ("rollouts", MethodConfig(name="random-rollout", feedback="comparisons")),
+    ):
+        d = tmp_path / name
+        d.mkdir()
+        result = run_loop(nav, method, loop, store=LabelStore(d / "l.db", FP), progress=False)
+        scores[name] = result.records[-1]["eval/pair_accuracy"]
+    assert scores["synthesised"] > 0.8
+    assert scores["synthesised"] > scores["rollouts"] + 0.2, scores

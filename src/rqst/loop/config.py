@@ -247,7 +247,15 @@ class LoopConfig:
             raise ConfigError("LoopConfig.budget and eval_every must be >= 1.")
         if any(n < 1 for n in self.eval_at):
             raise ConfigError(f"LoopConfig.eval_at must hold counts >= 1, got {self.eval_at}.")
-        if self.budget % self.synthesis.length:
+
+    def check_budget(self, method: MethodConfig) -> None:
+        """A run of labels alone must spend its budget in whole queries (with comparisons,
+        one answer each, any budget is spent).
+
+        Raises:
+            ConfigError: the budget is not a multiple of the query length.
+        """
+        if method.feedback == "labels" and self.budget % self.synthesis.length:
             raise ConfigError(
                 f"LoopConfig.budget ({self.budget}) must be a multiple of the query length "
                 f"({self.synthesis.length}): queries are labelled whole."

@@ -99,6 +99,7 @@ def run_loop(
         All evaluation records (replayed ones included), the final ensemble and data.
     """
     method = method.resolve(domain.default_lams)
+    loop.check_budget(method)
     user = user or SimulatedUser(domain)
     extra = dict(extra or {})
     # A person at a browser waits for each query: work ahead on a thread while they answer.

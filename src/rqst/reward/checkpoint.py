@@ -29,15 +29,24 @@ def sidecar_path(path: Path) -> Path:
 
 
 def skeleton_meta(
-    config: EnsembleConfig, in_dim: int, n_classes: int, prior_scale: float
+    config: EnsembleConfig,
+    in_dim: int,
+    n_classes: int,
+    prior_scale: float,
+    comparisons: bool = False,
 ) -> dict[str, Any]:
-    """What rebuilds the ensemble's skeleton: its config, input size, classes and β."""
-    return {
+    """What rebuilds the ensemble's skeleton: its config, input size, classes and β, and
+    (only where it was fitted on comparisons, so a model of labels is saved as before)
+    that it holds Bradley–Terry scales."""
+    meta = {
         "config": dataclasses.asdict(config),
         "in_dim": int(in_dim),
         "n_classes": int(n_classes),
         "prior_scale": float(prior_scale),
     }
+    if comparisons:
+        meta["comparisons"] = True
+    return meta
 
 
 def save_ensemble(path: Path, ens: RewardEnsemble, meta: dict[str, Any]) -> None:
@@ -97,6 +106,7 @@ def load_ensemble(path: Path, fix: str) -> tuple[RewardEnsemble, dict[str, Any]]
         config = EnsembleConfig(**{**skel["config"], "hidden": tuple(skel["config"]["hidden"])})
         in_dim, n_classes = int(skel["in_dim"]), int(skel["n_classes"])
         prior_scale = float(skel["prior_scale"])
+        comparisons = bool(skel.get("comparisons", False))
         n_bytes = int(meta["weights_bytes"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(
@@ -110,7 +120,13 @@ def load_ensemble(path: Path, fix: str) -> tuple[RewardEnsemble, dict[str, Any]]
             f"or of another model); {fix}."
         )
     like = eqx.filter_eval_shape(
-        init_ensemble, in_dim, n_classes, config, key=jax.random.key(0), prior_scale=prior_scale
+        init_ensemble,
+        in_dim,
+        n_classes,
+        config,
+        key=jax.random.key(0),
+        prior_scale=prior_scale,
+        comparisons=comparisons,
     )
     try:
         ens = eqx.tree_deserialise_leaves(path, like)
