@@ -414,7 +414,10 @@ def make_trainer(
             assert pairs is not None
             valid = pairs.mask.astype(jnp.float32)
             n_pairs = valid.shape[0]
-            size = config.batch_size or n_pairs
+            # As many transitions a step as a batch of labels (8 pairs at least): a pair of
+            # T-step sides is 2T transitions (Car Racing: 50-step sides).
+            steps = pairs.features_a.shape[1]
+            size = max(8, config.batch_size // steps) if config.batch_size else n_pairs
             p = jnp.where(
                 jnp.sum(valid) > 0, valid / jnp.maximum(jnp.sum(valid), 1.0), 1.0 / n_pairs
             )
