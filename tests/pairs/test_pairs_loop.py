@@ -129,6 +129,19 @@ def test_an_undone_comparison_is_kept_asked_again_and_the_run_is_unchanged(
     assert len(store.comparison_records()) == LOOP.budget
 
 
+class AheadComparer(Comparer):
+    work_ahead = True  # as a person at a browser: pairs are made while they answer
+
+
+@pytest.mark.slow  # a run of the loop: its fit, synthesis and agent compile
+def test_pairs_made_ahead_while_a_person_answers_are_the_pairs_made_in_turn(
+    domain, reference, tmp_path
+):
+    result = run(domain, tmp_path, AheadComparer(domain))
+    assert strip_time(result.records) == strip_time(reference["result"].records)
+    assert np.array_equal(result.pairs.features_b, reference["result"].pairs.features_b)
+
+
 def test_the_store_round_trips_comparisons_and_refuses_a_taken_slot(tmp_path):
     store = LabelStore(tmp_path / "s.db", FP)
     side = lambda x: Query(np.full((2, 2), x, np.float32), np.full((2, 2), x, np.float32),
@@ -276,9 +289,14 @@ def test_a_run_of_comparisons_killed_with_sigkill_resumes_to_the_uninterrupted_r
     ]
     code = "import sys; from rqst.cli import main; sys.exit(main(sys.argv[1:]))"
 
-    def start(run_dir):
+    def start(run_dir, resume=False):
+        args = (
+            ["run", "--resume", str(run_dir)]
+            if resume
+            else ["run", "nav", "--run-dir", str(run_dir), *flags]
+        )
         return subprocess.Popen(
-            [sys.executable, "-c", code, "run", "nav", "--run-dir", str(run_dir), *flags],
+            [sys.executable, "-c", code, *args],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
@@ -305,8 +323,8 @@ def test_a_run_of_comparisons_killed_with_sigkill_resumes_to_the_uninterrupted_r
             proc.kill()
     kept = answers(killed)
     assert 5 <= kept < 12
-    for run_dir in (killed, whole):
-        p = start(run_dir)
+    for run_dir, resume in ((killed, True), (whole, False)):
+        p = start(run_dir, resume)
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err
     assert answers(killed) == answers(whole) == 12

@@ -175,9 +175,18 @@ class PairSynthesisSource(QuerySource):
     """ReQueST's comparisons: one synthesised pair per AF (its pair form,
     :mod:`rqst.pairs`), each through the same model and λ as that AF's label query."""
 
-    def __init__(self, domain: Domain, method: MethodConfig, config: SynthesisConfig) -> None:
+    def __init__(
+        self,
+        domain: Domain,
+        method: MethodConfig,
+        config: SynthesisConfig,
+        *,
+        ahead: Executor | None = None,
+    ) -> None:
         self.names = method.afs
         self.domain = domain
+        self.ahead = ahead
+        self._prepared: dict[tuple[int, int], Future] = {}  # (iteration, slot) → a pair
         self.class_rewards = jnp.asarray(domain.class_rewards)
         scale = method.scale or domain.embed_scale
         acqs = [parse_pair_acquisition(a) for a in method.afs]
@@ -191,6 +200,8 @@ class PairSynthesisSource(QuerySource):
         self.visit_every = method.visit_every
         self._visits: tuple[Any, Any] | None = None
         self._visits_for: int | None = None
+        # A pair whose AF reads no labels may be made while the person answers another.
+        self.use_data = ["data" in a.needs for a in acqs]
         max_reward = float(np.max(np.abs(domain.class_rewards)))
         self.synths = [
             make_pair_synthesiser(
@@ -208,15 +219,18 @@ class PairSynthesisSource(QuerySource):
             self._visits = (jnp.asarray(visits), jnp.ones((len(visits),)))
             self._visits_for = window
         for i, name in enumerate(self.names):
-            out = self.synths[i](
-                state.ensemble,
-                state.data,
-                state.pairs,
-                self.class_rewards,
-                visits=self._visits,
-                key=jax.random.fold_in(key, 0x9A1 + i),
-            )
-            a, b, value, gap, steps, nonfinite = jax.block_until_ready(out)
+            future = self._prepared.get((state.iteration, i))
+            if future is not None:
+                out = take(future, self._synthesise, i, state, key, self._visits)
+            else:
+                out = self._synthesise(i, state, key, self._visits)
+                if self.ahead is not None and not self.use_data[i]:
+                    done: Future = Future()
+                    done.set_result(out)
+                    self._prepared[(state.iteration, i)] = done  # an undo replays it
+            if i == 0 and self.ahead is not None:
+                self._work_ahead(state, key)
+            a, b, value, gap, steps, nonfinite = out
             if bool(nonfinite):
                 print(
                     f"warning: NaN/inf met while synthesising a {name!r} pair at iteration "
@@ -224,6 +238,34 @@ class PairSynthesisSource(QuerySource):
                     file=sys.stderr,
                 )
             yield to_pair(a, b, name, value=float(value), gap=float(gap), steps=int(steps))
+
+    def _synthesise(
+        self, i: int, state: LearnerState, key: PRNGKeyArray, visits: tuple[Any, Any] | None
+    ) -> Any:
+        out = self.synths[i](
+            state.ensemble,
+            state.data,
+            state.pairs,
+            self.class_rewards,
+            visits=visits,
+            key=jax.random.fold_in(key, 0x9A1 + i),
+        )
+        return jax.block_until_ready(out)
+
+    def _work_ahead(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """While the person answers this iteration's first pair, the pairs whose AF reads
+        only R̂ are synthesised on `self.ahead`'s thread, from arguments taken now (R̂
+        does not change within an iteration, so each equals the pair made in turn)."""
+        assert self.ahead is not None
+        if any(k[0] == state.iteration for k in self._prepared if k[1] > 0):
+            return  # sent already (an undo replays the iteration)
+        state = dataclasses.replace(state)
+        self._prepared = {k: v for k, v in self._prepared.items() if k[0] == state.iteration}
+        for i in range(1, len(self.synths)):
+            if not self.use_data[i]:
+                self._prepared[(state.iteration, i)] = self.ahead.submit(
+                    self._synthesise, i, state, key, self._visits
+                )
 
 
 class MixedSource(QuerySource):
@@ -267,7 +309,7 @@ def make_source(
         if method.name == "rqst":
             steps = pair_steps(domain, method, loop)
             config = dataclasses.replace(loop.synthesis, length=steps)
-            pairs = PairSynthesisSource(domain, method, config)
+            pairs = PairSynthesisSource(domain, method, config, ahead=ahead)
         else:
             if method.name not in domain.baseline_names:
                 domain.baseline_source(method.name, n)  # the error naming the baselines
