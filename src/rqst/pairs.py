@@ -80,7 +80,6 @@ class PairAf:
     value: Callable[[RewardEnsemble, Array, Array, Array], Array]
 
 
-
 PAIR_AFS: dict[str, PairAf] = {
     "u": PairAf(
         "u",
