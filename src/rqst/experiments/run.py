@@ -144,7 +144,10 @@ def with_feedback(exp: Experiment, feedback: str | None) -> Experiment:
     comparisons also scores R̂'s ranking of the held-out trajectories."""
     if feedback is None:
         return exp
-    methods = tuple((label, replace(m, feedback=feedback)) for label, m in exp.methods)
+    methods = tuple(
+        (label, replace(m, feedback=feedback))  # type: ignore[arg-type]  # checked by MethodConfig
+        for label, m in exp.methods
+    )
     return replace(exp, methods=methods, ranking=exp.ranking or feedback != "labels")
 
 
