@@ -317,10 +317,10 @@ def test_a_run_of_comparisons_killed_with_sigkill_resumes_to_the_uninterrupted_r
             time.sleep(0.05)
         assert answers(killed) >= 5, proc.stderr.read() if proc.poll() is not None else ""
         proc.send_signal(signal.SIGKILL)
-        proc.wait(30)
     finally:
         if proc.poll() is None:
             proc.kill()
+        proc.communicate(timeout=30)  # reaped, its pipe closed
     kept = answers(killed)
     assert 5 <= kept < 12
     for run_dir, resume in ((killed, True), (whole, False)):
