@@ -224,7 +224,15 @@ def fd_check(f, x, eps=1e-3):
         assert g.ravel()[i] == pytest.approx(num, rel=0.05, abs=2e-3)
 
 
-@pytest.mark.parametrize("name", ["u", "uvar", "pos", "n"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param("u", marks=pytest.mark.slow),  # compiles a Bradley–Terry pair AF's grad
+        "uvar",
+        "pos",
+        pytest.param("n", marks=pytest.mark.slow),
+    ],
+)
 def test_pair_af_gradients_match_finite_differences(name):
     ens = init_ensemble(
         2, 3, EnsembleConfig(hidden=(16, 16)), key=jax.random.key(1), comparisons=True
@@ -245,6 +253,7 @@ def test_identical_sides_carry_no_information_whatever_the_members_say():
     assert float(pair_information(ens, x, x[::-1] * 0.3, REWARDS)) > 0
 
 
+@pytest.mark.slow  # four syntheses of 300 Adam steps, twice compiled
 def test_the_guard_keeps_synthesised_sides_apart(domain):
     """J_n summed over two sides is largest with both at the state farthest from the data
     (the far corner): without the guard the sides meet there; with it they stay at least

@@ -69,6 +69,7 @@ def test_targets_equal_is_half_and_cant_tell_is_never_trained_on():
     assert mask.tolist() == [True, True, True, False]
 
 
+@pytest.mark.slow  # a compiled fit of 200 steps
 def test_a_fit_on_comparisons_of_a_known_linear_reward_recovers_its_ranking():
     rng = np.random.default_rng(0)
     w = np.array([1.0, -0.5])

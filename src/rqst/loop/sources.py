@@ -314,11 +314,11 @@ def make_source(
             if method.name not in domain.baseline_names:
                 domain.baseline_source(method.name, n)  # the error naming the baselines
             pairs = domain.pair_baseline_source(method.name, n, pair_steps(domain, method, loop))
-    if labels is not None and pairs is not None:
-        return MixedSource(labels, pairs)
-    source = labels or pairs
-    assert source is not None
-    return source
+    if pairs is None:
+        return labels  # type: ignore[return-value]  # labels alone: set above
+    if labels is None:
+        return pairs
+    return MixedSource(labels, pairs)
 
 
 def pair_steps(domain: Domain, method: MethodConfig, loop: LoopConfig) -> int:
