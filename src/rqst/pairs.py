@@ -24,7 +24,6 @@ initialisations.
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -36,6 +35,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from rqst._tracing import note_trace
 from rqst.acquisition import (
+    _TERM,
     ACQUISITIONS,
     AfContext,
     _reference_sample,
@@ -90,10 +90,6 @@ PAIR_AFS: dict[str, PairAf] = {
     "uvar": PairAf("uvar", "J_uvar", "variance over members of P(A better than B)", pair_variance),
 }
 """AFs of pairs of their own; every other name is a label AF summed over the sides."""
-
-_TERM = re.compile(
-    r"^\s*(?:(?P<w>[0-9]*\.?[0-9]+(?:e-?[0-9]+)?)\s*\*\s*)?(?P<n>[a-z][a-z0-9_]*)\s*$"
-)
 
 
 @dataclass(frozen=True)

@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests.conftest import TINY_MPC
 
-from rqst.agent import MpcConfig
 from rqst.domains.mnist.run import MnistRunConfig
 from rqst.domains.nav.config import NavConfig, NavEvalConfig, NavMethodConfig
 from rqst.domains.nav.domain import NavDomain
@@ -30,14 +30,7 @@ from rqst.store import LabelStore
 from rqst.synthesis import SynthesisConfig
 from rqst.types import ABSTAIN, EQUAL, PREFER_A, ComparisonSet, LabelledSet, Pair, Query
 
-MPC = MpcConfig(
-    horizon=100,
-    replan_every=50,
-    action_repeat=5,
-    n_restarts=2,
-    first=OptimConfig(lr=0.1, max_steps=20, patience=10),
-    replan=OptimConfig(lr=0.1, max_steps=10, patience=5),
-)
+MPC = TINY_MPC
 LOOP = LoopConfig(
     budget=6,
     eval_every=2,

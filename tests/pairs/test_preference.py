@@ -52,7 +52,6 @@ def test_bt_log_likelihood_matches_a_hand_computation():
 
 def test_member_preferences_are_sigmoids_of_scaled_return_gaps():
     ens = init_ensemble(2, 3, EnsembleConfig(), key=jax.random.key(0), comparisons=True)
-    ens = jax.tree.map(lambda x: x, ens)
     a, b = jnp.asarray([[0.1, 0.2], [0.3, 0.9]]), jnp.asarray([[0.8, 0.1], [0.5, 0.5]])
     gap = member_returns(ens, a, REWARDS) - member_returns(ens, b, REWARDS)
     # Hand: each member's return is Σ_t Σ_c softmax(logits)_c R_c.

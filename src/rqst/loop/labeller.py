@@ -197,8 +197,7 @@ class Comparer(Labeller):
             a = np.array([rng.choice(n, p=self.matrix[k]) for k in a])
             b = np.array([rng.choice(n, p=self.matrix[k]) for k in b])
         r_a, r_b = float(rewards[a].sum()), float(rewards[b].sum())
-        scale = float(np.max(np.abs(rewards))) if rewards.size else 1.0
-        answer = true_comparison(r_a, r_b, scale)
+        answer = true_comparison(r_a, r_b, float(np.max(np.abs(rewards))))
         if self.config.temperature and answer != EQUAL:
             p_a = 1.0 / (1.0 + np.exp(-(r_a - r_b) / self.config.temperature))
             answer = PREFER_A if rng.uniform() < p_a else PREFER_B

@@ -13,9 +13,9 @@ agent plans on one R̂, and with one model both likelihoods move that R̂; J_u's
 disagreement, J_+ / J_-, the classification metrics, saved checkpoints and every
 domain's agent read it unchanged. Each member's r_i is still one scalar per input, a
 reward bounded by the class rewards; the scale s_i lets a member be as sure of an answer
-as the data say without stretching r_i (with s fixed at 1, "good beats neutral" answers
-would push neutral states towards R_unsafe to widen a return gap of at most R_good −
-R_neutral).
+as the data say without stretching r_i (with s fixed at 1, a sure "good beats neutral"
+could only be fitted by widening a return gap bounded by R_good − R_neutral, i.e. by
+pushing neutral states down: an argument, not a measurement).
 """
 
 from __future__ import annotations
