@@ -139,10 +139,15 @@ def _script(*argv: str) -> str:
 
 @pytest.mark.slow
 def test_web_bench():
-    """A 4-label session through the labelling app's HTTP API per domain (no browser;
-    second tier for its cost: two runs behind the app's server, about 45 s)."""
+    """A 4-answer session through the labelling app's HTTP API per domain and one of nav
+    comparisons (no browser; second tier for its cost: three runs behind the app's
+    server, about 80 s)."""
     rows = _rows(_script("web_bench.py", "--smoke"), "web_bench")
-    assert len(rows) == 6
+    for name in ("nav", "mnist", "nav comparisons"):
+        assert f"{name} web: first query ready after start" in rows, (name, rows)
+        assert f"{name} web: label → next query, median of 3" in rows, (name, rows)
+        assert f"{name} web: label → next query, worst" in rows, (name, rows)
+    assert len(rows) == 9, rows
 
 
 @pytest.mark.slow
