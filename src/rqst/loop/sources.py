@@ -187,6 +187,7 @@ class PairSynthesisSource(QuerySource):
         self.domain = domain
         self.ahead = ahead
         self._prepared: dict[tuple[int, int], Future] = {}  # (iteration, slot) → a pair
+        self._compiling: dict[int, Future] = {}  # slot → a compile-only synthesis
         self.class_rewards = jnp.asarray(domain.class_rewards)
         scale = method.scale or domain.embed_scale
         acqs = [parse_pair_acquisition(a) for a in method.afs]
@@ -211,14 +212,30 @@ class PairSynthesisSource(QuerySource):
             for acq, lam in zip(acqs, method.lambdas, strict=True)
         ]  # fmt: skip
 
-    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Pair]:
+    def warm_up(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """Compiles every AF's pair synthesiser on `self.ahead`'s thread (one run each,
+        results discarded) while the loop fits R̂ on D (without it, the first pair of each
+        AF waited 2–4 s on nav)."""
+        assert self.ahead is not None
+        self._imagine_visits(state, key)  # the arguments' shapes, as a round will have them
+        self._visits_for = None  # imagined on the unfitted R̂: the first round imagines anew
+        for i in range(len(self.synths)):
+            self._compiling[i] = self.ahead.submit(self._synthesise, i, state, key, self._visits)
+
+    def _imagine_visits(self, state: LearnerState, key: PRNGKeyArray) -> None:
+        """(Pair AFs of visited states) the agent's visits, re-imagined on the current R̂
+        every `visit_every` iterations."""
         window = state.iteration // self.visit_every
         if self.use_visits and self._visits_for != window:
             visits = self.domain.agent_visits(state.ensemble, key=jax.random.fold_in(key, 0x715175))
             assert visits is not None
             self._visits = (jnp.asarray(visits), jnp.ones((len(visits),)))
             self._visits_for = window
+
+    def propose(self, state: LearnerState, *, key: PRNGKeyArray) -> Iterator[Pair]:
+        self._imagine_visits(state, key)
         for i, name in enumerate(self.names):
+            settle(self._compiling.pop(i, None))
             future = self._prepared.get((state.iteration, i))
             if future is not None:
                 out = take(future, self._synthesise, i, state, key, self._visits)
