@@ -79,6 +79,10 @@ REFERENCE_STYLES = {
 """Line style and legend label of each named reference line (others: dash-dot, by name)."""
 
 
+X_LABELS = "labelled queries (transitions)"
+"""The x-axis of a learning curve whose runs answer by labels alone."""
+
+
 def plot_metric(
     rows: Sequence[dict[str, Any]],
     metric: str,
@@ -88,10 +92,12 @@ def plot_metric(
     names: Mapping[str, str] | None = None,
     ax: Axes | None = None,
     band: str = "stderr",
+    xlabel: str = X_LABELS,
 ) -> Axes:
     """Mean across seeds of `metric` vs labelled queries, one line a method, in a band of
     ± standard error (`band="stderr"`) or the mean's 95% t-interval (`"t"`); no band
-    where a method has fewer than two seeds."""
+    where a method has fewer than two seeds. (`xlabel`: the x-axis' title, for what the
+    runs counted.)"""
     ax = ax or plt.gca()
     for i, method in enumerate(methods):
         xs, mean, lo, hi, counts = _stats(rows, method, metric, band)
@@ -116,7 +122,7 @@ def plot_metric(
         if value is not None:
             dash, label = REFERENCE_STYLES.get(name, ("-.", name))
             ax.axhline(value, color="black", ls=dash, lw=1, label=label)
-    ax.set_xlabel("labelled queries (transitions)")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(pretty(metric, names))
     ax.margins(x=0.02, y=0.06)
     ax.grid(alpha=0.3)
@@ -184,12 +190,15 @@ def draw_experiment(out: Path) -> list[Path]:
     lam_panels = summary.get("kind") == "lambda"
     band = summary.get("interval", "stderr")
     n = len(metrics) * (2 if lam_panels else 1)
+    # A comparison is one answer, as a transition's label is (MethodConfig.label: "+pairs").
+    compares = any("+pairs" in str(info.get("config", "")) for info in summary["methods"].values())
+    xlabel = "answers (transitions labelled or pairs compared)" if compares else X_LABELS
     with plt.rc_context({"font.size": 11, "axes.titlesize": 12, "legend.fontsize": 9}):
         fig, flat = _metric_grid(n, max_cols=3, panel=(5.4, 4.3))
         for i, metric in enumerate(metrics):
             plot_metric(
                 rows, metric, labels, reference=summary.get("reference"), names=names,
-                ax=flat[i], band=band,
+                ax=flat[i], band=band, xlabel=xlabel,
             )  # fmt: skip
         if lam_panels:
             lams = [
