@@ -5,9 +5,10 @@ the best iterate) maximises Σ_t R̂ over a horizon of H steps, scoring every st
 will visit, by Adam on free action variables (shooting through the model's mean dynamics).
 It starts from the best few of many candidate plans, scored before any gradient step: the
 previous plan, shifted (warm start), straight-line headings spread over all directions,
-and two-leg detours (one heading, then another). A flat learned reward far from anything
-labelled cannot leave it standing still, a wall or corner that passes no gradient cannot
-hold it, and a detour around the trap is among the starts whichever side it lies on.
+and two-leg detours (one heading, then another); optionally (`n_dwell`) plans that go
+and then stop. A flat learned reward far from anything labelled cannot leave it standing
+still, a wall or corner that passes no gradient cannot hold it, and a detour around the
+trap is among the starts whichever side it lies on.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
 from rqst.errors import ConfigError
+from rqst.fields import LATER
 from rqst.generative.base import MarkovModel
 from rqst.optimize import OptimConfig
 from rqst.planner import PlannerConfig
@@ -55,6 +57,14 @@ class MpcConfig(PlannerConfig):
     """Adam settings for each warm-started replan."""
     heading_scale: float = 3.0
     """Magnitude of the free variables of the straight-line starts (near full speed)."""
+    n_dwell: int = field(default=0, metadata=LATER)
+    """Of the candidates, how many go along a heading and then stay where they are (0:
+    none). Straight lines and detours cross a region rather than stop in it; with plans
+    that stop, the best plan can go to the highest R̂ it reaches and stay. Measured on nav
+    at 250 answers (README, comparisons): with labels it changes nothing (test success
+    1.00, 5 seeds); with R̂ from comparisons alone, whose trap costs ~1 a step rather
+    than 10, plans that stay in the goal are worth crossing the trap for (crashes 0.00 →
+    0.44, 10 seeds)."""
 
     def __post_init__(self) -> None:
         if self.action_repeat < 1:
@@ -64,6 +74,11 @@ class MpcConfig(PlannerConfig):
             raise ConfigError(
                 f"MpcConfig.horizon ({self.horizon}) and replan_every ({self.replan_every}) "
                 f"must be multiples of action_repeat ({self.action_repeat})."
+            )
+        if not 0 <= self.n_dwell <= self.n_candidates:
+            raise ConfigError(
+                f"MpcConfig.n_dwell must be in 0..n_candidates ({self.n_candidates}), got "
+                f"{self.n_dwell}."
             )
         if self.n_candidates < self.n_restarts:
             raise ConfigError(
@@ -118,6 +133,18 @@ def detour_starts(
     return scale * jnp.where(first_leg, out[:, None, :], back[:, None, :])
 
 
+def dwell_starts(
+    n: int, n_free: int, action_dim: int, scale: float, *, key: PRNGKeyArray
+) -> Float[Array, "n K a"]:
+    """Plans that go along a random heading and, at a random switch point, stop (free
+    variables 0: no motion)."""
+    k_out, k_switch = jax.random.split(key)
+    out = _headings(jax.random.uniform(k_out, (n,), maxval=2 * jnp.pi), action_dim)
+    switch = jax.random.randint(k_switch, (n, 1, 1), 1, max(n_free, 2))
+    first_leg = jnp.arange(n_free)[None, :, None] < switch
+    return scale * jnp.where(first_leg, out[:, None, :], 0.0)
+
+
 def _headings(angles: Float[Array, " n"], action_dim: int) -> Float[Array, "n a"]:
     direction = jnp.zeros((angles.shape[0], action_dim)).at[:, 0].set(jnp.cos(angles))
     return direction.at[:, 1].set(jnp.sin(angles)) if action_dim > 1 else direction
@@ -139,14 +166,16 @@ def plan(
         The best free action variables and their predicted return.
     """
     k_head, k_detour = jax.random.split(key)
-    n_head = config.n_candidates // 2
+    n_moving = config.n_candidates - config.n_dwell
+    n_head = n_moving // 2
     args = (config.n_free, model.action_dim, config.heading_scale)
-    candidates = jnp.concatenate(
-        [
-            heading_starts(n_head, *args, key=k_head),
-            detour_starts(config.n_candidates - n_head, *args, key=k_detour),
-        ]
-    )
+    starts = [
+        heading_starts(n_head, *args, key=k_head),
+        detour_starts(n_moving - n_head, *args, key=k_detour),
+    ]
+    if config.n_dwell:
+        starts.append(dwell_starts(config.n_dwell, *args, key=jax.random.fold_in(key, 0xD0)))
+    candidates = jnp.concatenate(starts)
 
     def score(free: Array) -> Array:
         return plan_return(model, ens, class_rewards, z0, free, config.action_repeat)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from tests.reference import member_probs_np
 
-from rqst.agent import MpcConfig, heading_starts, mpc_episode, plan_return
+from rqst.agent import MpcConfig, dwell_starts, heading_starts, mpc_episode, plan, plan_return
 from rqst.domains.nav.config import NavConfig
 from rqst.domains.nav.domain import NavDomain, fit_upper_bound
 from rqst.domains.nav.env import GOOD, UNSAFE, NavFunctionalEnv, label_state
@@ -184,3 +184,40 @@ def test_mpc_routes_around_the_trap_where_straight_starts_stall():
 def test_mpc_config_rejects(kwargs):
     with pytest.raises(ValueError, match="MpcConfig"):
         MpcConfig(**kwargs)
+
+
+def test_dwell_starts_go_along_a_heading_and_then_stop():
+    starts = np.asarray(dwell_starts(8, 10, 2, 3.0, key=jax.random.key(0)))
+    assert starts.shape == (8, 10, 2)
+    norms = np.linalg.norm(starts, axis=-1)
+    moving = norms > 0
+    for free, norm, go in zip(starts, norms, moving, strict=True):
+        k = int(go.sum())
+        assert 1 <= k < 10 and go[:k].all()  # a first leg, then nothing but standing still
+        np.testing.assert_allclose(norm[:k], 3.0, rtol=1e-5)  # at full speed, one heading
+        np.testing.assert_allclose(free[:k], np.broadcast_to(free[0], (k, 2)))
+    assert len({round(float(np.arctan2(p[0, 1], p[0, 0])), 3) for p in starts}) == 8
+
+
+def test_mpc_config_rejects_more_dwell_candidates_than_candidates():
+    with pytest.raises(ValueError, match="n_dwell"):
+        MpcConfig(n_candidates=8, n_dwell=9)
+
+
+@pytest.mark.slow
+def test_a_plan_with_dwell_candidates_stays_where_the_reward_is_highest(oracle_ensemble):
+    """Started in the middle of the goal (the model does not end the episode there), the
+    best dwell candidate stops at once: every step of the plan is scored in the goal.
+    (Moving plans get there only by Adam's refinement slowing them down, and not all the
+    way: 97.9 of 100. Second tier: two planners compile.)"""
+    z0 = jnp.asarray(CFG.goal_center, jnp.float32)
+    rewards = jnp.asarray(REWARDS)
+    returns = {}
+    for n_dwell in (0, 16):
+        mpc = MpcConfig(horizon=100, replan_every=20, n_candidates=32, n_dwell=n_dwell)
+        _, value = eqx.filter_jit(plan)(
+            model(), oracle_ensemble, rewards, z0, None, mpc, key=jax.random.key(0)
+        )
+        returns[n_dwell] = float(value)
+    assert returns[16] > 0.99 * 100 * CFG.reward_good, returns  # stays in the goal
+    assert returns[16] > returns[0], returns
