@@ -8,7 +8,9 @@ each refit. Default configs (evaluations included). Median and worst, per domain
     python benchmarks/web_bench.py [--smoke]
 
 `--smoke`: 4-label sessions answered at once, on the tiny configs of `run.py --smoke` (a
-check that it runs, not a timing).
+check that it runs, not a timing). `--carracing DIR`: also Car Racing's sessions, 16
+label queries and 16 comparisons, on the world model prepared in DIR (about 25 minutes
+on a 2-core CPU, most of it the two evaluations each run makes).
 """
 
 from __future__ import annotations
@@ -106,16 +108,38 @@ def rows(smoke: bool = False) -> list[tuple[str, float, str]]:
             config = replace(config, method=replace(config.method, feedback=feedback))
             if smoke:
                 config = _smoke(config)
-            waits, first = session(config, n_labels, think_s)
-            out += [
-                (f"{name} web: first query ready after start", first, ""),
-                (
-                    f"{name} web: label → next query, median of {len(waits)}",
-                    statistics.median(waits),
-                    "≤ 0.3 s",
-                ),
-                (f"{name} web: label → next query, worst", max(waits), "≤ 1 s"),
-            ]
+            out += _rows(name, *session(config, n_labels, think_s))
+    return out
+
+
+def _rows(name: str, waits: list[float], first: float) -> list[tuple[str, float, str]]:
+    return [
+        (f"{name} web: first query ready after start", first, ""),
+        (f"{name} web: label → next query, median of {len(waits)}",
+         statistics.median(waits), "≤ 0.3 s"),
+        (f"{name} web: label → next query, worst", max(waits), "≤ 1 s"),
+    ]  # fmt: skip
+
+
+def carracing_rows(prepared: Path, n_answers: int = 16) -> list[tuple[str, float, str]]:
+    """Car Racing's sessions (labels, then comparisons; `n_answers` each) on the world
+    model prepared in `prepared`, default configs but one evaluation, at the end."""
+    from rqst.domains.carracing.config import CarRacingConfig
+    from rqst.domains.carracing.run import CarRacingRunConfig
+
+    world = CarRacingConfig(prepared=prepared, prepare_missing=False)
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for feedback in ("labels", "comparisons"):
+            name = "carracing" if feedback == "labels" else "carracing comparisons"
+            config = CarRacingRunConfig(
+                run_dir=Path(tmp) / feedback, progress=False, carracing=world
+            )
+            per_answer = config.loop.synthesis.length if feedback == "labels" else 1
+            budget = n_answers * per_answer  # a label query is `length` labels, a pair one
+            loop = replace(config.loop, budget=budget, eval_every=budget)
+            config = replace(config, loop=loop, method=replace(config.method, feedback=feedback))
+            out += _rows(name, *session(config, n_answers, think_s=1.0))
     return out
 
 
@@ -137,9 +161,18 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--smoke", action="store_true", help="4-label sessions, tiny configs")
+    parser.add_argument(
+        "--carracing",
+        type=Path,
+        metavar="DIR",
+        help="also time Car Racing (labels and comparisons, 16 answers each) on the world "
+        "model prepared in DIR (`rqst carracing prepare --out DIR`)",
+    )
     args = parser.parse_args(argv)
     measured = Rows()
     measured.extend(rows(args.smoke))
+    if args.carracing is not None:
+        measured.extend(carracing_rows(args.carracing))
     table(measured)
     return 0
 
