@@ -13,6 +13,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -204,6 +205,23 @@ def test_reference_lines_are_keyed_by_the_base_config(tmp_path):
     reference_lines(moved, tmp_path)
     assert json.loads((tmp_path / "reference.json").read_text())["config"] == reference_key(moved)
     assert reference_lines(base, tmp_path) == first  # recomputed for base again, identically
+
+
+def test_the_reference_key_of_a_base_of_comparisons_takes_a_budget_labels_could_not():
+    """A run of comparisons takes any budget; the key's stand-in method asks for the same
+    feedback, so keying it is no check of the budget against the query length (it was:
+    `rqst experiment car-pairs --loop.budget 20` failed after its runs)."""
+    from dataclasses import replace
+
+    from rqst.loop import MethodConfig
+    from rqst.sweep import reference_key
+
+    base = tiny_nav_config(Path("unused"))
+    synthesis = replace(base.loop.synthesis, length=10)
+    loop = replace(base.loop, budget=25, synthesis=synthesis)
+    base = replace(base, loop=loop, method=MethodConfig(feedback="comparisons"))
+    other = replace(base, method=MethodConfig(name="random-rollout", feedback="comparisons"))
+    assert reference_key(base) == reference_key(other)
 
 
 def test_input_that_ends_at_a_prompt_stops_the_run_as_ctrl_c_does(tmp_path, monkeypatch, capsys):

@@ -392,8 +392,11 @@ def slug(text: str) -> str:
 
 
 def reference_key(base: Any) -> str:
-    """What the reference lines depend on: the base config, whatever its method."""
-    return fingerprint(dataclasses.replace(base, method=type(base)().method))
+    """What the reference lines depend on: the base config, whatever its method (the
+    default method, asking for the base's kind of feedback: the budget of a run of
+    comparisons need not be a multiple of the query length)."""
+    method = dataclasses.replace(type(base)().method, feedback=base.method.feedback)
+    return fingerprint(dataclasses.replace(base, method=method))
 
 
 def reference_lines(base: Any, out: Path) -> dict[str, dict[str, float]]:
