@@ -77,6 +77,7 @@ def test_refinement_is_refine_best():
     assert float(ours.value) == float(ref.value)
 
 
+@pytest.mark.slow  # 25–40 s: second tier, the first being at its time limit
 def test_nav_planner_is_byte_identical_to_candidates_refined_by_adam():
     """Nav's planner, now a configuration of the core, gives exactly what its candidates
     refined by `refine_best` gave before the core existed."""

@@ -161,6 +161,7 @@ GEOMETRY_6 = NavConfig(
 )
 
 
+@pytest.mark.slow  # 25–40 s: second tier, the first being at its time limit
 def test_mpc_routes_around_the_trap_where_straight_starts_stall():
     config = GEOMETRY_6
     ens = fit_upper_bound(config, EnsembleConfig(), jax.random.key(6))

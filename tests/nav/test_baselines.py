@@ -49,6 +49,7 @@ def run(domain, path, seed=0, user=None, metrics=None):
     return result, LabelStore(path, "fp").records()
 
 
+@pytest.mark.slow  # 25–40 s: second tier, the first being at its time limit
 def test_two_runs_sharing_a_domain_never_share_rollouts(tmp_path):
     # One window for the whole run: the second run starts in the window the first ended
     # in, where a cache keyed without the run would hand it the first run's rollout.
