@@ -65,6 +65,7 @@ def test_help_and_version_import_nothing_heavy():
         assert "HEAVY []" in out, out
 
 
+@pytest.mark.slow  # 19–22 s: second tier, the first being at its time limit
 def test_error_messages_name_commands_that_work(tmp_path, capsys):
     config = tiny_nav_config(tmp_path / "run")
     execute(config)

@@ -195,6 +195,7 @@ def test_evaluate_and_reference_lines(domain):
     assert lines["upper"]["eval/train_accuracy"] > 0.8
 
 
+@pytest.mark.slow  # 19–22 s: second tier, the first being at its time limit
 def test_rqst_beats_train_env_baseline_on_test_digits(domain, tmp_path):
     loop = loop_config(budget=120, eval_every=40)
     finals = {}
